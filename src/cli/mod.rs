@@ -1,0 +1,119 @@
+//! Command-line front end: parses flags, calls the library, renders results.
+//!
+//! Every command takes `--json` and then prints exactly one JSON value on stdout; progress bars
+//! and logs go to stderr.
+
+mod ingest;
+mod run;
+mod simulate;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser, Debug)]
+#[command(name = "sogm", version, about = "Spatiotemporal occupancy grid maps from robot logs")]
+pub struct Cli {
+    /// Print one JSON object with the result on stdout.
+    #[arg(long, global = true)]
+    json: bool,
+    /// Warehouse root folder.
+    #[arg(long, global = true, default_value = "warehouse")]
+    warehouse: PathBuf,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Simulate robot sessions among people and record them as ROS 2 MCAP logs.
+    Simulate(simulate::Args),
+    /// Ingest MCAP, ROS 1 bag and ROS 2 db3 logs (files or folders) into the warehouse.
+    Ingest(ingest::Args),
+    /// List topics, types, counts and time range of a log without ingesting it.
+    Inspect(ingest::InspectArgs),
+    /// List the sessions the warehouse holds.
+    Sessions,
+    /// Run a pipeline file (pipelines/default.toml is the main job).
+    Run(run::Args),
+    /// Benchmarks that print a table (or JSON with --json).
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct BenchArgs {
+    #[command(subcommand)]
+    what: BenchWhat,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchWhat {
+    /// Lidar simulation: rays/s and frames/s.
+    Sim(simulate::BenchArgs),
+    /// Ingest of a simulated two-minute session: MB/s and points/s.
+    Ingest(ingest::BenchArgs),
+}
+
+/// How a command ended.
+pub(crate) enum Outcome {
+    Ok,
+    /// Finished, but some input was lost (exit code 3).
+    DataLoss,
+}
+
+pub(crate) struct Ctx {
+    pub json: bool,
+    pub warehouse: PathBuf,
+}
+
+pub(crate) fn emit(ctx: &Ctx, value: &serde_json::Value, human: impl FnOnce() -> String) {
+    if ctx.json {
+        println!("{value}");
+    } else {
+        println!("{}", human());
+    }
+}
+
+/// Runs the CLI; used by `main`.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let ctx = Ctx { json: cli.json, warehouse: cli.warehouse };
+    let result = match cli.command {
+        Command::Simulate(a) => simulate::run(&ctx, a),
+        Command::Ingest(a) => ingest::run(&ctx, a),
+        Command::Inspect(a) => ingest::inspect(&ctx, a),
+        Command::Sessions => ingest::sessions(&ctx),
+        Command::Run(a) => run::run(&ctx, a),
+        Command::Bench(b) => match b.what {
+            BenchWhat::Sim(a) => simulate::bench(&ctx, a),
+            BenchWhat::Ingest(a) => ingest::bench(&ctx, a),
+        },
+    };
+    match result {
+        Ok(Outcome::Ok) => ExitCode::SUCCESS,
+        Ok(Outcome::DataLoss) => ExitCode::from(3),
+        Err(e) => {
+            if ctx.json {
+                println!("{}", serde_json::json!({ "error": format!("{e:#}") }));
+            }
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+pub(crate) fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(what.to_string());
+    pb
+}

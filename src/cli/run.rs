@@ -1,0 +1,47 @@
+//! `sogm run PIPELINE`: runs the stages a pipeline file declares.
+
+use super::{Ctx, Outcome, emit};
+use crate::ingest::{self, IngestOptions};
+use crate::pipeline::Pipeline;
+use crate::warehouse::Warehouse;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Pipeline file, e.g. pipelines/default.toml.
+    pipeline: PathBuf,
+    /// Folder of new logs to ingest instead of simulating.
+    #[arg(long)]
+    inbox: Option<PathBuf>,
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let p = Pipeline::load(&a.pipeline)?;
+    let mut stages = Vec::new();
+    let inputs = match (&a.inbox, &p.simulate) {
+        (Some(inbox), _) => vec![inbox.clone()],
+        (None, Some(sim)) => {
+            let pb = super::bar(sim.sessions as u64, "simulate");
+            let r = crate::sim::run(sim, &p.logs, &|d, _| pb.set_position(d as u64))?;
+            pb.finish_and_clear();
+            eprintln!("simulate: {} sessions, {} frames in {:.1} s", r.files.len(), r.frames, r.seconds);
+            stages.push(serde_json::json!({ "stage": "simulate", "result": r }));
+            vec![p.logs.clone()]
+        }
+        (None, None) => anyhow::bail!("{}: no [simulate] section and no --inbox: nothing to ingest", a.pipeline.display()),
+    };
+    let files = ingest::collect_inputs(&inputs);
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let pb = super::bar(files.len() as u64, "ingest");
+    let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
+    pb.finish_and_clear();
+    for r in &reports {
+        eprintln!("ingest: {:<8} {:>6} frames {:>9} points  {}", r.status, r.lidar_frames, r.lidar_points, r.path);
+    }
+    let lossy = reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
+    stages.push(serde_json::json!({ "stage": "ingest", "inputs": reports }));
+    emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
+        format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
+    });
+    Ok(if lossy { Outcome::DataLoss } else { Outcome::Ok })
+}

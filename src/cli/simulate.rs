@@ -1,0 +1,124 @@
+//! `sogm simulate` and `sogm bench sim`.
+
+use super::{Ctx, Outcome, emit};
+use crate::sim::{self, Scenario, SimConfig};
+use anyhow::Context;
+use std::path::PathBuf;
+
+/// Examples: `sogm simulate --scenario flow --actors 30 --duration 120s --seed 1 --sessions 3 --out logs/`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// World file (TOML floor plan).
+    #[arg(long, default_value = "pipelines/worlds/office.toml")]
+    world: PathBuf,
+    /// Crowd behaviour: flow, bounce, wander or mixed.
+    #[arg(long, default_value = "mixed")]
+    scenario: String,
+    /// Number of people.
+    #[arg(long, default_value_t = 20)]
+    actors: usize,
+    /// Session length, e.g. 120s, 2m or 90.
+    #[arg(long, default_value = "120s")]
+    duration: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 1)]
+    sessions: usize,
+    /// Output folder for the .mcap logs and .png pictures.
+    #[arg(long, default_value = "logs")]
+    out: PathBuf,
+}
+
+pub(crate) fn parse_duration(s: &str) -> anyhow::Result<f64> {
+    let s = s.trim();
+    let (num, mul) = if let Some(v) = s.strip_suffix("ms") {
+        (v, 1e-3)
+    } else if let Some(v) = s.strip_suffix('s') {
+        (v, 1.0)
+    } else if let Some(v) = s.strip_suffix('m') {
+        (v, 60.0)
+    } else {
+        (s, 1.0)
+    };
+    let v: f64 = num.trim().parse().with_context(|| format!("duration {s:?}: expected a number with s, m or ms"))?;
+    Ok(v * mul)
+}
+
+fn config(a: &Args) -> anyhow::Result<SimConfig> {
+    let scenario: Scenario = a.scenario.parse()?;
+    Ok(SimConfig {
+        world: a.world.clone(),
+        scenario,
+        actors: a.actors,
+        duration_s: parse_duration(&a.duration)?,
+        seed: a.seed,
+        sessions: a.sessions,
+        ..SimConfig::default()
+    })
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let cfg = config(&a)?;
+    let pb = super::bar(cfg.sessions as u64, "simulate");
+    let report = sim::run(&cfg, &a.out, &|done, _| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    let v = serde_json::to_value(&report)?;
+    emit(ctx, &v, || {
+        format!(
+            "{} session(s), {} frames, {} rays in {:.1} s\n{}",
+            report.files.len(),
+            report.frames,
+            report.rays,
+            report.seconds,
+            report.files.join("\n")
+        )
+    });
+    Ok(Outcome::Ok)
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "pipelines/worlds/office.toml")]
+    world: PathBuf,
+    #[arg(long, default_value = "120s")]
+    duration: String,
+    #[arg(long, default_value_t = 20)]
+    actors: usize,
+}
+
+/// Times motion + lidar (no file writing) and then the MCAP writing, for one session.
+pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
+    let cfg = SimConfig { world: a.world.clone(), actors: a.actors, duration_s: parse_duration(&a.duration)?, ..SimConfig::default() };
+    let world = sim::world::World::load(&cfg.world)?;
+    let t = std::time::Instant::now();
+    let s = sim::simulate(&cfg, &world, 0)?;
+    let sim_s = t.elapsed().as_secs_f64();
+    let rays = (s.frames.len() * cfg.lidar.beams * cfg.lidar.columns) as f64;
+    let points: usize = s.frames.iter().map(|f| f.len()).sum();
+    let dir = tempfile_dir()?;
+    let path = dir.join("bench.mcap");
+    let t = std::time::Instant::now();
+    sim::record::write_mcap(&s, &cfg, &path)?;
+    let write_s = t.elapsed().as_secs_f64();
+    let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+    let _ = std::fs::remove_dir_all(&dir);
+    let v = serde_json::json!({
+        "frames": s.frames.len(), "rays": rays as u64, "points": points,
+        "simulate_s": sim_s, "rays_per_s": rays / sim_s, "frames_per_s": s.frames.len() as f64 / sim_s,
+        "write_s": write_s, "mcap_bytes": bytes, "write_mb_per_s": bytes as f64 / 1e6 / write_s,
+        "threads": rayon::current_num_threads(),
+    });
+    emit(ctx, &v, || {
+        format!(
+            "| what | value |\n|---|---|\n| frames | {} |\n| rays | {:.0} |\n| simulate (motion + lidar) | {:.2} s |\n| rays/s | {:.2e} |\n| frames/s | {:.1} |\n| MCAP write (zstd-1) | {:.2} s, {:.1} MB/s of file |\n| threads | {} |",
+            s.frames.len(), rays, sim_s, rays / sim_s, s.frames.len() as f64 / sim_s, write_s, bytes as f64 / 1e6 / write_s, rayon::current_num_threads()
+        )
+    });
+    Ok(Outcome::Ok)
+}
+
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("sogm-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d)?;
+    Ok(d)
+}

@@ -1,0 +1,171 @@
+//! sensor_msgs/PointCloud2 in full generality: any field datatype and count, offsets with gaps,
+//! point_step and row_step padding, organized clouds, either endianness. Points with a
+//! non-finite coordinate are dropped and counted, as a lidar driver's "no return" points are.
+
+use crate::ros::decode::{DecodeError, View};
+
+/// A decoded cloud, columnar. Optional columns are `None` when the cloud has no such field.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Cloud {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+    pub intensity: Option<Vec<f32>>,
+    pub ring: Option<Vec<i16>>,
+    /// Seconds from the header stamp.
+    pub time: Option<Vec<f32>>,
+    pub dropped: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CloudError {
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
+    #[error("PointCloud2 has no {0} field")]
+    MissingField(&'static str),
+    #[error("PointCloud2 field {name} has unknown datatype {datatype}")]
+    Datatype { name: String, datatype: u64 },
+    #[error("PointCloud2 layout is inconsistent: {0}")]
+    Layout(String),
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Reader {
+    offset: usize,
+    datatype: u8,
+    big: bool,
+}
+
+fn size_of(datatype: u8) -> usize {
+    match datatype {
+        1 | 2 => 1,
+        3 | 4 => 2,
+        5..=7 => 4,
+        _ => 8,
+    }
+}
+
+impl Reader {
+    fn end(&self) -> usize {
+        self.offset + size_of(self.datatype)
+    }
+
+    #[inline]
+    fn read(&self, p: &[u8]) -> f64 {
+        let o = self.offset;
+        macro_rules! get {
+            ($t:ty, $n:literal) => {{
+                let mut b = [0u8; $n];
+                b.copy_from_slice(&p[o..o + $n]);
+                if self.big { <$t>::from_be_bytes(b) } else { <$t>::from_le_bytes(b) }
+            }};
+        }
+        match self.datatype {
+            1 => p[o] as i8 as f64,
+            2 => p[o] as f64,
+            3 => get!(i16, 2) as f64,
+            4 => get!(u16, 2) as f64,
+            5 => get!(i32, 4) as f64,
+            6 => get!(u32, 4) as f64,
+            7 => get!(f32, 4) as f64,
+            _ => get!(f64, 8),
+        }
+    }
+}
+
+/// Decodes a PointCloud2 message view.
+pub fn decode(m: &View) -> Result<Cloud, CloudError> {
+    let header = m.msg("header")?;
+    let stamp_ns = header.stamp_ns("stamp")?;
+    let frame_id = header.str("frame_id")?.to_string();
+    let height = m.u64("height")? as usize;
+    let width = m.u64("width")? as usize;
+    let big = m.bool("is_bigendian")?;
+    let point_step = m.u64("point_step")? as usize;
+    let row_step = m.u64("row_step")? as usize;
+    let data = m.bytes("data")?;
+    let mut fields: Vec<(String, Reader)> = Vec::new();
+    for f in m.msgs("fields")? {
+        let name = f.str("name")?.to_string();
+        let datatype = f.u64("datatype")?;
+        if !(1..=8).contains(&datatype) {
+            return Err(CloudError::Datatype { name, datatype });
+        }
+        let r = Reader { offset: f.u64("offset")? as usize, datatype: datatype as u8, big };
+        fields.push((name, r));
+    }
+    let find = |names: &[&str]| fields.iter().find(|(n, _)| names.contains(&n.as_str())).map(|(_, r)| *r);
+    let fx = find(&["x"]).ok_or(CloudError::MissingField("x"))?;
+    let fy = find(&["y"]).ok_or(CloudError::MissingField("y"))?;
+    let fz = find(&["z"]).ok_or(CloudError::MissingField("z"))?;
+    let fi = find(&["intensity", "i", "reflectivity"]);
+    let fr = find(&["ring", "channel", "laser_id"]);
+    let ft = fields.iter().find(|(n, _)| matches!(n.as_str(), "time" | "t" | "timestamp" | "time_offset")).cloned();
+    let max_end = fields.iter().map(|(_, r)| r.end()).max().unwrap_or(0);
+    let n = height.checked_mul(width).ok_or_else(|| CloudError::Layout("height x width overflows".into()))?;
+    if n > 0 {
+        if point_step < max_end {
+            return Err(CloudError::Layout(format!("point_step {point_step} is smaller than the fields ({max_end} bytes)")));
+        }
+        let row_len = width.checked_mul(point_step).ok_or_else(|| CloudError::Layout("width x point_step overflows".into()))?;
+        let row_stride = if height > 1 { row_step } else { row_step.max(row_len) };
+        if height > 1 && row_step < row_len {
+            return Err(CloudError::Layout(format!("row_step {row_step} < width {width} x point_step {point_step}")));
+        }
+        let need = (height - 1).checked_mul(row_stride).and_then(|v| v.checked_add(row_len));
+        if need.is_none_or(|need| need > data.len()) {
+            return Err(CloudError::Layout(format!(
+                "{height} x {width} points of {point_step} bytes need more than the {} data bytes",
+                data.len()
+            )));
+        }
+    }
+    let mut c = Cloud {
+        stamp_ns,
+        frame_id,
+        x: Vec::with_capacity(n),
+        y: Vec::with_capacity(n),
+        z: Vec::with_capacity(n),
+        intensity: fi.map(|_| Vec::with_capacity(n)),
+        ring: fr.map(|_| Vec::with_capacity(n)),
+        time: ft.as_ref().map(|_| Vec::with_capacity(n)),
+        dropped: 0,
+    };
+    // Time fields differ by driver: velodyne `time` (f32 s from the sweep start), ouster `t`
+    // (u32 ns), hesai `timestamp` (f64 absolute s).
+    let time_of = |name: &str, r: &Reader, p: &[u8]| -> f32 {
+        let v = r.read(p);
+        match (name, r.datatype) {
+            ("t", 5 | 6) => (v * 1e-9) as f32,
+            ("timestamp", 8) => (v - stamp_ns as f64 * 1e-9) as f32,
+            _ => v as f32,
+        }
+    };
+    for row in 0..height {
+        let base = row * if height > 1 { row_step } else { 0 };
+        for col in 0..width {
+            let s = base + col * point_step;
+            let p = &data[s..s + point_step.max(max_end)];
+            let (x, y, z) = (fx.read(p), fy.read(p), fz.read(p));
+            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                c.dropped += 1;
+                continue;
+            }
+            c.x.push(x as f32);
+            c.y.push(y as f32);
+            c.z.push(z as f32);
+            if let (Some(v), Some(r)) = (c.intensity.as_mut(), fi) {
+                v.push(r.read(p) as f32);
+            }
+            if let (Some(v), Some(r)) = (c.ring.as_mut(), fr) {
+                v.push(r.read(p) as i16);
+            }
+            if let (Some(v), Some((name, r))) = (c.time.as_mut(), ft.as_ref()) {
+                v.push(time_of(name, r, p));
+            }
+        }
+    }
+    Ok(c)
+}

@@ -1,0 +1,23 @@
+//! sogm: an offline lifelong-learning platform for spatiotemporal occupancy grid maps (SOGMs),
+//! after Thomas et al., "Learning Spatiotemporal Occupancy Grid Maps for Lifelong Navigation in
+//! Dynamic Scenes" (ICRA 2022).
+//!
+//! ```text
+//! robot logs (.mcap/.bag/.db3) ──ingest──▶ warehouse: sessions, topics, lidar_frames,
+//!   ▲                                        lidar_points, odometry, transforms, actors
+//!   └── sim (`sogm simulate`)                 │
+//!                                             ├─slam──▶ poses, map_points
+//!                                             ├─annotate──▶ labels        (planned)
+//!                                             ├─sogm──▶ frames_2d, samples (planned)
+//!                                             └─train/eval/risk            (planned)
+//! ```
+//!
+//! Stages talk through warehouse tables only (`warehouse`), each a Delta Lake table of Parquet
+//! files whose schema is declared in `schemas/`.
+
+pub mod cli;
+pub mod ingest;
+pub mod pipeline;
+pub mod ros;
+pub mod sim;
+pub mod warehouse;

@@ -1,0 +1,46 @@
+//! Pipeline files (`pipelines/*.toml`): which stages run, with which settings.
+//!
+//! Today a pipeline simulates sessions (unless an inbox of real logs is given) and ingests them;
+//! the later stages (slam, annotate, cache, train, eval) and run lineage are not built yet.
+
+use crate::sim::SimConfig;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("pipeline {path}: {msg}")]
+    File { path: String, msg: String },
+}
+
+/// A pipeline file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    pub name: String,
+    /// Where simulated logs are written (relative to the working directory).
+    #[serde(default = "default_logs")]
+    pub logs: PathBuf,
+    #[serde(default)]
+    pub simulate: Option<SimConfig>,
+}
+
+fn default_logs() -> PathBuf {
+    PathBuf::from("logs")
+}
+
+impl Pipeline {
+    pub fn load(path: &Path) -> Result<Pipeline, PipelineError> {
+        let err = |msg: String| PipelineError::File { path: path.display().to_string(), msg };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let mut p: Pipeline = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+        // World paths are relative to the repository root (the pipeline folder's parent).
+        if let Some(sim) = p.simulate.as_mut() {
+            if sim.world.is_relative() {
+                let base = path.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+                sim.world = base.join(&sim.world);
+            }
+        }
+        Ok(p)
+    }
+}

@@ -1,0 +1,151 @@
+//! CDR encoders for the messages the simulator records (ROS 2 layouts of `builtin.rs`).
+
+use super::cdr::CdrWriter;
+
+/// PointField datatypes (sensor_msgs/PointField constants).
+pub const FLOAT32: u8 = 7;
+pub const UINT16: u8 = 4;
+
+fn header(w: &mut CdrWriter, stamp_ns: i64, frame: &str) {
+    w.i32(stamp_ns.div_euclid(1_000_000_000) as i32);
+    w.u32(stamp_ns.rem_euclid(1_000_000_000) as u32);
+    w.string(frame);
+}
+
+/// A velodyne-style cloud: x, y, z, intensity (f32), ring (u16), time (f32), point_step 22,
+/// unorganized (height 1), as the ROS 2 velodyne driver lays it out.
+pub struct CloudRef<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+    pub x: &'a [f32],
+    pub y: &'a [f32],
+    pub z: &'a [f32],
+    pub intensity: &'a [f32],
+    pub ring: &'a [u16],
+    pub time: &'a [f32],
+}
+
+pub fn point_cloud2(c: &CloudRef) -> Vec<u8> {
+    const STEP: usize = 22;
+    let n = c.x.len();
+    let mut w = CdrWriter::with_capacity(n * STEP + 256);
+    header(&mut w, c.stamp_ns, c.frame_id);
+    w.u32(1);
+    w.u32(n as u32);
+    let fields: [(&str, u32, u8); 6] =
+        [("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 12, FLOAT32), ("ring", 16, UINT16), ("time", 18, FLOAT32)];
+    w.seq_len(fields.len());
+    for (name, off, ty) in fields {
+        w.string(name);
+        w.u32(off);
+        w.u8(ty);
+        w.u32(1);
+    }
+    w.bool(false);
+    w.u32(STEP as u32);
+    w.u32((n * STEP) as u32);
+    let mut data = Vec::with_capacity(n * STEP);
+    for i in 0..n {
+        data.extend_from_slice(&c.x[i].to_le_bytes());
+        data.extend_from_slice(&c.y[i].to_le_bytes());
+        data.extend_from_slice(&c.z[i].to_le_bytes());
+        data.extend_from_slice(&c.intensity[i].to_le_bytes());
+        data.extend_from_slice(&c.ring[i].to_le_bytes());
+        data.extend_from_slice(&c.time[i].to_le_bytes());
+    }
+    w.bytes(&data);
+    w.bool(true);
+    w.finish()
+}
+
+/// A rigid transform: translation and unit quaternion (x, y, z, w).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tf<'a> {
+    pub stamp_ns: i64,
+    pub parent: &'a str,
+    pub child: &'a str,
+    pub t: [f64; 3],
+    pub q: [f64; 4],
+}
+
+pub fn tf_message(tfs: &[Tf]) -> Vec<u8> {
+    let mut w = CdrWriter::new();
+    w.seq_len(tfs.len());
+    for tf in tfs {
+        header(&mut w, tf.stamp_ns, tf.parent);
+        w.string(tf.child);
+        for v in tf.t.iter().chain(tf.q.iter()) {
+            w.f64(*v);
+        }
+    }
+    w.finish()
+}
+
+pub struct OdomRef<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+    pub child: &'a str,
+    pub t: [f64; 3],
+    pub q: [f64; 4],
+    pub linear: [f64; 3],
+    pub angular: [f64; 3],
+    /// Diagonal of the pose and twist covariances.
+    pub pose_var: [f64; 6],
+    pub twist_var: [f64; 6],
+}
+
+pub fn odometry(o: &OdomRef) -> Vec<u8> {
+    let mut w = CdrWriter::new();
+    header(&mut w, o.stamp_ns, o.frame_id);
+    w.string(o.child);
+    for v in o.t.iter().chain(o.q.iter()) {
+        w.f64(*v);
+    }
+    for i in 0..36 {
+        w.f64(if i % 7 == 0 { o.pose_var[i / 7] } else { 0.0 });
+    }
+    for v in o.linear.iter().chain(o.angular.iter()) {
+        w.f64(*v);
+    }
+    for i in 0..36 {
+        w.f64(if i % 7 == 0 { o.twist_var[i / 7] } else { 0.0 });
+    }
+    w.finish()
+}
+
+pub fn point_truth(stamp_ns: i64, frame: &str, class: &[u8], object: &[u32]) -> Vec<u8> {
+    let mut w = CdrWriter::with_capacity(class.len() * 5 + 64);
+    header(&mut w, stamp_ns, frame);
+    w.bytes(class);
+    w.u32_seq(object);
+    w.finish()
+}
+
+pub struct ActorsRef<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+    pub id: &'a [u32],
+    pub x: &'a [f32],
+    pub y: &'a [f32],
+    pub vx: &'a [f32],
+    pub vy: &'a [f32],
+    pub behaviour: &'a [u8],
+}
+
+pub fn actor_states(a: &ActorsRef) -> Vec<u8> {
+    let mut w = CdrWriter::new();
+    header(&mut w, a.stamp_ns, a.frame_id);
+    w.u32_seq(a.id);
+    w.f32_seq(a.x);
+    w.f32_seq(a.y);
+    w.f32_seq(a.vx);
+    w.f32_seq(a.vy);
+    w.bytes(a.behaviour);
+    w.finish()
+}
+
+/// Quaternion (x, y, z, w) of a rotation by `yaw` about z.
+pub fn yaw_quat(yaw: f64) -> [f64; 4] {
+    let (s, c) = (yaw / 2.0).sin_cos();
+    [0.0, 0.0, s, c]
+}

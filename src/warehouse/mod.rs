@@ -1,0 +1,383 @@
+//! The warehouse: one Delta Lake table per kind of record, Parquet files written by arrow-rs.
+//!
+//! Layout: `<root>/<table>/_delta_log/*.json` plus `<root>/<table>/data/<session>/<attempt>/
+//! part-NNNNN.parquet`. File names come from session ids (BLAKE3 hex) and counters only, never
+//! from names found in a log. A session's files are staged (written, not yet referenced), then
+//! committed table by table with the `sessions` table last: a session exists exactly when its
+//! `sessions` row is committed, and rows that an interrupted ingest committed to other tables
+//! are removed before that session is ingested again (see `ingest`).
+//!
+//! Schemas are declared in `schemas/<table>.json` and compiled in; every staged batch is checked
+//! against them.
+
+use arrow::array::RecordBatch;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use deltalake::kernel::engine::arrow_conversion::TryIntoKernel;
+use deltalake::kernel::transaction::{CommitBuilder, CommitProperties};
+use deltalake::kernel::{Action, Add, Remove, StructType};
+use deltalake::operations::create::CreateBuilder;
+use deltalake::protocol::{DeltaOperation, SaveMode};
+use deltalake::{DeltaTable, TableProperty};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, Encoding, ZstdLevel};
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use serde::Deserialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+/// Errors of the warehouse.
+#[derive(Debug, thiserror::Error)]
+pub enum WarehouseError {
+    #[error("table {table}: {source}")]
+    Delta { table: String, source: deltalake::DeltaTableError },
+    #[error("table {table}: batch schema {found} does not match schemas/{table}.json ({expected})")]
+    SchemaMismatch { table: String, expected: String, found: String },
+    #[error("writing {path}: {msg}")]
+    Write { path: String, msg: String },
+    #[error("reading {path}: {msg}")]
+    Read { path: String, msg: String },
+    #[error("table {0} does not exist yet in this warehouse; ingest a log first (sogm ingest FILE)")]
+    NoTable(String),
+    #[error("io on {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+}
+
+pub type Result<T> = std::result::Result<T, WarehouseError>;
+
+/// The tables of the warehouse.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Table {
+    Sessions,
+    Topics,
+    LidarFrames,
+    LidarPoints,
+    Odometry,
+    Transforms,
+    Actors,
+}
+
+#[derive(Debug, Deserialize)]
+struct SchemaFile {
+    table: String,
+    schema_version: u32,
+    fields: Vec<FieldSpec>,
+}
+
+#[derive(Debug, Deserialize)]
+struct FieldSpec {
+    name: String,
+    #[serde(rename = "type")]
+    ty: String,
+    nullable: bool,
+}
+
+impl Table {
+    pub const ALL: [Table; 7] =
+        [Table::Sessions, Table::Topics, Table::LidarFrames, Table::LidarPoints, Table::Odometry, Table::Transforms, Table::Actors];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Table::Sessions => "sessions",
+            Table::Topics => "topics",
+            Table::LidarFrames => "lidar_frames",
+            Table::LidarPoints => "lidar_points",
+            Table::Odometry => "odometry",
+            Table::Transforms => "transforms",
+            Table::Actors => "actors",
+        }
+    }
+
+    fn declaration(self) -> &'static str {
+        match self {
+            Table::Sessions => include_str!("../../schemas/sessions.json"),
+            Table::Topics => include_str!("../../schemas/topics.json"),
+            Table::LidarFrames => include_str!("../../schemas/lidar_frames.json"),
+            Table::LidarPoints => include_str!("../../schemas/lidar_points.json"),
+            Table::Odometry => include_str!("../../schemas/odometry.json"),
+            Table::Transforms => include_str!("../../schemas/transforms.json"),
+            Table::Actors => include_str!("../../schemas/actors.json"),
+        }
+    }
+
+    /// Arrow schema of the table, from its declaration in `schemas/`.
+    pub fn schema(self) -> SchemaRef {
+        static CACHE: OnceLock<Vec<SchemaRef>> = OnceLock::new();
+        let all = CACHE.get_or_init(|| Table::ALL.iter().map(|t| Arc::new(parse_declaration(t.declaration()))).collect());
+        let i = Table::ALL.iter().position(|t| *t == self).unwrap_or(0);
+        all[i].clone()
+    }
+
+    pub fn schema_version(self) -> u32 {
+        serde_json::from_str::<SchemaFile>(self.declaration()).map(|s| s.schema_version).unwrap_or(0)
+    }
+
+    /// Rows per row group: lidar points are grouped by frames (see `stage_frames`), the small
+    /// tables by a row count that keeps one session in a handful of groups.
+    fn row_group_rows(self) -> usize {
+        match self {
+            Table::LidarPoints => 1 << 20,
+            _ => 64 * 1024,
+        }
+    }
+}
+
+fn parse_declaration(text: &str) -> Schema {
+    // The declarations are compiled in and covered by a test; a broken one is a build defect.
+    let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile { table: String::new(), schema_version: 0, fields: vec![] });
+    let fields: Vec<Field> = f
+        .fields
+        .iter()
+        .map(|s| {
+            let ty = match s.ty.as_str() {
+                "utf8" => DataType::Utf8,
+                "bool" => DataType::Boolean,
+                "int8" => DataType::Int8,
+                "int16" => DataType::Int16,
+                "int32" => DataType::Int32,
+                "int64" => DataType::Int64,
+                "float32" => DataType::Float32,
+                "float64" => DataType::Float64,
+                _ => DataType::Null,
+            };
+            Field::new(&s.name, ty, s.nullable)
+        })
+        .collect();
+    let mut meta = HashMap::new();
+    meta.insert("sogm.table".to_string(), f.table.clone());
+    meta.insert("sogm.schema_version".to_string(), f.schema_version.to_string());
+    Schema::new(fields).with_metadata(meta)
+}
+
+/// A Parquet file written into a table folder but not yet committed.
+#[derive(Debug, Clone)]
+pub struct Staged {
+    pub table: Table,
+    /// Relative to the table root, `/`-separated.
+    pub rel_path: String,
+    pub size: i64,
+    pub rows: i64,
+}
+
+pub struct Warehouse {
+    root: PathBuf,
+    rt: tokio::runtime::Runtime,
+}
+
+fn writer_props(table: Table) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_max_row_group_row_count(Some(table.row_group_rows()))
+        .set_statistics_enabled(EnabledStatistics::Page)
+        .set_created_by(format!("sogm {}", env!("CARGO_PKG_VERSION")));
+    // Floats: no dictionary, byte-stream-split (1.4x smaller and faster to write than the
+    // defaults on lidar data; performance-anchors.md section 4c).
+    for f in table.schema().fields() {
+        if matches!(f.data_type(), DataType::Float32 | DataType::Float64) {
+            let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
+            b = b.set_column_dictionary_enabled(col.clone(), false).set_column_encoding(col, Encoding::BYTE_STREAM_SPLIT);
+        }
+    }
+    b.build()
+}
+
+impl Warehouse {
+    pub fn open(root: &Path) -> Result<Warehouse> {
+        std::fs::create_dir_all(root).map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
+        let root = root.canonicalize().map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
+        let wh = Warehouse { root, rt };
+        // Creating tables up front keeps parallel ingests from racing to create version 0.
+        for t in Table::ALL {
+            wh.table(t)?;
+        }
+        Ok(wh)
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn table_dir(&self, table: Table) -> PathBuf {
+        self.root.join(table.name())
+    }
+
+    fn delta_err(table: Table) -> impl Fn(deltalake::DeltaTableError) -> WarehouseError {
+        move |e| WarehouseError::Delta { table: table.name().to_string(), source: e }
+    }
+
+    fn exists(&self, table: Table) -> bool {
+        self.table_dir(table).join("_delta_log").is_dir()
+    }
+
+    /// Opens the table, creating it when missing.
+    fn table(&self, table: Table) -> Result<DeltaTable> {
+        let dir = self.table_dir(table);
+        std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io { path: dir.display().to_string(), source: e })?;
+        let schema: StructType = table
+            .schema()
+            .as_ref()
+            .try_into_kernel()
+            .map_err(|e: arrow::error::ArrowError| Self::delta_err(table)(e.into()))?;
+        let create = || {
+            let loc = dir.display().to_string();
+            self.rt.block_on(async {
+                CreateBuilder::new()
+                    .with_location(loc)
+                    .with_columns(schema.fields().cloned())
+                    .with_configuration_property(TableProperty::EnableExpiredLogCleanup, Some("false"))
+                    .with_save_mode(SaveMode::Ignore)
+                    .await
+            })
+        };
+        // Another process may create the table between our check and our commit: the loser of
+        // that race finds it created on the second try.
+        create().or_else(|_| create()).map_err(Self::delta_err(table))
+    }
+
+    fn open_version(&self, table: Table, version: Option<u64>) -> Result<DeltaTable> {
+        if !self.exists(table) {
+            return Err(WarehouseError::NoTable(table.name().to_string()));
+        }
+        let url = url::Url::from_directory_path(self.table_dir(table))
+            .map_err(|_| WarehouseError::NoTable(table.name().to_string()))?;
+        self.rt
+            .block_on(async {
+                match version {
+                    Some(v) => deltalake::open_table_with_version(url, v as _).await,
+                    None => deltalake::open_table(url).await,
+                }
+            })
+            .map_err(Self::delta_err(table))
+    }
+
+    /// Writes `batches` as one Parquet file, one row group per batch, under `data/<session>/<attempt>/`.
+    pub fn stage(
+        &self,
+        table: Table,
+        session: &str,
+        attempt: &str,
+        part: usize,
+        batches: &mut dyn Iterator<Item = RecordBatch>,
+    ) -> Result<Staged> {
+        let schema = table.schema();
+        let rel = format!("data/{session}/{attempt}/part-{part:05}.parquet");
+        let path = self.table_dir(table).join(&rel);
+        let werr = |msg: String| WarehouseError::Write { path: path.display().to_string(), msg };
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| werr(e.to_string()))?;
+        }
+        let file = std::fs::File::create(&path).map_err(|e| werr(e.to_string()))?;
+        let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(writer_props(table)))
+            .map_err(|e| werr(e.to_string()))?;
+        let mut rows = 0i64;
+        for b in batches {
+            if b.schema().fields() != schema.fields() {
+                let _ = std::fs::remove_file(&path);
+                return Err(WarehouseError::SchemaMismatch {
+                    table: table.name().into(),
+                    expected: format!("{:?}", schema.fields()),
+                    found: format!("{:?}", b.schema().fields()),
+                });
+            }
+            w.write(&b).map_err(|e| werr(e.to_string()))?;
+            w.flush().map_err(|e| werr(e.to_string()))?;
+            rows += b.num_rows() as i64;
+        }
+        w.close().map_err(|e| werr(e.to_string()))?;
+        let size = std::fs::metadata(&path).map_err(|e| werr(e.to_string()))?.len() as i64;
+        Ok(Staged { table, rel_path: rel, size, rows })
+    }
+
+    /// Commits added files and removed paths of one table as one Delta version.
+    pub fn commit(&self, table: Table, adds: &[Staged], removes: &[String]) -> Result<u64> {
+        let mut t = self.table(table)?;
+        let actions: Vec<Action> = adds
+            .iter()
+            .map(|s| {
+                Action::Add(Add {
+                    path: s.rel_path.clone(),
+                    size: s.size,
+                    modification_time: 0,
+                    data_change: true,
+                    stats: Some(format!(r#"{{"numRecords":{}}}"#, s.rows)),
+                    ..Default::default()
+                })
+            })
+            .chain(removes.iter().map(|p| {
+                Action::Remove(Remove { path: p.clone(), data_change: true, deletion_timestamp: Some(0), ..Default::default() })
+            }))
+            .collect();
+        let snapshot = t.snapshot().map_err(Self::delta_err(table))?;
+        let op = DeltaOperation::Write { mode: SaveMode::Append, partition_by: None, predicate: None };
+        let log_store = t.log_store();
+        let fin = self
+            .rt
+            .block_on(async {
+                CommitBuilder::from(CommitProperties::default()).with_actions(actions).build(Some(snapshot), log_store, op).await
+            })
+            .map_err(Self::delta_err(table))?;
+        let v = fin.version();
+        t.state = Some(fin.snapshot);
+        Ok(v as u64)
+    }
+
+    /// Relative paths of the data files of a table at a version (latest when `None`).
+    pub fn files(&self, table: Table, version: Option<u64>) -> Result<Vec<String>> {
+        let t = self.open_version(table, version)?;
+        let snap = t.snapshot().map_err(Self::delta_err(table))?;
+        let mut v: Vec<String> = snap.log_data().iter().map(|f| f.path().into_owned()).collect();
+        v.sort();
+        Ok(v)
+    }
+
+    /// Current version of a table, if it exists.
+    pub fn version(&self, table: Table) -> Result<Option<u64>> {
+        if !self.exists(table) {
+            return Ok(None);
+        }
+        Ok(self.open_version(table, None)?.version().map(|v| v as u64))
+    }
+
+    /// Reads the whole table (at a version) as record batches.
+    pub fn read(&self, table: Table, version: Option<u64>) -> Result<Vec<RecordBatch>> {
+        let mut out = Vec::new();
+        for rel in self.files(table, version)? {
+            out.extend(self.read_file(table, &rel)?);
+        }
+        Ok(out)
+    }
+
+    pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
+        let path = self.table_dir(table).join(rel);
+        let rerr = |msg: String| WarehouseError::Read { path: path.display().to_string(), msg };
+        let file = std::fs::File::open(&path).map_err(|e| rerr(e.to_string()))?;
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| rerr(e.to_string()))?
+            .with_batch_size(64 * 1024)
+            .build()
+            .map_err(|e| rerr(e.to_string()))?;
+        reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| rerr(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_declared_schema_parses_with_known_types() {
+        for t in Table::ALL {
+            let s = t.schema();
+            assert!(!s.fields().is_empty(), "{}", t.name());
+            assert!(s.fields().iter().all(|f| f.data_type() != &DataType::Null), "{}: unknown type", t.name());
+            assert_eq!(s.metadata().get("sogm.table").map(String::as_str), Some(t.name()));
+            assert_eq!(s.field(0).name(), "session_id");
+            assert!(t.schema_version() >= 1);
+        }
+    }
+}

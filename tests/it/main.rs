@@ -1,0 +1,5 @@
+//! End-to-end tests: one binary, one module per stage.
+
+mod ingest;
+mod sim;
+mod util;

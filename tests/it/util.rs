@@ -1,0 +1,45 @@
+//! Shared helpers: short simulated sessions and the Python reference readers.
+
+use sogm::sim::{self, Scenario, SimConfig};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn short_config(seed: u64, seconds: f64) -> SimConfig {
+    SimConfig {
+        world: repo().join("pipelines/worlds/office.toml"),
+        scenario: Scenario::Mixed,
+        actors: 12,
+        duration_s: seconds,
+        seed,
+        sessions: 1,
+        ..SimConfig::default()
+    }
+}
+
+/// Simulates and writes one session; returns the session and its file.
+pub fn write_session(cfg: &SimConfig, dir: &Path) -> (sim::Session, PathBuf) {
+    let world = sim::world::World::load(&cfg.world).expect("world");
+    let s = sim::simulate(cfg, &world, 0).expect("simulate");
+    let path = dir.join(format!("{}.mcap", s.name));
+    sim::record::write_mcap(&s, cfg, &path).expect("write");
+    (s, path)
+}
+
+/// Runs a script of tests/python and parses its JSON output.
+pub fn python(script: &str, args: &[&str]) -> serde_json::Value {
+    let out = Command::new("python3")
+        .arg(repo().join("tests/python").join(script))
+        .args(args)
+        .output()
+        .expect("python3 must be installed (.ci/run installs tests/python/requirements.txt)");
+    assert!(out.status.success(), "{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("json from python")
+}
+
+pub fn real_data() -> PathBuf {
+    repo().join("../shared/data/real")
+}
