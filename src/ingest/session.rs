@@ -326,30 +326,30 @@ impl<'w> SessionBuilder<'w> {
                 let idx = first + (g * FRAMES_PER_GROUP + k) as i32;
                 let c = &f.cloud;
                 let n = c.x.len();
-                p.frame.extend(std::iter::repeat_n(idx, n));
-                p.x.extend_from_slice(&c.x);
-                p.y.extend_from_slice(&c.y);
-                p.z.extend_from_slice(&c.z);
+                p.frame.append_slice(&vec![idx; n]);
+                p.x.append_slice(&c.x);
+                p.y.append_slice(&c.y);
+                p.z.append_slice(&c.z);
                 match &c.intensity {
-                    Some(v) => p.intensity.extend(v.iter().map(|x| Some(*x))),
-                    None => p.intensity.extend(std::iter::repeat_n(None, n)),
+                    Some(v) => p.intensity.append_slice(v),
+                    None => p.intensity.append_nulls(n),
                 }
                 match &c.ring {
-                    Some(v) => p.ring.extend(v.iter().map(|x| Some(*x))),
-                    None => p.ring.extend(std::iter::repeat_n(None, n)),
+                    Some(v) => p.ring.append_slice(v),
+                    None => p.ring.append_nulls(n),
                 }
                 match &c.time {
-                    Some(v) => p.time.extend(v.iter().map(|x| Some(*x))),
-                    None => p.time.extend(std::iter::repeat_n(None, n)),
+                    Some(v) => p.time.append_slice(v),
+                    None => p.time.append_nulls(n),
                 }
                 match &f.truth {
                     Some((cl, ob)) => {
-                        p.class.extend(cl.iter().map(|x| Some(*x)));
-                        p.object.extend(ob.iter().map(|x| Some(*x)));
+                        p.class.append_slice(cl);
+                        p.object.append_slice(ob);
                     }
                     None => {
-                        p.class.extend(std::iter::repeat_n(None, n));
-                        p.object.extend(std::iter::repeat_n(None, n));
+                        p.class.append_nulls(n);
+                        p.object.append_nulls(n);
                     }
                 }
             }

@@ -2,13 +2,13 @@
 //! `schemas/`. Unsigned wire types are stored signed (Delta has no unsigned integers).
 
 use crate::warehouse::Table;
-use arrow::array::{ArrayRef, BooleanArray, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::array::{ArrayRef, BooleanArray, Float32Builder, Int8Builder, Int16Builder, Int32Builder, Float32Array, Float64Array, Int8Array, Int32Array, Int64Array, RecordBatch, StringArray};
 use std::sync::Arc;
 
 fn batch(table: Table, cols: Vec<ArrayRef>) -> RecordBatch {
     // Column order and types are fixed by the builders below and checked by tests; a mismatch
     // is a programming error caught by `Warehouse::stage` as a SchemaMismatch.
-    RecordBatch::try_new(table.schema(), cols).unwrap_or_else(|_| RecordBatch::new_empty(table.schema()))
+    RecordBatch::try_new(table.file_schema(), cols).unwrap_or_else(|_| RecordBatch::new_empty(table.file_schema()))
 }
 
 fn repeat(s: &str, n: usize) -> ArrayRef {
@@ -55,40 +55,40 @@ impl Frames {
     }
 }
 
-/// Points of a run of consecutive frames.
+/// Points of a run of consecutive frames, appended column by column (no per-point Options).
 #[derive(Default)]
 pub struct Points {
-    pub frame: Vec<i32>,
-    pub x: Vec<f32>,
-    pub y: Vec<f32>,
-    pub z: Vec<f32>,
-    pub intensity: Vec<Option<f32>>,
-    pub ring: Vec<Option<i16>>,
-    pub time: Vec<Option<f32>>,
-    pub class: Vec<Option<i8>>,
-    pub object: Vec<Option<i32>>,
+    pub frame: Int32Builder,
+    pub x: Float32Builder,
+    pub y: Float32Builder,
+    pub z: Float32Builder,
+    pub intensity: Float32Builder,
+    pub ring: Int16Builder,
+    pub time: Float32Builder,
+    pub class: Int8Builder,
+    pub object: Int32Builder,
 }
 
 impl Points {
     pub fn len(&self) -> usize {
-        self.x.len()
+        arrow::array::ArrayBuilder::len(&self.x)
     }
-    pub fn batch(&self, session: &str) -> RecordBatch {
-        batch(
-            Table::LidarPoints,
-            vec![
-                repeat(session, self.len()),
-                Arc::new(Int32Array::from(self.frame.clone())),
-                f32s(&self.x),
-                f32s(&self.y),
-                f32s(&self.z),
-                Arc::new(Float32Array::from(self.intensity.clone())),
-                Arc::new(Int16Array::from(self.ring.clone())),
-                Arc::new(Float32Array::from(self.time.clone())),
-                Arc::new(Int8Array::from(self.class.clone())),
-                Arc::new(Int32Array::from(self.object.clone())),
-            ],
-        )
+    pub fn batch(&mut self, session: &str) -> RecordBatch {
+        let n = self.len();
+        // session_id is the table's partition column: it is not stored in the files.
+        let _ = (session, n);
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(self.frame.finish()),
+            Arc::new(self.x.finish()),
+            Arc::new(self.y.finish()),
+            Arc::new(self.z.finish()),
+            Arc::new(self.intensity.finish()),
+            Arc::new(self.ring.finish()),
+            Arc::new(self.time.finish()),
+            Arc::new(self.class.finish()),
+            Arc::new(self.object.finish()),
+        ];
+        batch(Table::LidarPoints, cols)
     }
 }
 
@@ -270,15 +270,15 @@ mod tests {
             lidar_frames: 0, lidar_points: 0, points_dropped: 0, notes: None, sogm_version: "0".into(),
         };
         let mut p = Points::default();
-        p.frame.push(0);
-        p.x.push(1.0);
-        p.y.push(1.0);
-        p.z.push(1.0);
-        p.intensity.push(None);
-        p.ring.push(Some(1));
-        p.time.push(None);
-        p.class.push(None);
-        p.object.push(None);
+        p.frame.append_value(0);
+        p.x.append_value(1.0);
+        p.y.append_value(1.0);
+        p.z.append_value(1.0);
+        p.intensity.append_null();
+        p.ring.append_value(1);
+        p.time.append_null();
+        p.class.append_null();
+        p.object.append_null();
         let batches = [
             (Table::Sessions, row.batch()),
             (Table::Topics, topics_batch("s", &[TopicRow::default()])),
@@ -292,7 +292,7 @@ mod tests {
             // An empty fallback batch would mean try_new rejected the columns.
             let expect_rows = matches!(t, Table::Sessions | Table::Topics | Table::LidarPoints) as usize;
             assert_eq!(b.num_rows(), expect_rows, "{}", t.name());
-            assert_eq!(b.schema().fields(), t.schema().fields(), "{}", t.name());
+            assert_eq!(b.schema().fields(), t.file_schema().fields(), "{}", t.name());
         }
     }
 }

@@ -62,6 +62,8 @@ struct SchemaFile {
     table: String,
     schema_version: u32,
     fields: Vec<FieldSpec>,
+    #[serde(default)]
+    partition_by: Vec<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -108,6 +110,19 @@ impl Table {
         all[i].clone()
     }
 
+    /// Delta partition columns: their values live in the log, not in the Parquet files.
+    pub fn partition_columns(self) -> Vec<String> {
+        serde_json::from_str::<SchemaFile>(self.declaration()).map(|s| s.partition_by).unwrap_or_default()
+    }
+
+    /// Schema of the Parquet files: the table schema without its partition columns.
+    pub fn file_schema(self) -> SchemaRef {
+        let parts = self.partition_columns();
+        let s = self.schema();
+        let fields: Vec<Field> = s.fields().iter().filter(|f| !parts.contains(f.name())).map(|f| f.as_ref().clone()).collect();
+        Arc::new(Schema::new(fields).with_metadata(s.metadata().clone()))
+    }
+
     pub fn schema_version(self) -> u32 {
         serde_json::from_str::<SchemaFile>(self.declaration()).map(|s| s.schema_version).unwrap_or(0)
     }
@@ -124,7 +139,7 @@ impl Table {
 
 fn parse_declaration(text: &str) -> Schema {
     // The declarations are compiled in and covered by a test; a broken one is a build defect.
-    let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile { table: String::new(), schema_version: 0, fields: vec![] });
+    let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile { table: String::new(), schema_version: 0, fields: vec![], partition_by: vec![] });
     let fields: Vec<Field> = f
         .fields
         .iter()
@@ -157,6 +172,8 @@ pub struct Staged {
     pub rel_path: String,
     pub size: i64,
     pub rows: i64,
+    /// Partition column values (the session id for partitioned tables).
+    pub partition: Vec<(String, String)>,
 }
 
 pub struct Warehouse {
@@ -172,7 +189,7 @@ fn writer_props(table: Table) -> WriterProperties {
         .set_created_by(format!("sogm {}", env!("CARGO_PKG_VERSION")));
     // Floats: no dictionary, byte-stream-split (1.4x smaller and faster to write than the
     // defaults on lidar data; performance-anchors.md section 4c).
-    for f in table.schema().fields() {
+    for f in table.file_schema().fields() {
         if matches!(f.data_type(), DataType::Float32 | DataType::Float64) {
             let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
             b = b.set_column_dictionary_enabled(col.clone(), false).set_column_encoding(col, Encoding::BYTE_STREAM_SPLIT);
@@ -229,6 +246,7 @@ impl Warehouse {
                 CreateBuilder::new()
                     .with_location(loc)
                     .with_columns(schema.fields().cloned())
+                    .with_partition_columns(table.partition_columns())
                     .with_configuration_property(TableProperty::EnableExpiredLogCleanup, Some("false"))
                     .with_save_mode(SaveMode::Ignore)
                     .await
@@ -264,7 +282,7 @@ impl Warehouse {
         part: usize,
         batches: &mut dyn Iterator<Item = RecordBatch>,
     ) -> Result<Staged> {
-        let schema = table.schema();
+        let schema = table.file_schema();
         let rel = format!("data/{session}/{attempt}/part-{part:05}.parquet");
         let path = self.table_dir(table).join(&rel);
         let werr = |msg: String| WarehouseError::Write { path: path.display().to_string(), msg };
@@ -290,7 +308,8 @@ impl Warehouse {
         }
         w.close().map_err(|e| werr(e.to_string()))?;
         let size = std::fs::metadata(&path).map_err(|e| werr(e.to_string()))?.len() as i64;
-        Ok(Staged { table, rel_path: rel, size, rows })
+        let partition = table.partition_columns().into_iter().map(|c| (c, session.to_string())).collect();
+        Ok(Staged { table, rel_path: rel, size, rows, partition })
     }
 
     /// Commits added files and removed paths of one table as one Delta version.
@@ -301,6 +320,7 @@ impl Warehouse {
             .map(|s| {
                 Action::Add(Add {
                     path: s.rel_path.clone(),
+                    partition_values: s.partition.iter().map(|(k, v)| (k.clone(), Some(v.clone()))).collect(),
                     size: s.size,
                     modification_time: 0,
                     data_change: true,
@@ -313,7 +333,8 @@ impl Warehouse {
             }))
             .collect();
         let snapshot = t.snapshot().map_err(Self::delta_err(table))?;
-        let op = DeltaOperation::Write { mode: SaveMode::Append, partition_by: None, predicate: None };
+        let parts = table.partition_columns();
+        let op = DeltaOperation::Write { mode: SaveMode::Append, partition_by: (!parts.is_empty()).then_some(parts), predicate: None };
         let log_store = t.log_store();
         let fin = self
             .rt
@@ -361,7 +382,21 @@ impl Warehouse {
             .with_batch_size(64 * 1024)
             .build()
             .map_err(|e| rerr(e.to_string()))?;
-        reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| rerr(e.to_string()))
+        let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| rerr(e.to_string()))?;
+        if table.partition_columns().is_empty() {
+            return Ok(batches);
+        }
+        // Put the partition column (the session id, from the path) back in front.
+        let session = rel.split('/').nth(1).unwrap_or("").to_string();
+        batches
+            .into_iter()
+            .map(|b| {
+                let mut cols: Vec<arrow::array::ArrayRef> =
+                    vec![Arc::new(arrow::array::StringArray::from_iter_values(std::iter::repeat_n(session.as_str(), b.num_rows())))];
+                cols.extend(b.columns().iter().cloned());
+                RecordBatch::try_new(table.schema(), cols).map_err(|e| rerr(e.to_string()))
+            })
+            .collect()
     }
 }
 
