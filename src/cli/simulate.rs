@@ -24,6 +24,10 @@ pub struct Args {
     seed: u64,
     #[arg(long, default_value_t = 1)]
     sessions: usize,
+    /// Mean fraction of the world's movable furniture slots filled per session (each session
+    /// draws its own fill within ±0.45 of it).
+    #[arg(long, default_value_t = 0.5)]
+    furniture_fill: f64,
     /// Output folder for the .mcap logs and .png pictures.
     #[arg(long, default_value = "logs")]
     out: PathBuf,
@@ -53,6 +57,7 @@ fn config(a: &Args) -> anyhow::Result<SimConfig> {
         duration_s: parse_duration(&a.duration)?,
         seed: a.seed,
         sessions: a.sessions,
+        furniture_fill: a.furniture_fill,
         ..SimConfig::default()
     })
 }

@@ -31,7 +31,7 @@ pub enum IngestError {
     NoSuchLidar { path: String, topic: String, candidates: String },
     #[error(transparent)]
     Warehouse(#[from] WarehouseError),
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Io { path: String, source: std::io::Error },
 }
 

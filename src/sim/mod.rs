@@ -34,9 +34,9 @@ pub enum SimError {
     Scenario(String),
     #[error("bad simulation setting: {0}")]
     Setting(String),
-    #[error("writing {path}: {source}")]
+    #[error("writing {path}")]
     Write { path: String, source: std::io::Error },
-    #[error("writing MCAP {path}: {source}")]
+    #[error("writing MCAP {path}")]
     Mcap { path: String, source: mcap::McapError },
 }
 

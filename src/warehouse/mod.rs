@@ -29,7 +29,7 @@ use std::sync::{Arc, OnceLock};
 /// Errors of the warehouse.
 #[derive(Debug, thiserror::Error)]
 pub enum WarehouseError {
-    #[error("table {table}: {source}")]
+    #[error("table {table}")]
     Delta { table: String, source: deltalake::DeltaTableError },
     #[error("table {table}: batch schema {found} does not match schemas/{table}.json ({expected})")]
     SchemaMismatch { table: String, expected: String, found: String },
@@ -39,7 +39,7 @@ pub enum WarehouseError {
     Read { path: String, msg: String },
     #[error("table {0} does not exist yet in this warehouse; ingest a log first (sogm ingest FILE)")]
     NoTable(String),
-    #[error("io on {path}: {source}")]
+    #[error("io on {path}")]
     Io { path: String, source: std::io::Error },
 }
 
