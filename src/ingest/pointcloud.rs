@@ -169,3 +169,72 @@ pub fn decode(m: &View) -> Result<Cloud, CloudError> {
     }
     Ok(c)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ros::decode::{Wire, decode as decode_msg};
+    use crate::ros::encode::{CloudRef, point_cloud2};
+    use crate::ros::msgdef::Schema;
+
+    fn schema() -> Schema {
+        let text = crate::ros::builtin::ros2msg_schema("sensor_msgs/PointCloud2").expect("builtin");
+        Schema::parse("sensor_msgs/PointCloud2", &text).expect("parse")
+    }
+
+    fn sample() -> Vec<u8> {
+        let x = [1.0f32, f32::NAN, 3.0];
+        point_cloud2(&CloudRef {
+            stamp_ns: 5_000_000_123,
+            frame_id: "lidar",
+            x: &x,
+            y: &[4.0, 5.0, 6.0],
+            z: &[7.0, 8.0, 9.0],
+            intensity: &[0.5, 0.6, 0.7],
+            ring: &[1, 2, 3],
+            time: &[0.0, 0.01, 0.02],
+        })
+    }
+
+    #[test]
+    fn decodes_fields_and_drops_non_finite_points() {
+        let s = schema();
+        let bytes = sample();
+        let m = decode_msg(&s, Wire::Cdr, &bytes).expect("cdr");
+        let c = decode(&m.root()).expect("cloud");
+        assert_eq!(c.x, vec![1.0, 3.0]);
+        assert_eq!(c.ring, Some(vec![1, 3]));
+        assert_eq!(c.time, Some(vec![0.0, 0.02]));
+        assert_eq!(c.dropped, 1);
+        assert_eq!(c.stamp_ns, 5_000_000_123);
+    }
+
+    /// A cheap stand-in for fuzzing: thousands of truncations and bit flips of a valid cloud
+    /// must decode or fail, never panic.
+    #[test]
+    fn mutated_clouds_never_panic() {
+        let s = schema();
+        let good = sample();
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for k in 0..5000 {
+            let mut b = good.clone();
+            if k % 3 == 0 {
+                b.truncate((next() as usize) % good.len());
+            } else {
+                for _ in 0..1 + k % 4 {
+                    let i = (next() as usize) % b.len();
+                    b[i] = next() as u8;
+                }
+            }
+            if let Ok(m) = decode_msg(&s, Wire::Cdr, &b) {
+                let _ = decode(&m.root());
+            }
+        }
+    }
+}
