@@ -319,14 +319,13 @@ impl<'w> SessionBuilder<'w> {
             stream.points += f.cloud.x.len() as i64;
             stream.dropped += f.cloud.dropped as i64;
         }
-        let session = self.session.clone();
         let mut groups = ready.chunks(FRAMES_PER_GROUP).enumerate().map(|(g, chunk)| {
             let mut p = tables::Points::default();
             for (k, f) in chunk.iter().enumerate() {
                 let idx = first + (g * FRAMES_PER_GROUP + k) as i32;
                 let c = &f.cloud;
                 let n = c.x.len();
-                p.frame.append_slice(&vec![idx; n]);
+                p.frame.append_value_n(idx, n);
                 p.x.append_slice(&c.x);
                 p.y.append_slice(&c.y);
                 p.z.append_slice(&c.z);
@@ -353,7 +352,7 @@ impl<'w> SessionBuilder<'w> {
                     }
                 }
             }
-            p.batch(&session)
+            p.batch()
         });
         if let Some(s) = self.stage(Table::LidarPoints, &mut groups) {
             if let Some(stream) = self.lidar.get_mut(topic) {

@@ -73,10 +73,9 @@ impl Points {
     pub fn len(&self) -> usize {
         arrow::array::ArrayBuilder::len(&self.x)
     }
-    pub fn batch(&mut self, session: &str) -> RecordBatch {
-        let n = self.len();
-        // session_id is the table's partition column: it is not stored in the files.
-        let _ = (session, n);
+    /// The batch of the file columns; `session_id` is the table's partition column and is not
+    /// stored in the files.
+    pub fn batch(&mut self) -> RecordBatch {
         let cols: Vec<ArrayRef> = vec![
             Arc::new(self.frame.finish()),
             Arc::new(self.x.finish()),
@@ -283,7 +282,7 @@ mod tests {
             (Table::Sessions, row.batch()),
             (Table::Topics, topics_batch("s", &[TopicRow::default()])),
             (Table::LidarFrames, Frames::default().batch("s")),
-            (Table::LidarPoints, p.batch("s")),
+            (Table::LidarPoints, p.batch()),
             (Table::Odometry, Odometry::default().batch("s")),
             (Table::Transforms, Transforms::default().batch("s")),
             (Table::Actors, Actors::default().batch("s")),

@@ -102,32 +102,34 @@ impl Table {
         }
     }
 
+    /// The table's declaration in `schemas/`, parsed once per process.
+    fn declared(self) -> &'static Declared {
+        static CACHE: OnceLock<Vec<Declared>> = OnceLock::new();
+        let all = CACHE.get_or_init(|| Table::ALL.iter().map(|t| parse_declaration(t.declaration())).collect());
+        let i = Table::ALL.iter().position(|t| *t == self).unwrap_or(0);
+        &all[i]
+    }
+
     /// Arrow schema of the table, from its declaration in `schemas/`.
     pub fn schema(self) -> SchemaRef {
-        static CACHE: OnceLock<Vec<SchemaRef>> = OnceLock::new();
-        let all = CACHE.get_or_init(|| Table::ALL.iter().map(|t| Arc::new(parse_declaration(t.declaration()))).collect());
-        let i = Table::ALL.iter().position(|t| *t == self).unwrap_or(0);
-        all[i].clone()
+        self.declared().schema.clone()
     }
 
     /// Delta partition columns: their values live in the log, not in the Parquet files.
     pub fn partition_columns(self) -> Vec<String> {
-        serde_json::from_str::<SchemaFile>(self.declaration()).map(|s| s.partition_by).unwrap_or_default()
+        self.declared().partition_by.clone()
     }
 
     /// Schema of the Parquet files: the table schema without its partition columns.
     pub fn file_schema(self) -> SchemaRef {
-        let parts = self.partition_columns();
-        let s = self.schema();
-        let fields: Vec<Field> = s.fields().iter().filter(|f| !parts.contains(f.name())).map(|f| f.as_ref().clone()).collect();
-        Arc::new(Schema::new(fields).with_metadata(s.metadata().clone()))
+        self.declared().file_schema.clone()
     }
 
     pub fn schema_version(self) -> u32 {
-        serde_json::from_str::<SchemaFile>(self.declaration()).map(|s| s.schema_version).unwrap_or(0)
+        self.declared().version
     }
 
-    /// Rows per row group: lidar points are grouped by frames (see `stage_frames`), the small
+    /// Rows per row group: lidar points are grouped by frames (see `ingest::session::SessionBuilder::flush_lidar`), the small
     /// tables by a row count that keeps one session in a handful of groups.
     fn row_group_rows(self) -> usize {
         match self {
@@ -137,7 +139,15 @@ impl Table {
     }
 }
 
-fn parse_declaration(text: &str) -> Schema {
+/// A parsed table declaration.
+struct Declared {
+    schema: SchemaRef,
+    file_schema: SchemaRef,
+    partition_by: Vec<String>,
+    version: u32,
+}
+
+fn parse_declaration(text: &str) -> Declared {
     // The declarations are compiled in and covered by a test; a broken one is a build defect.
     let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile { table: String::new(), schema_version: 0, fields: vec![], partition_by: vec![] });
     let fields: Vec<Field> = f
@@ -161,7 +171,13 @@ fn parse_declaration(text: &str) -> Schema {
     let mut meta = HashMap::new();
     meta.insert("sogm.table".to_string(), f.table.clone());
     meta.insert("sogm.schema_version".to_string(), f.schema_version.to_string());
-    Schema::new(fields).with_metadata(meta)
+    let file_fields: Vec<Field> = fields.iter().filter(|x| !f.partition_by.contains(x.name())).cloned().collect();
+    Declared {
+        file_schema: Arc::new(Schema::new(file_fields).with_metadata(meta.clone())),
+        schema: Arc::new(Schema::new(fields).with_metadata(meta)),
+        partition_by: f.partition_by,
+        version: f.schema_version,
+    }
 }
 
 /// A Parquet file written into a table folder but not yet committed.
