@@ -6,8 +6,8 @@
 //! robot logs (.mcap/.bag/.db3) ──ingest──▶ warehouse: sessions, topics, lidar_frames,
 //!   ▲                                        lidar_points, odometry, transforms, actors
 //!   └── sim (`sogm simulate`)                 │
-//!                                             ├─slam──▶ poses, map_points
-//!                                             ├─annotate──▶ labels        (planned)
+//!                                             ├─slam+annotate──▶ poses, map_points,
+//!                                             │                  permanent_map, labels
 //!                                             ├─sogm──▶ frames_2d, samples (planned)
 //!                                             └─train/eval/risk            (planned)
 //! ```
@@ -15,9 +15,12 @@
 //! Stages talk through warehouse tables only (`warehouse`), each a Delta Lake table of Parquet
 //! files whose schema is declared in `schemas/`.
 
+pub mod annotate;
 pub mod cli;
+pub mod eval;
 pub mod ingest;
 pub mod pipeline;
 pub mod ros;
 pub mod sim;
+pub mod slam;
 pub mod warehouse;

@@ -3,6 +3,7 @@
 //! Every command takes `--json` and then prints exactly one JSON value on stdout; progress bars
 //! and logs go to stderr.
 
+mod annotate;
 mod ingest;
 mod run;
 mod simulate;
@@ -34,6 +35,12 @@ enum Command {
     Inspect(ingest::InspectArgs),
     /// List the sessions the warehouse holds.
     Sessions,
+    /// SLAM, ray tracing and labels for every new session; relabels earlier ones.
+    Annotate(annotate::Args),
+    /// Measure a warehouse against simulator truth.
+    Eval(annotate::EvalArgs),
+    /// Pictures (PNG).
+    Plot(annotate::PlotArgs),
     /// Run a pipeline file (pipelines/default.toml is the main job).
     Run(run::Args),
     /// Benchmarks that print a table (or JSON with --json).
@@ -90,6 +97,9 @@ pub fn main() -> ExitCode {
         Command::Ingest(a) => ingest::run(&ctx, a),
         Command::Inspect(a) => ingest::inspect(&ctx, a),
         Command::Sessions => ingest::sessions(&ctx),
+        Command::Annotate(a) => annotate::run(&ctx, a),
+        Command::Eval(a) => annotate::eval(&ctx, a),
+        Command::Plot(a) => annotate::plot(&ctx, a),
         Command::Run(a) => run::run(&ctx, a),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),

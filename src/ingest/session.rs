@@ -437,7 +437,7 @@ pub fn committed_sessions(wh: &Warehouse) -> Result<BTreeSet<String>, IngestErro
 /// `sessions` row (none in the normal case).
 fn remove_orphans(wh: &Warehouse, session: &str) -> Result<(), IngestError> {
     let prefix = format!("data/{session}/");
-    for t in Table::ALL.into_iter().filter(|t| *t != Table::Sessions) {
+    for t in Table::INGEST.into_iter().filter(|t| *t != Table::Sessions) {
         if wh.version(t)?.is_none() {
             continue;
         }
@@ -460,7 +460,7 @@ pub fn ingest_one(wh: &Warehouse, path: &Path, session: &str, opts: &IngestOptio
     let mut b = SessionBuilder::new(wh, session, attempt.clone());
     let end = format.reader().read(path, total, &mut b);
     let discard = |wh: &Warehouse| {
-        for t in Table::ALL {
+        for t in Table::INGEST {
             let _ = std::fs::remove_dir_all(wh.table_dir(t).join("data").join(session).join(&attempt));
         }
     };

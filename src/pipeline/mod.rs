@@ -1,7 +1,8 @@
 //! Pipeline files (`pipelines/*.toml`): which stages run, with which settings.
 //!
-//! Today a pipeline simulates sessions (unless an inbox of real logs is given) and ingests them;
-//! the later stages (slam, annotate, cache, train, eval) and run lineage are not built yet.
+//! Today a pipeline simulates sessions (unless an inbox of real logs is given), ingests them and
+//! annotates them (SLAM, ray tracing, labels); the later stages (cache, train, eval) and run
+//! lineage are not built yet.
 
 use crate::sim::SimConfig;
 use serde::Deserialize;
@@ -23,6 +24,10 @@ pub struct Pipeline {
     pub logs: PathBuf,
     #[serde(default)]
     pub simulate: Option<SimConfig>,
+    #[serde(default)]
+    pub slam: crate::slam::SlamConfig,
+    #[serde(default)]
+    pub annotate: crate::annotate::AnnotateConfig,
 }
 
 fn default_logs() -> PathBuf {

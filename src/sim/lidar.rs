@@ -183,7 +183,7 @@ impl Scanner {
                 let base = match class {
                     Class::Ground => 20.0,
                     Class::Wall => 90.0,
-                    Class::Furniture => 55.0,
+                    Class::Furniture | Class::MovableFurniture => 55.0,
                     Class::Actor => 35.0,
                 };
                 scan.intensity.push((base * (1.0 - r / 60.0) + rng.random_range(0.0..5.0)) as f32);

@@ -16,8 +16,11 @@ use std::path::Path;
 pub enum Class {
     Ground = 0,
     Wall = 1,
+    /// Furniture in the same place in every session (`fixed = true` in the world file).
     Furniture = 2,
     Actor = 3,
+    /// Furniture drawn per session (present or not, jittered): the truth of the movable label.
+    MovableFurniture = 4,
 }
 
 /// A 2D footprint.
@@ -321,7 +324,7 @@ impl World {
                 foot: Footprint::Box { c, half: [l / 2.0, w / 2.0], rot: [yaw.cos(), yaw.sin()] },
                 z0: 0.0,
                 z1: h,
-                class: Class::Furniture,
+                class: if spec.fixed { Class::Furniture } else { Class::MovableFurniture },
                 id: *id,
             });
         }

@@ -39,6 +39,8 @@ pub enum WarehouseError {
     Read { path: String, msg: String },
     #[error("table {0} does not exist yet in this warehouse; ingest a log first (sogm ingest FILE)")]
     NoTable(String),
+    #[error("table {table}: column {column} is missing or not {expected}; the warehouse was written by another schema version")]
+    Column { table: String, column: String, expected: &'static str },
     #[error("io on {path}")]
     Io { path: String, source: std::io::Error },
 }
@@ -55,6 +57,11 @@ pub enum Table {
     Odometry,
     Transforms,
     Actors,
+    Poses,
+    MapPoints,
+    PermanentMap,
+    Labels,
+    AnnotationRuns,
 }
 
 #[derive(Debug, Deserialize)]
@@ -75,7 +82,22 @@ struct FieldSpec {
 }
 
 impl Table {
-    pub const ALL: [Table; 7] =
+    pub const ALL: [Table; 12] = [
+        Table::Sessions,
+        Table::Topics,
+        Table::LidarFrames,
+        Table::LidarPoints,
+        Table::Odometry,
+        Table::Transforms,
+        Table::Actors,
+        Table::Poses,
+        Table::MapPoints,
+        Table::PermanentMap,
+        Table::Labels,
+        Table::AnnotationRuns,
+    ];
+    /// Tables written by `ingest`, one session per commit.
+    pub const INGEST: [Table; 7] =
         [Table::Sessions, Table::Topics, Table::LidarFrames, Table::LidarPoints, Table::Odometry, Table::Transforms, Table::Actors];
 
     pub fn name(self) -> &'static str {
@@ -87,6 +109,11 @@ impl Table {
             Table::Odometry => "odometry",
             Table::Transforms => "transforms",
             Table::Actors => "actors",
+            Table::Poses => "poses",
+            Table::MapPoints => "map_points",
+            Table::PermanentMap => "permanent_map",
+            Table::Labels => "labels",
+            Table::AnnotationRuns => "annotation_runs",
         }
     }
 
@@ -99,6 +126,11 @@ impl Table {
             Table::Odometry => include_str!("../../schemas/odometry.json"),
             Table::Transforms => include_str!("../../schemas/transforms.json"),
             Table::Actors => include_str!("../../schemas/actors.json"),
+            Table::Poses => include_str!("../../schemas/poses.json"),
+            Table::MapPoints => include_str!("../../schemas/map_points.json"),
+            Table::PermanentMap => include_str!("../../schemas/permanent_map.json"),
+            Table::Labels => include_str!("../../schemas/labels.json"),
+            Table::AnnotationRuns => include_str!("../../schemas/annotation_runs.json"),
         }
     }
 
@@ -133,7 +165,7 @@ impl Table {
     /// tables by a row count that keeps one session in a handful of groups.
     fn row_group_rows(self) -> usize {
         match self {
-            Table::LidarPoints => 1 << 20,
+            Table::LidarPoints | Table::Labels | Table::MapPoints | Table::PermanentMap => 1 << 20,
             _ => 64 * 1024,
         }
     }
@@ -389,6 +421,22 @@ impl Warehouse {
         Ok(out)
     }
 
+    /// Data files of one session (partitioned tables: its partition folder).
+    pub fn session_files(&self, table: Table, session: &str, version: Option<u64>) -> Result<Vec<String>> {
+        let prefix = format!("data/{session}/");
+        Ok(self.files(table, version)?.into_iter().filter(|p| p.starts_with(&prefix)).collect())
+    }
+
+    /// Reads the rows of one session. Every table keeps a session's rows in files under
+    /// `data/<session>/`, so this never scans other sessions.
+    pub fn read_session(&self, table: Table, session: &str, version: Option<u64>) -> Result<Vec<RecordBatch>> {
+        let mut out = Vec::new();
+        for rel in self.session_files(table, session, version)? {
+            out.extend(self.read_file(table, &rel)?);
+        }
+        Ok(out)
+    }
+
     pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
         let path = self.table_dir(table).join(rel);
         let rerr = |msg: String| WarehouseError::Read { path: path.display().to_string(), msg };
@@ -414,6 +462,15 @@ impl Warehouse {
             })
             .collect()
     }
+}
+
+/// A typed column of a batch read from `table`.
+pub fn column<'a, T: arrow::array::Array + 'static>(table: Table, b: &'a RecordBatch, name: &str) -> Result<&'a T> {
+    b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| WarehouseError::Column {
+        table: table.name().to_string(),
+        column: name.to_string(),
+        expected: std::any::type_name::<T>().rsplit("::").next().unwrap_or("?"),
+    })
 }
 
 #[cfg(test)]

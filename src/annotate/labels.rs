@@ -1,0 +1,209 @@
+//! Labels of day-map points from ray counts and the permanent map (reference section 1.6 step 3)
+//! and their back-projection to frame points (step 4).
+
+use super::AnnotateConfig;
+use crate::slam::map::Grid;
+#[cfg(test)]
+use crate::slam::map::d2;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use std::collections::HashSet;
+
+/// Label ids of the reference (`myhal_sym.yaml`).
+pub const UNCERTAIN: i8 = 0;
+pub const GROUND: i8 = 1;
+pub const PERMANENT: i8 = 2;
+pub const MOVABLE: i8 = 3;
+pub const DYNAMIC: i8 = 4;
+pub const NAMES: [&str; 5] = ["uncertain", "ground", "permanent", "movable", "dynamic"];
+
+/// Fraction of observations in which a point was passed through; -2 under `min_rays`.
+pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {
+    if seen < min_rays.max(1) { -2.0 } else { passes as f32 / seen as f32 }
+}
+
+/// Ground points: RANSAC plane over points whose normal is within `vertical_deg` of vertical,
+/// every point within `dist` of it, minus those within `remove` of a non-ground point
+/// (reference `dev_slam.py: extract_ground`). Deterministic for a seed.
+pub(crate) fn ground(pts: &[[f32; 3]], normals: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> (Vec<bool>, Option<[f32; 4]>) {
+    let cosv = cfg.vertical_normal_ground_deg.to_radians().cos();
+    let cand: Vec<u32> = (0..pts.len() as u32).filter(|&i| normals[i as usize][2].abs() >= cosv).collect();
+    if cand.len() < 3 {
+        return (vec![false; pts.len()], None);
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut best: Option<([f32; 4], usize)> = None;
+    // Inliers are counted on a stride of the candidates: 100 draws over millions of points.
+    let stride = (cand.len() / 20_000).max(1);
+    for _ in 0..cfg.ransac_draws {
+        let pick = |rng: &mut rand_chacha::ChaCha8Rng| pts[cand[rng.random_range(0..cand.len())] as usize];
+        let (a, b, c) = (pick(&mut rng), pick(&mut rng), pick(&mut rng));
+        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        if len < 1e-6 {
+            continue;
+        }
+        let n = [n[0] / len, n[1] / len, n[2] / len];
+        let plane = [n[0], n[1], n[2], -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2])];
+        let count = cand.iter().step_by(stride).filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < cfg.ground_dist_m).count();
+        if best.is_none_or(|(_, c)| count > c) {
+            best = Some((plane, count));
+        }
+    }
+    let Some((plane, _)) = best else { return (vec![false; pts.len()], None) };
+    let mut is_ground: Vec<bool> = pts.par_iter().map(|p| plane_dist(&plane, *p).abs() < cfg.ground_dist_m).collect();
+    if cfg.ground_remove_m > 0.0 {
+        let others: Vec<[f32; 3]> = pts.iter().zip(&is_ground).filter(|(_, g)| !**g).map(|(p, _)| *p).collect();
+        let grid = Grid::build(cfg.ground_remove_m.max(0.01), &others);
+        let r = cfg.ground_remove_m;
+        is_ground.par_iter_mut().zip(pts.par_iter()).for_each(|(g, p)| {
+            if *g && grid.nearest(&others, *p, r).is_some() {
+                *g = false;
+            }
+        });
+    }
+    (is_ground, Some(plane))
+}
+
+#[inline]
+pub(crate) fn plane_dist(pl: &[f32; 4], p: [f32; 3]) -> f32 {
+    pl[0] * p[0] + pl[1] * p[1] + pl[2] * p[2] + pl[3]
+}
+
+/// Inputs of the labelling of one day map.
+pub(crate) struct DayMap<'a> {
+    pub pts: &'a [[f32; 3]],
+    pub normals: &'a [[f32; 3]],
+    pub perm_id: &'a [i64],
+    pub seen: &'a [u32],
+    pub passes: &'a [u32],
+}
+
+/// Labels every day-map point. `permanent` holds the ids of the current permanent map and
+/// `perm_pts` its points (for the 0.1 m proximity test of new points).
+pub(crate) fn label_map(d: &DayMap, permanent: &HashSet<i64>, perm_pts: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> Vec<i8> {
+    let n = d.pts.len();
+    let mut lab = vec![UNCERTAIN; n];
+    for i in 0..n {
+        let p = pass_ratio(d.seen[i], d.passes[i], cfg.min_rays);
+        if p > cfg.dynamic_threshold {
+            lab[i] = DYNAMIC;
+        } else if p >= 0.0 && 1.0 - p > cfg.movable_threshold {
+            lab[i] = MOVABLE;
+        }
+    }
+    // Permanent: points of the permanent map and new points within the margin of it, minus any
+    // within the margin of a point that is neither (reference double_still_reproj).
+    let margin = cfg.still_margin_m;
+    let pgrid = Grid::build(margin, perm_pts);
+    let cand: Vec<bool> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            if d.perm_id[i] >= 0 {
+                permanent.contains(&d.perm_id[i])
+            } else {
+                pgrid.nearest(perm_pts, d.pts[i], margin).is_some()
+            }
+        })
+        .collect();
+    let non: Vec<[f32; 3]> = (0..n).filter(|&i| !cand[i]).map(|i| d.pts[i]).collect();
+    let ngrid = Grid::build(margin, &non);
+    let still: Vec<bool> = (0..n).into_par_iter().map(|i| cand[i] && ngrid.nearest(&non, d.pts[i], margin).is_none()).collect();
+    for i in 0..n {
+        if still[i] {
+            lab[i] = PERMANENT;
+        }
+    }
+    let (g, _) = ground(d.pts, d.normals, cfg, seed);
+    for i in 0..n {
+        if g[i] {
+            lab[i] = GROUND;
+        }
+    }
+    lab
+}
+
+/// Index of the nearest day-map point of every world point (-1 when none within `rings` cells).
+#[cfg(test)]
+pub(crate) fn nearest_points(grid: &Grid, map_pts: &[[f32; 3]], world: &[[f32; 3]], rings: i32) -> Vec<i32> {
+    world.par_iter().with_min_len(4096).map(|q| grid.nearest_far(map_pts, *q, rings).map(|(i, _)| i as i32).unwrap_or(-1)).collect()
+}
+
+/// Brute-force nearest neighbour, for tests.
+#[cfg(test)]
+pub(crate) fn brute_nearest(pts: &[[f32; 3]], q: [f32; 3]) -> usize {
+    (0..pts.len()).min_by(|a, b| d2(pts[*a], q).total_cmp(&d2(pts[*b], q))).unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ground_plane_is_found_and_walls_are_not_ground() {
+        let mut pts = Vec::new();
+        let mut nrm = Vec::new();
+        for i in 0..100 {
+            for j in 0..100 {
+                pts.push([i as f32 * 0.05, j as f32 * 0.05, 0.003 * ((i * 7 + j) % 3) as f32]);
+                nrm.push([0.0, 0.0, 1.0]);
+            }
+        }
+        for i in 0..100 {
+            for j in 1..80 {
+                pts.push([i as f32 * 0.05, 5.0, j as f32 * 0.025]);
+                nrm.push([0.0, -1.0, 0.0]);
+            }
+        }
+        let cfg = AnnotateConfig { ground_remove_m: 0.0, ..Default::default() };
+        let (g, plane) = ground(&pts, &nrm, &cfg, 1);
+        let plane = plane.expect("plane");
+        assert!(plane[2].abs() > 0.999);
+        assert!(g[..10_000].iter().all(|x| *x));
+        // Wall points clear of the band are not ground; those inside it are.
+        for (p, g) in pts[10_000..].iter().zip(&g[10_000..]) {
+            if p[2] > cfg.ground_dist_m + 0.01 {
+                assert!(!*g, "{p:?}");
+            } else if p[2] < cfg.ground_dist_m - 0.01 {
+                assert!(*g, "{p:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn labels_follow_the_reference_rules() {
+        let pts = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0], [3.0, 0.0, 1.0], [3.05, 0.0, 1.0], [5.0, 0.0, 1.0]];
+        let normals = [[1.0, 0.0, 0.0]; 6];
+        let perm_id = [7, -1, -1, -1, -1, 9];
+        let seen = [20, 20, 20, 5, 20, 20];
+        let passes = [19, 2, 10, 0, 1, 0];
+        let d = DayMap { pts: &pts, normals: &normals, perm_id: &perm_id, seen: &seen, passes: &passes };
+        let perm: HashSet<i64> = [7].into_iter().collect();
+        let cfg = AnnotateConfig::default();
+        let l = label_map(&d, &perm, &[[0.0, 0.0, 1.0]], &cfg, 0);
+        // 0: in the permanent map, permanent although seen through (refinement removes it, not labelling).
+        // 1: occupied, not near the permanent map: movable. 2: half seen through: uncertain.
+        // 3: too few rays: uncertain. 4: movable. 5: its id left the permanent map: movable.
+        assert_eq!(l, vec![PERMANENT, MOVABLE, UNCERTAIN, UNCERTAIN, MOVABLE, MOVABLE]);
+        let l2 = label_map(&d, &perm, &[[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]], &cfg, 0);
+        // 3 and 4 are within 0.1 m of the permanent map but 3 is within 0.1 m of 4 and vice versa: both candidates.
+        assert_eq!(l2[3], PERMANENT);
+        assert_eq!(l2[4], PERMANENT);
+    }
+
+    #[test]
+    fn back_projection_matches_brute_force() {
+        use rand::Rng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let map: Vec<[f32; 3]> = (0..2000).map(|_| [rng.random_range(0.0..3.0), rng.random_range(0.0..3.0), rng.random_range(0.0..1.0)]).collect();
+        let q: Vec<[f32; 3]> = (0..300).map(|_| [rng.random_range(0.0..3.0), rng.random_range(0.0..3.0), rng.random_range(0.0..1.0)]).collect();
+        let g = Grid::build(0.1, &map);
+        let nn = nearest_points(&g, &map, &q, 10);
+        for (k, p) in q.iter().enumerate() {
+            let b = brute_nearest(&map, *p);
+            assert!((d2(map[nn[k] as usize], *p) - d2(map[b], *p)).abs() < 1e-9);
+        }
+    }
+}

@@ -1,0 +1,314 @@
+//! Reading and writing the annotation tables (poses, map_points, labels, permanent_map,
+//! annotation_runs).
+
+use super::{AnnotateError, AnnotateReport, DayState, Permanent};
+use crate::warehouse::{Staged, Table, Warehouse, column};
+use arrow::array::{ArrayRef, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+pub(crate) struct LastRun {
+    pub run: i64,
+    pub sessions: Vec<String>,
+    pub mapping_session: String,
+    pub permanent_version: u64,
+}
+
+pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError> {
+    let t = Table::AnnotationRuns;
+    if wh.version(t)?.is_none() {
+        return Ok(None);
+    }
+    let mut best: Option<LastRun> = None;
+    for b in wh.read(t, None)? {
+        let (run, sess, map, pv) = (
+            column::<Int64Array>(t, &b, "run")?,
+            column::<StringArray>(t, &b, "sessions")?,
+            column::<StringArray>(t, &b, "mapping_session")?,
+            column::<Int64Array>(t, &b, "permanent_version")?,
+        );
+        for i in 0..b.num_rows() {
+            if best.as_ref().is_none_or(|r| run.value(i) > r.run) {
+                best = Some(LastRun {
+                    run: run.value(i),
+                    sessions: sess.value(i).split(',').filter(|s| !s.is_empty()).map(str::to_string).collect(),
+                    mapping_session: map.value(i).to_string(),
+                    permanent_version: pv.value(i).max(0) as u64,
+                });
+            }
+        }
+    }
+    Ok(best)
+}
+
+/// Removes files that an interrupted run committed for sessions no committed run lists.
+pub(crate) fn remove_unlisted(wh: &Warehouse, done: &[String]) -> Result<(), AnnotateError> {
+    for t in [Table::Poses, Table::MapPoints, Table::Labels] {
+        let stale: Vec<String> =
+            wh.files(t, None)?.into_iter().filter(|p| p.split('/').nth(1).is_some_and(|s| !done.iter().any(|d| d == s))).collect();
+        if !stale.is_empty() {
+            wh.commit(t, &[], &stale)?;
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn read_permanent(wh: &Warehouse, version: u64) -> Result<Permanent, AnnotateError> {
+    let t = Table::PermanentMap;
+    let mut p = Permanent::default();
+    for b in wh.read(t, Some(version))? {
+        let sess = column::<StringArray>(t, &b, "session_id")?;
+        let id = column::<Int64Array>(t, &b, "perm_id")?;
+        let f: Vec<&Float32Array> =
+            ["x", "y", "z", "nx", "ny", "nz", "score", "max_pass_ratio"].iter().map(|n| column::<Float32Array>(t, &b, n)).collect::<Result<_, _>>()?;
+        for i in 0..b.num_rows() {
+            p.id.push(id.value(i));
+            p.session.push(sess.value(i).to_string());
+            p.pts.push([f[0].value(i), f[1].value(i), f[2].value(i)]);
+            p.normals.push([f[3].value(i), f[4].value(i), f[5].value(i)]);
+            p.scores.push(f[6].value(i));
+            p.max_ratio.push(f[7].value(i));
+        }
+    }
+    Ok(p)
+}
+
+pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, AnnotateError> {
+    let mut st = DayState {
+        session: session.to_string(),
+        pts: vec![],
+        normals: vec![],
+        scores: vec![],
+        first_frame: vec![],
+        perm_id: vec![],
+        seen: vec![],
+        passes: vec![],
+        map_labels: Some(vec![]),
+        point_frame: vec![],
+        point_map: vec![],
+        point_labels: Some(vec![]),
+        poses: None,
+    };
+    let t = Table::MapPoints;
+    let mut labels = Vec::new();
+    for b in wh.read_session(t, session, None)? {
+        let f: Vec<&Float32Array> =
+            ["x", "y", "z", "nx", "ny", "nz", "score"].iter().map(|n| column::<Float32Array>(t, &b, n)).collect::<Result<_, _>>()?;
+        let (ff, pid, seen, passes, lab) = (
+            column::<Int32Array>(t, &b, "first_frame")?,
+            column::<Int64Array>(t, &b, "perm_id")?,
+            column::<Int32Array>(t, &b, "seen")?,
+            column::<Int32Array>(t, &b, "passes")?,
+            column::<Int8Array>(t, &b, "label")?,
+        );
+        for i in 0..b.num_rows() {
+            st.pts.push([f[0].value(i), f[1].value(i), f[2].value(i)]);
+            st.normals.push([f[3].value(i), f[4].value(i), f[5].value(i)]);
+            st.scores.push(f[6].value(i));
+            st.first_frame.push(ff.value(i));
+            st.perm_id.push(pid.value(i));
+            st.seen.push(seen.value(i).max(0) as u32);
+            st.passes.push(passes.value(i).max(0) as u32);
+            labels.push(lab.value(i));
+        }
+    }
+    st.map_labels = Some(labels);
+    let t = Table::Labels;
+    let mut pl = Vec::new();
+    for b in wh.read_session(t, session, None)? {
+        let (fr, lab, mp) = (column::<Int32Array>(t, &b, "frame")?, column::<Int8Array>(t, &b, "label")?, column::<Int32Array>(t, &b, "map_point")?);
+        for i in 0..b.num_rows() {
+            st.point_frame.push(fr.value(i));
+            pl.push(lab.value(i));
+            let j = mp.value(i);
+            if j >= st.pts.len() as i32 {
+                return Err(AnnotateError::Corrupt { table: "labels".into(), msg: format!("session {session}: map point {j} beyond its day map") });
+            }
+            st.point_map.push(j);
+        }
+    }
+    st.point_labels = Some(pl);
+    Ok(st)
+}
+
+/// Files staged by a run, committed together at the end.
+pub(crate) struct Writes<'a> {
+    wh: &'a Warehouse,
+    run: i64,
+    adds: HashMap<Table, Vec<Staged>>,
+    removes: HashMap<Table, Vec<String>>,
+}
+
+fn f32a(v: impl Iterator<Item = f32>) -> ArrayRef {
+    Arc::new(Float32Array::from_iter_values(v))
+}
+fn f64a(v: impl Iterator<Item = f64>) -> ArrayRef {
+    Arc::new(Float64Array::from_iter_values(v))
+}
+fn batch(t: Table, cols: Vec<ArrayRef>) -> Result<RecordBatch, AnnotateError> {
+    RecordBatch::try_new(t.file_schema(), cols).map_err(|e| AnnotateError::Corrupt { table: t.name().into(), msg: e.to_string() })
+}
+
+impl<'a> Writes<'a> {
+    pub fn new(wh: &'a Warehouse, run: i64) -> Writes<'a> {
+        Writes { wh, run, adds: HashMap::new(), removes: HashMap::new() }
+    }
+
+    /// A folder name under `data/<session>/` no earlier attempt used.
+    fn attempt(&self, t: Table, session: &str) -> String {
+        let base = self.wh.table_dir(t).join("data").join(session);
+        let mut k = 0;
+        loop {
+            let a = if k == 0 { format!("r{}", self.run) } else { format!("r{}.{k}", self.run) };
+            if !base.join(&a).exists() {
+                return a;
+            }
+            k += 1;
+        }
+    }
+
+    fn stage(&mut self, t: Table, session: &str, batches: Vec<RecordBatch>) -> Result<(), AnnotateError> {
+        let attempt = self.attempt(t, session);
+        let s = self.wh.stage(t, session, &attempt, 0, &mut batches.into_iter())?;
+        let old = self.wh.session_files(t, session, None)?;
+        self.removes.entry(t).or_default().extend(old);
+        self.adds.entry(t).or_default().push(s);
+        Ok(())
+    }
+
+    /// Stages a session's day map, labels and (new sessions) poses, replacing its old files.
+    pub fn day(&mut self, st: &DayState) -> Result<(), AnnotateError> {
+        let n = st.pts.len();
+        let lab = st.map_labels.clone().unwrap_or_else(|| vec![0; n]);
+        let mut mb = Vec::new();
+        for lo in (0..n.max(1)).step_by(1 << 20) {
+            let hi = (lo + (1 << 20)).min(n);
+            let r = lo..hi;
+            mb.push(batch(
+                Table::MapPoints,
+                vec![
+                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| i as i32))),
+                    f32a(r.clone().map(|i| st.pts[i][0])),
+                    f32a(r.clone().map(|i| st.pts[i][1])),
+                    f32a(r.clone().map(|i| st.pts[i][2])),
+                    f32a(r.clone().map(|i| st.normals[i][0])),
+                    f32a(r.clone().map(|i| st.normals[i][1])),
+                    f32a(r.clone().map(|i| st.normals[i][2])),
+                    f32a(r.clone().map(|i| st.scores[i])),
+                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.first_frame[i]))),
+                    Arc::new(Int64Array::from_iter_values(r.clone().map(|i| st.perm_id[i]))),
+                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.seen[i] as i32))),
+                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.passes[i] as i32))),
+                    Arc::new(Int8Array::from_iter_values(r.clone().map(|i| lab[i]))),
+                ],
+            )?);
+        }
+        self.stage(Table::MapPoints, &st.session, mb)?;
+        // Labels in row groups of 10 frames, like lidar_points.
+        let pl = st.point_labels.clone().unwrap_or_default();
+        let mut lb = Vec::new();
+        let mut lo = 0;
+        while lo < pl.len() {
+            let f0 = st.point_frame[lo];
+            let mut hi = lo;
+            while hi < pl.len() && st.point_frame[hi] < f0 + 10 {
+                hi += 1;
+            }
+            lb.push(batch(
+                Table::Labels,
+                vec![
+                    Arc::new(Int32Array::from(st.point_frame[lo..hi].to_vec())),
+                    Arc::new(Int8Array::from(pl[lo..hi].to_vec())),
+                    Arc::new(Int32Array::from(st.point_map[lo..hi].to_vec())),
+                ],
+            )?);
+            lo = hi;
+        }
+        self.stage(Table::Labels, &st.session, lb)?;
+        if let Some((frames, stamps, poses, fits)) = &st.poses {
+            let n = poses.len();
+            let q = |k: usize| poses[k].rotation.quaternion().coords;
+            let b = batch(
+                Table::Poses,
+                vec![
+                    Arc::new(StringArray::from_iter_values(std::iter::repeat_n(st.session.as_str(), n))),
+                    Arc::new(Int32Array::from(frames[..n].to_vec())),
+                    Arc::new(Int64Array::from(stamps[..n].to_vec())),
+                    f64a((0..n).map(|k| poses[k].translation.x)),
+                    f64a((0..n).map(|k| poses[k].translation.y)),
+                    f64a((0..n).map(|k| poses[k].translation.z)),
+                    f64a((0..n).map(|k| q(k)[0])),
+                    f64a((0..n).map(|k| q(k)[1])),
+                    f64a((0..n).map(|k| q(k)[2])),
+                    f64a((0..n).map(|k| q(k)[3])),
+                    Arc::new(Int16Array::from_iter_values(fits.iter().map(|f| f.iterations as i16))),
+                    f32a(fits.iter().map(|f| f.inlier_ratio)),
+                    f32a(fits.iter().map(|f| if f.rmse_m.is_finite() { f.rmse_m } else { -1.0 })),
+                ],
+            )?;
+            self.stage(Table::Poses, &st.session, vec![b])?;
+        }
+        Ok(())
+    }
+
+    /// Commits everything: data tables, then the permanent map, then the run row.
+    pub fn commit(mut self, perm: &Permanent, rep: &AnnotateReport) -> Result<(), AnnotateError> {
+        for t in [Table::Poses, Table::MapPoints, Table::Labels] {
+            let adds = self.adds.remove(&t).unwrap_or_default();
+            let removes = self.removes.remove(&t).unwrap_or_default();
+            if !adds.is_empty() || !removes.is_empty() {
+                self.wh.commit(t, &adds, &removes)?;
+            }
+        }
+        let t = Table::PermanentMap;
+        let n = perm.id.len();
+        let mut pb = Vec::new();
+        for lo in (0..n.max(1)).step_by(1 << 20) {
+            let r = lo..(lo + (1 << 20)).min(n);
+            pb.push(batch(
+                t,
+                vec![
+                    Arc::new(StringArray::from_iter_values(r.clone().map(|i| perm.session[i].as_str()))),
+                    Arc::new(Int64Array::from_iter_values(r.clone().map(|i| perm.id[i]))),
+                    f32a(r.clone().map(|i| perm.pts[i][0])),
+                    f32a(r.clone().map(|i| perm.pts[i][1])),
+                    f32a(r.clone().map(|i| perm.pts[i][2])),
+                    f32a(r.clone().map(|i| perm.normals[i][0])),
+                    f32a(r.clone().map(|i| perm.normals[i][1])),
+                    f32a(r.clone().map(|i| perm.normals[i][2])),
+                    f32a(r.clone().map(|i| perm.scores[i])),
+                    f32a(r.clone().map(|i| perm.max_ratio[i])),
+                ],
+            )?);
+        }
+        let attempt = self.attempt(t, "permanent");
+        let staged = self.wh.stage(t, "permanent", &attempt, 0, &mut pb.into_iter())?;
+        let old = self.wh.files(t, None)?;
+        let pv = self.wh.commit(t, &[staged], &old)?;
+        let changed: String = serde_json::to_string(&rep.points_changed).unwrap_or_default();
+        let t = Table::AnnotationRuns;
+        let last = rep.added.last().or(rep.sessions.last()).cloned().unwrap_or_default();
+        let b = batch(
+            t,
+            vec![
+                Arc::new(StringArray::from(vec![last.clone()])),
+                Arc::new(Int64Array::from(vec![rep.run])),
+                Arc::new(StringArray::from(vec![rep.sessions.join(",")])),
+                Arc::new(StringArray::from(vec![rep.mapping_session.clone().unwrap_or_default()])),
+                Arc::new(Int32Array::from(vec![rep.added.len() as i32])),
+                Arc::new(Int64Array::from(vec![rep.frames_labelled as i64])),
+                Arc::new(Int64Array::from(vec![rep.frames_relabelled as i64])),
+                Arc::new(StringArray::from(vec![changed])),
+                Arc::new(Int64Array::from(vec![rep.permanent_points as i64])),
+                Arc::new(Int64Array::from(vec![pv as i64])),
+                Arc::new(Int64Array::from(vec![rep.permanent_removed as i64])),
+                Arc::new(Float64Array::from(vec![rep.seconds])),
+                Arc::new(StringArray::from(vec![env!("CARGO_PKG_VERSION")])),
+            ],
+        )?;
+        let attempt = self.attempt(t, "runs");
+        let staged = self.wh.stage(t, "runs", &attempt, 0, &mut std::iter::once(b))?;
+        self.wh.commit(t, &[staged], &[])?;
+        Ok(())
+    }
+}

@@ -1,0 +1,171 @@
+//! `sogm annotate`, `sogm eval labels` and `sogm plot map`.
+
+use super::{Ctx, Outcome, emit};
+use crate::annotate::{self, AnnotateConfig, AnnotateReport};
+use crate::pipeline::Pipeline;
+use crate::slam::SlamConfig;
+use crate::warehouse::Warehouse;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// Examples: `sogm annotate`, `sogm annotate --pipeline pipelines/default.toml --mapping-session <id>`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Pipeline file whose [slam] and [annotate] sections configure the run (defaults otherwise).
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Session that fixes the map frame (first annotation run only); the earliest by default.
+    #[arg(long)]
+    mapping_session: Option<String>,
+    /// Odometry topic for ICP's initial guess.
+    #[arg(long)]
+    odometry_topic: Option<String>,
+}
+
+pub(crate) fn configs(pipeline: Option<&Path>) -> anyhow::Result<(SlamConfig, AnnotateConfig)> {
+    Ok(match pipeline {
+        Some(p) => {
+            let p = Pipeline::load(p)?;
+            (p.slam, p.annotate)
+        }
+        None => (SlamConfig::default(), AnnotateConfig::default()),
+    })
+}
+
+/// Progress bars keyed by what is running; one at a time on stderr.
+pub(crate) fn progress() -> impl Fn(&str, u64, u64) + Sync {
+    let cur: Mutex<Option<(String, indicatif::ProgressBar)>> = Mutex::new(None);
+    move |what: &str, done: u64, total: u64| {
+        let Ok(mut g) = cur.lock() else { return };
+        if g.as_ref().is_none_or(|(w, _)| w != what) {
+            if let Some((_, pb)) = g.take() {
+                pb.finish_and_clear();
+            }
+            *g = Some((what.to_string(), super::bar(total, what)));
+        }
+        if let Some((_, pb)) = g.as_ref() {
+            pb.set_position(done);
+            if done >= total {
+                pb.finish_and_clear();
+            }
+        }
+    }
+}
+
+pub(crate) fn print_report(r: &AnnotateReport) {
+    for s in &r.slam {
+        eprintln!(
+            "slam: {} {} frames at {:.0} frames/s, {:.1} ICP iterations, {} untrusted, path {:.1} m, {} map points",
+            &s.session[..8.min(s.session.len())],
+            s.frames,
+            s.frames_per_s,
+            s.mean_iterations,
+            s.untrusted_frames,
+            s.path_length_m,
+            s.map_points
+        );
+    }
+    for f in &r.failed {
+        eprintln!("annotate: session {} FAILED: {}", f.session, f.reason);
+    }
+    for w in &r.warnings {
+        eprintln!("warning: {w}");
+    }
+    eprintln!(
+        "annotate: run {}: {} sessions added, {} frames labelled, {} frames relabelled, points changed {:?}; permanent map {} points ({} removed) in {:.1} s",
+        r.run,
+        r.added.len(),
+        r.frames_labelled,
+        r.frames_relabelled,
+        r.points_changed,
+        r.permanent_points,
+        r.permanent_removed,
+        r.seconds
+    );
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let (mut slam, mut cfg) = configs(a.pipeline.as_deref())?;
+    if let Some(m) = a.mapping_session {
+        cfg.mapping_session = Some(m);
+    }
+    if let Some(t) = a.odometry_topic {
+        slam.odometry_topic = t;
+    }
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let r = annotate::annotate(&wh, &slam, &cfg, &progress())?;
+    print_report(&r);
+    emit(ctx, &serde_json::to_value(&r)?, || format!("annotated sessions: {}", r.sessions.len()));
+    Ok(if r.failed.is_empty() { Outcome::Ok } else { Outcome::DataLoss })
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(subcommand)]
+    what: EvalWhat,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum EvalWhat {
+    /// SLAM trajectory error and label IoU against simulator truth.
+    Labels {
+        #[arg(long)]
+        pipeline: Option<PathBuf>,
+        /// Topic of the true base pose.
+        #[arg(long, default_value = "/ground_truth/state")]
+        truth_topic: String,
+    },
+}
+
+pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
+    match a.what {
+        EvalWhat::Labels { pipeline, truth_topic } => {
+            let (slam, _) = configs(pipeline.as_deref())?;
+            let wh = Warehouse::open(&ctx.warehouse)?;
+            let r = crate::eval::labels(&wh, &slam, &truth_topic)?;
+            emit(ctx, &serde_json::to_value(&r)?, || {
+                let mut s = format!(
+                    "{} sessions, {} frames, {} points\nATE RMSE: SLAM {:.3} m, odometry {:.3} m\nIoU:",
+                    r.sessions, r.frames, r.points, r.ate_rmse_m, r.odom_ate_rmse_m
+                );
+                for (k, v) in &r.iou {
+                    s.push_str(&format!(" {k} {v:.3}"));
+                }
+                s
+            });
+            Ok(Outcome::Ok)
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    #[command(subcommand)]
+    what: PlotWhat,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum PlotWhat {
+    /// Top-down PNG of a session's day map coloured by label, with the trajectories.
+    Map {
+        /// Session id (or a unique prefix); the last annotated one by default.
+        #[arg(long)]
+        session: Option<String>,
+        #[arg(long, default_value = "map.png")]
+        out: PathBuf,
+        /// Pixel size in metres.
+        #[arg(long, default_value_t = 0.05)]
+        resolution: f32,
+    },
+}
+
+pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
+    match a.what {
+        PlotWhat::Map { session, out, resolution } => {
+            let wh = Warehouse::open(&ctx.warehouse)?;
+            let r = crate::annotate::plot::map_png(&wh, session.as_deref(), &out, resolution)?;
+            emit(ctx, &serde_json::to_value(&r)?, || format!("wrote {}", out.display()));
+            Ok(Outcome::Ok)
+        }
+    }
+}
