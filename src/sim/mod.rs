@@ -120,6 +120,19 @@ impl Default for SimConfig {
     }
 }
 
+/// A session's furniture fill: the mean ± 0.45, kept inside [0.05, 0.95] so a slot is neither
+/// always nor never filled; a mean of 1 (or 0) fills every slot (or none), for scripted changes.
+fn session_fill(mean: f64, rng: &mut ChaCha8Rng) -> f64 {
+    let jitter = rng.random_range(-0.45..0.45);
+    if mean >= 1.0 {
+        1.0
+    } else if mean <= 0.0 {
+        0.0
+    } else {
+        (mean + jitter).clamp(0.05, 0.95)
+    }
+}
+
 /// Everything a session produced, before it is written.
 pub struct Session {
     pub name: String,
@@ -175,7 +188,7 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
     }
     let seed = session_seed(cfg.seed, k);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let fill = (cfg.furniture_fill + rng.random_range(-0.45..0.45)).clamp(0.05, 0.95);
+    let fill = session_fill(cfg.furniture_fill, &mut rng);
     let layout = world.layout(fill, &mut rng);
     let grid = Grid::new(&layout, world.bounds, 0.1);
     let mut robot = Robot::new(world.start, &world.tour, &grid, &world.source)?;
@@ -269,7 +282,7 @@ pub fn run(cfg: &SimConfig, out: &Path, progress: &dyn Fn(usize, usize)) -> Resu
     // fails before minutes of work and before any file exists.
     for &k in &sessions {
         let mut rng = ChaCha8Rng::seed_from_u64(session_seed(cfg.seed, k));
-        let fill = (cfg.furniture_fill + rng.random_range(-0.45..0.45)).clamp(0.05, 0.95);
+        let fill = session_fill(cfg.furniture_fill, &mut rng);
         let layout = world.layout(fill, &mut rng);
         let grid = Grid::new(&layout, world.bounds, 0.1);
         Robot::new(world.start, &world.tour, &grid, &world.source)?;

@@ -13,10 +13,11 @@ pub(crate) struct LidarFrame {
     pub time: Vec<f32>,
 }
 
-/// Moves every point to where it would have been seen from the sensor pose at the stamp, given
-/// the sensor's motion `motion` over `period_s` after it (constant velocity within a sweep, as
-/// KISS-ICP does). The motion is interpolated in 64 steps of the sweep.
-pub(crate) fn deskew(f: &LidarFrame, motion: &Isometry3<f64>, period_s: f64) -> Vec<[f32; 3]> {
+/// Moves every point to where it would have been seen from the sensor pose at `centre` of the
+/// sweep (0: the stamp, 0.5: mid-sweep), given the sensor's motion `motion` over the sweep period
+/// `period_s` (constant velocity within a sweep, as KISS-ICP does). The motion is interpolated
+/// in 64 steps of the sweep.
+pub(crate) fn deskew(f: &LidarFrame, motion: &Isometry3<f64>, period_s: f64, centre: f64) -> Vec<[f32; 3]> {
     if period_s <= 0.0 || f.time.len() != f.pts.len() {
         return f.pts.clone();
     }
@@ -24,7 +25,7 @@ pub(crate) fn deskew(f: &LidarFrame, motion: &Isometry3<f64>, period_s: f64) -> 
     let (axis, t) = (motion.rotation.scaled_axis(), motion.translation.vector);
     let table: Vec<Isometry3<f64>> = (0..=STEPS)
         .map(|k| {
-            let s = k as f64 / STEPS as f64;
+            let s = k as f64 / STEPS as f64 - centre;
             Isometry3::from_parts(Translation3::from(t * s), UnitQuaternion::from_scaled_axis(axis * s))
         })
         .collect();
@@ -133,7 +134,9 @@ mod tests {
         // the sweep reads 4 m; deskewed it must read 5 m from the stamp pose.
         let f = LidarFrame { index: 0, stamp_ns: 0, pts: vec![[4.0, 0.0, 0.0], [5.0, 0.0, 0.0]], time: vec![0.1, 0.0] };
         let m = Isometry3::translation(1.0, 0.0, 0.0);
-        let d = deskew(&f, &m, 0.1);
+        let d = deskew(&f, &m, 0.1, 0.0);
+        let mid = deskew(&f, &m, 0.1, 0.5);
+        assert!((mid[0][0] - 4.5).abs() < 1e-5 && (mid[1][0] - 4.5).abs() < 1e-5, "{mid:?}");
         assert!((d[0][0] - 5.0).abs() < 1e-5 && (d[1][0] - 5.0).abs() < 1e-5, "{d:?}");
     }
 }

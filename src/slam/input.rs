@@ -15,6 +15,8 @@ pub(crate) struct SessionInput {
     pub base_to_lidar: Isometry3<f64>,
     /// Median sweep period.
     pub period: f64,
+    /// Whether points carry times within the sweep (else sweeps are taken as instantaneous).
+    pub timed: bool,
     pub warnings: Vec<String>,
     /// Pose of the lidar in the map frame at the first frame, before ICP.
     pub initial: Isometry3<f64>,
@@ -91,7 +93,8 @@ impl SessionInput {
         }
         // Per-point times that are not offsets within a sweep (absolute stamps) cannot deskew.
         let bad_time = frames.iter().flat_map(|f| f.time.iter()).any(|t| !(0.0..=0.5).contains(t) && t.is_finite());
-        if bad_time || !any_time {
+        let timed = !(bad_time || !any_time);
+        if !timed {
             warnings.push(if bad_time { "per-point times are not offsets within the sweep: frames are not deskewed" } else { "no per-point times: frames are not deskewed" }.into());
             for f in &mut frames {
                 f.time.iter_mut().for_each(|t| *t = 0.0);
@@ -147,6 +150,6 @@ impl SessionInput {
             Some(o) => initial_base * o * base_to_lidar,
             None => initial_base * base_to_lidar,
         };
-        Ok(SessionInput { frames, odometry, base_to_lidar, period, warnings, initial })
+        Ok(SessionInput { frames, odometry, base_to_lidar, period, timed, warnings, initial })
     }
 }

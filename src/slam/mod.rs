@@ -150,27 +150,42 @@ pub(crate) fn run(
     let mut warnings = input.warnings.clone();
     let n = input.frames.len();
     let mut poses: Vec<Isometry3<f64>> = Vec::with_capacity(n);
+    let mut mids: Vec<Isometry3<f64>> = Vec::with_capacity(n);
     let mut fits = Vec::with_capacity(n);
     let localising = map.len() > 0;
     let mut bad = 0usize;
     let mut failure = None;
     for (k, f) in input.frames.iter().enumerate() {
         // Prediction: odometry increment when there is odometry, else constant velocity.
-        let (pred, motion) = predict(input, &poses, k);
+        let (pred_mid, motion) = predict(input, &mids, k);
         let period = input.period_s(k);
-        let desk = frame::deskew(f, &motion, period);
+        // Registered at mid-sweep: an error in the predicted motion then distorts the sweep
+        // symmetrically instead of shifting it, which keeps a constant-velocity model from
+        // feeding its own errors back (frames are stamped at the sweep start).
+        // Untimed sweeps are instantaneous at their stamp: nothing to centre.
+        let centre = if input.timed { 0.5 } else { 0.0 };
+        let desk = frame::deskew(f, &motion, period, centre);
         let (pts, normals, scores) = subsampled(cfg, &desk);
-        let (pose, fit) = if map.len() == 0 {
-            (pred, FrameFit { trusted: true, inlier_ratio: 1.0, ..Default::default() })
+        let (mid, fit) = if map.len() == 0 {
+            (pred_mid, FrameFit { trusted: true, inlier_ratio: 1.0, ..Default::default() })
         } else {
-            let r = icp::register(cfg, &map, &pts, &scores, pred, if k == 0 { 3 } else { 1 });
-            let jump = pred.inverse() * r.pose;
+            let r = icp::register(cfg, &map, &pts, &scores, pred_mid, if k == 0 { 3 } else { 1 });
+            let jump = pred_mid.inverse() * r.pose;
             let jump_ok = jump.translation.vector.norm() <= cfg.max_jump_m
                 && jump.rotation.angle().to_degrees() <= cfg.max_jump_deg;
             let trusted = jump_ok && r.inlier_ratio >= cfg.min_inlier_ratio;
             let fit = FrameFit { iterations: r.iterations as u16, inlier_ratio: r.inlier_ratio, rmse_m: r.rmse_m, trusted };
-            (if trusted { r.pose } else { pred }, fit)
+            (if trusted { r.pose } else { pred_mid }, fit)
         };
+        // Back to the stamp with the motion the registered poses imply (no odometry) or the
+        // odometry's, never with the prediction, whose error would feed back.
+        let post = if input.odometry.is_empty() && k >= 1 {
+            let dt = (f.stamp_ns - input.frames[k - 1].stamp_ns) as f64 * 1e-9;
+            scale(&(mids[k - 1].inverse() * mid), if dt > 0.0 { period / dt } else { 1.0 })
+        } else {
+            motion
+        };
+        let pose = mid * scale(&post, -centre);
         if !fit.trusted {
             bad += 1;
             if k == 0 && localising {
@@ -183,10 +198,11 @@ pub(crate) fn run(
             }
         } else {
             for i in 0..pts.len() {
-                map.insert(transform(&pose, pts[i]), rotate(&pose, normals[i]), scores[i], f.index, -1, cfg.min_target_score);
+                map.insert(transform(&mid, pts[i]), rotate(&mid, normals[i]), scores[i], f.index, -1, cfg.min_target_score);
             }
         }
         poses.push(pose);
+        mids.push(mid);
         fits.push(fit);
         progress(k + 1);
         if failure.is_some() {
@@ -207,7 +223,8 @@ pub(crate) fn run(
     SlamResult { poses, fits, map, warnings, failure, seconds: started.elapsed().as_secs_f64() }
 }
 
-/// Predicted pose of frame `k` and the predicted sensor motion over its sweep.
+/// Predicted mid-sweep pose of frame `k` and the predicted sensor motion over its sweep, from the
+/// registered mid-sweep poses `poses` of the frames before it.
 fn predict(input: &input::SessionInput, poses: &[Isometry3<f64>], k: usize) -> (Isometry3<f64>, Isometry3<f64>) {
     let f = &input.frames[k];
     let period = input.period_s(k);
@@ -225,7 +242,7 @@ fn predict(input: &input::SessionInput, poses: &[Isometry3<f64>], k: usize) -> (
         },
     };
     let pose = match poses.last() {
-        None => input.initial_pose(),
+        None => input.initial_pose() * scale(&sweep, if input.timed { 0.5 } else { 0.0 }),
         Some(last) => {
             let prev = &input.frames[k - 1];
             match (odo(prev.stamp_ns), odo(f.stamp_ns)) {
@@ -267,7 +284,7 @@ pub(crate) fn deskew_with_poses(input: &input::SessionInput, poses: &[Isometry3<
             } else {
                 Isometry3::identity()
             };
-            frame::deskew(f, &motion, period)
+            frame::deskew(f, &motion, period, 0.0)
         })
         .collect()
 }

@@ -1,5 +1,6 @@
 //! End-to-end tests: one binary, one module per stage.
 
+mod annotate;
 mod ingest;
 mod sim;
 mod util;
