@@ -81,9 +81,22 @@ pub(crate) struct DayMap<'a> {
     pub passes: &'a [u32],
 }
 
-/// Labels every day-map point. `permanent` holds the ids of the current permanent map and
-/// `perm_pts` its points (for the 0.1 m proximity test of new points).
-pub(crate) fn label_map(d: &DayMap, permanent: &HashSet<i64>, perm_pts: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> Vec<i8> {
+/// The current permanent map as the labelling needs it: ids, points and a grid of cell
+/// `still_margin_m` over them, built once per run.
+pub(crate) struct PermIndex<'a> {
+    pub ids: HashSet<i64>,
+    pub pts: &'a [[f32; 3]],
+    pub grid: Grid,
+}
+
+impl<'a> PermIndex<'a> {
+    pub fn new(ids: &[i64], pts: &'a [[f32; 3]], cfg: &AnnotateConfig) -> PermIndex<'a> {
+        PermIndex { ids: ids.iter().copied().collect(), pts, grid: Grid::build(cfg.still_margin_m, pts) }
+    }
+}
+
+/// Labels every day-map point against the current permanent map.
+pub(crate) fn label_map(d: &DayMap, perm: &PermIndex, cfg: &AnnotateConfig, seed: u64) -> Vec<i8> {
     let n = d.pts.len();
     let mut lab = vec![UNCERTAIN; n];
     for i in 0..n {
@@ -97,14 +110,13 @@ pub(crate) fn label_map(d: &DayMap, permanent: &HashSet<i64>, perm_pts: &[[f32; 
     // Permanent: points of the permanent map and new points within the margin of it, minus any
     // within the margin of a point that is neither (reference double_still_reproj).
     let margin = cfg.still_margin_m;
-    let pgrid = Grid::build(margin, perm_pts);
     let cand: Vec<bool> = (0..n)
         .into_par_iter()
         .map(|i| {
             if d.perm_id[i] >= 0 {
-                permanent.contains(&d.perm_id[i])
+                perm.ids.contains(&d.perm_id[i])
             } else {
-                pgrid.nearest(perm_pts, d.pts[i], margin).is_some()
+                perm.grid.nearest(perm.pts, d.pts[i], margin).is_some()
             }
         })
         .collect();
@@ -180,14 +192,15 @@ mod tests {
         let seen = [20, 20, 20, 5, 20, 20];
         let passes = [19, 2, 10, 0, 1, 0];
         let d = DayMap { pts: &pts, normals: &normals, perm_id: &perm_id, seen: &seen, passes: &passes };
-        let perm: HashSet<i64> = [7].into_iter().collect();
         let cfg = AnnotateConfig::default();
-        let l = label_map(&d, &perm, &[[0.0, 0.0, 1.0]], &cfg, 0);
+        let p1 = [[0.0, 0.0, 1.0]];
+        let l = label_map(&d, &PermIndex::new(&[7], &p1, &cfg), &cfg, 0);
         // 0: in the permanent map, permanent although seen through (refinement removes it, not labelling).
         // 1: occupied, not near the permanent map: movable. 2: half seen through: uncertain.
         // 3: too few rays: uncertain. 4: movable. 5: its id left the permanent map: movable.
         assert_eq!(l, vec![PERMANENT, MOVABLE, UNCERTAIN, UNCERTAIN, MOVABLE, MOVABLE]);
-        let l2 = label_map(&d, &perm, &[[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]], &cfg, 0);
+        let p2 = [[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]];
+        let l2 = label_map(&d, &PermIndex::new(&[7], &p2, &cfg), &cfg, 0);
         // 3 and 4 are within 0.1 m of the permanent map but 3 is within 0.1 m of 4 and vice versa: both candidates.
         assert_eq!(l2[3], PERMANENT);
         assert_eq!(l2[4], PERMANENT);

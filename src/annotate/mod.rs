@@ -37,7 +37,7 @@ use labels::DayMap;
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, HashSet};
+use std::collections::BTreeMap;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AnnotateError {
@@ -266,6 +266,9 @@ pub fn annotate(
         let r = slam::run(slam_cfg, &input, map, &|k| progress(&format!("slam {}", &s[..8.min(s.len())]), k as u64, nf));
         time("load", t0.elapsed().as_secs_f64() - r.seconds, &mut rep);
         time("slam", r.seconds, &mut rep);
+        for (k, v) in &r.parts {
+            time(&format!("slam.{k}"), *v, &mut rep);
+        }
         rep.warnings.extend(r.warnings.iter().map(|w| format!("{}: {w}", &s[..8.min(s.len())])));
         if let Some(reason) = r.failure {
             rep.failed.push(FailedSession { session: s.clone(), reason });
@@ -312,7 +315,7 @@ pub fn annotate(
         if perm.id.is_empty() {
             // Mapping session: its non-dynamic points are the first permanent map.
             let d = DayMap { pts: &st.pts, normals: &st.normals, perm_id: &st.perm_id, seen: &st.seen, passes: &st.passes };
-            let lab = labels::label_map(&d, &HashSet::new(), &[], cfg, cfg.seed);
+            let lab = labels::label_map(&d, &labels::PermIndex::new(&[], &[], cfg), cfg, cfg.seed);
             for i in 0..st.pts.len() {
                 if lab[i] != labels::DYNAMIC {
                     let id = (ordinal << 32) | i as i64;
@@ -352,19 +355,19 @@ pub fn annotate(
     }
     // Final labels of every annotated session against the final permanent map.
     let t4 = std::time::Instant::now();
-    let perm_set: HashSet<i64> = perm.id.iter().copied().collect();
+    let perm_index = labels::PermIndex::new(&perm.id, &perm.pts, cfg);
     let mut sessions: Vec<String> = done.clone();
     sessions.extend(rep.added.iter().cloned());
     let mut writes = tables::Writes::new(wh, rep.run);
     for s in &done {
         let mut st = tables::read_day_state(wh, s)?;
-        let n = label_session(&mut st, &perm_set, &perm.pts, cfg, &mut rep, progress);
+        let n = label_session(&mut st, &perm_index, cfg, &mut rep, progress);
         if n > 0 {
             writes.day(&st)?;
         }
     }
     for st in &mut states {
-        label_session(st, &perm_set, &perm.pts, cfg, &mut rep, progress);
+        label_session(st, &perm_index, cfg, &mut rep, progress);
         writes.day(st)?;
     }
     time("label", t4.elapsed().as_secs_f64(), &mut rep);
@@ -443,15 +446,14 @@ fn refine(perm: &mut Permanent, st: &DayState, cfg: &AnnotateConfig) {
 /// Labels a day map and its points; returns how many points changed (all, for a new session).
 fn label_session(
     st: &mut DayState,
-    perm: &HashSet<i64>,
-    perm_pts: &[[f32; 3]],
+    perm: &labels::PermIndex,
     cfg: &AnnotateConfig,
     rep: &mut AnnotateReport,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> u64 {
     progress(&format!("label {}", &st.session[..8.min(st.session.len())]), 0, 1);
     let d = DayMap { pts: &st.pts, normals: &st.normals, perm_id: &st.perm_id, seen: &st.seen, passes: &st.passes };
-    let lab = labels::label_map(&d, perm, perm_pts, cfg, cfg.seed);
+    let lab = labels::label_map(&d, perm, cfg, cfg.seed);
     let point_labels: Vec<i8> = st.point_map.par_iter().map(|&j| if j >= 0 { lab[j as usize] } else { labels::UNCERTAIN }).collect();
     let mut changed = 0u64;
     match &st.point_labels {

@@ -59,6 +59,8 @@ enum BenchWhat {
     Sim(simulate::BenchArgs),
     /// Ingest of a simulated two-minute session: MB/s and points/s.
     Ingest(ingest::BenchArgs),
+    /// SLAM frames/s, ray-tracing checks/s, and adding one session to N against it alone.
+    Annotate(annotate::BenchArgs),
 }
 
 /// How a command ended.
@@ -104,6 +106,7 @@ pub fn main() -> ExitCode {
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),
+            BenchWhat::Annotate(a) => annotate::bench(&ctx, a),
         },
     };
     match result {

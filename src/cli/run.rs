@@ -1,4 +1,5 @@
-//! `sogm run PIPELINE`: runs the stages a pipeline file declares.
+//! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
+//! logs), ingest, annotate (SLAM, ray tracing, labels).
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions};
@@ -38,8 +39,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     for r in &reports {
         eprintln!("ingest: {:<8} {:>6} frames {:>9} points  {}", r.status, r.lidar_frames, r.lidar_points, r.path);
     }
-    let lossy = reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
+    let mut lossy = reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
     stages.push(serde_json::json!({ "stage": "ingest", "inputs": reports }));
+    let ann = crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
+    super::annotate::print_report(&ann);
+    lossy |= !ann.failed.is_empty();
+    stages.push(serde_json::json!({ "stage": "annotate", "result": ann }));
     emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
         format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
     });

@@ -66,44 +66,68 @@ pub(crate) fn grid_subsample(pts: &[[f32; 3]], dl: f32, min_range: f32, max_rang
     acc.iter().map(|(s, n)| [(s[0] / *n as f64) as f32, (s[1] / *n as f64) as f32, (s[2] / *n as f64) as f32]).collect()
 }
 
+/// Eigenvalues (ascending) of a symmetric 3x3 matrix and the eigenvector of the smallest, in
+/// closed form (trigonometric solution of the characteristic cubic): an iterative solver was a
+/// third of the SLAM time.
+pub(crate) fn eigen_smallest(a: &Matrix3<f64>) -> ([f64; 3], Vector3<f64>) {
+    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let mut l = if p1 <= 1e-30 {
+        let mut d = [a[(0, 0)], a[(1, 1)], a[(2, 2)]];
+        d.sort_by(f64::total_cmp);
+        d
+    } else {
+        let q = a.trace() / 3.0;
+        let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+        let p = (p2 / 6.0).sqrt();
+        let b = (a - Matrix3::identity() * q) / p;
+        let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+        let phi = r.acos() / 3.0;
+        let hi = q + 2.0 * p * phi.cos();
+        let lo = q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos();
+        [lo, 3.0 * q - hi - lo, hi]
+    };
+    l.sort_by(f64::total_cmp);
+    let m = a - Matrix3::identity() * l[0];
+    let (r0, r1, r2) = (m.row(0).transpose(), m.row(1).transpose(), m.row(2).transpose());
+    let c = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+    let best = c.iter().max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared())).copied().unwrap_or(Vector3::z());
+    let n = best.norm();
+    (l, if n > 1e-30 { best / n } else { Vector3::z() })
+}
+
 /// Normal and planarity score of every point from a PCA of its neighbours within `radius`
 /// (reference: local PCA; score 1 - λ0/λ2 filtered by planarity). Normals point to the sensor.
 pub(crate) fn normals(pts: &[[f32; 3]], radius: f32) -> (Vec<[f32; 3]>, Vec<f32>) {
+    use rayon::prelude::*;
     let g = Grid::build(radius, pts);
-    let mut ns = Vec::with_capacity(pts.len());
-    let mut sc = Vec::with_capacity(pts.len());
-    for p in pts {
-        let mut sum = Vector3::<f64>::zeros();
-        let mut outer = Matrix3::<f64>::zeros();
-        let mut n = 0usize;
-        g.for_each_within(pts, *p, radius, |i, _| {
-            let q = pts[i as usize];
-            let v = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
-            sum += v;
-            outer += v * v.transpose();
-            n += 1;
-        });
-        if n < 5 {
-            ns.push([0.0, 0.0, 1.0]);
-            sc.push(0.0);
-            continue;
-        }
-        let mean = sum / n as f64;
-        let cov = outer / n as f64 - mean * mean.transpose();
-        let eig = cov.symmetric_eigen();
-        let mut idx = [0usize, 1, 2];
-        idx.sort_by(|a, b| eig.eigenvalues[*a].total_cmp(&eig.eigenvalues[*b]));
-        let (l0, l1, l2) = (eig.eigenvalues[idx[0]].max(0.0), eig.eigenvalues[idx[1]].max(0.0), eig.eigenvalues[idx[2]].max(1e-12));
-        let mut nv = eig.eigenvectors.column(idx[0]).into_owned();
-        // Towards the sensor at the origin.
-        if nv.dot(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)) > 0.0 {
-            nv = -nv;
-        }
-        ns.push([nv.x as f32, nv.y as f32, nv.z as f32]);
-        // Planarity: high for planes, low for lines (l1 small) and blobs (l0 close to l1).
-        sc.push(((l1 - l0) / l2) as f32);
-    }
-    (ns, sc)
+    pts.par_iter()
+        .with_min_len(512)
+        .map(|p| {
+            let mut sum = Vector3::<f64>::zeros();
+            let mut outer = Matrix3::<f64>::zeros();
+            let mut n = 0usize;
+            g.for_each_within(pts, *p, radius, |i, _| {
+                let q = pts[i as usize];
+                let v = Vector3::new((q[0] - p[0]) as f64, (q[1] - p[1]) as f64, (q[2] - p[2]) as f64);
+                sum += v;
+                outer += v * v.transpose();
+                n += 1;
+            });
+            if n < 5 {
+                return ([0.0, 0.0, 1.0], 0.0);
+            }
+            let mean = sum / n as f64;
+            let cov = outer / n as f64 - mean * mean.transpose();
+            let (l, mut nv) = eigen_smallest(&cov);
+            let (l0, l1, l2) = (l[0].max(0.0), l[1].max(0.0), l[2].max(1e-12));
+            // Towards the sensor at the origin.
+            if nv.dot(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)) > 0.0 {
+                nv = -nv;
+            }
+            // Planarity: high for planes, low for lines (l1 small) and blobs (l0 close to l1).
+            ([nv.x as f32, nv.y as f32, nv.z as f32], ((l1 - l0) / l2) as f32)
+        })
+        .unzip()
 }
 
 #[cfg(test)]
@@ -126,6 +150,27 @@ mod tests {
         let (n, s) = normals(&pts, 0.2);
         assert!((n[210][0] + 1.0).abs() < 1e-3, "{:?}", n[210]);
         assert!(s[210] > 0.9);
+    }
+
+    #[test]
+    fn closed_form_eigen_matches_nalgebra() {
+        let mut rng_state = 7u64;
+        let mut r = || {
+            rng_state = rng_state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng_state >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+        };
+        for _ in 0..200 {
+            let m = Matrix3::new(r(), r(), r(), r(), r(), r(), r(), r(), r());
+            let a = m * m.transpose();
+            let (l, v) = eigen_smallest(&a);
+            let e = a.symmetric_eigen();
+            let mut want: Vec<f64> = e.eigenvalues.iter().copied().collect();
+            want.sort_by(f64::total_cmp);
+            for k in 0..3 {
+                assert!((l[k] - want[k]).abs() < 1e-9, "{l:?} {want:?}");
+            }
+            assert!((a * v - v * l[0]).norm() < 1e-6);
+        }
     }
 
     #[test]

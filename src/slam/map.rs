@@ -61,28 +61,51 @@ fn block_of(c: [i32; 3]) -> ([i32; 3], usize) {
     (b, (l[0] * 9 + l[1] * 3 + l[2]) as usize)
 }
 
-/// Points bucketed in cubic cells for radius and nearest-neighbour queries.
+/// Points bucketed in cubic cells for radius and nearest-neighbour queries. Built at once
+/// (`build`: one flat index array, no allocation per cell) or grown point by point (`new` +
+/// `insert`, for the SLAM map's ICP targets).
 pub(crate) struct Grid {
     inv: f32,
+    /// Built grids: cell -> range of `items`.
+    flat: KeyMap<(u32, u32)>,
+    items: Vec<u32>,
+    /// Grown grids: cell -> its points.
     cells: KeyMap<Vec<u32>>,
 }
 
 impl Grid {
     pub fn new(cell_m: f32) -> Grid {
-        Grid { inv: 1.0 / cell_m, cells: KeyMap::default() }
+        Grid { inv: 1.0 / cell_m, flat: KeyMap::default(), items: vec![], cells: KeyMap::default() }
     }
     pub fn cell_m(&self) -> f32 {
         1.0 / self.inv
     }
     pub fn build(cell_m: f32, pts: &[[f32; 3]]) -> Grid {
-        let mut g = Grid::new(cell_m);
-        for (i, p) in pts.iter().enumerate() {
-            g.insert(*p, i as u32);
+        let inv = 1.0 / cell_m;
+        let mut keyed: Vec<(u64, u32)> = pts.iter().enumerate().map(|(i, p)| (pack(cell(*p, inv)), i as u32)).collect();
+        keyed.sort_unstable();
+        let mut flat = KeyMap::default();
+        flat.reserve(keyed.len() / 4);
+        let mut lo = 0;
+        while lo < keyed.len() {
+            let mut hi = lo + 1;
+            while hi < keyed.len() && keyed[hi].0 == keyed[lo].0 {
+                hi += 1;
+            }
+            flat.insert(keyed[lo].0, (lo as u32, (hi - lo) as u32));
+            lo = hi;
         }
-        g
+        Grid { inv, flat, items: keyed.into_iter().map(|k| k.1).collect(), cells: KeyMap::default() }
     }
     pub fn insert(&mut self, p: [f32; 3], i: u32) {
         self.cells.entry(pack(cell(p, self.inv))).or_default().push(i);
+    }
+    #[inline]
+    fn cell_items(&self, key: u64) -> &[u32] {
+        if let Some(&(a, n)) = self.flat.get(&key) {
+            return &self.items[a as usize..(a + n) as usize];
+        }
+        self.cells.get(&key).map(|v| v.as_slice()).unwrap_or(&[])
     }
     /// Calls `f` with every point index within `r` (at most one cell size) of `q`.
     pub fn for_each_within(&self, pts: &[[f32; 3]], q: [f32; 3], r: f32, mut f: impl FnMut(u32, f32)) {
@@ -91,12 +114,10 @@ impl Grid {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    if let Some(v) = self.cells.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
-                        for &i in v {
-                            let d = d2(pts[i as usize], q);
-                            if d <= r2 {
-                                f(i, d);
-                            }
+                    for &i in self.cell_items(pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
+                        let d = d2(pts[i as usize], q);
+                        if d <= r2 {
+                            f(i, d);
                         }
                     }
                 }
@@ -109,12 +130,10 @@ impl Grid {
         let s = self.cell_m();
         let c = cell(q, self.inv);
         let mut best = (u32::MAX, r * r);
-        if let Some(v) = self.cells.get(&pack(c)) {
-            for &i in v {
-                let d = d2(pts[i as usize], q);
-                if d < best.1 {
-                    best = (i, d);
-                }
+        for &i in self.cell_items(pack(c)) {
+            let d = d2(pts[i as usize], q);
+            if d < best.1 {
+                best = (i, d);
             }
         }
         let lo = [c[0] as f32 * s, c[1] as f32 * s, c[2] as f32 * s];
@@ -134,12 +153,10 @@ impl Grid {
                     if g2 >= best.1 {
                         continue;
                     }
-                    if let Some(v) = self.cells.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
-                        for &i in v {
-                            let d = d2(pts[i as usize], q);
-                            if d < best.1 {
-                                best = (i, d);
-                            }
+                    for &i in self.cell_items(pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
+                        let d = d2(pts[i as usize], q);
+                        if d < best.1 {
+                            best = (i, d);
                         }
                     }
                 }
@@ -160,12 +177,10 @@ impl Grid {
                         if dx.abs().max(dy.abs()).max(dz.abs()) != k {
                             continue;
                         }
-                        if let Some(v) = self.cells.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
-                            for &i in v {
-                                let d = d2(pts[i as usize], q);
-                                if d < best.1 {
-                                    best = (i, d);
-                                }
+                        for &i in self.cell_items(pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
+                            let d = d2(pts[i as usize], q);
+                            if d < best.1 {
+                                best = (i, d);
                             }
                         }
                     }

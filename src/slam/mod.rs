@@ -79,7 +79,7 @@ impl Default for SlamConfig {
             map_dl_m: 0.03,
             frame_dl_m: 0.09,
             target_dl_m: 0.06,
-            normal_radius_m: 0.3,
+            normal_radius_m: 0.2,
             min_range_m: 0.5,
             max_range_m: 30.0,
             max_pairing_m: 0.3,
@@ -120,13 +120,8 @@ pub(crate) struct SlamResult {
     /// Why the session could not be localised, if it could not.
     pub failure: Option<String>,
     pub seconds: f64,
-}
-
-/// Points of a frame already transformed: (world points, normals, scores) of the subsampled frame.
-fn subsampled(cfg: &SlamConfig, pts: &[[f32; 3]]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<f32>) {
-    let s = frame::grid_subsample(pts, cfg.frame_dl_m, cfg.min_range_m, cfg.max_range_m);
-    let (n, sc) = frame::normals(&s, cfg.normal_radius_m);
-    (s, n, sc)
+    /// Seconds per part of the frame loop (deskew, subsample, normals, icp, insert).
+    pub parts: std::collections::BTreeMap<&'static str, f64>,
 }
 
 pub(crate) fn transform(t: &Isometry3<f64>, p: [f32; 3]) -> [f32; 3] {
@@ -155,6 +150,7 @@ pub(crate) fn run(
     let localising = map.len() > 0;
     let mut bad = 0usize;
     let mut failure = None;
+    let mut parts = std::collections::BTreeMap::new();
     for (k, f) in input.frames.iter().enumerate() {
         // Prediction: odometry increment when there is odometry, else constant velocity.
         let (pred_mid, motion) = predict(input, &mids, k);
@@ -164,8 +160,17 @@ pub(crate) fn run(
         // feeding its own errors back (frames are stamped at the sweep start).
         // Untimed sweeps are instantaneous at their stamp: nothing to centre.
         let centre = if input.timed { 0.5 } else { 0.0 };
+        let mut clock = std::time::Instant::now();
+        let mut lap = |name: &'static str, parts: &mut std::collections::BTreeMap<&'static str, f64>| {
+            *parts.entry(name).or_default() += clock.elapsed().as_secs_f64();
+            clock = std::time::Instant::now();
+        };
         let desk = frame::deskew(f, &motion, period, centre);
-        let (pts, normals, scores) = subsampled(cfg, &desk);
+        lap("deskew", &mut parts);
+        let pts = frame::grid_subsample(&desk, cfg.frame_dl_m, cfg.min_range_m, cfg.max_range_m);
+        lap("subsample", &mut parts);
+        let (normals, scores) = frame::normals(&pts, cfg.normal_radius_m);
+        lap("normals", &mut parts);
         let (mid, fit) = if map.len() == 0 {
             (pred_mid, FrameFit { trusted: true, inlier_ratio: 1.0, ..Default::default() })
         } else {
@@ -186,6 +191,7 @@ pub(crate) fn run(
             motion
         };
         let pose = mid * scale(&post, -centre);
+        lap("icp", &mut parts);
         if !fit.trusted {
             bad += 1;
             if k == 0 && localising {
@@ -201,6 +207,7 @@ pub(crate) fn run(
                 map.insert(transform(&mid, pts[i]), rotate(&mid, normals[i]), scores[i], f.index, -1, cfg.min_target_score);
             }
         }
+        lap("insert", &mut parts);
         poses.push(pose);
         mids.push(mid);
         fits.push(fit);
@@ -220,7 +227,7 @@ pub(crate) fn run(
     } else if bad > 0 {
         warnings.push(format!("{bad} of {n} frames were not registered and kept their predicted pose"));
     }
-    SlamResult { poses, fits, map, warnings, failure, seconds: started.elapsed().as_secs_f64() }
+    SlamResult { poses, fits, map, warnings, failure, seconds: started.elapsed().as_secs_f64(), parts }
 }
 
 /// Predicted mid-sweep pose of frame `k` and the predicted sensor motion over its sweep, from the
