@@ -8,7 +8,7 @@
 //!   └── sim (`sogm simulate`)                 │
 //!                                             ├─slam+annotate──▶ poses, map_points,
 //!                                             │                  permanent_map, labels
-//!                                             ├─sogm──▶ frames_2d, samples (planned)
+//!                                             ├─sogm (cache)──▶ frames_2d; samples in memory
 //!                                             └─train/eval/risk            (planned)
 //! ```
 //!
@@ -23,4 +23,5 @@ pub mod pipeline;
 pub mod ros;
 pub mod sim;
 pub mod slam;
+pub mod sogm;
 pub mod warehouse;

@@ -22,20 +22,17 @@ pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {
     if seen < min_rays.max(1) { -2.0 } else { passes as f32 / seen as f32 }
 }
 
-/// Ground points: RANSAC plane over points whose normal is within `vertical_deg` of vertical,
-/// every point within `dist` of it, minus those within `remove` of a non-ground point
-/// (reference `dev_slam.py: extract_ground`). Deterministic for a seed.
-pub(crate) fn ground(pts: &[[f32; 3]], normals: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> (Vec<bool>, Option<[f32; 4]>) {
-    let cosv = cfg.vertical_normal_ground_deg.to_radians().cos();
-    let cand: Vec<u32> = (0..pts.len() as u32).filter(|&i| normals[i as usize][2].abs() >= cosv).collect();
+/// RANSAC plane (3-point draws, most inliers within `thresh`) over the points `cand` of `pts`;
+/// inliers are counted on a stride of at most 20 000 candidates. Deterministic for a seed.
+pub(crate) fn ransac_plane(pts: &[[f32; 3]], cand: &[u32], draws: usize, thresh: f32, seed: u64) -> Option<[f32; 4]> {
     if cand.len() < 3 {
-        return (vec![false; pts.len()], None);
+        return None;
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut best: Option<([f32; 4], usize)> = None;
     // Inliers are counted on a stride of the candidates: 100 draws over millions of points.
     let stride = (cand.len() / 20_000).max(1);
-    for _ in 0..cfg.ransac_draws {
+    for _ in 0..draws {
         let pick = |rng: &mut rand_chacha::ChaCha8Rng| pts[cand[rng.random_range(0..cand.len())] as usize];
         let (a, b, c) = (pick(&mut rng), pick(&mut rng), pick(&mut rng));
         let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
@@ -47,12 +44,26 @@ pub(crate) fn ground(pts: &[[f32; 3]], normals: &[[f32; 3]], cfg: &AnnotateConfi
         }
         let n = [n[0] / len, n[1] / len, n[2] / len];
         let plane = [n[0], n[1], n[2], -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2])];
-        let count = cand.iter().step_by(stride).filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < cfg.ground_dist_m).count();
+        let count = cand.iter().step_by(stride).filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < thresh).count();
         if best.is_none_or(|(_, c)| count > c) {
             best = Some((plane, count));
         }
     }
-    let Some((plane, _)) = best else { return (vec![false; pts.len()], None) };
+    best.map(|b| b.0)
+}
+
+/// Ground points: RANSAC plane over points whose normal is within `vertical_deg` of vertical,
+/// every point within `dist` of it, minus those within `remove` of a non-ground point
+/// (reference `dev_slam.py: extract_ground`). Deterministic for a seed.
+pub(crate) fn ground(pts: &[[f32; 3]], normals: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> (Vec<bool>, Option<[f32; 4]>) {
+    let cosv = cfg.vertical_normal_ground_deg.to_radians().cos();
+    let cand: Vec<u32> = (0..pts.len() as u32).filter(|&i| normals[i as usize][2].abs() >= cosv).collect();
+    if cand.len() < 3 {
+        return (vec![false; pts.len()], None);
+    }
+    let Some(plane) = ransac_plane(pts, &cand, cfg.ransac_draws, cfg.ground_dist_m, seed) else {
+        return (vec![false; pts.len()], None);
+    };
     let mut is_ground: Vec<bool> = pts.par_iter().map(|p| plane_dist(&plane, *p).abs() < cfg.ground_dist_m).collect();
     if cfg.ground_remove_m > 0.0 {
         let others: Vec<[f32; 3]> = pts.iter().zip(&is_ground).filter(|(_, g)| !**g).map(|(p, _)| *p).collect();

@@ -484,3 +484,8 @@ fn label_session(
 pub fn annotated_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> {
     Ok(tables::last_run(wh)?.map(|r| r.sessions).unwrap_or_default())
 }
+
+/// Number of the last committed annotation run (0 when none).
+pub fn last_run_number(wh: &Warehouse) -> Result<i64, AnnotateError> {
+    Ok(tables::last_run(wh)?.map(|r| r.run).unwrap_or(0))
+}

@@ -157,6 +157,8 @@ enum PlotWhat {
         #[arg(long, default_value_t = 0.05)]
         resolution: f32,
     },
+    /// PNG of one training sample's SOGM: static channels grey, dynamic steps cyan to green.
+    Sample(super::cache::PlotSampleArgs),
 }
 
 pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
@@ -167,6 +169,7 @@ pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
             emit(ctx, &serde_json::to_value(&r)?, || format!("wrote {}", out.display()));
             Ok(Outcome::Ok)
         }
+        PlotWhat::Sample(a) => super::cache::plot_sample(ctx, a),
     }
 }
 

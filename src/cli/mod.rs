@@ -4,6 +4,7 @@
 //! and logs go to stderr.
 
 mod annotate;
+mod cache;
 mod ingest;
 mod run;
 mod simulate;
@@ -37,6 +38,8 @@ enum Command {
     Sessions,
     /// SLAM, ray tracing and labels for every new session; relabels earlier ones.
     Annotate(annotate::Args),
+    /// Build or update the 2D frame cache (frames_2d) of every annotated session.
+    Cache(cache::Args),
     /// Measure a warehouse against simulator truth.
     Eval(annotate::EvalArgs),
     /// Pictures (PNG).
@@ -61,6 +64,8 @@ enum BenchWhat {
     Ingest(ingest::BenchArgs),
     /// SLAM frames/s, ray-tracing checks/s, and adding one session to N against it alone.
     Annotate(annotate::BenchArgs),
+    /// Milliseconds per training sample on one core.
+    Sample(cache::BenchArgs),
 }
 
 /// How a command ended.
@@ -100,6 +105,7 @@ pub fn main() -> ExitCode {
         Command::Inspect(a) => ingest::inspect(&ctx, a),
         Command::Sessions => ingest::sessions(&ctx),
         Command::Annotate(a) => annotate::run(&ctx, a),
+        Command::Cache(a) => cache::run(&ctx, a),
         Command::Eval(a) => annotate::eval(&ctx, a),
         Command::Plot(a) => annotate::plot(&ctx, a),
         Command::Run(a) => run::run(&ctx, a),
@@ -107,6 +113,7 @@ pub fn main() -> ExitCode {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),
             BenchWhat::Annotate(a) => annotate::bench(&ctx, a),
+            BenchWhat::Sample(a) => cache::bench(&ctx, a),
         },
     };
     match result {

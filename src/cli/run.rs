@@ -1,5 +1,5 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
-//! logs), ingest, annotate (SLAM, ray tracing, labels).
+//! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames).
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions};
@@ -45,6 +45,9 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     super::annotate::print_report(&ann);
     lossy |= !ann.failed.is_empty();
     stages.push(serde_json::json!({ "stage": "annotate", "result": ann }));
+    let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
+    super::cache::print_report(&cache);
+    stages.push(serde_json::json!({ "stage": "cache", "result": cache }));
     emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
         format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
     });

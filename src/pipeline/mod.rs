@@ -28,6 +28,8 @@ pub struct Pipeline {
     pub slam: crate::slam::SlamConfig,
     #[serde(default)]
     pub annotate: crate::annotate::AnnotateConfig,
+    #[serde(default)]
+    pub sogm: crate::sogm::SogmConfig,
 }
 
 fn default_logs() -> PathBuf {

@@ -62,6 +62,7 @@ pub enum Table {
     PermanentMap,
     Labels,
     AnnotationRuns,
+    Frames2d,
 }
 
 #[derive(Debug, Deserialize)]
@@ -82,7 +83,7 @@ struct FieldSpec {
 }
 
 impl Table {
-    pub const ALL: [Table; 12] = [
+    pub const ALL: [Table; 13] = [
         Table::Sessions,
         Table::Topics,
         Table::LidarFrames,
@@ -95,6 +96,7 @@ impl Table {
         Table::PermanentMap,
         Table::Labels,
         Table::AnnotationRuns,
+        Table::Frames2d,
     ];
     /// Tables written by `ingest`, one session per commit.
     pub const INGEST: [Table; 7] =
@@ -114,6 +116,7 @@ impl Table {
             Table::PermanentMap => "permanent_map",
             Table::Labels => "labels",
             Table::AnnotationRuns => "annotation_runs",
+            Table::Frames2d => "frames_2d",
         }
     }
 
@@ -131,6 +134,7 @@ impl Table {
             Table::PermanentMap => include_str!("../../schemas/permanent_map.json"),
             Table::Labels => include_str!("../../schemas/labels.json"),
             Table::AnnotationRuns => include_str!("../../schemas/annotation_runs.json"),
+            Table::Frames2d => include_str!("../../schemas/frames_2d.json"),
         }
     }
 
@@ -165,7 +169,7 @@ impl Table {
     /// tables by a row count that keeps one session in a handful of groups.
     fn row_group_rows(self) -> usize {
         match self {
-            Table::LidarPoints | Table::Labels | Table::MapPoints | Table::PermanentMap => 1 << 20,
+            Table::LidarPoints | Table::Labels | Table::MapPoints | Table::PermanentMap | Table::Frames2d => 1 << 20,
             _ => 64 * 1024,
         }
     }

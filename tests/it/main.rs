@@ -3,4 +3,5 @@
 mod annotate;
 mod ingest;
 mod sim;
+mod sogm;
 mod util;

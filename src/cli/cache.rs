@@ -1,0 +1,140 @@
+//! `sogm cache`, `sogm bench sample` and `sogm plot sample`.
+
+use super::{Ctx, Outcome, emit};
+use crate::sogm::{self, SogmConfig, sample::SampleSource};
+use crate::warehouse::Warehouse;
+use std::path::{Path, PathBuf};
+
+/// Example: `sogm cache --pipeline pipelines/default.toml`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Pipeline file whose [slam] and [sogm] sections configure the cache.
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+}
+
+fn configs(p: Option<&Path>) -> anyhow::Result<(crate::slam::SlamConfig, SogmConfig)> {
+    Ok(match p {
+        Some(p) => {
+            let p = crate::pipeline::Pipeline::load(p)?;
+            (p.slam, p.sogm)
+        }
+        None => Default::default(),
+    })
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let (slam, cfg) = configs(a.pipeline.as_deref())?;
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let r = sogm::build_cache(&wh, &slam, &cfg, &super::annotate::progress())?;
+    print_report(&r);
+    emit(ctx, &serde_json::to_value(&r)?, || format!("2D cache: {} sessions, {} frames", r.sessions, r.frames));
+    Ok(Outcome::Ok)
+}
+
+pub(crate) fn print_report(r: &sogm::CacheReport) {
+    eprintln!(
+        "cache: {} sessions ({} rewritten), {} frames ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
+        r.sessions, r.sessions_rewritten, r.frames, r.frames_rebuilt, r.points_2d, r.bytes_per_frame_2d, r.bytes_per_frame_raw, r.seconds
+    );
+}
+
+fn source(wh: &Warehouse, slam: &crate::slam::SlamConfig, session: Option<&str>) -> anyhow::Result<SampleSource> {
+    let sessions = crate::annotate::annotated_sessions(wh)?;
+    let s = match session {
+        Some(p) => sessions.iter().find(|s| s.starts_with(p)).cloned().ok_or_else(|| anyhow::anyhow!("no annotated session starts with {p:?} (see `sogm sessions`)"))?,
+        None => sessions.first().cloned().ok_or_else(|| anyhow::anyhow!("no annotated session: run `sogm annotate` and `sogm cache` first"))?,
+    };
+    Ok(SampleSource::load(wh, &s, slam)?)
+}
+
+/// Example: `sogm bench sample --samples 50`
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    #[arg(long)]
+    session: Option<String>,
+    #[arg(long, default_value_t = 50)]
+    samples: usize,
+}
+
+/// Milliseconds per sample on one core (a one-thread rayon pool), augmentation on.
+pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
+    let (slam, cfg) = configs(a.pipeline.as_deref())?;
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let src = source(&wh, &slam, a.session.as_deref())?;
+    let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
+    let valid = src.valid(&cfg);
+    anyhow::ensure!(!valid.is_empty(), "session {} has no frame with {} s of future", src.session, cfg.horizon_s);
+    let step = (valid.len() / a.samples.max(1)).max(1);
+    let picks: Vec<usize> = valid.iter().copied().step_by(step).take(a.samples).collect();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let (secs, points, parts) = pool.install(|| {
+        let t = std::time::Instant::now();
+        let mut points = 0usize;
+        let mut parts = [0.0f64; 4];
+        for &k in &picks {
+            let s = src.sample(k, &cfg, 0, &limits, true);
+            points += s.points.len();
+            for i in 0..4 {
+                parts[i] += s.timings[i];
+            }
+        }
+        (t.elapsed().as_secs_f64(), points, parts)
+    });
+    let part_ms: Vec<f64> = parts.iter().map(|p| p * 1e3 / picks.len() as f64).collect();
+    let ms = secs * 1e3 / picks.len() as f64;
+    let v = serde_json::json!({ "ms_per_sample": ms, "samples": picks.len(), "mean_points": points as f64 / picks.len() as f64, "limits": limits, "threads": 1, "ms_cloud_sogm_pyramid_pools2d": part_ms });
+    emit(ctx, &v, || {
+        format!(
+            "| what | value |\n|---|---|\n| samples | {} |\n| mean level-0 points | {:.0} |\n| neighbour limits | {:?} / pools {:?} |\n| ms per sample, one core | {:.2} (goal: at most 20) |\n| of which cloud / SOGM / pyramid / 2D pools | {:.1} / {:.1} / {:.1} / {:.1} ms |",
+            picks.len(),
+            points as f64 / picks.len() as f64,
+            limits.neighbors,
+            limits.pools,
+            ms,
+            part_ms[0],
+            part_ms[1],
+            part_ms[2],
+            part_ms[3]
+        )
+    });
+    Ok(Outcome::Ok)
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PlotSampleArgs {
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Session id or prefix (the first annotated session by default).
+    #[arg(long)]
+    session: Option<String>,
+    /// Lidar frame index (the middle valid frame by default).
+    #[arg(long)]
+    frame: Option<i32>,
+    #[arg(long, default_value = "sample.png")]
+    out: PathBuf,
+    /// Apply the training augmentation (rotation, scale, noise) of this epoch.
+    #[arg(long)]
+    augment_epoch: Option<u64>,
+}
+
+pub(crate) fn plot_sample(ctx: &Ctx, a: PlotSampleArgs) -> anyhow::Result<Outcome> {
+    let (slam, cfg) = configs(a.pipeline.as_deref())?;
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let src = source(&wh, &slam, a.session.as_deref())?;
+    let valid = src.valid(&cfg);
+    let k = match a.frame {
+        Some(f) => *valid.iter().find(|&&k| src.frames[k].frame == f).ok_or_else(|| anyhow::anyhow!("frame {f} has no full {} s horizon in session {}", cfg.horizon_s, src.session))?,
+        None => *valid.get(valid.len() / 2).ok_or_else(|| anyhow::anyhow!("session {} has no frame with a full horizon", src.session))?,
+    };
+    let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
+    let s = src.sample(k, &cfg, a.augment_epoch.unwrap_or(0), &limits, a.augment_epoch.is_some());
+    sogm::sample_png(&s, &a.out)?;
+    let dynamic = (0..s.stamps.len()).map(|t| (0..s.grid * s.grid).filter(|c| s.sogm[(t * s.grid * s.grid + c) * 3 + 2] >= 0.5).count()).collect::<Vec<_>>();
+    emit(ctx, &serde_json::json!({ "session": s.session, "frame": s.frame, "path": a.out, "points": s.points.len(), "dynamic_cells_per_stamp": dynamic }), || {
+        format!("wrote {} (session {}, frame {})", a.out.display(), &s.session[..8.min(s.session.len())], s.frame)
+    });
+    Ok(Outcome::Ok)
+}

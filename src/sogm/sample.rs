@@ -1,0 +1,425 @@
+//! Training and evaluation samples (reference section 2.2 `get_input_2D` and 3.1).
+//!
+//! For a current frame f: the input cloud is frames f, f-1, f-2 merged in the map frame,
+//! cropped to a sphere of `in_radius` around the current lidar position and subsampled on a
+//! 6 cm grid (barycentres, one-hot frame features averaged, labels voted); the ground-truth SOGM
+//! has 33 stamps (-0.2 s to 3.0 s every 0.1 s) on the 95 x 95 grid of 0.12 m cells inscribed in
+//! the 8 m circle (the reference code's `arange(-R/√2, R/√2, 0.12)`; the paper says 94 x 94),
+//! channels permanent, movable, dynamic. One random rotation about z and scale apply to the cloud
+//! and the grid alike; the noise only to the cloud. Everything random comes from (seed, epoch,
+//! session, frame), so a sample is the same bytes every time it is built.
+
+use super::pyramid::{self, Level, Limits};
+use super::{Frame2d, LabelledFrame, SogmConfig, SogmError};
+use crate::annotate::labels::{DYNAMIC, MOVABLE, PERMANENT};
+use crate::slam::SlamConfig;
+use crate::slam::map::{Grid, KeyMap, cell, pack};
+use crate::warehouse::Warehouse;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+
+/// Everything the network needs for one current frame.
+pub struct SogmSample {
+    pub session: String,
+    pub frame: i32,
+    /// Current lidar position in the map frame (the sample's origin).
+    pub origin: [f64; 3],
+    pub rotation: f32,
+    pub scale: f32,
+    /// Level-0 cloud (centred, augmented), its features (one-hot frame index, averaged) and
+    /// labels (0 uncertain ... 4 dynamic, voted).
+    pub points: Vec<[f32; 3]>,
+    pub features: Vec<[f32; 3]>,
+    pub labels: Vec<i8>,
+    pub pyramid: Vec<Level>,
+    /// [grid x grid x max_2d_pools] level-0 indices per 2D cell, shadow = points.len().
+    pub pools_2d: Vec<u32>,
+    /// [stamps x grid x grid x 3] soft targets in {0} ∪ [0.5, 1].
+    pub sogm: Vec<f32>,
+    pub grid: usize,
+    pub stamps: Vec<f32>,
+    /// Seconds spent on the cloud, the SOGM, the pyramid and the 2D pools (for the benchmark).
+    pub timings: [f64; 4],
+}
+
+impl SogmSample {
+    #[inline]
+    pub fn at(&self, s: usize, i: usize, j: usize, c: usize) -> f32 {
+        self.sogm[((s * self.grid + i) * self.grid + j) * 3 + c]
+    }
+}
+
+/// Cell centres of the SOGM grid along one axis (reference `grid_ticks`).
+pub fn ticks(cfg: &SogmConfig) -> Vec<f32> {
+    let half = cfg.in_radius_m / std::f32::consts::SQRT_2;
+    let mut v = Vec::new();
+    let mut k = 0;
+    loop {
+        let t = -half + k as f32 * cfg.dl_2d_m;
+        if t >= half - 1e-6 {
+            break;
+        }
+        v.push(t);
+        k += 1;
+    }
+    v
+}
+
+/// Stamps of the SOGM relative to the current frame: n_frames-1 past ones, 0, then the future.
+pub fn stamps(cfg: &SogmConfig) -> Vec<f32> {
+    let dt = cfg.horizon_s / cfg.n_2d_layers as f32;
+    let n_past = cfg.n_frames.saturating_sub(1);
+    (0..n_past + 1 + cfg.n_2d_layers).map(|k| (k as f32 - n_past as f32) * dt).collect()
+}
+
+/// A session's frames, ready to cut samples from.
+pub struct SampleSource {
+    pub session: String,
+    pub frames: Vec<LabelledFrame>,
+    pub frames_2d: Vec<Frame2d>,
+}
+
+fn rng_for(cfg: &SogmConfig, epoch: u64, session: &str, frame: i32) -> rand_chacha::ChaCha8Rng {
+    let mut h = blake3::Hasher::new();
+    for part in [&cfg.seed.to_le_bytes()[..], &epoch.to_le_bytes()[..], session.as_bytes(), &frame.to_le_bytes()[..]] {
+        h.update(&(part.len() as u64).to_le_bytes());
+        h.update(part);
+    }
+    rand_chacha::ChaCha8Rng::from_seed(*h.finalize().as_bytes())
+}
+
+impl SampleSource {
+    pub fn load(wh: &Warehouse, session: &str, slam_cfg: &SlamConfig) -> Result<SampleSource, SogmError> {
+        let frames = super::labelled_frames(wh, session, slam_cfg)?;
+        let frames_2d = super::read_frames_2d(wh, session)?;
+        if frames_2d.len() != frames.len() {
+            return Err(SogmError::Session { session: session.into(), msg: format!("2D cache has {} frames for {} annotated frames: run `sogm cache`", frames_2d.len(), frames.len()) });
+        }
+        Ok(SampleSource { session: session.into(), frames, frames_2d })
+    }
+
+    /// Frames with the past frames and the whole horizon available (the reference's samples
+    /// skip the first and last seconds of a session the same way).
+    pub fn valid(&self, cfg: &SogmConfig) -> Vec<usize> {
+        let past = cfg.n_frames.saturating_sub(1);
+        let Some(last) = self.frames_2d.last().map(|f| f.stamp_ns) else { return vec![] };
+        (past..self.frames.len()).filter(|&k| self.frames[k].stamp_ns + (cfg.horizon_s as f64 * 1e9) as i64 <= last + 10_000_000).collect()
+    }
+
+    /// The input cloud of frame `k` in the map frame before augmentation: subsampled points,
+    /// averaged one-hot features, voted labels.
+    fn cloud(&self, k: usize, cfg: &SogmConfig) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<i8>) {
+        let o = self.frames[k].pose.translation.vector;
+        let o = [o.x as f32, o.y as f32, o.z as f32];
+        let r2 = cfg.in_radius_m * cfg.in_radius_m;
+        let inv = 1.0 / cfg.first_dl_m;
+        let mut idx: KeyMap<usize> = KeyMap::default();
+        // sum xyz, n, feature sums, label votes
+        let mut acc: Vec<([f64; 3], u32, [u32; 3], [u32; 5])> = Vec::new();
+        for age in 0..cfg.n_frames.min(k + 1) {
+            let f = &self.frames[k - age];
+            for (p, &l) in f.pts.iter().zip(&f.labels) {
+                let d = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
+                if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > r2 {
+                    continue;
+                }
+                let key = pack(cell(d, inv));
+                let i = *idx.entry(key).or_insert_with(|| {
+                    acc.push(([0.0; 3], 0, [0; 3], [0; 5]));
+                    acc.len() - 1
+                });
+                let a = &mut acc[i];
+                for c in 0..3 {
+                    a.0[c] += d[c] as f64;
+                }
+                a.1 += 1;
+                a.2[age.min(2)] += 1;
+                a.3[l.clamp(0, 4) as usize] += 1;
+            }
+        }
+        let mut pts = Vec::with_capacity(acc.len());
+        let mut feats = Vec::with_capacity(acc.len());
+        let mut labels = Vec::with_capacity(acc.len());
+        for (s, n, f, v) in acc {
+            let n = n as f64;
+            pts.push([(s[0] / n) as f32, (s[1] / n) as f32, (s[2] / n) as f32]);
+            feats.push([(f[0] as f64 / n) as f32, (f[1] as f64 / n) as f32, (f[2] as f64 / n) as f32]);
+            labels.push((0..5).max_by_key(|&c| (v[c], std::cmp::Reverse(c))).unwrap_or(0) as i8);
+        }
+        (pts, feats, labels)
+    }
+
+    /// The ground-truth SOGM of frame `k`, in the grid frame given by the rotation and scale.
+    fn sogm(&self, k: usize, cfg: &SogmConfig, cos: f32, sin: f32, scale: f32) -> (Vec<f32>, usize, Vec<f32>) {
+        let ticks = ticks(cfg);
+        let g = ticks.len();
+        let st = stamps(cfg);
+        let t0 = self.frames[k].stamp_ns;
+        let o = self.frames[k].pose.translation.vector;
+        let (ox, oy) = (o.x as f32, o.y as f32);
+        let mut counts = vec![0f32; st.len() * g * g * 3];
+        let r2 = (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
+        let first = ticks[0];
+        for (s, &ts) in st.iter().enumerate() {
+            let target = t0 + (ts as f64 * 1e9).round() as i64;
+            // Frames within the stamp's window; the window grows while empty.
+            let mut chosen: Vec<&Frame2d> = Vec::new();
+            for e in 0..=cfg.window_extensions {
+                let hw = (cfg.stamp_half_window_s as f64 * (1 + e) as f64 * 1e9) as i64;
+                chosen = self.frames_2d.iter().filter(|f| (f.stamp_ns - target).abs() < hw).collect();
+                if !chosen.is_empty() {
+                    break;
+                }
+            }
+            for f in chosen {
+                for (p, &l) in f.xy.iter().zip(&f.label) {
+                    let ch = match l {
+                        PERMANENT => 0,
+                        MOVABLE => 1,
+                        DYNAMIC => 2,
+                        _ => continue,
+                    };
+                    let (dx, dy) = ((p[0] - ox) * scale, (p[1] - oy) * scale);
+                    let (x, y) = (cos * dx - sin * dy, sin * dx + cos * dy);
+                    let (ci, cj) = (((x - first) / cfg.dl_2d_m).round() as i64, ((y - first) / cfg.dl_2d_m).round() as i64);
+                    for i in ci - 1..=ci + 1 {
+                        for j in cj - 1..=cj + 1 {
+                            if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
+                                continue;
+                            }
+                            let (cx, cy) = (ticks[i as usize], ticks[j as usize]);
+                            if (x - cx).powi(2) + (y - cy).powi(2) < r2 {
+                                counts[((s * g + i as usize) * g + j as usize) * 3 + ch] += 1.0;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // Reference conventions: static channels merged over all stamps, dynamic clipped and
+        // scaled, each channel divided by its max when that exceeds 1, occupied cells in [0.5, 1].
+        let ns = st.len();
+        let cells = g * g;
+        let mut out = vec![0f32; counts.len()];
+        for c in 0..3 {
+            for cell_i in 0..cells {
+                if c < 2 {
+                    let mean = (0..ns).map(|s| counts[(s * cells + cell_i) * 3 + c]).sum::<f32>() / ns as f32;
+                    for s in 0..ns {
+                        out[(s * cells + cell_i) * 3 + c] = mean;
+                    }
+                } else {
+                    for s in 0..ns {
+                        out[(s * cells + cell_i) * 3 + c] = counts[(s * cells + cell_i) * 3 + c].clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
+                    }
+                }
+            }
+            let max = (0..ns * cells).map(|k| out[k * 3 + c]).fold(0.0f32, f32::max);
+            for k in 0..ns * cells {
+                let v = &mut out[k * 3 + c];
+                if max > 1.0 {
+                    *v /= max;
+                }
+                if *v > 0.01 {
+                    *v = 0.5 * (*v + 1.0);
+                } else {
+                    *v = 0.0;
+                }
+            }
+        }
+        (out, g, st)
+    }
+
+    /// Builds the sample of frame `k` for `epoch`.
+    pub fn sample(&self, k: usize, cfg: &SogmConfig, epoch: u64, limits: &Limits, augment: bool) -> SogmSample {
+        let f = &self.frames[k];
+        let mut rng = rng_for(cfg, epoch, &self.session, f.frame);
+        let theta = if augment && cfg.augment_rotation { rng.random_range(0.0..std::f32::consts::TAU) } else { 0.0 };
+        let scale = if augment && cfg.augment_scale[1] > cfg.augment_scale[0] { rng.random_range(cfg.augment_scale[0]..cfg.augment_scale[1]) } else { 1.0 };
+        let noise = Normal::new(0.0f32, cfg.augment_noise_m.max(0.0)).ok();
+        let (c, s) = (theta.cos(), theta.sin());
+        let clock = std::time::Instant::now();
+        let (mut pts, features, labels) = self.cloud(k, cfg);
+        for p in &mut pts {
+            let (x, y) = (p[0] * scale, p[1] * scale);
+            *p = [c * x - s * y, s * x + c * y, p[2] * scale];
+            if augment && cfg.augment_noise_m > 0.0 {
+                if let Some(n) = &noise {
+                    for v in p.iter_mut() {
+                        *v += n.sample(&mut rng);
+                    }
+                }
+            }
+        }
+        let t_cloud = clock.elapsed().as_secs_f64();
+        let (sogm, grid, stamps) = self.sogm(k, cfg, c, s, scale);
+        let t_sogm = clock.elapsed().as_secs_f64();
+        let levels = pyramid::build(pts.clone(), cfg.first_dl_m, cfg.conv_radius, limits);
+        let t_pyr = clock.elapsed().as_secs_f64();
+        let pools_2d = pools_2d(&pts, cfg);
+        let t_pools = clock.elapsed().as_secs_f64();
+        let o = f.pose.translation.vector;
+        SogmSample {
+            session: self.session.clone(),
+            frame: f.frame,
+            origin: [o.x, o.y, o.z],
+            rotation: theta,
+            scale,
+            points: pts,
+            features,
+            labels,
+            pyramid: levels,
+            pools_2d,
+            sogm,
+            grid,
+            stamps,
+            timings: [t_cloud, t_sogm - t_cloud, t_pyr - t_sogm, t_pools - t_pyr],
+        }
+    }
+
+    /// Neighbour limits: the configured quantile of neighbourhood sizes over up to `n` samples.
+    pub fn calibrate(&self, cfg: &SogmConfig, n: usize) -> Limits {
+        let valid = self.valid(cfg);
+        let step = (valid.len() / n.max(1)).max(1);
+        let per: Vec<(Vec<Vec<usize>>, Vec<Vec<usize>>)> = valid
+            .par_iter()
+            .step_by(step)
+            .map(|&k| {
+                let (pts, _, _) = self.cloud(k, cfg);
+                pyramid::sizes(&pts, cfg.first_dl_m, cfg.conv_radius, cfg.levels)
+            })
+            .collect();
+        let mut nb = vec![Vec::new(); cfg.levels];
+        let mut pl = vec![Vec::new(); cfg.levels.saturating_sub(1)];
+        for (a, b) in per {
+            for (l, v) in a.into_iter().enumerate() {
+                nb[l].extend(v);
+            }
+            for (l, v) in b.into_iter().enumerate() {
+                pl[l].extend(v);
+            }
+        }
+        Limits {
+            neighbors: nb.into_iter().map(|v| pyramid::quantile(v, cfg.neighbour_quantile)).collect(),
+            pools: pl.into_iter().map(|v| pyramid::quantile(v, cfg.neighbour_quantile)).collect(),
+        }
+    }
+}
+
+/// Up to `max_2d_pools` level-0 points (z ignored) within dl/√2 of each SOGM cell centre,
+/// closest first, padded with the shadow index.
+pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
+    let ticks = ticks(cfg);
+    let g = ticks.len();
+    let r = cfg.dl_2d_m / std::f32::consts::SQRT_2;
+    let flat: Vec<[f32; 3]> = pts.iter().map(|p| [p[0], p[1], 0.0]).collect();
+    let grid = Grid::build(r, &flat);
+    let m = cfg.max_2d_pools;
+    let mut out = vec![pts.len() as u32; g * g * m];
+    let mut buf: Vec<(u32, f32)> = Vec::new();
+    for i in 0..g {
+        for j in 0..g {
+            buf.clear();
+            grid.for_each_within(&flat, [ticks[i], ticks[j], 0.0], r, |k, d| buf.push((k, d)));
+            buf.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            for (n, (k, _)) in buf.iter().take(m).enumerate() {
+                out[(i * g + j) * m + n] = *k;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry3;
+
+    #[test]
+    fn grid_and_stamps_follow_the_reference_code() {
+        let cfg = SogmConfig::default();
+        let t = ticks(&cfg);
+        assert_eq!(t.len(), 95, "arange(-5.657, 5.657, 0.12) has 95 ticks; the paper's 94 does not match the code");
+        assert!((t[0] + 5.657).abs() < 1e-3 && (t[94] - 5.623).abs() < 1e-3);
+        let s = stamps(&cfg);
+        assert_eq!(s.len(), 33);
+        assert!((s[0] + 0.2).abs() < 1e-6 && s[2].abs() < 1e-6 && (s[32] - 3.0).abs() < 1e-5);
+    }
+
+    fn source(frames: usize, dynamic_at: impl Fn(usize) -> [f32; 2]) -> SampleSource {
+        let mut lf = Vec::new();
+        let mut f2 = Vec::new();
+        for k in 0..frames {
+            let stamp = k as i64 * 100_000_000;
+            let d = dynamic_at(k);
+            // A wall point 2 m away and a moving dynamic point.
+            let pts = vec![[2.0, 0.0, 1.0], [d[0], d[1], 1.0], [0.5, 0.5, 0.5]];
+            let labels = vec![PERMANENT, DYNAMIC, MOVABLE];
+            f2.push(Frame2d { frame: k as i32, stamp_ns: stamp, xy: vec![[2.0, 0.0], d, [0.5, 0.5]], label: labels.clone(), digest: 0 });
+            lf.push(LabelledFrame { frame: k as i32, stamp_ns: stamp, pose: Isometry3::identity(), pts, labels });
+        }
+        SampleSource { session: "s".into(), frames: lf, frames_2d: f2 }
+    }
+
+    #[test]
+    fn dynamic_channel_follows_the_track_and_static_channels_are_merged() {
+        let cfg = SogmConfig::default();
+        // Moves +0.12 m (one cell) in x per frame from x = -1.
+        let src = source(40, |k| [-1.0 + 0.12 * k as f32, 0.0]);
+        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let s = src.sample(2, &cfg, 0, &limits, false);
+        let t = ticks(&cfg);
+        let cell_of = |v: f32| t.iter().enumerate().min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs())).map(|x| x.0).unwrap_or(0);
+        let j0 = cell_of(0.0);
+        for (si, &ts) in s.stamps.iter().enumerate() {
+            let frame = (2.0 + ts / 0.1).round() as usize;
+            let x = -1.0 + 0.12 * frame as f32;
+            let i = cell_of(x);
+            assert!(s.at(si, i, j0, 2) >= 0.5, "stamp {ts}: dynamic occupancy at x = {x}");
+            // Two cells away from the track at that stamp: empty.
+            if i >= 3 {
+                assert_eq!(s.at(si, i - 3, j0, 2), 0.0);
+            }
+            // Static channels are the same at every stamp.
+            assert_eq!(s.at(si, cell_of(2.0), j0, 0), s.at(0, cell_of(2.0), j0, 0));
+            assert!(s.at(si, cell_of(2.0), j0, 0) >= 0.5);
+            assert!(s.at(si, cell_of(0.5), cell_of(0.5), 1) >= 0.5);
+        }
+    }
+
+    #[test]
+    fn rotation_is_consistent_between_cloud_and_grid() {
+        let cfg = SogmConfig { augment_noise_m: 0.0, augment_scale: [1.0, 1.0], ..SogmConfig::default() };
+        let src = source(40, |_| [3.0, 0.0]);
+        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let s = src.sample(5, &cfg, 7, &limits, true);
+        assert!(s.rotation != 0.0);
+        // The dynamic point's cloud position, rotated, must fall in an occupied dynamic cell.
+        let k = s.labels.iter().position(|l| *l == DYNAMIC).expect("dynamic point in the cloud");
+        let p = s.points[k];
+        assert!((p[0].hypot(p[1]) - 3.0).abs() < 1e-4);
+        let t = ticks(&cfg);
+        let near = |v: f32| t.iter().enumerate().min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs())).map(|x| x.0).unwrap_or(0);
+        assert!(s.at(2, near(p[0]), near(p[1]), 2) >= 0.5, "grid and cloud rotated alike");
+        // Same (seed, epoch, frame): same sample; another epoch: another rotation.
+        let again = src.sample(5, &cfg, 7, &limits, true);
+        assert_eq!(again.rotation, s.rotation);
+        assert_eq!(again.sogm, s.sogm);
+        assert_ne!(src.sample(5, &cfg, 8, &limits, true).rotation, s.rotation);
+    }
+
+    #[test]
+    fn cloud_is_cropped_to_the_input_sphere_and_features_are_one_hot_averages() {
+        let cfg = SogmConfig::default();
+        let mut src = source(5, |_| [0.0, 0.0]);
+        src.frames[4].pts.push([20.0, 0.0, 0.0]);
+        src.frames[4].labels.push(PERMANENT);
+        let (pts, feats, _) = src.cloud(4, &cfg);
+        assert!(pts.iter().all(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 8.0));
+        // Every point is seen in frames 4, 3, 2: features average to one third each.
+        for f in &feats {
+            assert!((f[0] - 1.0 / 3.0).abs() < 1e-6 && (f[1] - 1.0 / 3.0).abs() < 1e-6 && (f[2] - 1.0 / 3.0).abs() < 1e-6, "{f:?}");
+        }
+    }
+}
