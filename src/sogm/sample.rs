@@ -307,6 +307,40 @@ impl SampleSource {
     }
 }
 
+/// Builds samples ahead of their consumer: a background thread builds them in parallel chunks
+/// of `ahead` with rayon and hands them over in order through a bounded channel, so at most
+/// two chunks wait in memory while the training step runs.
+pub struct Loader {
+    rx: std::sync::mpsc::Receiver<SogmSample>,
+    _worker: std::thread::JoinHandle<()>,
+}
+
+impl Loader {
+    /// `order`: (source index, frame index within that source) in the order to serve.
+    pub fn new(sources: std::sync::Arc<Vec<SampleSource>>, order: Vec<(usize, usize)>, cfg: SogmConfig, limits: Limits, epoch: u64, augment: bool, ahead: usize) -> Loader {
+        let ahead = ahead.max(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel(ahead);
+        let worker = std::thread::spawn(move || {
+            for chunk in order.chunks(ahead) {
+                let built: Vec<SogmSample> = chunk.par_iter().map(|&(s, k)| sources[s].sample(k, &cfg, epoch, &limits, augment)).collect();
+                for b in built {
+                    if tx.send(b).is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+        Loader { rx, _worker: worker }
+    }
+}
+
+impl Iterator for Loader {
+    type Item = SogmSample;
+    fn next(&mut self) -> Option<SogmSample> {
+        self.rx.recv().ok()
+    }
+}
+
 /// Up to `max_2d_pools` level-0 points (z ignored) within dl/√2 of each SOGM cell centre,
 /// closest first, padded with the shadow index.
 pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
@@ -407,6 +441,22 @@ mod tests {
         assert_eq!(again.rotation, s.rotation);
         assert_eq!(again.sogm, s.sogm);
         assert_ne!(src.sample(5, &cfg, 8, &limits, true).rotation, s.rotation);
+    }
+
+    #[test]
+    fn the_loader_serves_the_same_samples_in_order() {
+        let cfg = SogmConfig::default();
+        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let src = std::sync::Arc::new(vec![source(40, |k| [-1.0 + 0.12 * k as f32, 0.0])]);
+        let order: Vec<(usize, usize)> = vec![(0, 9), (0, 2), (0, 5), (0, 7), (0, 3)];
+        let got: Vec<SogmSample> = Loader::new(src.clone(), order.clone(), cfg.clone(), limits.clone(), 3, true, 2).collect();
+        assert_eq!(got.len(), order.len());
+        for (s, &(_, k)) in got.iter().zip(&order) {
+            let direct = src[0].sample(k, &cfg, 3, &limits, true);
+            assert_eq!(s.frame, direct.frame);
+            assert_eq!(s.sogm, direct.sogm);
+            assert_eq!(s.points, direct.points);
+        }
     }
 
     #[test]
