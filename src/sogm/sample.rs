@@ -158,7 +158,12 @@ impl SampleSource {
         let t0 = self.frames[k].stamp_ns;
         let o = self.frames[k].pose.translation.vector;
         let (ox, oy) = (o.x as f32, o.y as f32);
-        let mut counts = vec![0f32; st.len() * g * g * 3];
+        // One output buffer: dynamic counts per stamp go straight into it, static counts are
+        // summed over all stamps in a small side buffer (they are merged over time anyway).
+        let ns = st.len();
+        let cells = g * g;
+        let mut out = vec![0f32; ns * cells * 3];
+        let mut stat = vec![0f32; cells * 2];
         let r2 = (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
         let first = ticks[0];
         for (s, &ts) in st.iter().enumerate() {
@@ -190,7 +195,12 @@ impl SampleSource {
                             }
                             let (cx, cy) = (ticks[i as usize], ticks[j as usize]);
                             if (x - cx).powi(2) + (y - cy).powi(2) < r2 {
-                                counts[((s * g + i as usize) * g + j as usize) * 3 + ch] += 1.0;
+                                let c = i as usize * g + j as usize;
+                                if ch == 2 {
+                                    out[(s * cells + c) * 3 + 2] += 1.0;
+                                } else {
+                                    stat[c * 2 + ch] += 1.0;
+                                }
                             }
                         }
                     }
@@ -199,34 +209,27 @@ impl SampleSource {
         }
         // Reference conventions: static channels merged over all stamps, dynamic clipped and
         // scaled, each channel divided by its max when that exceeds 1, occupied cells in [0.5, 1].
-        let ns = st.len();
-        let cells = g * g;
-        let mut out = vec![0f32; counts.len()];
-        for c in 0..3 {
-            for cell_i in 0..cells {
-                if c < 2 {
-                    let mean = (0..ns).map(|s| counts[(s * cells + cell_i) * 3 + c]).sum::<f32>() / ns as f32;
-                    for s in 0..ns {
-                        out[(s * cells + cell_i) * 3 + c] = mean;
-                    }
-                } else {
-                    for s in 0..ns {
-                        out[(s * cells + cell_i) * 3 + c] = counts[(s * cells + cell_i) * 3 + c].clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
-                    }
+        let soft = |v: f32, max: f32| {
+            let v = if max > 1.0 { v / max } else { v };
+            if v > 0.01 { 0.5 * (v + 1.0) } else { 0.0 }
+        };
+        for ch in 0..2 {
+            let max = (0..cells).map(|c| stat[c * 2 + ch] / ns as f32).fold(0.0f32, f32::max);
+            for c in 0..cells {
+                let v = soft(stat[c * 2 + ch] / ns as f32, max);
+                for s in 0..ns {
+                    out[(s * cells + c) * 3 + ch] = v;
                 }
             }
-            let max = (0..ns * cells).map(|k| out[k * 3 + c]).fold(0.0f32, f32::max);
-            for k in 0..ns * cells {
-                let v = &mut out[k * 3 + c];
-                if max > 1.0 {
-                    *v /= max;
-                }
-                if *v > 0.01 {
-                    *v = 0.5 * (*v + 1.0);
-                } else {
-                    *v = 0.0;
-                }
-            }
+        }
+        let mut max = 0.0f32;
+        for k in 0..ns * cells {
+            let v = &mut out[k * 3 + 2];
+            *v = v.clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
+            max = max.max(*v);
+        }
+        for k in 0..ns * cells {
+            out[k * 3 + 2] = soft(out[k * 3 + 2], max);
         }
         (out, g, st)
     }
@@ -252,6 +255,8 @@ impl SampleSource {
                 }
             }
         }
+        // Points in cell order: every later neighbour search then visits memory in order.
+        let (pts, features, labels) = cell_order(pts, features, labels, cfg.conv_radius * cfg.first_dl_m);
         let t_cloud = clock.elapsed().as_secs_f64();
         let (sogm, grid, stamps) = self.sogm(k, cfg, c, s, scale);
         let t_sogm = clock.elapsed().as_secs_f64();
@@ -305,6 +310,36 @@ impl SampleSource {
             pools: pl.into_iter().map(|v| pyramid::quantile(v, cfg.neighbour_quantile)).collect(),
         }
     }
+}
+
+fn cell_order(pts: Vec<[f32; 3]>, f: Vec<[f32; 3]>, l: Vec<i8>, cell_m: f32) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<i8>) {
+    let inv = 1.0 / cell_m;
+    let mut idx: Vec<(u64, u32)> = pts.iter().enumerate().map(|(i, p)| (pack(cell(*p, inv)), i as u32)).collect();
+    idx.sort_unstable();
+    (idx.iter().map(|x| pts[x.1 as usize]).collect(), idx.iter().map(|x| f[x.1 as usize]).collect(), idx.iter().map(|x| l[x.1 as usize]).collect())
+}
+
+/// Splits samples (in serving order) into batches of consecutive samples whose level-0 points
+/// stay within `point_budget`; a sample larger than the budget gets a batch of its own.
+///
+/// The choice: an exact point budget rather than the reference's calibrated mean batch size.
+/// Memory and step time on a CPU grow with the points of a batch, so a budget bounds both, and
+/// the split depends only on the samples, not on a calibration run.
+pub fn batches(points: &[usize], point_budget: usize) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let (mut lo, mut total) = (0, 0usize);
+    for (i, &n) in points.iter().enumerate() {
+        if i > lo && total + n > point_budget {
+            out.push(lo..i);
+            lo = i;
+            total = 0;
+        }
+        total += n;
+    }
+    if lo < points.len() {
+        out.push(lo..points.len());
+    }
+    out
 }
 
 /// Builds samples ahead of their consumer: a background thread builds them in parallel chunks
@@ -441,6 +476,17 @@ mod tests {
         assert_eq!(again.rotation, s.rotation);
         assert_eq!(again.sogm, s.sogm);
         assert_ne!(src.sample(5, &cfg, 8, &limits, true).rotation, s.rotation);
+    }
+
+    #[test]
+    fn batches_respect_the_point_budget() {
+        let b = batches(&[10, 20, 30, 50, 5, 5, 200, 1], 60);
+        assert_eq!(b, vec![0..3, 3..6, 6..7, 7..8]);
+        for r in &b {
+            let total: usize = [10, 20, 30, 50, 5, 5, 200, 1][r.clone()].iter().sum();
+            assert!(total <= 60 || r.len() == 1);
+        }
+        assert!(batches(&[], 10).is_empty());
     }
 
     #[test]
