@@ -8,6 +8,7 @@ mod cache;
 mod ingest;
 mod run;
 mod simulate;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -40,6 +41,8 @@ enum Command {
     Annotate(annotate::Args),
     /// Build or update the 2D frame cache (frames_2d) of every annotated session.
     Cache(cache::Args),
+    /// Train the SOGM network (today its 2D front-end on past occupancy grids).
+    Train(train::Args),
     /// Measure a warehouse against simulator truth.
     Eval(annotate::EvalArgs),
     /// Pictures (PNG).
@@ -106,6 +109,7 @@ pub fn main() -> ExitCode {
         Command::Sessions => ingest::sessions(&ctx),
         Command::Annotate(a) => annotate::run(&ctx, a),
         Command::Cache(a) => cache::run(&ctx, a),
+        Command::Train(a) => train::run(&ctx, a),
         Command::Eval(a) => annotate::eval(&ctx, a),
         Command::Plot(a) => annotate::plot(&ctx, a),
         Command::Run(a) => run::run(&ctx, a),

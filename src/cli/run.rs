@@ -1,5 +1,6 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
-//! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames).
+//! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (the
+//! 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`).
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions};
@@ -48,6 +49,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
     super::cache::print_report(&cache);
     stages.push(serde_json::json!({ "stage": "cache", "result": cache }));
+    let model_dir = wh.root().join("models").join(&p.name);
+    let tr = crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &model_dir, &super::annotate::progress())?;
+    for e in &tr.epochs {
+        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.samples_per_s);
+    }
+    stages.push(serde_json::json!({ "stage": "train", "result": tr }));
     emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
         format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
     });

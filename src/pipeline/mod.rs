@@ -30,6 +30,8 @@ pub struct Pipeline {
     pub annotate: crate::annotate::AnnotateConfig,
     #[serde(default)]
     pub sogm: crate::sogm::SogmConfig,
+    #[serde(default)]
+    pub train: crate::train::TrainConfig,
 }
 
 fn default_logs() -> PathBuf {

@@ -37,6 +37,10 @@ pub struct SogmSample {
     pub pools_2d: Vec<u32>,
     /// [stamps x grid x grid x 3] soft targets in {0} ∪ [0.5, 1].
     pub sogm: Vec<f32>,
+    /// [n_frames * 3 x grid x grid]: the input frames' own 2D points rasterised per frame
+    /// (oldest first) and class, counts clipped at 10 and scaled (input of the 2D-only network;
+    /// nothing from the future).
+    pub input_2d: Vec<f32>,
     pub grid: usize,
     pub stamps: Vec<f32>,
     /// Seconds spent on the cloud, the SOGM, the pyramid and the 2D pools (for the benchmark).
@@ -234,6 +238,47 @@ impl SampleSource {
         (out, g, st)
     }
 
+    /// The input frames' 2D points per frame and class, channel-first.
+    fn past_grids(&self, k: usize, cfg: &SogmConfig, cos: f32, sin: f32, scale: f32) -> Vec<f32> {
+        let ticks = ticks(cfg);
+        let g = ticks.len();
+        let cells = g * g;
+        let n = cfg.n_frames;
+        let mut out = vec![0f32; n * 3 * cells];
+        let o = self.frames[k].pose.translation.vector;
+        let (ox, oy) = (o.x as f32, o.y as f32);
+        let r2 = (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
+        for slot in 0..n {
+            let age = n - 1 - slot;
+            let Some(f) = k.checked_sub(age).and_then(|i| self.frames_2d.get(i)) else { continue };
+            for (p, &l) in f.xy.iter().zip(&f.label) {
+                let ch = match l {
+                    PERMANENT => 0,
+                    MOVABLE => 1,
+                    DYNAMIC => 2,
+                    _ => continue,
+                };
+                let (dx, dy) = ((p[0] - ox) * scale, (p[1] - oy) * scale);
+                let (x, y) = (cos * dx - sin * dy, sin * dx + cos * dy);
+                let (ci, cj) = (((x - ticks[0]) / cfg.dl_2d_m).round() as i64, ((y - ticks[0]) / cfg.dl_2d_m).round() as i64);
+                for i in ci - 1..=ci + 1 {
+                    for j in cj - 1..=cj + 1 {
+                        if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
+                            continue;
+                        }
+                        if (x - ticks[i as usize]).powi(2) + (y - ticks[j as usize]).powi(2) < r2 {
+                            out[(slot * 3 + ch) * cells + i as usize * g + j as usize] += 1.0;
+                        }
+                    }
+                }
+            }
+        }
+        for v in &mut out {
+            *v = v.clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
+        }
+        out
+    }
+
     /// Builds the sample of frame `k` for `epoch`.
     pub fn sample(&self, k: usize, cfg: &SogmConfig, epoch: u64, limits: &Limits, augment: bool) -> SogmSample {
         let f = &self.frames[k];
@@ -259,6 +304,7 @@ impl SampleSource {
         let (pts, features, labels) = cell_order(pts, features, labels, cfg.conv_radius * cfg.first_dl_m);
         let t_cloud = clock.elapsed().as_secs_f64();
         let (sogm, grid, stamps) = self.sogm(k, cfg, c, s, scale);
+        let input_2d = self.past_grids(k, cfg, c, s, scale);
         let t_sogm = clock.elapsed().as_secs_f64();
         let levels = pyramid::build(pts.clone(), cfg.first_dl_m, cfg.conv_radius, limits);
         let t_pyr = clock.elapsed().as_secs_f64();
@@ -277,6 +323,7 @@ impl SampleSource {
             pyramid: levels,
             pools_2d,
             sogm,
+            input_2d,
             grid,
             stamps,
             timings: [t_cloud, t_sogm - t_cloud, t_pyr - t_sogm, t_pools - t_pyr],

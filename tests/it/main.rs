@@ -4,4 +4,5 @@ mod annotate;
 mod ingest;
 mod sim;
 mod sogm;
+mod train;
 mod util;

@@ -1,0 +1,65 @@
+//! `sogm train`.
+
+use super::{Ctx, Outcome, emit};
+use crate::model::ModelConfig;
+use crate::train::{Mask, TrainConfig};
+use crate::warehouse::Warehouse;
+use std::path::PathBuf;
+
+/// Example: `sogm train --arch 2-2-1 --width cpu --epochs 3 --out models/first`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Pipeline file whose [slam] and [sogm] sections describe the data.
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Architecture preset (n1-n2-n3): 4-4-3, 3-2-2 or 2-2-1.
+    #[arg(long, default_value = "2-2-1")]
+    arch: String,
+    /// Width preset: paper (100 channels) or cpu (16).
+    #[arg(long, default_value = "cpu")]
+    width: String,
+    /// One set of propagation weights for every step.
+    #[arg(long)]
+    shared: bool,
+    #[arg(long, default_value_t = 3)]
+    epochs: usize,
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    /// Loss mask of the future steps: none, gt or active.
+    #[arg(long, default_value = "active")]
+    mask: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Checkpoint folder (resumed when it holds a checkpoint).
+    #[arg(long, default_value = "models/latest")]
+    out: PathBuf,
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let (slam, sc) = match &a.pipeline {
+        Some(p) => {
+            let p = crate::pipeline::Pipeline::load(p)?;
+            (p.slam, p.sogm)
+        }
+        None => Default::default(),
+    };
+    let mut model = ModelConfig::preset(&a.arch, &a.width)
+        .ok_or_else(|| anyhow::anyhow!("--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})", a.arch, a.width))?;
+    model.shared = a.shared;
+    let mask = match a.mask.as_str() {
+        "none" => Mask::None,
+        "gt" => Mask::Gt,
+        "active" => Mask::Active,
+        m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
+    };
+    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), mask, seed: a.seed, ..TrainConfig::default() };
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
+    for e in &r.epochs {
+        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}) {:.2} samples/s lr {:.5}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.samples_per_s, e.lr);
+    }
+    emit(ctx, &serde_json::to_value(&r)?, || format!("checkpoint {}", r.checkpoint));
+    Ok(Outcome::Ok)
+}

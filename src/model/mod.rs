@@ -1,0 +1,228 @@
+//! The 2D front-end of the SOGM network in Burn (reference-implementation.md sections 3.3 and
+//! 3.4): an initial 2D U-Net, heads for the t = 0 map and the time-merged map, and one
+//! propagation block per future step, each with its own head.
+//!
+//! What is here: the 2D part, fed with past occupancy grids rasterised from the input frames
+//! (the paper's comparison with 2D video prediction, `input_2d` of a sample). What is not yet:
+//! the KPConv 3D back-end and its projection to the grid (issue 6).
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
+use burn::tensor::activation::leaky_relu;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+const SLOPE: f64 = 0.1;
+
+/// Architecture settings. Presets: (n1, n2, n3) = (4, 4, 3), (3, 2, 2), (2, 2, 1); widths
+/// `paper` (100 channels, the reference) and `cpu` (16).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// U-Net levels (n1) and ResNet blocks per level (n2).
+    pub levels: usize,
+    pub resnets: usize,
+    /// ResNet blocks per propagation step (n3).
+    pub prop_resnets: usize,
+    /// Channels at the first level (doubling per level).
+    pub width: usize,
+    /// Future steps (n_2D_layers).
+    pub steps: usize,
+    /// One set of propagation weights for every step (the ablation's "shared weights").
+    pub shared: bool,
+    /// Input channels: past frames x (permanent, movable, dynamic).
+    pub in_channels: usize,
+    /// Batch norm momentum (reference 0.02, PyTorch convention).
+    pub bn_momentum: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { levels: 2, resnets: 2, prop_resnets: 1, width: 16, steps: 30, shared: false, in_channels: 9, bn_momentum: 0.02 }
+    }
+}
+
+impl ModelConfig {
+    /// `arch` is "4-4-3", "3-2-2" or "2-2-1"; `width` is "paper" or "cpu".
+    pub fn preset(arch: &str, width: &str) -> Option<ModelConfig> {
+        let (levels, resnets, prop_resnets) = match arch {
+            "4-4-3" => (4, 4, 3),
+            "3-2-2" => (3, 2, 2),
+            "2-2-1" => (2, 2, 1),
+            _ => return None,
+        };
+        let width = match width {
+            "paper" => 100,
+            "cpu" => 16,
+            _ => return None,
+        };
+        Some(ModelConfig { levels, resnets, prop_resnets, width, ..ModelConfig::default() })
+    }
+}
+
+/// Conv + batch norm.
+#[derive(Module, Debug)]
+struct ConvBn {
+    conv: Conv2d,
+    bn: BatchNorm,
+}
+
+impl ConvBn {
+    fn new(cin: usize, cout: usize, k: usize, stride: usize, momentum: f64, device: &Device) -> ConvBn {
+        let pad = if k == 3 { PaddingConfig2d::Explicit(1, 1, 1, 1) } else { PaddingConfig2d::Valid };
+        ConvBn {
+            conv: Conv2dConfig::new([cin, cout], [k, k]).with_stride([stride, stride]).with_padding(pad).with_bias(false).init(device),
+            bn: BatchNormConfig::new(cout).with_momentum(momentum).init(device),
+        }
+    }
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv.forward(x))
+    }
+}
+
+/// Bottleneck ResNet block: 1x1 (c -> c/4), 3x3 (stride 1 or 2), 1x1 (-> out), with a
+/// projection shortcut when the shape changes (reference `Resnet2DBlock`).
+#[derive(Module, Debug)]
+struct Resnet2d {
+    a: ConvBn,
+    b: ConvBn,
+    c: ConvBn,
+    shortcut: Option<ConvBn>,
+    stride: usize,
+}
+
+impl Resnet2d {
+    fn new(cin: usize, cout: usize, stride: usize, m: f64, device: &Device) -> Resnet2d {
+        let mid = (cout / 4).max(1);
+        Resnet2d {
+            a: ConvBn::new(cin, mid, 1, 1, m, device),
+            b: ConvBn::new(mid, mid, 3, stride, m, device),
+            c: ConvBn::new(mid, cout, 1, 1, m, device),
+            shortcut: (cin != cout || stride != 1).then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
+            stride,
+        }
+    }
+    /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = leaky_relu(self.a.forward(x.clone()), SLOPE);
+        let y = leaky_relu(self.b.forward(y), SLOPE);
+        let y = self.c.forward(y);
+        let s = match &self.shortcut {
+            Some(sc) => sc.forward(x),
+            None => x,
+        };
+        let _ = self.stride;
+        leaky_relu(y + s, SLOPE)
+    }
+}
+
+/// The initial 2D U-Net (reference `Initial2DBlock`).
+#[derive(Module, Debug)]
+struct Unet2d {
+    down: Vec<Vec<Resnet2d>>,
+    up: Vec<ConvBn>,
+}
+
+impl Unet2d {
+    fn new(cfg: &ModelConfig, device: &Device) -> Unet2d {
+        let w = |l: usize| cfg.width << l;
+        let down = (0..cfg.levels)
+            .map(|l| {
+                (0..cfg.resnets.max(1))
+                    .map(|k| {
+                        let cin = if k == 0 && l > 0 { w(l - 1) } else { w(l) };
+                        let stride = if k == 0 && l > 0 { 2 } else { 1 };
+                        Resnet2d::new(cin, w(l), stride, cfg.bn_momentum, device)
+                    })
+                    .collect()
+            })
+            .collect();
+        let up = (0..cfg.levels.saturating_sub(1)).map(|l| ConvBn::new(w(l + 1) + w(l), w(l), 1, 1, cfg.bn_momentum, device)).collect();
+        Unet2d { down, up }
+    }
+    /// [B, w, H, W] -> [B, w, H, W]
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut skips = Vec::new();
+        let mut x = x;
+        for blocks in &self.down {
+            for b in blocks {
+                x = b.forward(x);
+            }
+            skips.push(x.clone());
+        }
+        let mut x = skips.pop().unwrap_or(x);
+        for (l, unary) in self.up.iter().enumerate().rev() {
+            let skip = &skips[l];
+            let [_, _, h, w] = skip.dims();
+            let opts = InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(true).with_output_size([h, w]);
+            let upx = interpolate(x, opts);
+            x = leaky_relu(unary.forward(Tensor::cat(vec![upx, skip.clone()], 1)), SLOPE);
+        }
+        x
+    }
+}
+
+/// The network: input grids -> logits at t = 0, the merged map, and every future step.
+#[derive(Module, Debug)]
+pub struct Net2d {
+    input: ConvBn,
+    unet: Unet2d,
+    init_head: Conv2d,
+    merge_head: Conv2d,
+    props: Vec<Vec<Resnet2d>>,
+    heads: Vec<Conv2d>,
+}
+
+/// Outputs of a forward pass (logits).
+pub struct Output {
+    /// [B, 3, H, W]
+    pub init: Tensor<4>,
+    /// [B, 3, H, W]
+    pub merged: Tensor<4>,
+    /// steps x [B, 3, H, W]
+    pub future: Vec<Tensor<4>>,
+}
+
+impl Net2d {
+    pub fn new(cfg: &ModelConfig, device: &Device) -> Net2d {
+        let w = cfg.width;
+        let head = || Conv2dConfig::new([w, 3], [1, 1]).init(device);
+        let n_props = if cfg.shared { 1 } else { cfg.steps };
+        Net2d {
+            input: ConvBn::new(cfg.in_channels, w, 1, 1, cfg.bn_momentum, device),
+            unet: Unet2d::new(cfg, device),
+            init_head: head(),
+            merge_head: head(),
+            props: (0..n_props).map(|_| (0..cfg.prop_resnets.max(1)).map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum, device)).collect()).collect(),
+            heads: (0..n_props).map(|_| head()).collect(),
+        }
+    }
+
+    /// `x`: [B, in_channels, H, W] -> logits; `steps` future maps (the props are applied in
+    /// sequence, the last one repeated when weights are shared).
+    pub fn forward(&self, x: Tensor<4>, steps: usize) -> Output {
+        let x = leaky_relu(self.input.forward(x), SLOPE);
+        let mut x = self.unet.forward(x);
+        let init = self.init_head.forward(x.clone());
+        let merged = self.merge_head.forward(x.clone());
+        let mut future = Vec::with_capacity(steps);
+        for s in 0..steps {
+            let k = s.min(self.props.len() - 1);
+            for b in &self.props[k] {
+                x = b.forward(x);
+            }
+            future.push(self.heads[k].forward(x.clone()));
+        }
+        Output { init, merged, future }
+    }
+}
+
+/// Mean binary cross-entropy with logits: max(x, 0) - x y + log(1 + exp(-|x|)).
+pub fn bce_logits(x: Tensor<4>, y: Tensor<4>) -> Tensor<1> {
+    let pos = x.clone().clamp_min(0.0);
+    let soft = x.clone().abs().neg().exp().add_scalar(1.0).log();
+    (pos - x * y + soft).mean()
+}

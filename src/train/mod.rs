@@ -1,0 +1,302 @@
+//! `sogm train`: trains the network on samples of the annotated sessions (reference section 3.5
+//! loss, 3.6 optimiser): BCE with logits on the t = 0 and merged maps, plus 50 x the mean over
+//! the future steps of the masked BCE (masks: none, GT-Mask, Active-Mask); SGD with momentum
+//! 0.98, lr 1e-2 decayed by 0.1^(1/120) per epoch, weight decay 1e-3, gradient clipping by value
+//! at 100. A checkpoint is written atomically after every epoch and a killed run resumes from it.
+//!
+//! Today the network is the 2D front-end fed with past occupancy grids (`model`); the KPConv
+//! back-end is issue 6.
+
+use crate::model::{ModelConfig, Net2d, bce_logits};
+use crate::sogm::sample::{Loader, SampleSource, SogmSample};
+use crate::sogm::{self, SogmConfig};
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::momentum::MomentumConfig;
+use burn::optim::{GradientsParams, SgdConfig};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Sogm(#[from] crate::sogm::SogmError),
+    #[error(transparent)]
+    Annotate(#[from] crate::annotate::AnnotateError),
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: String, msg: String },
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// Loss masks of the future steps (reference `loss2D_version` 0, 1, 2).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Mask {
+    None,
+    Gt,
+    Active,
+}
+
+/// Training settings (`[train]` in a pipeline file).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelConfig,
+    pub epochs: usize,
+    /// Steps per epoch (reference epoch_steps 500) and samples per step.
+    pub steps_per_epoch: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub lr_decay_per_epoch: f64,
+    pub momentum: f64,
+    pub weight_decay: f64,
+    pub grad_clip_value: f32,
+    pub prop_weight: f64,
+    pub mask: Mask,
+    /// Random negatives per positive in the masks (reference neg_pos_ratio 1.0).
+    pub neg_pos_ratio: f32,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            model: ModelConfig::default(),
+            epochs: 3,
+            steps_per_epoch: 20,
+            batch: 2,
+            lr: 1e-2,
+            lr_decay_per_epoch: 0.1f64.powf(1.0 / 120.0),
+            momentum: 0.98,
+            weight_decay: 1e-3,
+            grad_clip_value: 100.0,
+            prop_weight: 50.0,
+            mask: Mask::Active,
+            neg_pos_ratio: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub loss: f64,
+    pub loss_init: f64,
+    pub loss_prop: f64,
+    pub samples_per_s: f64,
+    pub lr: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub epochs: Vec<EpochReport>,
+    pub checkpoint: String,
+    pub resumed_from_epoch: Option<usize>,
+    pub samples: usize,
+}
+
+/// A batch of samples as tensors: input [B, C, G, G], t = 0 GT [B, 3, G, G], merged GT, and the
+/// future GT per step [B, 3, G, G].
+pub struct Batch {
+    pub input: Tensor<4>,
+    pub gt0: Tensor<4>,
+    pub merged: Tensor<4>,
+    pub future: Vec<Tensor<4>>,
+}
+
+/// Stacks samples into tensors (channel-first).
+pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
+    let b = samples.len();
+    let g = samples[0].grid;
+    let cells = g * g;
+    let n_st = samples[0].stamps.len();
+    let now = samples[0].stamps.iter().position(|t| t.abs() < 1e-6).unwrap_or(0);
+    let cin = samples[0].input_2d.len() / cells;
+    let input: Vec<f32> = samples.iter().flat_map(|s| s.input_2d.iter().copied()).collect();
+    // [stamp][cell][ch] -> [ch][cell] for one stamp.
+    let grid_at = |s: &SogmSample, st: usize| -> Vec<f32> {
+        let mut v = vec![0f32; 3 * cells];
+        for c in 0..cells {
+            for ch in 0..3 {
+                v[ch * cells + c] = s.sogm[(st * cells + c) * 3 + ch];
+            }
+        }
+        v
+    };
+    let mut gt0 = Vec::with_capacity(b * 3 * cells);
+    let mut merged = Vec::with_capacity(b * 3 * cells);
+    for s in samples {
+        let g0 = grid_at(s, now);
+        let mut m = g0.clone();
+        for c in 0..cells {
+            m[2 * cells + c] = (0..n_st).map(|st| s.sogm[(st * cells + c) * 3 + 2]).fold(0.0, f32::max);
+        }
+        gt0.extend(g0);
+        merged.extend(m);
+    }
+    let t = |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, g, g]), device);
+    let future = (now + 1..n_st).map(|st| t(samples.iter().flat_map(|s| grid_at(s, st)).collect(), 3)).collect();
+    Batch { input: t(input, cin), gt0: t(gt0, 3), merged: t(merged, 3), future }
+}
+
+/// Loss of a forward pass: (total, init part, propagation part).
+pub fn loss(net: &Net2d, b: &Batch, cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    let out = net.forward(b.input.clone(), b.future.len());
+    let init = bce_logits(out.init, b.gt0.clone()) + bce_logits(out.merged, b.merged.clone());
+    let mut prop: Option<Tensor<1>> = None;
+    for (x, y) in out.future.into_iter().zip(&b.future) {
+        let term = masked_bce(x, y.clone(), cfg, rng);
+        prop = Some(match prop {
+            Some(p) => p + term,
+            None => term,
+        });
+    }
+    let steps = b.future.len().max(1) as f64;
+    let prop = prop.map(|p| p.div_scalar(steps)).unwrap_or_else(|| init.clone().mul_scalar(0.0));
+    (init.clone() + prop.clone().mul_scalar(cfg.prop_weight), init, prop)
+}
+
+/// BCE averaged over the mask: every pixel (None), pixels with ground truth (Gt) or with ground
+/// truth or a predicted probability over 0.03 (Active), plus random negatives about
+/// `neg_pos_ratio` times the positives (reference section 3.5; the GT-Mask's 1-pixel dilation is
+/// not applied).
+fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> Tensor<1> {
+    if cfg.mask == Mask::None {
+        return bce_logits(x, y);
+    }
+    let [b, c, h, w] = x.dims();
+    let device = x.device();
+    let gt_any = y.clone().sum_dim(1).greater_elem(0.01);
+    let pos = match cfg.mask {
+        Mask::Active => {
+            let p = burn::tensor::activation::sigmoid(x.clone().detach()).sum_dim(1).greater_elem(0.03);
+            gt_any.bool_or(p)
+        }
+        _ => gt_any,
+    };
+    let posf = pos.float();
+    let n = (b * h * w) as f32;
+    let ratio_pos: f32 = posf.clone().sum().into_scalar::<f32>() / n;
+    let thresh: f32 = if ratio_pos >= 0.99 { 0.0 } else { (1.0 - ratio_pos * cfg.neg_pos_ratio / (1.0 - ratio_pos)).min(0.99) };
+    // Random negatives drawn on the host from the seeded run generator (reproducible).
+    let draws: Vec<f32> = (0..b * h * w).map(|_| rand::Rng::random::<f32>(rng)).collect();
+    let noise = Tensor::<4>::from_data(TensorData::new(draws, [b, 1, h, w]), &device);
+    let mask = posf.bool_or_float(noise.greater_elem(thresh)).repeat_dim(1, c);
+    let pos_part = x.clone().clamp_min(0.0) - x.clone() * y + x.abs().neg().exp().add_scalar(1.0).log();
+    (pos_part * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
+}
+
+trait BoolOrFloat {
+    fn bool_or_float(self, other: Tensor<4, burn::tensor::Bool>) -> Tensor<4>;
+}
+
+impl BoolOrFloat for Tensor<4> {
+    fn bool_or_float(self, other: Tensor<4, burn::tensor::Bool>) -> Tensor<4> {
+        self.bool().bool_or(other).float()
+    }
+}
+
+/// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
+pub fn train(
+    wh: &crate::warehouse::Warehouse,
+    slam_cfg: &crate::slam::SlamConfig,
+    sc: &SogmConfig,
+    cfg: &TrainConfig,
+    dir: &std::path::Path,
+    progress: &(dyn Fn(&str, u64, u64) + Sync),
+) -> Result<TrainReport, TrainError> {
+    let sessions = crate::annotate::annotated_sessions(wh)?;
+    if sessions.is_empty() {
+        return Err(TrainError::Usage("no annotated session: run `sogm annotate` and `sogm cache` first".into()));
+    }
+    let sources: Vec<SampleSource> = sessions.iter().map(|s| SampleSource::load(wh, s, slam_cfg)).collect::<Result<_, _>>()?;
+    let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
+    let mut all: Vec<(usize, usize)> = Vec::new();
+    for (i, s) in sources.iter().enumerate() {
+        all.extend(s.valid(sc).into_iter().map(|k| (i, k)));
+    }
+    if all.is_empty() {
+        return Err(TrainError::Usage(format!("no frame has {} s of future in the annotated sessions", sc.horizon_s)));
+    }
+    let sources = Arc::new(sources);
+    let device = Device::default().autodiff();
+    // Parameter initialisation draws from the backend's generator: seed it.
+    device.seed(cfg.seed);
+    let mut net = Net2d::new(&cfg.model, &device);
+    let werr = |path: &std::path::Path, msg: String| TrainError::Checkpoint { path: path.display().to_string(), msg };
+    std::fs::create_dir_all(dir).map_err(|e| werr(dir, e.to_string()))?;
+    let ckpt = dir.join("checkpoint.safetensors");
+    let state = dir.join("checkpoint.json");
+    let mut start = 0usize;
+    let mut resumed = None;
+    if ckpt.exists() && state.exists() {
+        use burn::store::{ModuleSnapshot, SafetensorsStore};
+        let mut store = SafetensorsStore::from_file(&ckpt);
+        net.load_from(&mut store).map_err(|e| werr(&ckpt, format!("{e:?}: delete it to start over")))?;
+        let text = std::fs::read_to_string(&state).map_err(|e| werr(&state, e.to_string()))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
+        start = v["epochs_done"].as_u64().unwrap_or(0) as usize;
+        resumed = Some(start);
+    }
+    let mut optim = SgdConfig::new()
+        .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
+        .with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay as f32)))
+        .with_gradient_clipping(Some(burn::grad_clipping::GradientClippingConfig::Value(cfg.grad_clip_value)))
+        .init();
+    let mut reports = Vec::new();
+    for epoch in start..cfg.epochs {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9));
+        let mut order = all.clone();
+        order.shuffle(&mut rng);
+        let n = (cfg.steps_per_epoch * cfg.batch).min(order.len().max(cfg.batch));
+        let order: Vec<(usize, usize)> = order.into_iter().cycle().take(n).collect();
+        let loader = Loader::new(sources.clone(), order, sc.clone(), limits.clone(), epoch as u64, true, cfg.batch * 2);
+        let lr = cfg.lr * cfg.lr_decay_per_epoch.powi(epoch as i32);
+        let t0 = std::time::Instant::now();
+        let (mut sum, mut sum_i, mut sum_p, mut steps) = (0.0, 0.0, 0.0, 0usize);
+        let mut pending: Vec<SogmSample> = Vec::new();
+        for s in loader {
+            pending.push(s);
+            if pending.len() < cfg.batch {
+                continue;
+            }
+            let b = batch(&pending, &device);
+            pending.clear();
+            let (l, li, lp) = loss(&net, &b, cfg, &mut rng);
+            sum += l.clone().into_scalar::<f64>();
+            sum_i += li.into_scalar::<f64>();
+            sum_p += lp.into_scalar::<f64>();
+            let grads = GradientsParams::from_grads(l.backward(), &net);
+            net = optim.step(lr, net, grads);
+            steps += 1;
+            progress(&format!("epoch {epoch}"), steps as u64, (n / cfg.batch) as u64);
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        let r = EpochReport {
+            epoch,
+            loss: sum / steps.max(1) as f64,
+            loss_init: sum_i / steps.max(1) as f64,
+            loss_prop: sum_p / steps.max(1) as f64,
+            samples_per_s: (steps * cfg.batch) as f64 / secs.max(1e-9),
+            lr,
+        };
+        // Atomic checkpoint: write beside, then rename over.
+        {
+            use burn::store::{ModuleSnapshot, SafetensorsStore};
+            let tmp = dir.join("checkpoint.safetensors.partial");
+            let mut store = SafetensorsStore::from_file(&tmp);
+            net.save_into(&mut store).map_err(|e| werr(&tmp, format!("{e:?}")))?;
+            std::fs::rename(&tmp, &ckpt).map_err(|e| werr(&ckpt, e.to_string()))?;
+            let tmp = dir.join("checkpoint.json.partial");
+            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
+            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
+            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
+        }
+        reports.push(r);
+    }
+    Ok(TrainReport { epochs: reports, checkpoint: ckpt.display().to_string(), resumed_from_epoch: resumed, samples: all.len() })
+}

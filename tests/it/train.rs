@@ -1,0 +1,37 @@
+//! Training end to end on a short simulated session: the loss goes down, a checkpoint is written
+//! every epoch, a second run resumes from it, and the same seed gives the same losses.
+
+use crate::util::{short_config, write_session};
+use sogm::annotate::{self, AnnotateConfig};
+use sogm::ingest::{self, IngestOptions};
+use sogm::slam::SlamConfig;
+use sogm::sogm::{self as cache, SogmConfig};
+use sogm::train::{self, TrainConfig};
+use sogm::warehouse::Warehouse;
+
+#[test]
+fn training_lowers_the_loss_checkpoints_and_resumes() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, log) = write_session(&short_config(31, 8.0), dir.path());
+    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
+    ingest::ingest(&wh, &[log], &IngestOptions::default(), &|| {});
+    let slam = SlamConfig::default();
+    annotate::annotate(&wh, &slam, &AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
+    let sc = SogmConfig::default();
+    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let cfg = TrainConfig { epochs: 3, steps_per_epoch: 3, batch: 2, seed: 5, ..TrainConfig::default() };
+    let out = dir.path().join("model");
+    let r = train::train(&wh, &slam, &sc, &cfg, &out, &|_, _, _| {}).expect("train");
+    assert_eq!(r.epochs.len(), 3);
+    assert!(r.epochs.iter().all(|e| e.loss.is_finite()));
+    assert!(r.epochs[2].loss < r.epochs[0].loss, "loss goes down: {:?}", r.epochs.iter().map(|e| e.loss).collect::<Vec<_>>());
+    assert!(out.join("checkpoint.safetensors").exists() && out.join("checkpoint.json").exists());
+    // Resume: a longer run starts after the third epoch.
+    let more = TrainConfig { epochs: 4, ..cfg.clone() };
+    let r2 = train::train(&wh, &slam, &sc, &more, &out, &|_, _, _| {}).expect("resume");
+    assert_eq!(r2.resumed_from_epoch, Some(3));
+    assert_eq!(r2.epochs.len(), 1);
+    // Same seed, fresh folder: the same first-epoch loss.
+    let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
+    assert!((again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0), "{} vs {}", again.epochs[0].loss, r.epochs[0].loss);
+}
