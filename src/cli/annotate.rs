@@ -107,6 +107,17 @@ pub struct EvalArgs {
 
 #[derive(clap::Subcommand, Debug)]
 enum EvalWhat {
+    /// Per-step AP of the dynamic channel for a trained model and the baselines.
+    Sogm {
+        #[arg(long)]
+        pipeline: Option<PathBuf>,
+        /// Checkpoint folder of `sogm train --out`.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Validation sessions (id prefixes); the last annotated session by default.
+        #[arg(long)]
+        session: Vec<String>,
+    },
     /// SLAM trajectory error and label IoU against simulator truth.
     Labels {
         #[arg(long)]
@@ -119,6 +130,31 @@ enum EvalWhat {
 
 pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
     match a.what {
+        EvalWhat::Sogm { pipeline, model, session } => {
+            let (slam, sc) = match &pipeline {
+                Some(p) => {
+                    let p = Pipeline::load(p)?;
+                    (p.slam, p.sogm)
+                }
+                None => Default::default(),
+            };
+            let wh = Warehouse::open(&ctx.warehouse)?;
+            let all = crate::annotate::annotated_sessions(&wh)?;
+            let chosen: Vec<String> = if session.is_empty() {
+                all.last().cloned().into_iter().collect()
+            } else {
+                session.iter().map(|p| all.iter().find(|s| s.starts_with(p.as_str())).cloned().ok_or_else(|| anyhow::anyhow!("no annotated session starts with {p:?}"))).collect::<anyhow::Result<_>>()?
+            };
+            let r = crate::eval::sogm::evaluate(&wh, &slam, &sc, model.as_deref(), &chosen)?;
+            emit(ctx, &serde_json::to_value(&r)?, || {
+                let mut s = format!("{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n", r.frames, r.sessions.len());
+                for (k, v) in &r.predictors {
+                    s.push_str(&format!("| {k} | {:.1} | {:.1} | {:.1} | {:.1} |\n", v.ap_1s, v.ap_2s, v.ap_tot, v.mse));
+                }
+                s
+            });
+            Ok(Outcome::Ok)
+        }
         EvalWhat::Labels { pipeline, truth_topic } => {
             let (slam, _) = configs(pipeline.as_deref())?;
             let wh = Warehouse::open(&ctx.warehouse)?;

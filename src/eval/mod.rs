@@ -8,6 +8,8 @@
 //! → movable; people → dynamic. Every lidar point counts; a point labelled uncertain counts as a
 //! miss of its true class.
 
+pub mod sogm;
+
 use crate::annotate::labels::NAMES;
 use crate::slam::SlamConfig;
 use crate::slam::input::{SessionInput, interpolate, iso};

@@ -58,6 +58,8 @@ pub struct TrainConfig {
     pub mask: Mask,
     /// Random negatives per positive in the masks (reference neg_pos_ratio 1.0).
     pub neg_pos_ratio: f32,
+    /// The last this many annotated sessions are held out for validation (when more exist).
+    pub val_sessions: usize,
     pub seed: u64,
 }
 
@@ -76,6 +78,7 @@ impl Default for TrainConfig {
             prop_weight: 50.0,
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
+            val_sessions: 1,
             seed: 0,
         }
     }
@@ -209,9 +212,12 @@ pub fn train(
     dir: &std::path::Path,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<TrainReport, TrainError> {
-    let sessions = crate::annotate::annotated_sessions(wh)?;
+    let mut sessions = crate::annotate::annotated_sessions(wh)?;
     if sessions.is_empty() {
         return Err(TrainError::Usage("no annotated session: run `sogm annotate` and `sogm cache` first".into()));
+    }
+    if sessions.len() > cfg.val_sessions {
+        sessions.truncate(sessions.len() - cfg.val_sessions);
     }
     let sources: Vec<SampleSource> = sessions.iter().map(|s| SampleSource::load(wh, s, slam_cfg)).collect::<Result<_, _>>()?;
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;

@@ -1,0 +1,184 @@
+//! `sogm eval sogm`: per-step average precision of the dynamic channel (reference section 4,
+//! `fast_threshold_stats`): thresholds 1.00, 0.99 ... 0.01, a pixel positive when the
+//! prediction is above the threshold, TP / FP / FN pooled over every evaluated frame (every 10th
+//! frame of the validation sessions, augmentation off) and pixel, AP = the step integral with
+//! the point (P = 1, R = 0) prepended and undefined precision set to 1.
+//!
+//! AP at 1 s and 2 s use step indices 9 and 19 (t = 1.0 s and 2.0 s); the reference code's
+//! indices 10 and 20 are t = 1.1 s and 2.1 s. AP_tot is the mean over the 30 steps.
+
+use crate::model::{ModelConfig, Net2d};
+use crate::sogm::sample::{SampleSource, SogmSample};
+use crate::sogm::{self, SogmConfig};
+use crate::warehouse::Warehouse;
+use burn::tensor::Device;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+const THRESHOLDS: usize = 100;
+
+/// TP / FP / FN per step and threshold.
+#[derive(Clone)]
+pub struct Counts {
+    steps: usize,
+    tp: Vec<u64>,
+    fp: Vec<u64>,
+    fn_: Vec<u64>,
+    se: Vec<f64>,
+    frames: usize,
+    pixels: usize,
+}
+
+impl Counts {
+    pub fn new(steps: usize) -> Counts {
+        Counts { steps, tp: vec![0; steps * THRESHOLDS], fp: vec![0; steps * THRESHOLDS], fn_: vec![0; steps * THRESHOLDS], se: vec![0.0; steps], frames: 0, pixels: 0 }
+    }
+    /// `pred[t][pixel]` probabilities and `gt[t][pixel]` booleans of one frame.
+    pub fn add(&mut self, pred: &[Vec<f32>], gt: &[Vec<bool>]) {
+        for t in 0..self.steps {
+            for (x, &g) in pred[t].iter().zip(&gt[t]) {
+                // Thresholds 1 - k/100: x > thr for k > (1 - x) * 100.
+                let first = (((1.0 - x) * THRESHOLDS as f32).floor() as i64 + 1).clamp(0, THRESHOLDS as i64) as usize;
+                let base = t * THRESHOLDS;
+                if g {
+                    for k in 0..first {
+                        self.fn_[base + k] += 1;
+                    }
+                    for k in first..THRESHOLDS {
+                        self.tp[base + k] += 1;
+                    }
+                } else {
+                    for k in first..THRESHOLDS {
+                        self.fp[base + k] += 1;
+                    }
+                }
+                self.se[t] += ((x - if g { 1.0 } else { 0.0 }) as f64).powi(2);
+            }
+            self.pixels = pred[t].len();
+        }
+        self.frames += 1;
+    }
+    pub fn ap(&self) -> Vec<f64> {
+        (0..self.steps)
+            .map(|t| {
+                let base = t * THRESHOLDS;
+                let (mut ap, mut r_prev, mut _p_prev) = (0.0, 0.0, 1.0);
+                for k in 0..THRESHOLDS {
+                    let (tp, fp, fn_) = (self.tp[base + k] as f64, self.fp[base + k] as f64, self.fn_[base + k] as f64);
+                    let p = if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 };
+                    let r = if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 };
+                    ap += (r - r_prev) * p;
+                    r_prev = r;
+                    _p_prev = p;
+                }
+                ap
+            })
+            .collect()
+    }
+    pub fn mse(&self) -> f64 {
+        self.se.iter().sum::<f64>() / (self.frames.max(1) * self.steps.max(1) * self.pixels.max(1)) as f64
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictorScore {
+    pub ap_1s: f64,
+    pub ap_2s: f64,
+    pub ap_tot: f64,
+    pub mse: f64,
+    pub ap_per_step: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SogmEval {
+    pub sessions: Vec<String>,
+    pub frames: usize,
+    pub predictors: BTreeMap<String, PredictorScore>,
+}
+
+fn score(c: &Counts) -> PredictorScore {
+    let ap = c.ap();
+    let at = |i: usize| ap.get(i).copied().unwrap_or(f64::NAN) * 100.0;
+    PredictorScore { ap_1s: at(9), ap_2s: at(19), ap_tot: 100.0 * ap.iter().sum::<f64>() / ap.len().max(1) as f64, mse: c.mse() * 1e4, ap_per_step: ap }
+}
+
+/// The dynamic channel of the future stamps: (probability-free GT booleans per step).
+fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
+    let cells = s.grid * s.grid;
+    let now = s.stamps.iter().position(|t| t.abs() < 1e-6).unwrap_or(0);
+    let gt = (now + 1..s.stamps.len()).map(|st| (0..cells).map(|c| s.sogm[(st * cells + c) * 3 + 2] > 0.01).collect()).collect();
+    let now_map = (0..cells).map(|c| if s.sogm[(now * cells + c) * 3 + 2] > 0.01 { 1.0 } else { 0.0 }).collect();
+    (gt, now_map)
+}
+
+/// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
+pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig, model_dir: Option<&std::path::Path>, sessions: &[String]) -> Result<SogmEval, super::EvalError> {
+    let net = match model_dir {
+        Some(dir) => {
+            use burn::store::{ModuleSnapshot, SafetensorsStore};
+            let text = std::fs::read_to_string(dir.join("checkpoint.json")).map_err(|e| super::EvalError::Nothing(format!("{}: {e}; train a model first (sogm train --out DIR)", dir.display())))?;
+            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| super::EvalError::Nothing(format!("{}: {e}", dir.display())))?;
+            let cfg: ModelConfig = serde_json::from_value(v["model"].clone()).map_err(|e| super::EvalError::Nothing(format!("{}: model settings: {e}", dir.display())))?;
+            let device = Device::default();
+            let mut net = Net2d::new(&cfg, &device);
+            let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
+            net.load_from(&mut store).map_err(|e| super::EvalError::Nothing(format!("{}: {e:?}", dir.display())))?;
+            Some((net, device))
+        }
+        None => None,
+    };
+    let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
+    let steps = sc.n_2d_layers;
+    let mut frames = 0;
+    for s in sessions {
+        let src = SampleSource::load(wh, s, slam).map_err(|e| super::EvalError::Nothing(e.to_string()))?;
+        let limits = sogm::neighbour_limits(wh, &src, sc).map_err(|e| super::EvalError::Nothing(e.to_string()))?;
+        for &k in src.valid(sc).iter().step_by(10) {
+            let sample = src.sample(k, sc, 0, &limits, false);
+            let (gt, now_map) = future_gt(&sample);
+            frames += 1;
+            counts.entry("static".into()).or_insert_with(|| Counts::new(steps)).add(&vec![now_map.clone(); steps], &gt);
+            let truth: Vec<Vec<f32>> = gt.iter().map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect()).collect();
+            counts.entry("true_future".into()).or_insert_with(|| Counts::new(steps)).add(&truth, &gt);
+            if let Some((net, device)) = &net {
+                let b = crate::train::batch(std::slice::from_ref(&sample), device);
+                let out = net.forward(b.input, steps);
+                let cells = sample.grid * sample.grid;
+                let pred: Vec<Vec<f32>> = out
+                    .future
+                    .into_iter()
+                    .map(|x| {
+                        let p = burn::tensor::activation::sigmoid(x).into_data().try_to_vec::<f32>().unwrap_or_default();
+                        p[2 * cells..3 * cells].to_vec()
+                    })
+                    .collect();
+                counts.entry("model".into()).or_insert_with(|| Counts::new(steps)).add(&pred, &gt);
+            }
+        }
+    }
+    if frames == 0 {
+        return Err(super::EvalError::Nothing("no validation frame with a full horizon".into()));
+    }
+    Ok(SogmEval { sessions: sessions.to_vec(), frames, predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ap_of_a_perfect_and_of_a_useless_predictor() {
+        let gt = vec![vec![true, false, false, true]];
+        let mut perfect = Counts::new(1);
+        perfect.add(&[vec![0.9, 0.1, 0.2, 0.8]], &gt);
+        assert!((perfect.ap()[0] - 1.0).abs() < 1e-12);
+        let mut inverse = Counts::new(1);
+        inverse.add(&[vec![0.1, 0.9, 0.8, 0.2]], &gt);
+        // Positives only come after both negatives: precision 0.5 at full recall... ∫P dR = 0.5 x 1.
+        assert!(inverse.ap()[0] < 0.6, "{}", inverse.ap()[0]);
+        let mut flat = Counts::new(1);
+        flat.add(&[vec![0.5; 4]], &gt);
+        assert!((flat.ap()[0] - 0.5).abs() < 1e-12, "constant prediction: AP = positive rate");
+        assert!((perfect.mse() - (0.01 + 0.01 + 0.04 + 0.04) / 4.0).abs() < 1e-9);
+    }
+}
