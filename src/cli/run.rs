@@ -1,6 +1,7 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
 //! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (the
-//! 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`).
+//! 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`), eval (per-step AP on
+//! the held-out session).
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions};
@@ -55,6 +56,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.samples_per_s);
     }
     stages.push(serde_json::json!({ "stage": "train", "result": tr }));
+    let val: Vec<String> = crate::annotate::annotated_sessions(&wh)?.into_iter().rev().take(p.train.val_sessions.max(1)).collect();
+    let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val)?;
+    for (k, v) in &ev.predictors {
+        eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", v.ap_1s, v.ap_2s, v.ap_tot, v.mse, ev.frames);
+    }
+    stages.push(serde_json::json!({ "stage": "eval", "result": ev }));
     emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
         format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
     });

@@ -58,10 +58,14 @@ impl Counts {
         }
         self.frames += 1;
     }
+    /// AP per step; NaN at a step with no positive pixel in any evaluated frame.
     pub fn ap(&self) -> Vec<f64> {
         (0..self.steps)
             .map(|t| {
                 let base = t * THRESHOLDS;
+                if self.tp[base + THRESHOLDS - 1] + self.fn_[base + THRESHOLDS - 1] == 0 {
+                    return f64::NAN;
+                }
                 let (mut ap, mut r_prev, mut _p_prev) = (0.0, 0.0, 1.0);
                 for k in 0..THRESHOLDS {
                     let (tp, fp, fn_) = (self.tp[base + k] as f64, self.fp[base + k] as f64, self.fn_[base + k] as f64);
@@ -99,7 +103,10 @@ pub struct SogmEval {
 fn score(c: &Counts) -> PredictorScore {
     let ap = c.ap();
     let at = |i: usize| ap.get(i).copied().unwrap_or(f64::NAN) * 100.0;
-    PredictorScore { ap_1s: at(9), ap_2s: at(19), ap_tot: 100.0 * ap.iter().sum::<f64>() / ap.len().max(1) as f64, mse: c.mse() * 1e4, ap_per_step: ap }
+    // Steps without any positive pixel have no AP and are left out of the mean.
+    let defined: Vec<f64> = ap.iter().copied().filter(|a| a.is_finite()).collect();
+    let ap_tot = if defined.is_empty() { f64::NAN } else { 100.0 * defined.iter().sum::<f64>() / defined.len() as f64 };
+    PredictorScore { ap_1s: at(9), ap_2s: at(19), ap_tot, mse: c.mse() * 1e4, ap_per_step: ap }
 }
 
 /// The dynamic channel of the future stamps: (probability-free GT booleans per step).

@@ -31,6 +31,12 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     let r2 = train::train(&wh, &slam, &sc, &more, &out, &|_, _, _| {}).expect("resume");
     assert_eq!(r2.resumed_from_epoch, Some(3));
     assert_eq!(r2.epochs.len(), 1);
+    // Evaluation reads the checkpoint: the true future scores 100, every score is finite.
+    let sessions = annotate::annotated_sessions(&wh).expect("sessions");
+    let ev = sogm::eval::sogm::evaluate(&wh, &slam, &sc, Some(&out), &sessions).expect("eval");
+    assert!(ev.frames > 0);
+    assert!((ev.predictors["true_future"].ap_tot - 100.0).abs() < 1e-9);
+    assert!(ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite());
     // Same seed, fresh folder: the same first-epoch loss.
     let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
     assert!((again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0), "{} vs {}", again.epochs[0].loss, r.epochs[0].loss);
