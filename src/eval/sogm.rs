@@ -118,6 +118,56 @@ fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
     (gt, now_map)
 }
 
+/// Constant-velocity baseline: every dynamic 2D point of the current frame moves with the
+/// velocity to it from its nearest dynamic point of the previous frame (within 0.4 m, else it
+/// stays), and the moved points are rasterised per future step like the ground truth
+/// (counts clipped at 10 and scaled). No learning.
+fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &SogmConfig) -> Vec<Vec<f32>> {
+    use crate::annotate::labels::DYNAMIC;
+    let ticks = crate::sogm::sample::ticks(sc);
+    let g = ticks.len();
+    let cells = g * g;
+    let steps = sc.n_2d_layers;
+    let dt_step = sc.horizon_s / steps as f32;
+    let mut out = vec![vec![0f32; cells]; steps];
+    let (Some(cur), Some(prev)) = (src.frames_2d.get(k), k.checked_sub(1).and_then(|i| src.frames_2d.get(i))) else { return out };
+    let dt = ((cur.stamp_ns - prev.stamp_ns) as f32 * 1e-9).max(1e-3);
+    let dyn_pts = |f: &crate::sogm::Frame2d| -> Vec<[f32; 3]> { f.xy.iter().zip(&f.label).filter(|(_, l)| **l == DYNAMIC).map(|(p, _)| [p[0], p[1], 0.0]).collect() };
+    let (now, before) = (dyn_pts(cur), dyn_pts(prev));
+    let grid = crate::slam::map::Grid::build(0.4, &before);
+    let (ox, oy) = (sample.origin[0] as f32, sample.origin[1] as f32);
+    let (c, s) = (sample.rotation.cos(), sample.rotation.sin());
+    let r2 = (sc.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
+    for p in &now {
+        let v = match grid.nearest(&before, *p, 0.4) {
+            Some((j, _)) => [(p[0] - before[j as usize][0]) / dt, (p[1] - before[j as usize][1]) / dt],
+            None => [0.0, 0.0],
+        };
+        for (t, grid_t) in out.iter_mut().enumerate() {
+            let tt = (t + 1) as f32 * dt_step;
+            let (dx, dy) = ((p[0] + v[0] * tt - ox) * sample.scale, (p[1] + v[1] * tt - oy) * sample.scale);
+            let (x, y) = (c * dx - s * dy, s * dx + c * dy);
+            let (ci, cj) = (((x - ticks[0]) / sc.dl_2d_m).round() as i64, ((y - ticks[0]) / sc.dl_2d_m).round() as i64);
+            for i in ci - 1..=ci + 1 {
+                for j in cj - 1..=cj + 1 {
+                    if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
+                        continue;
+                    }
+                    if (x - ticks[i as usize]).powi(2) + (y - ticks[j as usize]).powi(2) < r2 {
+                        grid_t[i as usize * g + j as usize] += 1.0;
+                    }
+                }
+            }
+        }
+    }
+    for grid_t in &mut out {
+        for v in grid_t.iter_mut() {
+            *v = v.clamp(0.0, sc.dynamic_clip) / sc.dynamic_clip;
+        }
+    }
+    out
+}
+
 /// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
 pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig, model_dir: Option<&std::path::Path>, sessions: &[String]) -> Result<SogmEval, super::EvalError> {
     let net = match model_dir {
@@ -145,6 +195,7 @@ pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig,
             let (gt, now_map) = future_gt(&sample);
             frames += 1;
             counts.entry("static".into()).or_insert_with(|| Counts::new(steps)).add(&vec![now_map.clone(); steps], &gt);
+            counts.entry("constant_velocity".into()).or_insert_with(|| Counts::new(steps)).add(&constant_velocity(&src, k, &sample, sc), &gt);
             let truth: Vec<Vec<f32>> = gt.iter().map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect()).collect();
             counts.entry("true_future".into()).or_insert_with(|| Counts::new(steps)).add(&truth, &gt);
             if let Some((net, device)) = &net {
