@@ -145,6 +145,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             } else {
                 session.iter().map(|p| all.iter().find(|s| s.starts_with(p.as_str())).cloned().ok_or_else(|| anyhow::anyhow!("no annotated session starts with {p:?}"))).collect::<anyhow::Result<_>>()?
             };
+            anyhow::ensure!(!chosen.is_empty(), "no annotated session in {}: run `sogm annotate` and `sogm cache` first", ctx.warehouse.display());
             let r = crate::eval::sogm::evaluate(&wh, &slam, &sc, model.as_deref(), &chosen)?;
             emit(ctx, &serde_json::to_value(&r)?, || {
                 let mut s = format!("{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n", r.frames, r.sessions.len());

@@ -13,10 +13,10 @@ pub struct Args {
     #[arg(long)]
     pipeline: Option<PathBuf>,
     /// Architecture preset (n1-n2-n3): 4-4-3, 3-2-2 or 2-2-1.
-    #[arg(long, default_value = "2-2-1")]
+    #[arg(long, default_value = "2-2-1", value_parser = ["4-4-3", "3-2-2", "2-2-1"])]
     arch: String,
     /// Width preset: paper (100 channels) or cpu (16).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
     width: String,
     /// One set of propagation weights for every step.
     #[arg(long)]
@@ -28,7 +28,7 @@ pub struct Args {
     #[arg(long, default_value_t = 2)]
     batch: usize,
     /// Loss mask of the future steps: none, gt or active.
-    #[arg(long, default_value = "active")]
+    #[arg(long, default_value = "active", value_parser = ["none", "gt", "active"])]
     mask: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
