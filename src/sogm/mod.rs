@@ -350,28 +350,6 @@ fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {
     out
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn flattening_drops_ground_and_uncertain_and_votes_per_cell() {
-        let f = LabelledFrame {
-            frame: 0,
-            stamp_ns: 0,
-            pose: Isometry3::identity(),
-            // Two dynamic and one movable point in one 3 cm cell at z = 1, a permanent one in
-            // another; a low point and an uncertain one that must go.
-            pts: vec![[0.01, 0.01, 1.0], [0.02, 0.02, 1.5], [0.015, 0.01, 1.2], [1.0, 1.0, 1.0], [2.0, 2.0, 0.1], [3.0, 3.0, 1.0]],
-            labels: vec![DYNAMIC, DYNAMIC, MOVABLE, PERMANENT, PERMANENT, 0],
-        };
-        let c = flatten(&f, Some([0.0, 0.0, 1.0, 0.0]), &SogmConfig::default());
-        assert_eq!(c.xy.len(), 2);
-        assert_eq!(c.label, vec![DYNAMIC, PERMANENT]);
-        assert!((c.xy[0][0] - 0.015).abs() < 1e-6 && (c.xy[0][1] - 0.013_333).abs() < 1e-5);
-    }
-}
-
 /// Neighbour limits for a warehouse's annotated sessions: calibrated once (the configured
 /// quantile over up to 50 samples of the first session) and cached in
 /// `<warehouse>/calibration/` under a hash of the sessions and settings.
@@ -440,4 +418,26 @@ pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), S
         let _ = std::fs::create_dir_all(dir);
     }
     img.save(out).map_err(|e| SogmError::Usage(format!("writing {}: {e}", out.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flattening_drops_ground_and_uncertain_and_votes_per_cell() {
+        let f = LabelledFrame {
+            frame: 0,
+            stamp_ns: 0,
+            pose: Isometry3::identity(),
+            // Two dynamic and one movable point in one 3 cm cell at z = 1, a permanent one in
+            // another; a low point and an uncertain one that must go.
+            pts: vec![[0.01, 0.01, 1.0], [0.02, 0.02, 1.5], [0.015, 0.01, 1.2], [1.0, 1.0, 1.0], [2.0, 2.0, 0.1], [3.0, 3.0, 1.0]],
+            labels: vec![DYNAMIC, DYNAMIC, MOVABLE, PERMANENT, PERMANENT, 0],
+        };
+        let c = flatten(&f, Some([0.0, 0.0, 1.0, 0.0]), &SogmConfig::default());
+        assert_eq!(c.xy.len(), 2);
+        assert_eq!(c.label, vec![DYNAMIC, PERMANENT]);
+        assert!((c.xy[0][0] - 0.015).abs() < 1e-6 && (c.xy[0][1] - 0.013_333).abs() < 1e-5);
+    }
 }
