@@ -6,6 +6,8 @@
 //! (the paper's comparison with 2D video prediction, `input_2d` of a sample). What is not yet:
 //! the KPConv 3D back-end and its projection to the grid (issue 6).
 
+pub mod kpconv;
+
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};

@@ -1,0 +1,177 @@
+//! Rigid KPConv (reference section 3.1 and 9; Thomas et al. 2019): every output point sums,
+//! over its neighbours and over 15 kernel points, the neighbour's features weighted by the
+//! linear influence max(0, 1 - |neighbour - kernel point| / σ) and multiplied by that kernel
+//! point's weight matrix. The kernel points sit in a sphere of the conv radius, the first fixed
+//! at the centre, the others placed by a repulsion optimisation (deterministic, computed once).
+//!
+//! Not yet wired into the network: the KP-FCNN encoder and decoder around it are issue 6's
+//! remaining work.
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+/// Kernel point dispositions in the unit sphere: `n` points, the first at the centre, the
+/// others repelling each other (1/d potential) and pulled towards the centre, kept inside the
+/// sphere. Deterministic (fixed start on a Fibonacci sphere).
+pub fn kernel_points(n: usize) -> Vec<[f32; 3]> {
+    let m = n.saturating_sub(1);
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    let mut p: Vec<[f64; 3]> = (0..m)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f64 + 0.5) / m.max(1) as f64;
+            let r = (1.0 - y * y).sqrt();
+            let th = golden * i as f64;
+            [0.7 * r * th.cos(), 0.7 * y, 0.7 * r * th.sin()]
+        })
+        .collect();
+    for it in 0..400 {
+        let step = 0.01 * (1.0 - it as f64 / 400.0) + 1e-3;
+        let mut f = vec![[0.0f64; 3]; m];
+        for i in 0..m {
+            // Repulsion from the other kernel points and from the fixed centre.
+            for j in 0..=m {
+                let q = if j == m { [0.0; 3] } else { p[j] };
+                if j == i {
+                    continue;
+                }
+                let d = [p[i][0] - q[0], p[i][1] - q[1], p[i][2] - q[2]];
+                let r2 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).max(1e-6);
+                let inv = 1.0 / (r2 * r2.sqrt());
+                for k in 0..3 {
+                    f[i][k] += d[k] * inv;
+                }
+            }
+            // Gravity towards the centre (KPConv's attraction term).
+            for k in 0..3 {
+                f[i][k] -= p[i][k] * (m as f64);
+            }
+        }
+        for i in 0..m {
+            let norm = (f[i][0].powi(2) + f[i][1].powi(2) + f[i][2].powi(2)).sqrt().max(1e-12);
+            for k in 0..3 {
+                p[i][k] += step * f[i][k] / norm;
+            }
+            let r = (p[i][0].powi(2) + p[i][1].powi(2) + p[i][2].powi(2)).sqrt();
+            if r > 1.0 {
+                for k in 0..3 {
+                    p[i][k] /= r;
+                }
+            }
+        }
+    }
+    std::iter::once([0.0f32; 3]).chain(p.iter().map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])).take(n).collect()
+}
+
+/// A KPConv layer.
+#[derive(Module, Debug)]
+pub struct KpConv {
+    /// Kernel points (conv radius units applied), [K, 3]; not trained.
+    kernel: Tensor<2>,
+    /// The 15 weight matrices as one linear map from [K * c_in] to c_out.
+    weights: Linear,
+    sigma: f32,
+    n_kernel: usize,
+    c_in: usize,
+}
+
+impl KpConv {
+    /// `radius`: conv radius (2.5 cells); `sigma`: kernel point influence extent (1.2 cells).
+    pub fn new(c_in: usize, c_out: usize, radius: f32, sigma: f32, n_kernel: usize, device: &Device) -> KpConv {
+        let kp: Vec<f32> = kernel_points(n_kernel).iter().flat_map(|p| p.map(|v| v * radius)).collect();
+        KpConv {
+            kernel: Tensor::<2>::from_data(TensorData::new(kp, [n_kernel, 3]), device),
+            weights: LinearConfig::new(n_kernel * c_in, c_out).with_bias(false).init(device),
+            sigma,
+            n_kernel,
+            c_in,
+        }
+    }
+
+    /// `q`: [Nq, 3] output points; `s`: [Ns + 1, 3] support points whose last row is the shadow
+    /// (far away); `x`: [Ns + 1, c_in] features, last row zero; `neighbors`: [Nq * K] support
+    /// indices, K per output point, padded with the shadow index. Returns [Nq, c_out].
+    pub fn forward(&self, q: Tensor<2>, s: Tensor<2>, x: Tensor<2>, neighbors: Tensor<1, Int>, k: usize) -> Tensor<2> {
+        let [nq, _] = q.dims();
+        let nk = self.n_kernel;
+        let rel = s.select(0, neighbors.clone()).reshape([nq, k, 3]) - q.reshape([nq, 1, 3]);
+        // [Nq, K, 1, 3] - [1, 1, nk, 3] -> distances [Nq, K, nk]
+        let d = (rel.reshape([nq, k, 1, 3]) - self.kernel.clone().reshape([1, 1, nk, 3])).powi_scalar(2).sum_dim(3).sqrt().reshape([nq, k, nk]);
+        let w = d.div_scalar(self.sigma).neg().add_scalar(1.0).clamp_min(0.0);
+        let f = x.select(0, neighbors).reshape([nq, k, self.c_in]);
+        // [Nq, nk, K] x [Nq, K, c_in] -> [Nq, nk, c_in]
+        let wf = w.swap_dims(1, 2).matmul(f).reshape([nq, nk * self.c_in]);
+        self.weights.forward(wf)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernel_points_are_spread_in_the_sphere_with_a_fixed_centre() {
+        let kp = kernel_points(15);
+        assert_eq!(kp.len(), 15);
+        assert_eq!(kp[0], [0.0; 3]);
+        let r: Vec<f32> = kp[1..].iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).collect();
+        assert!(r.iter().all(|r| *r <= 1.0 + 1e-5 && *r > 0.3), "{r:?}");
+        let mut min = f32::MAX;
+        for i in 0..15 {
+            for j in i + 1..15 {
+                let d = ((kp[i][0] - kp[j][0]).powi(2) + (kp[i][1] - kp[j][1]).powi(2) + (kp[i][2] - kp[j][2]).powi(2)).sqrt();
+                min = min.min(d);
+            }
+        }
+        assert!(min > 0.3, "kernel points repel each other (closest pair {min})");
+        assert_eq!(kernel_points(15), kp, "deterministic");
+    }
+
+    /// The tensor layer against a direct scalar evaluation of the KPConv sum.
+    #[test]
+    fn forward_matches_the_kpconv_sum() {
+        let device = Device::default();
+        let (c_in, c_out, radius, sigma, nk) = (2usize, 3usize, 0.3f32, 0.15f32, 15usize);
+        let conv = KpConv::new(c_in, c_out, radius, sigma, nk, &device);
+        let support: Vec<[f32; 3]> = (0..6).map(|i| [0.05 * i as f32, 0.03 * (i % 3) as f32, -0.02 * i as f32]).collect();
+        let feats: Vec<[f32; 2]> = (0..6).map(|i| [1.0 + i as f32, 0.5 - 0.1 * i as f32]).collect();
+        let queries = [[0.0f32, 0.0, 0.0], [0.1, 0.05, -0.05]];
+        let k = 4;
+        let nb: Vec<i64> = vec![0, 1, 2, 6, 3, 4, 5, 1];
+        let mut s_flat: Vec<f32> = support.iter().flatten().copied().collect();
+        s_flat.extend([1e6, 1e6, 1e6]);
+        let mut x_flat: Vec<f32> = feats.iter().flatten().copied().collect();
+        x_flat.extend([0.0, 0.0]);
+        let out = conv.forward(
+            Tensor::<2>::from_data(TensorData::new(queries.iter().flatten().copied().collect::<Vec<f32>>(), [2, 3]), &device),
+            Tensor::<2>::from_data(TensorData::new(s_flat, [7, 3]), &device),
+            Tensor::<2>::from_data(TensorData::new(x_flat, [7, 2]), &device),
+            Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [8]), &device),
+            k,
+        );
+        let got = out.into_data().try_to_vec::<f32>().unwrap_or_default();
+        // Weight of the linear map: [nk * c_in, c_out] as Burn stores it ([d_input, d_output]).
+        let w = conv.weights.weight.val().into_data().try_to_vec::<f32>().unwrap_or_default();
+        let kp: Vec<[f32; 3]> = kernel_points(nk).iter().map(|p| p.map(|v| v * radius)).collect();
+        for (qi, q) in queries.iter().enumerate() {
+            for o in 0..c_out {
+                let mut sum = 0.0f32;
+                for kk in 0..k {
+                    let j = nb[qi * k + kk] as usize;
+                    if j >= support.len() {
+                        continue;
+                    }
+                    let rel = [support[j][0] - q[0], support[j][1] - q[1], support[j][2] - q[2]];
+                    for (m, p) in kp.iter().enumerate() {
+                        let d = ((rel[0] - p[0]).powi(2) + (rel[1] - p[1]).powi(2) + (rel[2] - p[2]).powi(2)).sqrt();
+                        let infl = (1.0 - d / sigma).max(0.0);
+                        for c in 0..c_in {
+                            sum += infl * feats[j][c] * w[(m * c_in + c) * c_out + o];
+                        }
+                    }
+                }
+                assert!((got[qi * c_out + o] - sum).abs() < 1e-4, "query {qi} out {o}: {} vs {sum}", got[qi * c_out + o]);
+            }
+        }
+    }
+}
