@@ -21,6 +21,12 @@ pub struct Args {
     /// One set of propagation weights for every step.
     #[arg(long)]
     shared: bool,
+    /// The 2D-only network on past occupancy grids (no KPConv back-end).
+    #[arg(long)]
+    grids_only: bool,
+    /// Drop the 3D cross-entropy (the "no 3D loss" ablation).
+    #[arg(long)]
+    no_3d_loss: bool,
     #[arg(long, default_value_t = 3)]
     epochs: usize,
     #[arg(long, default_value_t = 20)]
@@ -48,17 +54,18 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let mut model = ModelConfig::preset(&a.arch, &a.width)
         .ok_or_else(|| anyhow::anyhow!("--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})", a.arch, a.width))?;
     model.shared = a.shared;
+    model.kpconv = !a.grids_only;
     let mask = match a.mask.as_str() {
         "none" => Mask::None,
         "gt" => Mask::Gt,
         "active" => Mask::Active,
         m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
     };
-    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), mask, seed: a.seed, ..TrainConfig::default() };
+    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {
-        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}) {:.2} samples/s lr {:.5}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.samples_per_s, e.lr);
+        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr);
     }
     emit(ctx, &serde_json::to_value(&r)?, || format!("checkpoint {}", r.checkpoint));
     Ok(Outcome::Ok)

@@ -7,7 +7,7 @@
 //! AP at 1 s and 2 s use step indices 9 and 19 (t = 1.0 s and 2.0 s); the reference code's
 //! indices 10 and 20 are t = 1.1 s and 2.1 s. AP_tot is the mean over the 30 steps.
 
-use crate::model::{ModelConfig, Net2d};
+use crate::model::{ModelConfig, SogmNet};
 use crate::sogm::sample::{SampleSource, SogmSample};
 use crate::sogm::{self, SogmConfig};
 use crate::warehouse::Warehouse;
@@ -177,7 +177,7 @@ pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig,
             let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| super::EvalError::Nothing(format!("{}: {e}", dir.display())))?;
             let cfg: ModelConfig = serde_json::from_value(v["model"].clone()).map_err(|e| super::EvalError::Nothing(format!("{}: model settings: {e}", dir.display())))?;
             let device = Device::default();
-            let mut net = Net2d::new(&cfg, &device);
+            let mut net = SogmNet::new(&cfg, sc.levels, sc.first_dl_m, &device);
             let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
             net.load_from(&mut store).map_err(|e| super::EvalError::Nothing(format!("{}: {e:?}", dir.display())))?;
             Some((net, device))
@@ -200,7 +200,8 @@ pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig,
             counts.entry("true_future".into()).or_insert_with(|| Counts::new(steps)).add(&truth, &gt);
             if let Some((net, device)) = &net {
                 let b = crate::train::batch(std::slice::from_ref(&sample), device);
-                let out = net.forward(b.input, steps);
+                let clouds = if net.has_back_end() { vec![crate::model::kpfcnn::CloudTensors::new(&sample, device)] } else { vec![] };
+                let out = net.forward(b.input, &clouds, steps).out;
                 let cells = sample.grid * sample.grid;
                 let pred: Vec<Vec<f32>> = out
                     .future

@@ -7,6 +7,7 @@
 //! the KPConv 3D back-end and its projection to the grid (issue 6).
 
 pub mod kpconv;
+pub mod kpfcnn;
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -39,11 +40,14 @@ pub struct ModelConfig {
     pub in_channels: usize,
     /// Batch norm momentum (reference 0.02, PyTorch convention).
     pub bn_momentum: f64,
+    /// Feed the 2D front-end with the KPConv back-end's projected features (the paper's 3D-2D
+    /// network) instead of past occupancy grids (the 2D-only baseline).
+    pub kpconv: bool,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { levels: 2, resnets: 2, prop_resnets: 1, width: 16, steps: 30, shared: false, in_channels: 9, bn_momentum: 0.02 }
+        ModelConfig { levels: 2, resnets: 2, prop_resnets: 1, width: 16, steps: 30, shared: false, in_channels: 9, bn_momentum: 0.02, kpconv: true }
     }
 }
 
@@ -219,6 +223,56 @@ impl Net2d {
             future.push(self.heads[k].forward(x.clone()));
         }
         Output { init, merged, future }
+    }
+}
+
+/// The whole network: the KPConv back-end (when configured) projected to the grid, then the
+/// 2D front-end.
+#[derive(Module, Debug)]
+pub struct SogmNet {
+    back: Option<kpfcnn::Kpfcnn>,
+    front: Net2d,
+}
+
+/// Outputs for a batch: the 2D outputs and, with the back-end, each sample's 3D logits.
+pub struct NetOutput {
+    pub out: Output,
+    pub logits_3d: Vec<Tensor<2>>,
+}
+
+impl SogmNet {
+    /// `pyramid_levels` and `first_dl` describe the samples' KPConv pyramid.
+    pub fn new(cfg: &ModelConfig, pyramid_levels: usize, first_dl: f32, device: &Device) -> SogmNet {
+        let mut front_cfg = cfg.clone();
+        if cfg.kpconv {
+            front_cfg.in_channels = cfg.width;
+        }
+        SogmNet {
+            back: cfg.kpconv.then(|| kpfcnn::Kpfcnn::new(cfg.width, pyramid_levels, first_dl, cfg.bn_momentum, device)),
+            front: Net2d::new(&front_cfg, device),
+        }
+    }
+
+    /// `grids`: [B, in_channels, G, G] past grids (used without the back-end); `clouds`: the
+    /// samples' 3D inputs (used with it). `steps` future maps.
+    pub fn forward(&self, grids: Tensor<4>, clouds: &[kpfcnn::CloudTensors], steps: usize) -> NetOutput {
+        match &self.back {
+            None => NetOutput { out: self.front.forward(grids, steps), logits_3d: vec![] },
+            Some(back) => {
+                let mut maps = Vec::with_capacity(clouds.len());
+                let mut logits_3d = Vec::with_capacity(clouds.len());
+                for c in clouds {
+                    let (feats, logits) = back.forward(c);
+                    maps.push(kpfcnn::Kpfcnn::project(feats, c));
+                    logits_3d.push(logits);
+                }
+                NetOutput { out: self.front.forward(Tensor::cat(maps, 0), steps), logits_3d }
+            }
+        }
+    }
+
+    pub fn has_back_end(&self) -> bool {
+        self.back.is_some()
     }
 }
 

@@ -4,10 +4,12 @@
 //! 0.98, lr 1e-2 decayed by 0.1^(1/120) per epoch, weight decay 1e-3, gradient clipping by value
 //! at 100. A checkpoint is written atomically after every epoch and a killed run resumes from it.
 //!
-//! Today the network is the 2D front-end fed with past occupancy grids (`model`); the KPConv
-//! back-end is issue 6.
+//! The network is the KPConv back-end projected into the 2D front-end (`model::SogmNet`), or,
+//! with `model.kpconv = false`, the front-end alone on past occupancy grids (the 2D-only
+//! baseline).
 
-use crate::model::{ModelConfig, Net2d, bce_logits};
+use crate::model::kpfcnn::{CloudTensors, cross_entropy_3d};
+use crate::model::{ModelConfig, SogmNet, bce_logits};
 use crate::sogm::sample::{Loader, SampleSource, SogmSample};
 use crate::sogm::{self, SogmConfig};
 use burn::optim::decay::WeightDecayConfig;
@@ -55,6 +57,8 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     pub grad_clip_value: f32,
     pub prop_weight: f64,
+    /// Train the 3D head too (reference weight 1); off for the "no 3D loss" ablation.
+    pub loss_3d: bool,
     pub mask: Mask,
     /// Random negatives per positive in the masks (reference neg_pos_ratio 1.0).
     pub neg_pos_ratio: f32,
@@ -76,6 +80,7 @@ impl Default for TrainConfig {
             weight_decay: 1e-3,
             grad_clip_value: 100.0,
             prop_weight: 50.0,
+            loss_3d: true,
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
             val_sessions: 1,
@@ -90,6 +95,7 @@ pub struct EpochReport {
     pub loss: f64,
     pub loss_init: f64,
     pub loss_prop: f64,
+    pub loss_3d: f64,
     pub samples_per_s: f64,
     pub lr: f64,
 }
@@ -146,9 +152,18 @@ pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
     Batch { input: t(input, cin), gt0: t(gt0, 3), merged: t(merged, 3), future }
 }
 
-/// Loss of a forward pass: (total, init part, propagation part).
-pub fn loss(net: &Net2d, b: &Batch, cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
-    let out = net.forward(b.input.clone(), b.future.len());
+/// Loss of a forward pass: (total, init part, propagation part, 3D part).
+pub fn loss(net: &SogmNet, b: &Batch, clouds: &[CloudTensors], cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> (Tensor<1>, Tensor<1>, Tensor<1>, Tensor<1>) {
+    let o = net.forward(b.input.clone(), clouds, b.future.len());
+    let out = o.out;
+    let mut ce: Option<Tensor<1>> = None;
+    for (l, c) in o.logits_3d.into_iter().zip(clouds) {
+        let t = cross_entropy_3d(l, c);
+        ce = Some(match ce {
+            Some(a) => a + t,
+            None => t,
+        });
+    }
     let init = bce_logits(out.init, b.gt0.clone()) + bce_logits(out.merged, b.merged.clone());
     let mut prop: Option<Tensor<1>> = None;
     for (x, y) in out.future.into_iter().zip(&b.future) {
@@ -160,7 +175,12 @@ pub fn loss(net: &Net2d, b: &Batch, cfg: &TrainConfig, rng: &mut rand_chacha::Ch
     }
     let steps = b.future.len().max(1) as f64;
     let prop = prop.map(|p| p.div_scalar(steps)).unwrap_or_else(|| init.clone().mul_scalar(0.0));
-    (init.clone() + prop.clone().mul_scalar(cfg.prop_weight), init, prop)
+    let ce = ce.map(|c| c.div_scalar(clouds.len().max(1) as f64)).unwrap_or_else(|| init.clone().mul_scalar(0.0));
+    let mut total = init.clone() + prop.clone().mul_scalar(cfg.prop_weight);
+    if cfg.loss_3d && net.has_back_end() {
+        total = total + ce.clone();
+    }
+    (total, init, prop, ce)
 }
 
 /// BCE averaged over the mask: every pixel (None), pixels with ground truth (Gt) or with ground
@@ -232,7 +252,7 @@ pub fn train(
     let device = Device::default().autodiff();
     // Parameter initialisation draws from the backend's generator: seed it.
     device.seed(cfg.seed);
-    let mut net = Net2d::new(&cfg.model, &device);
+    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
     let werr = |path: &std::path::Path, msg: String| TrainError::Checkpoint { path: path.display().to_string(), msg };
     std::fs::create_dir_all(dir).map_err(|e| werr(dir, e.to_string()))?;
     let ckpt = dir.join("checkpoint.safetensors");
@@ -263,7 +283,7 @@ pub fn train(
         let loader = Loader::new(sources.clone(), order, sc.clone(), limits.clone(), epoch as u64, true, cfg.batch * 2);
         let lr = cfg.lr * cfg.lr_decay_per_epoch.powi(epoch as i32);
         let t0 = std::time::Instant::now();
-        let (mut sum, mut sum_i, mut sum_p, mut steps) = (0.0, 0.0, 0.0, 0usize);
+        let (mut sum, mut sum_i, mut sum_p, mut sum_3, mut steps) = (0.0, 0.0, 0.0, 0.0, 0usize);
         let mut pending: Vec<SogmSample> = Vec::new();
         for s in loader {
             pending.push(s);
@@ -271,11 +291,13 @@ pub fn train(
                 continue;
             }
             let b = batch(&pending, &device);
+            let clouds: Vec<CloudTensors> = if cfg.model.kpconv { pending.iter().map(|s| CloudTensors::new(s, &device)).collect() } else { vec![] };
             pending.clear();
-            let (l, li, lp) = loss(&net, &b, cfg, &mut rng);
+            let (l, li, lp, l3) = loss(&net, &b, &clouds, cfg, &mut rng);
             sum += l.clone().into_scalar::<f64>();
             sum_i += li.into_scalar::<f64>();
             sum_p += lp.into_scalar::<f64>();
+            sum_3 += l3.into_scalar::<f64>();
             let grads = GradientsParams::from_grads(l.backward(), &net);
             net = optim.step(lr, net, grads);
             steps += 1;
@@ -287,6 +309,7 @@ pub fn train(
             loss: sum / steps.max(1) as f64,
             loss_init: sum_i / steps.max(1) as f64,
             loss_prop: sum_p / steps.max(1) as f64,
+            loss_3d: sum_3 / steps.max(1) as f64,
             samples_per_s: (steps * cfg.batch) as f64 / secs.max(1e-9),
             lr,
         };

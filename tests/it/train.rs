@@ -41,3 +41,46 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
     assert!((again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0), "{} vs {}", again.epochs[0].loss, r.epochs[0].loss);
 }
+
+#[test]
+fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
+    use burn::optim::{GradientsParams, SgdConfig};
+    use sogm::model::kpfcnn::{CloudTensors, Kpfcnn, cross_entropy_3d};
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, log) = write_session(&short_config(41, 6.0), dir.path());
+    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
+    ingest::ingest(&wh, &[log], &IngestOptions::default(), &|| {});
+    let slam = SlamConfig::default();
+    annotate::annotate(&wh, &slam, &AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
+    let sc = SogmConfig::default();
+    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
+    let k = src.valid(&sc)[0];
+    let sample = src.sample(k, &sc, 0, &limits, false);
+    let device = burn::tensor::Device::default().autodiff();
+    device.seed(3);
+    let width = 8;
+    let mut net = Kpfcnn::new(width, sc.levels, sc.first_dl_m, 0.02, &device);
+    let c = CloudTensors::new(&sample, &device);
+    let (feats, logits) = net.forward(&c);
+    assert_eq!(feats.dims(), [sample.points.len(), width]);
+    assert_eq!(logits.dims(), [sample.points.len(), 4]);
+    assert_eq!(Kpfcnn::project(feats, &c).dims(), [1, width, sample.grid, sample.grid]);
+    let mut optim = SgdConfig::new().init();
+    let first = cross_entropy_3d(logits, &c);
+    let first_v = first.clone().into_scalar::<f32>();
+    assert!(first_v.is_finite());
+    let mut last_v = first_v;
+    let grads = GradientsParams::from_grads(first.backward(), &net);
+    net = optim.step(0.05, net, grads);
+    for _ in 0..4 {
+        let (_, logits) = net.forward(&c);
+        let l = cross_entropy_3d(logits, &c);
+        last_v = l.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(l.backward(), &net);
+        net = optim.step(0.05, net, grads);
+    }
+    assert!(last_v < first_v, "3D cross-entropy goes down on the sample: {first_v} -> {last_v}");
+}

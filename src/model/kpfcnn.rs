@@ -1,0 +1,245 @@
+//! The 3D back-end: a KP-FCNN encoder of strided and ResNet bottleneck KPConv blocks over the
+//! sample's pyramid, a nearest-upsampling decoder with skip links, a 4-class 3D head, and the
+//! max-pool projection of level-0 features to the SOGM grid (reference sections 3.1 and 3.2).
+//! Channel widths follow the reference table scaled by `width / 100`.
+
+use super::kpconv::KpConv;
+use crate::sogm::sample::SogmSample;
+use burn::module::Module;
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::leaky_relu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+const SLOPE: f64 = 0.1;
+const N_KERNEL: usize = 15;
+
+/// Batch norm over point features [N, C].
+#[derive(Module, Debug)]
+struct PointBn {
+    bn: BatchNorm,
+}
+
+impl PointBn {
+    fn new(c: usize, momentum: f64, device: &Device) -> PointBn {
+        PointBn { bn: BatchNormConfig::new(c).with_momentum(momentum).init(device) }
+    }
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let [n, c] = x.dims();
+        self.bn.forward(x.swap_dims(0, 1).reshape([1, c, n])).reshape([c, n]).swap_dims(0, 1)
+    }
+}
+
+/// Linear + batch norm (+ LeakyReLU).
+#[derive(Module, Debug)]
+struct Unary {
+    lin: Linear,
+    bn: PointBn,
+    relu: bool,
+}
+
+impl Unary {
+    fn new(cin: usize, cout: usize, relu: bool, m: f64, device: &Device) -> Unary {
+        Unary { lin: LinearConfig::new(cin, cout).with_bias(false).init(device), bn: PointBn::new(cout, m, device), relu }
+    }
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let y = self.bn.forward(self.lin.forward(x));
+        if self.relu { leaky_relu(y, SLOPE) } else { y }
+    }
+}
+
+/// One pyramid level as tensors: points with a far shadow row appended, neighbour lists.
+pub struct LevelTensors {
+    pub pts: Tensor<2>,
+    pub n: usize,
+    pub neighbors: Tensor<1, Int>,
+    pub k: usize,
+    pub pools: Option<(Tensor<1, Int>, usize)>,
+    pub upsamples: Option<Tensor<1, Int>>,
+}
+
+/// A sample's 3D inputs as tensors.
+pub struct CloudTensors {
+    pub levels: Vec<LevelTensors>,
+    /// [N0, 3] one-hot frame features.
+    pub features: Tensor<2>,
+    /// Level-0 class targets 0..3 (ground, permanent, movable, dynamic) and their mask.
+    pub targets: Tensor<1, Int>,
+    pub target_mask: Tensor<1>,
+    pub pools_2d: Tensor<1, Int>,
+    pub grid: usize,
+    pub max_2d_pools: usize,
+}
+
+impl CloudTensors {
+    pub fn new(s: &SogmSample, device: &Device) -> CloudTensors {
+        let levels = s
+            .pyramid
+            .iter()
+            .map(|l| {
+                let n = l.points.len();
+                let mut p: Vec<f32> = l.points.iter().flatten().copied().collect();
+                p.extend([1e6, 1e6, 1e6]);
+                let ints = |v: &[u32]| Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|x| *x as i64).collect::<Vec<i64>>(), [v.len()]), device);
+                LevelTensors {
+                    pts: Tensor::<2>::from_data(TensorData::new(p, [n + 1, 3]), device),
+                    n,
+                    neighbors: ints(&l.neighbors),
+                    k: l.limit,
+                    pools: (!l.pools.is_empty()).then(|| (ints(&l.pools), l.pool_limit)),
+                    upsamples: (!l.upsamples.is_empty()).then(|| ints(&l.upsamples)),
+                }
+            })
+            .collect();
+        let n0 = s.points.len();
+        let f: Vec<f32> = s.features.iter().flatten().copied().collect();
+        let targets: Vec<i64> = s.labels.iter().map(|l| (*l as i64 - 1).max(0)).collect();
+        let mask: Vec<f32> = s.labels.iter().map(|l| if *l >= 1 { 1.0 } else { 0.0 }).collect();
+        let m = s.pools_2d.len() / (s.grid * s.grid).max(1);
+        CloudTensors {
+            levels,
+            features: Tensor::<2>::from_data(TensorData::new(f, [n0, 3]), device),
+            targets: Tensor::<1, Int>::from_data(TensorData::new(targets, [n0]), device),
+            target_mask: Tensor::<1>::from_data(TensorData::new(mask, [n0]), device),
+            pools_2d: Tensor::<1, Int>::from_data(TensorData::new(s.pools_2d.iter().map(|x| *x as i64).collect::<Vec<i64>>(), [s.pools_2d.len()]), device),
+            grid: s.grid,
+            max_2d_pools: m,
+        }
+    }
+}
+
+fn pad(x: Tensor<2>) -> Tensor<2> {
+    let [_, c] = x.dims();
+    let device = x.device();
+    Tensor::cat(vec![x, Tensor::<2>::zeros([1, c], &device)], 0)
+}
+
+/// Max of the (padded) features over each row of neighbours: [Nq * K] -> [Nq, C].
+fn max_pool(x: Tensor<2>, idx: Tensor<1, Int>, nq: usize, k: usize) -> Tensor<2> {
+    let [_, c] = x.dims();
+    pad(x).select(0, idx).reshape([nq, k, c]).max_dim(1).reshape([nq, c])
+}
+
+/// ResNet bottleneck KPConv block, strided (level l -> l + 1 through the pooling lists) or not.
+#[derive(Module, Debug)]
+struct Resnetb {
+    u1: Unary,
+    conv: KpConv,
+    bn: PointBn,
+    u2: Unary,
+    shortcut: Option<Unary>,
+    strided: bool,
+}
+
+impl Resnetb {
+    fn new(cin: usize, cout: usize, dl: f32, strided: bool, m: f64, device: &Device) -> Resnetb {
+        let mid = (cout / 4).max(1);
+        Resnetb {
+            u1: Unary::new(cin, mid, true, m, device),
+            conv: KpConv::new(mid, mid, 2.5 * dl, 1.2 * dl, N_KERNEL, device),
+            bn: PointBn::new(mid, m, device),
+            u2: Unary::new(mid, cout, false, m, device),
+            shortcut: (cin != cout).then(|| Unary::new(cin, cout, false, m, device)),
+            strided,
+        }
+    }
+    /// `x`: [N_l, cin] -> [N_l, cout], or [N_{l+1}, cout] when strided.
+    fn forward(&self, x: Tensor<2>, lv: &LevelTensors, next: Option<&LevelTensors>) -> Tensor<2> {
+        let y = self.u1.forward(x.clone());
+        let (q, nq, idx, k) = match (self.strided, next, &lv.pools) {
+            (true, Some(nx), Some((pools, pk))) => (nx.pts.clone().narrow(0, 0, nx.n), nx.n, pools.clone(), *pk),
+            _ => (lv.pts.clone().narrow(0, 0, lv.n), lv.n, lv.neighbors.clone(), lv.k),
+        };
+        let y = self.conv.forward(q, lv.pts.clone(), pad(y), idx.clone(), k);
+        let y = self.u2.forward(leaky_relu(self.bn.forward(y), SLOPE));
+        let s = if self.strided { max_pool(x, idx, nq, k) } else { x };
+        let s = match &self.shortcut {
+            Some(u) => u.forward(s),
+            None => s,
+        };
+        leaky_relu(y + s, SLOPE)
+    }
+}
+
+/// Encoder, decoder, 3D head and 2D projection.
+#[derive(Module, Debug)]
+pub struct Kpfcnn {
+    simple: KpConv,
+    simple_bn: PointBn,
+    strided: Vec<Resnetb>,
+    blocks: Vec<Resnetb>,
+    decoder: Vec<Unary>,
+    head: Unary,
+    head_out: Linear,
+}
+
+impl Kpfcnn {
+    /// `width`: first-layer features (the reference's 100); `levels`: the pyramid's levels;
+    /// `first_dl`: level-0 cell. Output features of `project` have `width` channels.
+    pub fn new(width: usize, levels: usize, first_dl: f32, m: f64, device: &Device) -> Kpfcnn {
+        let w = |l: usize| width << l; // output of level l: 2^l x width (level 0: width/2 skip)
+        let half = (width / 2).max(1);
+        let dl = |l: usize| first_dl * (1u32 << l) as f32;
+        let strided = (1..levels).map(|l| Resnetb::new(if l == 1 { half } else { w(l - 1) }, w(l - 1), dl(l - 1), true, m, device)).collect();
+        let blocks = (1..levels).map(|l| Resnetb::new(w(l - 1), w(l), dl(l), false, m, device)).collect();
+        // Decoder: from level l (w(l)) up to l - 1, concatenated with its skip.
+        let skip = |l: usize| if l == 0 { half } else { w(l) };
+        let decoder = (1..levels)
+            .rev()
+            .map(|l| {
+                let out = if l == 1 { width } else { w(l - 1) };
+                // What leaves level l (the encoder's output at the top, the previous unary's
+                // below) is w(l) wide in both cases.
+                Unary::new(w(l) + skip(l - 1), out, true, m, device)
+            })
+            .collect();
+        Kpfcnn {
+            simple: KpConv::new(3, half, 2.5 * first_dl, 1.2 * first_dl, N_KERNEL, device),
+            simple_bn: PointBn::new(half, m, device),
+            strided,
+            blocks,
+            decoder,
+            head: Unary::new(width, width, true, m, device),
+            head_out: LinearConfig::new(width, 4).init(device),
+        }
+    }
+
+    /// Returns (level-0 features [N0, width], 3D logits [N0, 4]).
+    pub fn forward(&self, c: &CloudTensors) -> (Tensor<2>, Tensor<2>) {
+        let l0 = &c.levels[0];
+        let q0 = l0.pts.clone().narrow(0, 0, l0.n);
+        let mut x = leaky_relu(self.simple_bn.forward(self.simple.forward(q0, l0.pts.clone(), pad(c.features.clone()), l0.neighbors.clone(), l0.k)), SLOPE);
+        let mut skips = vec![x.clone()];
+        for l in 1..c.levels.len() {
+            x = self.strided[l - 1].forward(x, &c.levels[l - 1], Some(&c.levels[l]));
+            x = self.blocks[l - 1].forward(x, &c.levels[l], None);
+            skips.push(x.clone());
+        }
+        let mut x = skips.pop().unwrap_or(x);
+        for (i, unary) in self.decoder.iter().enumerate() {
+            let l = c.levels.len() - 1 - i; // from level l to l - 1
+            let fine = &c.levels[l - 1];
+            let Some(up) = &fine.upsamples else { break };
+            let upx = pad(x).select(0, up.clone());
+            x = unary.forward(Tensor::cat(vec![upx, skips[l - 1].clone()], 1));
+        }
+        let logits = self.head_out.forward(self.head.forward(x.clone()));
+        (x, logits)
+    }
+
+    /// Max-pools level-0 features into the SOGM grid: [N0, C] -> [1, C, G, G].
+    pub fn project(feats: Tensor<2>, c: &CloudTensors) -> Tensor<4> {
+        let [_, ch] = feats.dims();
+        let g = c.grid;
+        let pooled = max_pool(feats, c.pools_2d.clone(), g * g, c.max_2d_pools);
+        pooled.swap_dims(0, 1).reshape([1, ch, g, g])
+    }
+}
+
+/// 3D cross-entropy with uncertain points ignored.
+pub fn cross_entropy_3d(logits: Tensor<2>, c: &CloudTensors) -> Tensor<1> {
+    let [n, _] = logits.dims();
+    let logp = burn::tensor::activation::log_softmax(logits, 1);
+    let picked = logp.gather(1, c.targets.clone().reshape([n, 1])).reshape([n]);
+    let m = c.target_mask.clone();
+    (picked * m.clone()).sum().neg().div(m.sum().add_scalar(1e-6))
+}
