@@ -1,6 +1,6 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
-//! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (the
-//! 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`), eval (per-step AP on
+//! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (KPConv
+//! back-end and 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`), eval (per-step AP on
 //! the held-out session).
 
 use super::{Ctx, Outcome, emit};
@@ -53,7 +53,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let model_dir = wh.root().join("models").join(&p.name);
     let tr = crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &model_dir, &super::annotate::progress())?;
     for e in &tr.epochs {
-        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.samples_per_s);
+        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
     }
     stages.push(serde_json::json!({ "stage": "train", "result": tr }));
     let val: Vec<String> = crate::annotate::annotated_sessions(&wh)?.into_iter().rev().take(p.train.val_sessions.max(1)).collect();
