@@ -127,6 +127,48 @@ mod tests {
         assert_eq!(kernel_points(15), kp, "deterministic");
     }
 
+    /// Autodiff gradients of the layer with respect to its input features against central
+    /// finite differences of the loss sum(out * r).
+    #[test]
+    fn feature_gradients_match_finite_differences() {
+        let device = Device::default().autodiff();
+        device.seed(11);
+        let conv = KpConv::new(2, 3, 0.3, 0.15, 15, &device);
+        let s: Vec<f32> = vec![0.0, 0.0, 0.0, 0.05, 0.02, 0.0, -0.04, 0.06, 0.03, 0.1, -0.05, 0.02, 1e6, 1e6, 1e6];
+        let q: Vec<f32> = vec![0.0, 0.0, 0.0, 0.03, 0.01, 0.01];
+        let nb: Vec<i64> = vec![0, 1, 2, 4, 1, 2, 3, 0];
+        let x0: Vec<f32> = vec![0.3, -0.2, 1.0, 0.5, -0.7, 0.1, 0.2, 0.9, 0.0, 0.0];
+        let r: Vec<f32> = vec![0.4, -1.0, 0.7, 0.2, 0.5, -0.3];
+        let loss = |x: &[f32], grad: bool| {
+            let mut xt = Tensor::<2>::from_data(TensorData::new(x.to_vec(), [5, 2]), &device);
+            if grad {
+                xt = xt.require_grad();
+            }
+            let out = conv.forward(
+                Tensor::<2>::from_data(TensorData::new(q.clone(), [2, 3]), &device),
+                Tensor::<2>::from_data(TensorData::new(s.clone(), [5, 3]), &device),
+                xt.clone(),
+                Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [8]), &device),
+                4,
+            );
+            ((out * Tensor::<2>::from_data(TensorData::new(r.clone(), [2, 3]), &device)).sum(), xt)
+        };
+        let (l, xt) = loss(&x0, true);
+        let grads = l.backward();
+        let g = xt.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        assert_eq!(g.len(), x0.len());
+        let eps = 1e-2f32;
+        for i in 0..8 {
+            let (mut a, mut b) = (x0.clone(), x0.clone());
+            a[i] += eps;
+            b[i] -= eps;
+            let fd = (loss(&a, false).0.into_scalar::<f32>() - loss(&b, false).0.into_scalar::<f32>()) / (2.0 * eps);
+            assert!((fd - g[i]).abs() < 1e-3 * (1.0 + fd.abs()), "feature {i}: autodiff {} vs finite difference {fd}", g[i]);
+        }
+        // The shadow row's features never matter.
+        assert!(g[8].abs() < 1e-9 && g[9].abs() < 1e-9);
+    }
+
     /// The tensor layer against a direct scalar evaluation of the KPConv sum.
     #[test]
     fn forward_matches_the_kpconv_sum() {

@@ -276,9 +276,61 @@ impl SogmNet {
     }
 }
 
-/// Mean binary cross-entropy with logits: max(x, 0) - x y + log(1 + exp(-|x|)).
+/// Mean binary cross-entropy with logits, -(y log σ(x) + (1 - y) log σ(-x)). Written with
+/// log-sigmoid rather than max(x, 0) - x y + log(1 + exp(-|x|)): that form's kinks at x = 0 give
+/// autodiff a wrong derivative there (0 instead of σ(0) - y; caught by the finite-difference
+/// test).
 pub fn bce_logits(x: Tensor<4>, y: Tensor<4>) -> Tensor<1> {
-    let pos = x.clone().clamp_min(0.0);
-    let soft = x.clone().abs().neg().exp().add_scalar(1.0).log();
-    (pos - x * y + soft).mean()
+    bce_logits_map(x, y).mean()
+}
+
+/// Element-wise BCE with logits (see `bce_logits`).
+pub fn bce_logits_map(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
+    use burn::tensor::activation::log_sigmoid;
+    let pos = log_sigmoid(x.clone()) * y.clone();
+    let neg = log_sigmoid(x.neg()) * y.neg().add_scalar(1.0);
+    (pos + neg).neg()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    /// BCE with logits: value against the textbook formula, gradient against finite differences.
+    #[test]
+    fn bce_with_logits_value_and_gradient() {
+        let device = Device::default().autodiff();
+        let xs: Vec<f32> = vec![-3.0, -0.5, 0.0, 0.7, 2.5, 8.0];
+        let ys: Vec<f32> = vec![0.0, 0.5, 1.0, 0.75, 0.0, 1.0];
+        let f = |x: &[f32], grad: bool| {
+            let mut t = Tensor::<4>::from_data(TensorData::new(x.to_vec(), [1, 1, 2, 3]), &device);
+            if grad {
+                t = t.require_grad();
+            }
+            (bce_logits(t.clone(), Tensor::<4>::from_data(TensorData::new(ys.clone(), [1, 1, 2, 3]), &device)), t)
+        };
+        let want: f32 = xs
+            .iter()
+            .zip(&ys)
+            .map(|(x, y)| {
+                let p = 1.0 / (1.0 + (-x).exp());
+                -(y * p.ln() + (1.0 - y) * (1.0 - p).ln())
+            })
+            .sum::<f32>()
+            / 6.0;
+        let (l, t) = f(&xs, true);
+        assert!((l.clone().into_scalar::<f32>() - want).abs() < 1e-5);
+        let g = t.grad(&l.backward()).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        for i in 0..6 {
+            let (mut a, mut b) = (xs.clone(), xs.clone());
+            a[i] += 1e-2;
+            b[i] -= 1e-2;
+            let fd = (f(&a, false).0.into_scalar::<f32>() - f(&b, false).0.into_scalar::<f32>()) / 2e-2;
+            assert!((fd - g[i]).abs() < 1e-3, "logit {i}: {} vs {fd}", g[i]);
+            // d/dx mean BCE = (sigmoid(x) - y) / n
+            let analytic = (1.0 / (1.0 + (-xs[i]).exp()) - ys[i]) / 6.0;
+            assert!((analytic - g[i]).abs() < 1e-5);
+        }
+    }
 }

@@ -209,8 +209,7 @@ fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chac
     let draws: Vec<f32> = (0..b * h * w).map(|_| rand::Rng::random::<f32>(rng)).collect();
     let noise = Tensor::<4>::from_data(TensorData::new(draws, [b, 1, h, w]), &device);
     let mask = posf.bool_or_float(noise.greater_elem(thresh)).repeat_dim(1, c);
-    let pos_part = x.clone().clamp_min(0.0) - x.clone() * y + x.abs().neg().exp().add_scalar(1.0).log();
-    (pos_part * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
+    (crate::model::bce_logits_map(x, y) * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
 }
 
 trait BoolOrFloat {
