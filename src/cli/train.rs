@@ -67,6 +67,26 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     for e in &r.epochs {
         eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr);
     }
-    emit(ctx, &serde_json::to_value(&r)?, || format!("checkpoint {}", r.checkpoint));
+    // Validation on the held-out sessions (the last `val_sessions` annotated ones).
+    let sessions = crate::annotate::annotated_sessions(&wh)?;
+    let val: Vec<String> = if sessions.len() > cfg.val_sessions { sessions[sessions.len() - cfg.val_sessions..].to_vec() } else { vec![] };
+    let val_ap_tot = if val.is_empty() {
+        None
+    } else {
+        let ev = crate::eval::sogm::evaluate(&wh, &slam, &sc, Some(&a.out), &val)?;
+        ev.predictors.get("model").map(|m| m.ap_tot)
+    };
+    let bytes = std::fs::read(&r.checkpoint)?;
+    let model_id = blake3::hash(&bytes).to_hex()[..16].to_string();
+    let v = serde_json::json!({
+        "model_id": model_id,
+        "epochs": r.epochs,
+        "samples_per_s": r.epochs.last().map(|e| e.samples_per_s),
+        "val_ap_tot": val_ap_tot,
+        "val_sessions": val,
+        "checkpoint": r.checkpoint,
+        "resumed_from_epoch": r.resumed_from_epoch,
+    });
+    emit(ctx, &v, || format!("model {model_id}: checkpoint {}, validation AP_tot {:?}", r.checkpoint, val_ap_tot));
     Ok(Outcome::Ok)
 }
