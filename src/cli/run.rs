@@ -51,17 +51,27 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     super::cache::print_report(&cache);
     stages.push(serde_json::json!({ "stage": "cache", "result": cache }));
     let model_dir = wh.root().join("models").join(&p.name);
-    let tr = crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &model_dir, &super::annotate::progress())?;
-    for e in &tr.epochs {
-        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
+    match crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &model_dir, &super::annotate::progress()) {
+        // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
+        // the data stages above are kept, training and evaluation are skipped with the reason.
+        Err(crate::train::TrainError::Usage(why)) => {
+            eprintln!("train: skipped: {why}");
+            stages.push(serde_json::json!({ "stage": "train", "skipped": why }));
+        }
+        Err(e) => return Err(e.into()),
+        Ok(tr) => {
+            for e in &tr.epochs {
+                eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
+            }
+            stages.push(serde_json::json!({ "stage": "train", "result": tr }));
+            let val: Vec<String> = crate::annotate::annotated_sessions(&wh)?.into_iter().rev().take(p.train.val_sessions.max(1)).collect();
+            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val)?;
+            for (k, v) in &ev.predictors {
+                eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", v.ap_1s, v.ap_2s, v.ap_tot, v.mse, ev.frames);
+            }
+            stages.push(serde_json::json!({ "stage": "eval", "result": ev }));
+        }
     }
-    stages.push(serde_json::json!({ "stage": "train", "result": tr }));
-    let val: Vec<String> = crate::annotate::annotated_sessions(&wh)?.into_iter().rev().take(p.train.val_sessions.max(1)).collect();
-    let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val)?;
-    for (k, v) in &ev.predictors {
-        eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", v.ap_1s, v.ap_2s, v.ap_tot, v.mse, ev.frames);
-    }
-    stages.push(serde_json::json!({ "stage": "eval", "result": ev }));
     emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
         format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
     });
