@@ -217,6 +217,28 @@ pub(crate) fn labels_digest(l: &[i8]) -> i64 {
     i64::from_le_bytes(h.as_bytes()[..8].try_into().unwrap_or([0; 8]))
 }
 
+/// Digest of each frame's labels, from the labels table (frames without points have no rows
+/// there and no entry here).
+fn frame_digests(wh: &Warehouse, session: &str) -> Result<BTreeMap<i32, i64>, SogmError> {
+    let t = Table::Labels;
+    let (mut frames, mut labels): (Vec<i32>, Vec<i8>) = (Vec::new(), Vec::new());
+    for b in wh.read_session(t, session, None)? {
+        frames.extend_from_slice(column::<Int32Array>(t, &b, "frame")?.values());
+        labels.extend_from_slice(column::<Int8Array>(t, &b, "label")?.values());
+    }
+    let mut out = BTreeMap::new();
+    let mut lo = 0;
+    while lo < frames.len() {
+        let mut hi = lo;
+        while hi < frames.len() && frames[hi] == frames[lo] {
+            hi += 1;
+        }
+        out.insert(frames[lo], labels_digest(&labels[lo..hi]));
+        lo = hi;
+    }
+    Ok(out)
+}
+
 /// Reads a session's 2D cache.
 pub fn read_frames_2d(wh: &Warehouse, session: &str) -> Result<Vec<Frame2d>, SogmError> {
     let t = Table::Frames2d;
@@ -271,13 +293,20 @@ pub fn build_cache(wh: &Warehouse, slam_cfg: &SlamConfig, cfg: &SogmConfig, prog
     for (k, s) in sessions.iter().enumerate() {
         progress("cache", k as u64, sessions.len() as u64);
         let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?.into_iter().map(|f| (f.frame, f)).collect();
+        // The labels alone say whether anything changed: only then are the points loaded.
+        let digests = frame_digests(wh, s)?;
+        if digests.len() == old.len() && digests.iter().all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d)) {
+            rep.frames += old.len();
+            rep.points_2d += old.values().map(|f| f.xy.len() as u64).sum::<u64>();
+            continue;
+        }
         let frames = labelled_frames(wh, s, slam_cfg)?;
         let plane = ground_plane(wh, s, cfg)?;
         let mut rebuilt = 0usize;
         let built: Vec<Frame2d> = frames
             .par_iter()
             .map(|f| match old.get(&f.frame) {
-                Some(o) if o.digest == labels_digest(&f.labels) => (o.clone(), false),
+                Some(o) if digests.get(&f.frame) == Some(&o.digest) => (o.clone(), false),
                 _ => (flatten(f, plane, cfg), true),
             })
             .collect::<Vec<_>>()
