@@ -5,7 +5,7 @@ use crate::annotate::{self, AnnotateConfig, AnnotateReport};
 use crate::pipeline::Pipeline;
 use crate::slam::SlamConfig;
 use crate::warehouse::Warehouse;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Mutex;
 
 /// Examples: `sogm annotate`, `sogm annotate --pipeline pipelines/default.toml --mapping-session <id>`
@@ -20,16 +20,6 @@ pub struct Args {
     /// Odometry topic for ICP's initial guess.
     #[arg(long)]
     odometry_topic: Option<String>,
-}
-
-pub(crate) fn configs(pipeline: Option<&Path>) -> anyhow::Result<(SlamConfig, AnnotateConfig)> {
-    Ok(match pipeline {
-        Some(p) => {
-            let p = Pipeline::load(p)?;
-            (p.slam, p.annotate)
-        }
-        None => (SlamConfig::default(), AnnotateConfig::default()),
-    })
 }
 
 /// Progress bars keyed by what is running; one at a time on stderr.
@@ -85,7 +75,8 @@ pub(crate) fn print_report(r: &AnnotateReport) {
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
-    let (mut slam, mut cfg) = configs(a.pipeline.as_deref())?;
+    let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let (mut slam, mut cfg) = (p.slam, p.annotate);
     if let Some(m) = a.mapping_session {
         cfg.mapping_session = Some(m);
     }
@@ -131,13 +122,8 @@ enum EvalWhat {
 pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
     match a.what {
         EvalWhat::Sogm { pipeline, model, session } => {
-            let (slam, sc) = match &pipeline {
-                Some(p) => {
-                    let p = Pipeline::load(p)?;
-                    (p.slam, p.sogm)
-                }
-                None => Default::default(),
-            };
+            let p = Pipeline::load_or_default(pipeline.as_deref())?;
+            let (slam, sc) = (p.slam, p.sogm);
             let wh = Warehouse::open(&ctx.warehouse)?;
             let all = crate::annotate::annotated_sessions(&wh)?;
             let chosen: Vec<String> = if session.is_empty() {
@@ -157,7 +143,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             Ok(Outcome::Ok)
         }
         EvalWhat::Labels { pipeline, truth_topic } => {
-            let (slam, _) = configs(pipeline.as_deref())?;
+            let slam = Pipeline::load_or_default(pipeline.as_deref())?.slam;
             let wh = Warehouse::open(&ctx.warehouse)?;
             let r = crate::eval::labels(&wh, &slam, &truth_topic)?;
             emit(ctx, &serde_json::to_value(&r)?, || {

@@ -14,13 +14,8 @@ pub struct Args {
 }
 
 fn configs(p: Option<&Path>) -> anyhow::Result<(crate::slam::SlamConfig, SogmConfig)> {
-    Ok(match p {
-        Some(p) => {
-            let p = crate::pipeline::Pipeline::load(p)?;
-            (p.slam, p.sogm)
-        }
-        None => Default::default(),
-    })
+    let p = crate::pipeline::Pipeline::load_or_default(p)?;
+    Ok((p.slam, p.sogm))
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {

@@ -44,13 +44,8 @@ pub struct Args {
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
-    let (slam, sc) = match &a.pipeline {
-        Some(p) => {
-            let p = crate::pipeline::Pipeline::load(p)?;
-            (p.slam, p.sogm)
-        }
-        None => Default::default(),
-    };
+    let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let (slam, sc) = (p.slam, p.sogm);
     let mut model = ModelConfig::preset(&a.arch, &a.width)
         .ok_or_else(|| anyhow::anyhow!("--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})", a.arch, a.width))?;
     model.shared = a.shared;

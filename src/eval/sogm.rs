@@ -66,14 +66,13 @@ impl Counts {
                 if self.tp[base + THRESHOLDS - 1] + self.fn_[base + THRESHOLDS - 1] == 0 {
                     return f64::NAN;
                 }
-                let (mut ap, mut r_prev, mut _p_prev) = (0.0, 0.0, 1.0);
+                let (mut ap, mut r_prev) = (0.0, 0.0);
                 for k in 0..THRESHOLDS {
                     let (tp, fp, fn_) = (self.tp[base + k] as f64, self.fp[base + k] as f64, self.fn_[base + k] as f64);
                     let p = if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 };
                     let r = if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 };
                     ap += (r - r_prev) * p;
                     r_prev = r;
-                    _p_prev = p;
                 }
                 ap
             })
@@ -124,9 +123,8 @@ fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
 /// (counts clipped at 10 and scaled). No learning.
 fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &SogmConfig) -> Vec<Vec<f32>> {
     use crate::annotate::labels::DYNAMIC;
-    let ticks = crate::sogm::sample::ticks(sc);
-    let g = ticks.len();
-    let cells = g * g;
+    let grid_frame = crate::sogm::sample::GridFrame::new(sc, [sample.origin[0] as f32, sample.origin[1] as f32], sample.rotation, sample.scale);
+    let cells = grid_frame.size() * grid_frame.size();
     let steps = sc.n_2d_layers;
     let dt_step = sc.horizon_s / steps as f32;
     let mut out = vec![vec![0f32; cells]; steps];
@@ -135,9 +133,6 @@ fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &Sog
     let dyn_pts = |f: &crate::sogm::Frame2d| -> Vec<[f32; 3]> { f.xy.iter().zip(&f.label).filter(|(_, l)| **l == DYNAMIC).map(|(p, _)| [p[0], p[1], 0.0]).collect() };
     let (now, before) = (dyn_pts(cur), dyn_pts(prev));
     let grid = crate::slam::map::Grid::build(0.4, &before);
-    let (ox, oy) = (sample.origin[0] as f32, sample.origin[1] as f32);
-    let (c, s) = (sample.rotation.cos(), sample.rotation.sin());
-    let r2 = (sc.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
     for p in &now {
         let v = match grid.nearest(&before, *p, 0.4) {
             Some((j, _)) => [(p[0] - before[j as usize][0]) / dt, (p[1] - before[j as usize][1]) / dt],
@@ -145,19 +140,7 @@ fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &Sog
         };
         for (t, grid_t) in out.iter_mut().enumerate() {
             let tt = (t + 1) as f32 * dt_step;
-            let (dx, dy) = ((p[0] + v[0] * tt - ox) * sample.scale, (p[1] + v[1] * tt - oy) * sample.scale);
-            let (x, y) = (c * dx - s * dy, s * dx + c * dy);
-            let (ci, cj) = (((x - ticks[0]) / sc.dl_2d_m).round() as i64, ((y - ticks[0]) / sc.dl_2d_m).round() as i64);
-            for i in ci - 1..=ci + 1 {
-                for j in cj - 1..=cj + 1 {
-                    if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
-                        continue;
-                    }
-                    if (x - ticks[i as usize]).powi(2) + (y - ticks[j as usize]).powi(2) < r2 {
-                        grid_t[i as usize * g + j as usize] += 1.0;
-                    }
-                }
-            }
+            grid_frame.for_cells([p[0] + v[0] * tt, p[1] + v[1] * tt], |c| grid_t[c] += 1.0);
         }
     }
     for grid_t in &mut out {

@@ -97,7 +97,6 @@ struct Resnet2d {
     b: ConvBn,
     c: ConvBn,
     shortcut: Option<ConvBn>,
-    stride: usize,
 }
 
 impl Resnet2d {
@@ -108,7 +107,6 @@ impl Resnet2d {
             b: ConvBn::new(mid, mid, 3, stride, m, device),
             c: ConvBn::new(mid, cout, 1, 1, m, device),
             shortcut: (cin != cout || stride != 1).then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
-            stride,
         }
     }
     /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
@@ -120,7 +118,6 @@ impl Resnet2d {
             Some(sc) => sc.forward(x),
             None => x,
         };
-        let _ = self.stride;
         leaky_relu(y + s, SLOPE)
     }
 }

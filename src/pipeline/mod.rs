@@ -38,7 +38,27 @@ fn default_logs() -> PathBuf {
     PathBuf::from("logs")
 }
 
+impl Default for Pipeline {
+    /// No simulation, every stage at its defaults.
+    fn default() -> Self {
+        Pipeline {
+            name: "default".into(),
+            logs: default_logs(),
+            simulate: None,
+            slam: Default::default(),
+            annotate: Default::default(),
+            sogm: Default::default(),
+            train: Default::default(),
+        }
+    }
+}
+
 impl Pipeline {
+    /// The stage settings of a pipeline file, or every stage's defaults without one.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Pipeline, PipelineError> {
+        path.map_or_else(|| Ok(Pipeline::default()), Pipeline::load)
+    }
+
     pub fn load(path: &Path) -> Result<Pipeline, PipelineError> {
         let err = |msg: String| PipelineError::File { path: path.display().to_string(), msg };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;

@@ -185,8 +185,7 @@ pub(crate) fn run(
         // Back to the stamp with the motion the registered poses imply (no odometry) or the
         // odometry's, never with the prediction, whose error would feed back.
         let post = if input.odometry.is_empty() && k >= 1 {
-            let dt = (f.stamp_ns - input.frames[k - 1].stamp_ns) as f64 * 1e-9;
-            scale(&(mids[k - 1].inverse() * mid), if dt > 0.0 { period / dt } else { 1.0 })
+            sweep_motion(input, &mids[k - 1], &mid, k - 1, k)
         } else {
             motion
         };
@@ -240,10 +239,8 @@ fn predict(input: &input::SessionInput, poses: &[Isometry3<f64>], k: usize) -> (
         (Some(a), Some(b)) => a.inverse() * b,
         _ => match poses.len() {
             n if n >= 2 => {
-                // Constant velocity: last increment scaled to this sweep.
-                let d = poses[n - 2].inverse() * poses[n - 1];
-                let dt = (input.frames[k - 1].stamp_ns - input.frames[k - 2].stamp_ns) as f64 * 1e-9;
-                scale(&d, if dt > 0.0 { period / dt } else { 1.0 })
+                // Constant velocity: the last increment, as one sweep.
+                sweep_motion(input, &poses[n - 2], &poses[n - 1], k - 2, k - 1)
             }
             _ => Isometry3::identity(),
         },
@@ -273,6 +270,13 @@ fn scale(d: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
     )
 }
 
+/// The motion from pose `a` of frame `i` to pose `b` of frame `j`, rescaled to one sweep period.
+fn sweep_motion(input: &input::SessionInput, a: &Isometry3<f64>, b: &Isometry3<f64>, i: usize, j: usize) -> Isometry3<f64> {
+    let dt = (input.frames[j].stamp_ns - input.frames[i].stamp_ns) as f64 * 1e-9;
+    let period = input.period_s(j);
+    scale(&(a.inverse() * b), if dt > 0.0 { period / dt } else { 1.0 })
+}
+
 /// Frames deskewed with the SLAM trajectory itself (the motion from each pose to the next),
 /// which is what annotation ray-traces and back-projects.
 pub(crate) fn deskew_with_poses(input: &input::SessionInput, poses: &[Isometry3<f64>]) -> Vec<Vec<[f32; 3]>> {
@@ -282,12 +286,9 @@ pub(crate) fn deskew_with_poses(input: &input::SessionInput, poses: &[Isometry3<
             let f: &LidarFrame = &input.frames[k];
             let period = input.period_s(k);
             let motion = if k + 1 < poses.len() {
-                let dt = (input.frames[k + 1].stamp_ns - f.stamp_ns) as f64 * 1e-9;
-                let d = poses[k].inverse() * poses[k + 1];
-                scale(&d, if dt > 0.0 { period / dt } else { 1.0 })
+                sweep_motion(input, &poses[k], &poses[k + 1], k, k + 1)
             } else if k >= 1 {
-                let dt = (f.stamp_ns - input.frames[k - 1].stamp_ns) as f64 * 1e-9;
-                scale(&(poses[k - 1].inverse() * poses[k]), if dt > 0.0 { period / dt } else { 1.0 })
+                sweep_motion(input, &poses[k - 1], &poses[k], k - 1, k)
             } else {
                 Isometry3::identity()
             };

@@ -77,6 +77,68 @@ pub fn stamps(cfg: &SogmConfig) -> Vec<f32> {
     (0..n_past + 1 + cfg.n_2d_layers).map(|k| (k as f32 - n_past as f32) * dt).collect()
 }
 
+/// The SOGM grid laid on the map for one sample (its origin, rotation and scale), and the cells
+/// a map-frame 2D point counts in: every cell whose centre is within dl/√2 of it, the
+/// reference's membership disk.
+pub(crate) struct GridFrame {
+    ticks: Vec<f32>,
+    dl: f32,
+    r2: f32,
+    origin: [f32; 2],
+    cos: f32,
+    sin: f32,
+    scale: f32,
+}
+
+impl GridFrame {
+    pub fn new(cfg: &SogmConfig, origin: [f32; 2], rotation: f32, scale: f32) -> GridFrame {
+        GridFrame {
+            ticks: ticks(cfg),
+            dl: cfg.dl_2d_m,
+            r2: (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2),
+            origin,
+            cos: rotation.cos(),
+            sin: rotation.sin(),
+            scale,
+        }
+    }
+
+    /// Cells per side.
+    pub fn size(&self) -> usize {
+        self.ticks.len()
+    }
+
+    /// Calls `f` with the index (i * size + j) of every cell `p` (map frame) counts in.
+    #[inline]
+    pub fn for_cells(&self, p: [f32; 2], mut f: impl FnMut(usize)) {
+        let g = self.ticks.len() as i64;
+        let (dx, dy) = ((p[0] - self.origin[0]) * self.scale, (p[1] - self.origin[1]) * self.scale);
+        let (x, y) = (self.cos * dx - self.sin * dy, self.sin * dx + self.cos * dy);
+        let first = self.ticks[0];
+        let (ci, cj) = (((x - first) / self.dl).round() as i64, ((y - first) / self.dl).round() as i64);
+        for i in ci - 1..=ci + 1 {
+            for j in cj - 1..=cj + 1 {
+                if i < 0 || j < 0 || i >= g || j >= g {
+                    continue;
+                }
+                if (x - self.ticks[i as usize]).powi(2) + (y - self.ticks[j as usize]).powi(2) < self.r2 {
+                    f(i as usize * g as usize + j as usize);
+                }
+            }
+        }
+    }
+}
+
+/// SOGM channel of a label: permanent, movable, dynamic.
+pub(crate) fn channel(label: i8) -> Option<usize> {
+    match label {
+        PERMANENT => Some(0),
+        MOVABLE => Some(1),
+        DYNAMIC => Some(2),
+        _ => None,
+    }
+}
+
 /// A session's frames, ready to cut samples from.
 pub struct SampleSource {
     pub session: String,
@@ -154,22 +216,17 @@ impl SampleSource {
         (pts, feats, labels)
     }
 
-    /// The ground-truth SOGM of frame `k`, in the grid frame given by the rotation and scale.
-    fn sogm(&self, k: usize, cfg: &SogmConfig, cos: f32, sin: f32, scale: f32) -> (Vec<f32>, usize, Vec<f32>) {
-        let ticks = ticks(cfg);
-        let g = ticks.len();
+    /// The ground-truth SOGM of frame `k` on `grid`.
+    fn sogm(&self, k: usize, cfg: &SogmConfig, grid: &GridFrame) -> (Vec<f32>, usize, Vec<f32>) {
+        let g = grid.size();
         let st = stamps(cfg);
         let t0 = self.frames[k].stamp_ns;
-        let o = self.frames[k].pose.translation.vector;
-        let (ox, oy) = (o.x as f32, o.y as f32);
         // One output buffer: dynamic counts per stamp go straight into it, static counts are
         // summed over all stamps in a small side buffer (they are merged over time anyway).
         let ns = st.len();
         let cells = g * g;
         let mut out = vec![0f32; ns * cells * 3];
         let mut stat = vec![0f32; cells * 2];
-        let r2 = (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
-        let first = ticks[0];
         for (s, &ts) in st.iter().enumerate() {
             let target = t0 + (ts as f64 * 1e9).round() as i64;
             // Frames within the stamp's window; the window grows while empty.
@@ -183,31 +240,14 @@ impl SampleSource {
             }
             for f in chosen {
                 for (p, &l) in f.xy.iter().zip(&f.label) {
-                    let ch = match l {
-                        PERMANENT => 0,
-                        MOVABLE => 1,
-                        DYNAMIC => 2,
-                        _ => continue,
-                    };
-                    let (dx, dy) = ((p[0] - ox) * scale, (p[1] - oy) * scale);
-                    let (x, y) = (cos * dx - sin * dy, sin * dx + cos * dy);
-                    let (ci, cj) = (((x - first) / cfg.dl_2d_m).round() as i64, ((y - first) / cfg.dl_2d_m).round() as i64);
-                    for i in ci - 1..=ci + 1 {
-                        for j in cj - 1..=cj + 1 {
-                            if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
-                                continue;
-                            }
-                            let (cx, cy) = (ticks[i as usize], ticks[j as usize]);
-                            if (x - cx).powi(2) + (y - cy).powi(2) < r2 {
-                                let c = i as usize * g + j as usize;
-                                if ch == 2 {
-                                    out[(s * cells + c) * 3 + 2] += 1.0;
-                                } else {
-                                    stat[c * 2 + ch] += 1.0;
-                                }
-                            }
+                    let Some(ch) = channel(l) else { continue };
+                    grid.for_cells(*p, |c| {
+                        if ch == 2 {
+                            out[(s * cells + c) * 3 + 2] += 1.0;
+                        } else {
+                            stat[c * 2 + ch] += 1.0;
                         }
-                    }
+                    });
                 }
             }
         }
@@ -238,39 +278,17 @@ impl SampleSource {
         (out, g, st)
     }
 
-    /// The input frames' 2D points per frame and class, channel-first.
-    fn past_grids(&self, k: usize, cfg: &SogmConfig, cos: f32, sin: f32, scale: f32) -> Vec<f32> {
-        let ticks = ticks(cfg);
-        let g = ticks.len();
-        let cells = g * g;
+    /// The input frames' 2D points per frame and class, channel-first, on `grid`.
+    fn past_grids(&self, k: usize, cfg: &SogmConfig, grid: &GridFrame) -> Vec<f32> {
+        let cells = grid.size() * grid.size();
         let n = cfg.n_frames;
         let mut out = vec![0f32; n * 3 * cells];
-        let o = self.frames[k].pose.translation.vector;
-        let (ox, oy) = (o.x as f32, o.y as f32);
-        let r2 = (cfg.dl_2d_m / std::f32::consts::SQRT_2).powi(2);
         for slot in 0..n {
             let age = n - 1 - slot;
             let Some(f) = k.checked_sub(age).and_then(|i| self.frames_2d.get(i)) else { continue };
             for (p, &l) in f.xy.iter().zip(&f.label) {
-                let ch = match l {
-                    PERMANENT => 0,
-                    MOVABLE => 1,
-                    DYNAMIC => 2,
-                    _ => continue,
-                };
-                let (dx, dy) = ((p[0] - ox) * scale, (p[1] - oy) * scale);
-                let (x, y) = (cos * dx - sin * dy, sin * dx + cos * dy);
-                let (ci, cj) = (((x - ticks[0]) / cfg.dl_2d_m).round() as i64, ((y - ticks[0]) / cfg.dl_2d_m).round() as i64);
-                for i in ci - 1..=ci + 1 {
-                    for j in cj - 1..=cj + 1 {
-                        if i < 0 || j < 0 || i >= g as i64 || j >= g as i64 {
-                            continue;
-                        }
-                        if (x - ticks[i as usize]).powi(2) + (y - ticks[j as usize]).powi(2) < r2 {
-                            out[(slot * 3 + ch) * cells + i as usize * g + j as usize] += 1.0;
-                        }
-                    }
-                }
+                let Some(ch) = channel(l) else { continue };
+                grid.for_cells(*p, |c| out[(slot * 3 + ch) * cells + c] += 1.0);
             }
         }
         for v in &mut out {
@@ -303,14 +321,15 @@ impl SampleSource {
         // Points in cell order: every later neighbour search then visits memory in order.
         let (pts, features, labels) = cell_order(pts, features, labels, cfg.conv_radius * cfg.first_dl_m);
         let t_cloud = clock.elapsed().as_secs_f64();
-        let (sogm, grid, stamps) = self.sogm(k, cfg, c, s, scale);
-        let input_2d = self.past_grids(k, cfg, c, s, scale);
+        let o = f.pose.translation.vector;
+        let frame_grid = GridFrame::new(cfg, [o.x as f32, o.y as f32], theta, scale);
+        let (sogm, grid, stamps) = self.sogm(k, cfg, &frame_grid);
+        let input_2d = self.past_grids(k, cfg, &frame_grid);
         let t_sogm = clock.elapsed().as_secs_f64();
         let levels = pyramid::build(pts.clone(), cfg.first_dl_m, cfg.conv_radius, limits);
         let t_pyr = clock.elapsed().as_secs_f64();
         let pools_2d = pools_2d(&pts, cfg);
         let t_pools = clock.elapsed().as_secs_f64();
-        let o = f.pose.translation.vector;
         SogmSample {
             session: self.session.clone(),
             frame: f.frame,

@@ -201,25 +201,14 @@ fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chac
         }
         _ => gt_any,
     };
-    let posf = pos.float();
     let n = (b * h * w) as f32;
-    let ratio_pos: f32 = posf.clone().sum().into_scalar::<f32>() / n;
+    let ratio_pos: f32 = pos.clone().float().sum().into_scalar::<f32>() / n;
     let thresh: f32 = if ratio_pos >= 0.99 { 0.0 } else { (1.0 - ratio_pos * cfg.neg_pos_ratio / (1.0 - ratio_pos)).min(0.99) };
     // Random negatives drawn on the host from the seeded run generator (reproducible).
     let draws: Vec<f32> = (0..b * h * w).map(|_| rand::Rng::random::<f32>(rng)).collect();
     let noise = Tensor::<4>::from_data(TensorData::new(draws, [b, 1, h, w]), &device);
-    let mask = posf.bool_or_float(noise.greater_elem(thresh)).repeat_dim(1, c);
+    let mask = pos.bool_or(noise.greater_elem(thresh)).float().repeat_dim(1, c);
     (crate::model::bce_logits_map(x, y) * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
-}
-
-trait BoolOrFloat {
-    fn bool_or_float(self, other: Tensor<4, burn::tensor::Bool>) -> Tensor<4>;
-}
-
-impl BoolOrFloat for Tensor<4> {
-    fn bool_or_float(self, other: Tensor<4, burn::tensor::Bool>) -> Tensor<4> {
-        self.bool().bool_or(other).float()
-    }
 }
 
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.

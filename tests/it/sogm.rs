@@ -1,24 +1,18 @@
 //! The SOGM cache and samples on a simulated session: the dynamic channel of the ground truth
 //! follows the simulator's actor tracks, and an unchanged cache is not rebuilt.
 
-use crate::util::{short_config, write_session};
-use sogm::annotate::{self, AnnotateConfig};
-use sogm::ingest::{self, IngestOptions};
+use crate::util::{annotated_warehouse, short_config};
+use sogm::annotate;
 use sogm::slam::SlamConfig;
 use sogm::sogm::sample::{SampleSource, ticks};
 use sogm::sogm::{self as cache, SogmConfig};
-use sogm::warehouse::Warehouse;
 
 #[test]
 fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() {
     let dir = tempfile::tempdir().expect("tmp");
     let cfg = sogm::sim::SimConfig { actors: 25, ..short_config(21, 10.0) };
-    let (s, log) = write_session(&cfg, dir.path());
-    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
-    let r = ingest::ingest(&wh, &[log], &IngestOptions::default(), &|| {});
-    assert_eq!(r[0].status, "clean");
+    let (s, wh) = annotated_warehouse(&cfg, dir.path());
     let slam = SlamConfig::default();
-    annotate::annotate(&wh, &slam, &AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
     let sc = SogmConfig::default();
     let first = cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
     assert_eq!(first.frames, 100);

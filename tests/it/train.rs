@@ -1,22 +1,17 @@
 //! Training end to end on a short simulated session: the loss goes down, a checkpoint is written
 //! every epoch, a second run resumes from it, and the same seed gives the same losses.
 
-use crate::util::{short_config, write_session};
-use sogm::annotate::{self, AnnotateConfig};
-use sogm::ingest::{self, IngestOptions};
+use crate::util::{annotated_warehouse, short_config};
+use sogm::annotate;
 use sogm::slam::SlamConfig;
 use sogm::sogm::{self as cache, SogmConfig};
 use sogm::train::{self, TrainConfig};
-use sogm::warehouse::Warehouse;
 
 #[test]
 fn training_lowers_the_loss_checkpoints_and_resumes() {
     let dir = tempfile::tempdir().expect("tmp");
-    let (_, log) = write_session(&short_config(31, 8.0), dir.path());
-    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
-    ingest::ingest(&wh, &[log], &IngestOptions::default(), &|| {});
+    let (_, wh) = annotated_warehouse(&short_config(31, 8.0), dir.path());
     let slam = SlamConfig::default();
-    annotate::annotate(&wh, &slam, &AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
     let sc = SogmConfig::default();
     cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
     let cfg = TrainConfig { epochs: 3, steps_per_epoch: 3, batch: 2, seed: 5, ..TrainConfig::default() };
@@ -47,11 +42,8 @@ fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     use burn::optim::{GradientsParams, SgdConfig};
     use sogm::model::kpfcnn::{CloudTensors, Kpfcnn, cross_entropy_3d};
     let dir = tempfile::tempdir().expect("tmp");
-    let (_, log) = write_session(&short_config(41, 6.0), dir.path());
-    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
-    ingest::ingest(&wh, &[log], &IngestOptions::default(), &|| {});
+    let (_, wh) = annotated_warehouse(&short_config(41, 6.0), dir.path());
     let slam = SlamConfig::default();
-    annotate::annotate(&wh, &slam, &AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
     let sc = SogmConfig::default();
     cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();

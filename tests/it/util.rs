@@ -43,3 +43,14 @@ pub fn python(script: &str, args: &[&str]) -> serde_json::Value {
 pub fn real_data() -> PathBuf {
     repo().join("../shared/data/real")
 }
+
+/// Simulates one session, ingests it (checking it is clean) and annotates it into a warehouse
+/// under `dir`.
+pub fn annotated_warehouse(cfg: &SimConfig, dir: &Path) -> (sim::Session, sogm::warehouse::Warehouse) {
+    let (s, log) = write_session(cfg, dir);
+    let wh = sogm::warehouse::Warehouse::open(&dir.join("wh")).expect("warehouse");
+    let r = sogm::ingest::ingest(&wh, &[log], &sogm::ingest::IngestOptions::default(), &|| {});
+    assert_eq!(r[0].status, "clean", "{r:?}");
+    sogm::annotate::annotate(&wh, &sogm::slam::SlamConfig::default(), &sogm::annotate::AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
+    (s, wh)
+}
