@@ -31,8 +31,12 @@ pub struct Args {
     epochs: usize,
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// Most samples per step.
     #[arg(long, default_value_t = 2)]
     batch: usize,
+    /// Level-0 point budget per step (0: exactly --batch samples per step).
+    #[arg(long, default_value_t = 40_000)]
+    batch_points: usize,
     /// Loss mask of the future steps: none, gt or active.
     #[arg(long, default_value = "active", value_parser = ["none", "gt", "active"])]
     mask: String,
@@ -56,7 +60,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "active" => Mask::Active,
         m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
     };
-    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
+    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), batch_points: a.batch_points, mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {

@@ -107,34 +107,6 @@ impl Grid {
         }
         self.cells.get(&key).map(|v| v.as_slice()).unwrap_or(&[])
     }
-    /// Visits queries grouped by cell: `f(query index, the 27 neighbouring cells' points)`.
-    /// One set of hash lookups serves every query of a cell, which is what makes all-points
-    /// radius searches (KPConv neighbour lists) cheap.
-    pub fn batched(&self, queries: &[[f32; 3]], mut f: impl FnMut(usize, &[&[u32]])) {
-        let mut order: Vec<(u64, u32)> = queries.iter().enumerate().map(|(i, q)| (pack(cell(*q, self.inv)), i as u32)).collect();
-        order.sort_unstable();
-        let mut slices: Vec<&[u32]> = Vec::with_capacity(27);
-        let mut current = None;
-        for (key, qi) in order {
-            if current != Some(key) {
-                current = Some(key);
-                slices.clear();
-                let c = cell(queries[qi as usize], self.inv);
-                for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for dz in -1..=1 {
-                            let v = self.cell_items(pack([c[0] + dx, c[1] + dy, c[2] + dz]));
-                            if !v.is_empty() {
-                                slices.push(v);
-                            }
-                        }
-                    }
-                }
-            }
-            f(qi as usize, &slices);
-        }
-    }
-
     /// Calls `f` with every point index within `r` (at most one cell size) of `q`.
     pub fn for_each_within(&self, pts: &[[f32; 3]], q: [f32; 3], r: f32, mut f: impl FnMut(u32, f32)) {
         let c = cell(q, self.inv);

@@ -4,7 +4,8 @@
 //! limits and padded with a shadow index (= the level's point count), as `batch_neighbors` does.
 
 use crate::slam::frame::grid_subsample;
-use crate::slam::map::{Grid, d2};
+#[cfg(test)]
+use crate::slam::map::d2;
 use serde::{Deserialize, Serialize};
 
 /// One level of the pyramid.
@@ -30,83 +31,249 @@ pub struct Limits {
     pub pools: Vec<usize>,
 }
 
-/// For every query, its neighbours among `pts` within `r` (at most one grid cell); beyond
-/// `limit`, the closest `limit` (ties by index). Order does not matter to a KPConv sum, so lists
-/// under the limit stay unsorted. Row-major [queries x limit], padded with `pts.len()`.
-fn radius_lists(grid: &Grid, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: usize) -> Vec<u32> {
-    let shadow = pts.len() as u32;
-    let mut out = vec![shadow; queries.len() * limit];
-    let r2 = r * r;
-    let mut buf: Vec<(u32, f32)> = Vec::new();
-    grid.batched(queries, |qi, cells| {
-        buf.clear();
-        let q = queries[qi];
-        for c in cells {
-            for &i in *c {
-                let d = d2(pts[i as usize], q);
-                if d <= r2 {
-                    buf.push((i, d));
-                }
-            }
-        }
-        if buf.len() > limit && limit > 0 {
-            buf.select_nth_unstable_by(limit - 1, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-            buf.truncate(limit);
-        }
-        for (k, (j, _)) in buf.iter().enumerate() {
-            out[qi * limit + k] = *j;
-        }
-    });
-    out
+/// Points bucketed by counting sort into a dense box of cubic cells with a margin of `ring`
+/// cells. Cells are numbered z fastest, so the z-neighbours of a column are one contiguous run
+/// of `items`: a (2 ring + 1)^3 stencil is (2 ring + 1)^2 slices found by array reads, no
+/// hashing. A sample's cloud lies in an 8 m sphere, so the finest level's box is under a
+/// hundred thousand cells.
+struct DenseGrid {
+    inv: f32,
+    lo: [f32; 3],
+    ring: usize,
+    /// Cells per axis, margins included.
+    dims: [usize; 3],
+    /// start[c]..start[c + 1] is cell c's run of `items`.
+    start: Vec<u32>,
+    items: Vec<u32>,
+    /// The points in `items` order as [x, y, z, index bits], so gathering a run is one copy.
+    packed: Vec<[f32; 4]>,
 }
 
-/// Nearest point of `pts` to every query within `r` (one grid cell), else the shadow index.
-fn nearest_lists(grid: &Grid, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32) -> Vec<u32> {
-    let mut out = vec![pts.len() as u32; queries.len()];
-    grid.batched(queries, |qi, cells| {
-        let q = queries[qi];
-        let mut best = (u32::MAX, r * r);
-        for c in cells {
-            for &i in *c {
-                let d = d2(pts[i as usize], q);
-                if d < best.1 || (d == best.1 && i < best.0) {
-                    best = (i, d);
-                }
+/// Most cells a dense grid may have; past it the cloud is not a sample's (a bug upstream).
+const MAX_CELLS: usize = 1 << 25;
+
+impl DenseGrid {
+    /// Grid of cell `cell_m` over `pts`, sized to also hold `queries` with `ring` cells around.
+    fn build(cell_m: f32, ring: usize, pts: &[[f32; 3]], queries: &[[f32; 3]]) -> DenseGrid {
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in pts.iter().chain(queries) {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
             }
         }
-        if best.0 != u32::MAX {
-            out[qi] = best.0;
+        if !lo[0].is_finite() {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
         }
-    });
-    out
+        let inv = 1.0 / cell_m;
+        let mut dims = [0usize; 3];
+        for a in 0..3 {
+            dims[a] = ((hi[a] - lo[a]) * inv) as usize + 1 + 2 * ring;
+        }
+        assert!(dims.iter().product::<usize>() <= MAX_CELLS, "a sample cloud spans {dims:?} cells of {cell_m} m: its points are not cropped");
+        let mut g = DenseGrid { inv, lo, ring, dims, start: vec![], items: vec![], packed: vec![] };
+        let cells: Vec<u32> = pts.iter().map(|p| g.cell(*p)).collect();
+        (g.start, g.items) = bucket(&cells, g.dims.iter().product());
+        g.packed = g.items.iter().map(|&i| pts[i as usize]).zip(&g.items).map(|(p, &i)| [p[0], p[1], p[2], f32::from_bits(i)]).collect();
+        g
+    }
+    #[inline]
+    fn cell(&self, p: [f32; 3]) -> u32 {
+        let i = |a: usize| ((p[a] - self.lo[a]) * self.inv) as usize + self.ring;
+        ((i(0) * self.dims[1] + i(1)) * self.dims[2] + i(2)) as u32
+    }
+    /// The z-runs of the (2k + 1)^3 cells around cell `c` (k at most the grid's ring).
+    #[inline]
+    fn stencil(&self, c: usize, k: usize) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let (sx, sy, w) = (self.dims[1] * self.dims[2], self.dims[2], 2 * k + 1);
+        (0..w * w).map(move |m| {
+            let b = c + (m / w) * sx + (m % w) * sy - k * sx - k * sy;
+            self.start[b - k] as usize..self.start[b + k + 1] as usize
+        })
+    }
+    /// Visits `queries` grouped by cell: `f(the queries of one cell, the candidates of its
+    /// 27-cell stencil, the cell)`. Candidates are gathered once per cell in structure-of-arrays
+    /// form, so each query's distance loop runs over contiguous lanes.
+    fn groups(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], mut f: impl FnMut(&[u32], &Candidates, usize)) {
+        // Queries that are the points themselves are already bucketed.
+        let owned;
+        let (qstart, qitems) = if std::ptr::eq(pts, queries) {
+            (&self.start, &self.items)
+        } else {
+            let cells: Vec<u32> = queries.iter().map(|q| self.cell(*q)).collect();
+            owned = bucket(&cells, self.start.len() - 1);
+            (&owned.0, &owned.1)
+        };
+        let mut cand = Candidates::default();
+        for c in 0..qstart.len() - 1 {
+            let members = &qitems[qstart[c] as usize..qstart[c + 1] as usize];
+            if members.is_empty() {
+                continue;
+            }
+            cand.gather(self, self.stencil(c, 1));
+            f(members, &cand, c);
+        }
+    }
 }
 
-/// Builds the pyramid over `points` (already subsampled at `first_dl`).
+/// Counting sort of item indices by cell: (start offsets, items), stable within a cell.
+fn bucket(cells: &[u32], n_cells: usize) -> (Vec<u32>, Vec<u32>) {
+    // Inclusive prefix counts, then items placed from the back: each cell's counter ends at
+    // the cell's first slot, so no second offsets array is needed.
+    let mut start = vec![0u32; n_cells + 1];
+    for &c in cells {
+        start[c as usize] += 1;
+    }
+    let mut sum = 0;
+    for v in start.iter_mut() {
+        sum += *v;
+        *v = sum;
+    }
+    let mut items = vec![0u32; cells.len()];
+    for (i, &c) in cells.iter().enumerate().rev() {
+        start[c as usize] -= 1;
+        items[start[c as usize] as usize] = i as u32;
+    }
+    (start, items)
+}
+
+/// The candidate points of one cell group, contiguous as [x, y, z, index bits].
+#[derive(Default)]
+struct Candidates(Vec<[f32; 4]>);
+
+impl Candidates {
+    fn gather(&mut self, grid: &DenseGrid, runs: impl Iterator<Item = std::ops::Range<usize>>) {
+        self.0.clear();
+        for r in runs {
+            self.0.extend_from_slice(&grid.packed[r]);
+        }
+    }
+    /// Squared distances of every candidate to `q`, into `d`.
+    fn distances(&self, q: [f32; 3], d: &mut Vec<f32>) {
+        d.clear();
+        d.extend(self.0.iter().map(|p| {
+            let (a, b, c) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+            a * a + b * b + c * c
+        }));
+    }
+}
+
+impl DenseGrid {
+    /// For every query, its neighbours among `pts` (the points this grid holds) within `r` (at
+    /// most a cell); beyond `limit`, the closest `limit` (ties by index). Order does not matter
+    /// to a KPConv sum, so lists under the limit stay unsorted. Row-major [queries x limit],
+    /// padded with `pts.len()`.
+    fn radius_lists(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: usize) -> Vec<u32> {
+        let shadow = pts.len() as u32;
+        let mut out = vec![shadow; queries.len() * limit];
+        let r2 = r * r;
+        let mut buf: Vec<(u32, f32)> = Vec::new();
+        self.groups(pts, queries, |members, cand, _| {
+            for &qi in members {
+                let qi = qi as usize;
+                // Distances and a branch-free compaction in one pass: about half the
+                // candidates pass, so a branch per candidate would mispredict half the time.
+                let q = queries[qi];
+                buf.resize(cand.0.len(), (0, 0.0));
+                let mut n = 0;
+                for p in &cand.0 {
+                    let (a, b, c) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                    let dj = a * a + b * b + c * c;
+                    buf[n] = (p[3].to_bits(), dj);
+                    n += (dj <= r2) as usize;
+                }
+                buf.truncate(n);
+                if buf.len() > limit && limit > 0 {
+                    buf.select_nth_unstable_by(limit - 1, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                    buf.truncate(limit);
+                }
+                for (k, (j, _)) in buf.iter().enumerate() {
+                    out[qi * limit + k] = *j;
+                }
+            }
+        });
+        out
+    }
+
+    /// Number of points within `r` of every query (for calibration).
+    fn radius_counts(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32) -> Vec<usize> {
+        let mut out = vec![0; queries.len()];
+        let mut d = Vec::new();
+        self.groups(pts, queries, |members, cand, _| {
+            for &qi in members {
+                cand.distances(queries[qi as usize], &mut d);
+                out[qi as usize] = d.iter().filter(|&&x| x <= r * r).count();
+            }
+        });
+        out
+    }
+
+    /// Nearest point of `pts` to every query (ties by index), exact: a point outside a query's
+    /// 27-cell stencil is at least a cell away, so a candidate nearer than a cell settles it;
+    /// otherwise every point is searched (never seen: coarse points lie within a cell
+    /// diagonal of their fine points, under the 2.5-cell radius this grid is built at).
+    fn nearest_lists(&self, pts: &[[f32; 3]], queries: &[[f32; 3]]) -> Vec<u32> {
+        let mut out = vec![pts.len() as u32; queries.len()];
+        if pts.is_empty() {
+            return out;
+        }
+        let cell2 = 1.0 / (self.inv * self.inv);
+        let argmin = |cand: &Candidates, q: [f32; 3], d: &mut Vec<f32>| {
+            cand.distances(q, d);
+            // Two passes that vectorise instead of one with a data-dependent branch.
+            let m = d.iter().fold(f32::INFINITY, |a, &b| a.min(b));
+            let j = cand.0.iter().zip(d.iter()).filter(|x| *x.1 == m).map(|x| x.0[3].to_bits()).min().unwrap_or(u32::MAX);
+            (j, m)
+        };
+        let mut d = Vec::new();
+        let mut all = Candidates::default();
+        self.groups(pts, queries, |members, cand, _| {
+            for &qi in members {
+                let q = queries[qi as usize];
+                let mut best = argmin(cand, q, &mut d);
+                if best.1 >= cell2 {
+                    if std::env::var("PYR2").is_ok() { eprintln!("fallback"); }
+                    if all.0.is_empty() {
+                        all.gather(self, std::iter::once(0..self.items.len()));
+                    }
+                    best = argmin(&all, q, &mut d);
+                }
+                out[qi as usize] = best.0;
+            }
+        });
+        out
+    }
+}
+
+/// Builds the pyramid over `points` (already subsampled at `first_dl`). One grid per level,
+/// at the level's radius, serves its neighbours, its pooling lists into the next level and the
+/// upsampling of the level above.
 pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Limits) -> Vec<Level> {
     let n_levels = limits.neighbors.len();
     let mut levels: Vec<Level> = Vec::with_capacity(n_levels);
     let mut pts = points;
+    let mut grid = DenseGrid::build(conv_radius * first_dl, 1, &pts, &[]);
     for l in 0..n_levels {
         let dl = first_dl * (1u32 << l) as f32;
         let r = conv_radius * dl;
-        let grid = Grid::build(r, &pts);
         let limit = limits.neighbors[l];
-        let neighbors = radius_lists(&grid, &pts, &pts, r, limit);
-        let mut level = Level { dl, radius: r, points: pts.clone(), neighbors, limit, ..Default::default() };
+        let neighbors = grid.radius_lists(&pts, &pts, r, limit);
+        let mut level = Level { dl, radius: r, neighbors, limit, ..Default::default() };
         if l + 1 < n_levels {
             let next = grid_subsample(&pts, 2.0 * dl, 0.0, f32::INFINITY);
             let pool_limit = limits.pools[l];
-            level.pools = radius_lists(&grid, &pts, &next, r, pool_limit);
+            level.pools = grid.radius_lists(&pts, &next, r, pool_limit);
             level.pool_limit = pool_limit;
-            // Nearest coarse point of every fine point: coarse points are barycentres of 2·dl
-            // cells, so one lies within a cell diagonal; search twice the radius.
-            let ngrid = Grid::build(2.0 * r, &next);
-            level.upsamples = nearest_lists(&ngrid, &next, &pts, 2.0 * r);
-            levels.push(level);
-            pts = next;
+            // Nearest coarse point of every fine point, on a grid of the coarse spacing (about
+            // one coarse point per cell, so a query weighs a dozen candidates).
+            level.upsamples = DenseGrid::build(2.0 * dl, 1, &next, &pts).nearest_lists(&next, &pts);
+            grid = DenseGrid::build(2.0 * r, 1, &next, &[]);
+            level.points = std::mem::replace(&mut pts, next);
         } else {
-            levels.push(level);
+            level.points = std::mem::take(&mut pts);
         }
+        levels.push(level);
     }
     levels
 }
@@ -118,23 +285,11 @@ pub fn sizes(points: &[[f32; 3]], first_dl: f32, conv_radius: f32, n_levels: usi
     for l in 0..n_levels {
         let dl = first_dl * (1u32 << l) as f32;
         let r = conv_radius * dl;
-        let grid = Grid::build(r, &pts);
-        let mut s = Vec::with_capacity(pts.len());
-        for p in &pts {
-            let mut n = 0;
-            grid.for_each_within(&pts, *p, r, |_, _| n += 1);
-            s.push(n);
-        }
-        nb.push(s);
+        let grid = DenseGrid::build(r, 1, &pts, &[]);
+        nb.push(grid.radius_counts(&pts, &pts, r));
         if l + 1 < n_levels {
             let next = grid_subsample(&pts, 2.0 * dl, 0.0, f32::INFINITY);
-            let mut s = Vec::with_capacity(next.len());
-            for p in &next {
-                let mut n = 0;
-                grid.for_each_within(&pts, *p, r, |_, _| n += 1);
-                s.push(n);
-            }
-            pl.push(s);
+            pl.push(grid.radius_counts(&pts, &next, r));
             pts = next;
         }
     }

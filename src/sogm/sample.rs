@@ -13,7 +13,7 @@ use super::pyramid::{self, Level, Limits};
 use super::{Frame2d, LabelledFrame, SogmConfig, SogmError};
 use crate::annotate::labels::{DYNAMIC, MOVABLE, PERMANENT};
 use crate::slam::SlamConfig;
-use crate::slam::map::{Grid, KeyMap, cell, pack};
+use crate::slam::map::{KeyMap, cell, ffloor, pack};
 use crate::warehouse::Warehouse;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -114,20 +114,23 @@ impl GridFrame {
         let g = self.ticks.len() as i64;
         let (dx, dy) = ((p[0] - self.origin[0]) * self.scale, (p[1] - self.origin[1]) * self.scale);
         let (x, y) = (self.cos * dx - self.sin * dy, self.sin * dx + self.cos * dy);
-        let first = self.ticks[0];
-        let (ci, cj) = (((x - first) / self.dl).round() as i64, ((y - first) / self.dl).round() as i64);
-        for i in ci - 1..=ci + 1 {
-            for j in cj - 1..=cj + 1 {
-                if i < 0 || j < 0 || i >= g || j >= g {
-                    continue;
-                }
-                if (x - self.ticks[i as usize]).powi(2) + (y - self.ticks[j as usize]).powi(2) < self.r2 {
-                    f(i as usize * g as usize + j as usize);
+        // Centres within dl/√2 are at most 0.71 cells away per axis: one or two per axis.
+        let (u, v) = ((x - self.ticks[0]) / self.dl, (y - self.ticks[0]) / self.dl);
+        let span = |u: f32| ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1));
+        let ((i0, i1), (j0, j1)) = (span(u), span(v));
+        for i in i0..=i1 {
+            for j in j0..=j1 {
+                let (i, j) = (i as usize, j as usize);
+                if (x - self.ticks[i]).powi(2) + (y - self.ticks[j]).powi(2) < self.r2 {
+                    f(i * g as usize + j);
                 }
             }
         }
     }
 }
+
+/// Reach of a cell's membership disk (radius dl/√2) in cells.
+const REACH: f32 = std::f32::consts::FRAC_1_SQRT_2;
 
 /// SOGM channel of a label: permanent, movable, dynamic.
 pub(crate) fn channel(label: i8) -> Option<usize> {
@@ -144,6 +147,41 @@ pub struct SampleSource {
     pub session: String,
     pub frames: Vec<LabelledFrame>,
     pub frames_2d: Vec<Frame2d>,
+    /// Each frame's points reduced to map-aligned input cells, built on first use: a sample
+    /// then merges three frames' cells instead of hashing every raw point of three frames.
+    cells: Vec<std::sync::OnceLock<FrameCells>>,
+}
+
+/// One frame's points in map-aligned cells of the input subsampling: sums, counts, label votes.
+///
+/// The cells are shifted down half a cell in z: a map's z = 0 is usually the floor, and floor
+/// points straddling a cell boundary would fill two layers of cells (16% more input points on
+/// the simulated office).
+struct FrameCells {
+    dl: f32,
+    cells: Vec<(u64, [f64; 3], u32, [u32; 5])>,
+}
+
+impl FrameCells {
+    fn new(f: &LabelledFrame, dl: f32) -> FrameCells {
+        let inv = 1.0 / dl;
+        let mut idx: KeyMap<usize> = KeyMap::default();
+        let mut cells: Vec<(u64, [f64; 3], u32, [u32; 5])> = Vec::new();
+        for (p, &l) in f.pts.iter().zip(&f.labels) {
+            let key = pack(cell([p[0], p[1], p[2] + 0.5 * dl], inv));
+            let i = *idx.entry(key).or_insert_with(|| {
+                cells.push((key, [0.0; 3], 0, [0; 5]));
+                cells.len() - 1
+            });
+            let c = &mut cells[i];
+            for a in 0..3 {
+                c.1[a] += p[a] as f64;
+            }
+            c.2 += 1;
+            c.3[l.clamp(0, 4) as usize] += 1;
+        }
+        FrameCells { dl, cells }
+    }
 }
 
 fn rng_for(cfg: &SogmConfig, epoch: u64, session: &str, frame: i32) -> rand_chacha::ChaCha8Rng {
@@ -162,7 +200,12 @@ impl SampleSource {
         if frames_2d.len() != frames.len() {
             return Err(SogmError::Session { session: session.into(), msg: format!("2D cache has {} frames for {} annotated frames: run `sogm cache`", frames_2d.len(), frames.len()) });
         }
-        Ok(SampleSource { session: session.into(), frames, frames_2d })
+        Ok(SampleSource::new(session.into(), frames, frames_2d))
+    }
+
+    pub fn new(session: String, frames: Vec<LabelledFrame>, frames_2d: Vec<Frame2d>) -> SampleSource {
+        let cells = frames.iter().map(|_| std::sync::OnceLock::new()).collect();
+        SampleSource { session, frames, frames_2d, cells }
     }
 
     /// Frames with the past frames and the whole horizon available (the reference's samples
@@ -173,35 +216,42 @@ impl SampleSource {
         (past..self.frames.len()).filter(|&k| self.frames[k].stamp_ns + (cfg.horizon_s as f64 * 1e9) as i64 <= last + 10_000_000).collect()
     }
 
-    /// The input cloud of frame `k` in the map frame before augmentation: subsampled points,
-    /// averaged one-hot features, voted labels.
+    /// The input cloud of frame `k` before augmentation, centred on the current lidar
+    /// position: the three frames' map-aligned cells merged (barycentres, averaged one-hot
+    /// frame features, voted labels), cells whose barycentre lies outside the sphere dropped.
     fn cloud(&self, k: usize, cfg: &SogmConfig) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<i8>) {
         let o = self.frames[k].pose.translation.vector;
-        let o = [o.x as f32, o.y as f32, o.z as f32];
-        let r2 = cfg.in_radius_m * cfg.in_radius_m;
-        let inv = 1.0 / cfg.first_dl_m;
+        let r2 = (cfg.in_radius_m as f64).powi(2);
         let mut idx: KeyMap<usize> = KeyMap::default();
-        // sum xyz, n, feature sums, label votes
+        // sum xyz, n, per-age counts, label votes
         let mut acc: Vec<([f64; 3], u32, [u32; 3], [u32; 5])> = Vec::new();
+        let mut scratch;
         for age in 0..cfg.n_frames.min(k + 1) {
-            let f = &self.frames[k - age];
-            for (p, &l) in f.pts.iter().zip(&f.labels) {
-                let d = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
+            let j = k - age;
+            let mut fc = self.cells[j].get_or_init(|| FrameCells::new(&self.frames[j], cfg.first_dl_m));
+            if fc.dl != cfg.first_dl_m {
+                scratch = FrameCells::new(&self.frames[j], cfg.first_dl_m);
+                fc = &scratch;
+            }
+            for (key, sum, n, votes) in &fc.cells {
+                let nf = *n as f64;
+                let d = [sum[0] / nf - o.x, sum[1] / nf - o.y, sum[2] / nf - o.z];
                 if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > r2 {
                     continue;
                 }
-                let key = pack(cell(d, inv));
-                let i = *idx.entry(key).or_insert_with(|| {
+                let i = *idx.entry(*key).or_insert_with(|| {
                     acc.push(([0.0; 3], 0, [0; 3], [0; 5]));
                     acc.len() - 1
                 });
                 let a = &mut acc[i];
                 for c in 0..3 {
-                    a.0[c] += d[c] as f64;
+                    a.0[c] += sum[c];
                 }
-                a.1 += 1;
-                a.2[age.min(2)] += 1;
-                a.3[l.clamp(0, 4) as usize] += 1;
+                a.1 += n;
+                a.2[age.min(2)] += n;
+                for c in 0..5 {
+                    a.3[c] += votes[c];
+                }
             }
         }
         let mut pts = Vec::with_capacity(acc.len());
@@ -209,7 +259,7 @@ impl SampleSource {
         let mut labels = Vec::with_capacity(acc.len());
         for (s, n, f, v) in acc {
             let n = n as f64;
-            pts.push([(s[0] / n) as f32, (s[1] / n) as f32, (s[2] / n) as f32]);
+            pts.push([(s[0] / n - o.x) as f32, (s[1] / n - o.y) as f32, (s[2] / n - o.z) as f32]);
             feats.push([(f[0] as f64 / n) as f32, (f[1] as f64 / n) as f32, (f[2] as f64 / n) as f32]);
             labels.push((0..5).max_by_key(|&c| (v[c], std::cmp::Reverse(c))).unwrap_or(0) as i8);
         }
@@ -385,17 +435,34 @@ fn cell_order(pts: Vec<[f32; 3]>, f: Vec<[f32; 3]>, l: Vec<i8>, cell_m: f32) -> 
     (idx.iter().map(|x| pts[x.1 as usize]).collect(), idx.iter().map(|x| f[x.1 as usize]).collect(), idx.iter().map(|x| l[x.1 as usize]).collect())
 }
 
-/// Splits samples (in serving order) into batches of consecutive samples whose level-0 points
-/// stay within `point_budget`; a sample larger than the budget gets a batch of its own.
+/// How consecutive samples are grouped into training steps.
 ///
 /// The choice: an exact point budget rather than the reference's calibrated mean batch size.
 /// Memory and step time on a CPU grow with the points of a batch, so a budget bounds both, and
 /// the split depends only on the samples, not on a calibration run.
-pub fn batches(points: &[usize], point_budget: usize) -> Vec<std::ops::Range<usize>> {
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchRule {
+    /// Most samples in a batch.
+    pub max_samples: usize,
+    /// Most level-0 points in a batch (0: no budget, batches of `max_samples`); a sample over
+    /// the budget gets a batch of its own.
+    pub point_budget: usize,
+}
+
+impl BatchRule {
+    /// Whether a batch holding `n` samples and `points` points must close before a sample of
+    /// `next` points joins it.
+    pub fn closes_before(&self, n: usize, points: usize, next: usize) -> bool {
+        n > 0 && (n >= self.max_samples.max(1) || (self.point_budget > 0 && points + next > self.point_budget))
+    }
+}
+
+/// Splits samples (in serving order) into batches by `rule`.
+pub fn batches(points: &[usize], rule: BatchRule) -> Vec<std::ops::Range<usize>> {
     let mut out = Vec::new();
     let (mut lo, mut total) = (0, 0usize);
     for (i, &n) in points.iter().enumerate() {
-        if i > lo && total + n > point_budget {
+        if rule.closes_before(i - lo, total, n) {
             out.push(lo..i);
             lo = i;
             total = 0;
@@ -443,24 +510,43 @@ impl Iterator for Loader {
 }
 
 /// Up to `max_2d_pools` level-0 points (z ignored) within dl/√2 of each SOGM cell centre,
-/// closest first, padded with the shadow index.
+/// closest first (ties by index), padded with the shadow index.
+///
+/// Each point is scattered to the at most four cell centres within reach, then each cell sorts
+/// its few entries: one pass over the points instead of a radius search per cell.
 pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
     let ticks = ticks(cfg);
     let g = ticks.len();
-    let r = cfg.dl_2d_m / std::f32::consts::SQRT_2;
-    let flat: Vec<[f32; 3]> = pts.iter().map(|p| [p[0], p[1], 0.0]).collect();
-    let grid = Grid::build(r, &flat);
     let m = cfg.max_2d_pools;
     let mut out = vec![pts.len() as u32; g * g * m];
-    let mut buf: Vec<(u32, f32)> = Vec::new();
-    for i in 0..g {
-        for j in 0..g {
-            buf.clear();
-            grid.for_each_within(&flat, [ticks[i], ticks[j], 0.0], r, |k, d| buf.push((k, d)));
-            buf.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-            for (n, (k, _)) in buf.iter().take(m).enumerate() {
-                out[(i * g + j) * m + n] = *k;
+    let (Some(&t0), dl) = (ticks.first(), cfg.dl_2d_m) else { return out };
+    let r2 = dl * dl / 2.0;
+    let span = |u: f32| ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1));
+    let mut entries: Vec<(u32, f32, u32)> = Vec::with_capacity(pts.len() * 2);
+    for (k, p) in pts.iter().enumerate() {
+        let (u, v) = ((p[0] - t0) / dl, (p[1] - t0) / dl);
+        let ((i0, i1), (j0, j1)) = (span(u), span(v));
+        for i in i0..=i1 {
+            for j in j0..=j1 {
+                let (dx, dy) = (p[0] - ticks[i as usize], p[1] - ticks[j as usize]);
+                let d = dx * dx + dy * dy;
+                if d <= r2 {
+                    entries.push(((i as usize * g + j as usize) as u32, d, k as u32));
+                }
             }
+        }
+    }
+    entries.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut lo = 0;
+    while lo < entries.len() {
+        let c = entries[lo].0;
+        let mut n = 0;
+        while lo < entries.len() && entries[lo].0 == c {
+            if n < m {
+                out[c as usize * m + n] = entries[lo].2;
+                n += 1;
+            }
+            lo += 1;
         }
     }
     out
@@ -470,6 +556,26 @@ pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
 mod tests {
     use super::*;
     use nalgebra::Isometry3;
+
+    #[test]
+    fn pools_2d_match_a_search_around_every_cell_centre() {
+        use rand::{Rng, SeedableRng};
+        let cfg = SogmConfig { max_2d_pools: 6, ..SogmConfig::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        // Dense enough that many cells overflow the limit; a few points sit outside the grid.
+        let pts: Vec<[f32; 3]> = (0..30_000).map(|_| [rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0), rng.random_range(0.0..2.0)]).collect();
+        let got = pools_2d(&pts, &cfg);
+        let t = ticks(&cfg);
+        let (g, m, r2) = (t.len(), cfg.max_2d_pools, cfg.dl_2d_m * cfg.dl_2d_m / 2.0);
+        for i in (0..g).step_by(7) {
+            for j in (0..g).step_by(5) {
+                let mut want: Vec<(f32, u32)> = pts.iter().enumerate().map(|(k, p)| ((p[0] - t[i]).powi(2) + (p[1] - t[j]).powi(2), k as u32)).filter(|x| x.0 <= r2).collect();
+                want.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let want: Vec<u32> = want.into_iter().map(|x| x.1).take(m).chain(std::iter::repeat(pts.len() as u32)).take(m).collect();
+                assert_eq!(&got[(i * g + j) * m..(i * g + j + 1) * m], &want[..], "cell ({i}, {j})");
+            }
+        }
+    }
 
     #[test]
     fn grid_and_stamps_follow_the_reference_code() {
@@ -494,7 +600,7 @@ mod tests {
             f2.push(Frame2d { frame: k as i32, stamp_ns: stamp, xy: vec![[2.0, 0.0], d, [0.5, 0.5]], label: labels.clone(), digest: 0 });
             lf.push(LabelledFrame { frame: k as i32, stamp_ns: stamp, pose: Isometry3::identity(), pts, labels });
         }
-        SampleSource { session: "s".into(), frames: lf, frames_2d: f2 }
+        SampleSource::new("s".into(), lf, f2)
     }
 
     #[test]
@@ -546,13 +652,17 @@ mod tests {
 
     #[test]
     fn batches_respect_the_point_budget() {
-        let b = batches(&[10, 20, 30, 50, 5, 5, 200, 1], 60);
+        let rule = BatchRule { max_samples: 8, point_budget: 60 };
+        let b = batches(&[10, 20, 30, 50, 5, 5, 200, 1], rule);
         assert_eq!(b, vec![0..3, 3..6, 6..7, 7..8]);
         for r in &b {
             let total: usize = [10, 20, 30, 50, 5, 5, 200, 1][r.clone()].iter().sum();
             assert!(total <= 60 || r.len() == 1);
         }
-        assert!(batches(&[], 10).is_empty());
+        assert!(batches(&[], rule).is_empty());
+        // The sample cap holds under the budget; no budget means fixed-size batches.
+        assert_eq!(batches(&[1; 5], BatchRule { max_samples: 2, point_budget: 60 }), vec![0..2, 2..4, 4..5]);
+        assert_eq!(batches(&[100; 3], BatchRule { max_samples: 2, point_budget: 0 }), vec![0..2, 2..3]);
     }
 
     #[test]

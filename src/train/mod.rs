@@ -10,7 +10,7 @@
 
 use crate::model::kpfcnn::{CloudTensors, cross_entropy_3d};
 use crate::model::{ModelConfig, SogmNet, bce_logits};
-use crate::sogm::sample::{Loader, SampleSource, SogmSample};
+use crate::sogm::sample::{BatchRule, Loader, SampleSource, SogmSample};
 use crate::sogm::{self, SogmConfig};
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::momentum::MomentumConfig;
@@ -48,9 +48,15 @@ pub enum Mask {
 pub struct TrainConfig {
     pub model: ModelConfig,
     pub epochs: usize,
-    /// Steps per epoch (reference epoch_steps 500) and samples per step.
+    /// Steps per epoch (reference epoch_steps 500): an epoch serves `steps_per_epoch * batch`
+    /// samples.
     pub steps_per_epoch: usize,
+    /// Most samples per step (reference batch_num 6; 2 here for the CPU).
     pub batch: usize,
+    /// Level-0 point budget per step (0: exactly `batch` samples per step). Consecutive
+    /// samples join a step while their points fit, so the step's memory and time are bounded
+    /// whatever the clouds' sizes (`sogm::sample::BatchRule` gives the reasoning).
+    pub batch_points: usize,
     pub lr: f64,
     pub lr_decay_per_epoch: f64,
     pub momentum: f64,
@@ -74,6 +80,7 @@ impl Default for TrainConfig {
             epochs: 3,
             steps_per_epoch: 20,
             batch: 2,
+            batch_points: 40_000,
             lr: 1e-2,
             lr_decay_per_epoch: 0.1f64.powf(1.0 / 120.0),
             momentum: 0.98,
@@ -271,15 +278,13 @@ pub fn train(
         let loader = Loader::new(sources.clone(), order, sc.clone(), limits.clone(), epoch as u64, true, cfg.batch * 2);
         let lr = cfg.lr * cfg.lr_decay_per_epoch.powi(epoch as i32);
         let t0 = std::time::Instant::now();
-        let (mut sum, mut sum_i, mut sum_p, mut sum_3, mut steps) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        let (mut sum, mut sum_i, mut sum_p, mut sum_3, mut steps, mut served) = (0.0, 0.0, 0.0, 0.0, 0usize, 0usize);
+        let rule = BatchRule { max_samples: cfg.batch, point_budget: cfg.batch_points };
         let mut pending: Vec<SogmSample> = Vec::new();
-        for s in loader {
-            pending.push(s);
-            if pending.len() < cfg.batch {
-                continue;
-            }
-            let b = batch(&pending, &device);
+        let mut step = |pending: &mut Vec<SogmSample>, net: SogmNet| -> SogmNet {
+            let b = batch(pending, &device);
             let clouds: Vec<CloudTensors> = if cfg.model.kpconv { pending.iter().map(|s| CloudTensors::new(s, &device)).collect() } else { vec![] };
+            served += pending.len();
             pending.clear();
             let (l, li, lp, l3) = loss(&net, &b, &clouds, cfg, &mut rng);
             sum += l.clone().into_scalar::<f64>();
@@ -287,9 +292,19 @@ pub fn train(
             sum_p += lp.into_scalar::<f64>();
             sum_3 += l3.into_scalar::<f64>();
             let grads = GradientsParams::from_grads(l.backward(), &net);
-            net = optim.step(lr, net, grads);
             steps += 1;
-            progress(&format!("epoch {epoch}"), steps as u64, (n / cfg.batch) as u64);
+            progress(&format!("epoch {epoch}"), served as u64, n as u64);
+            optim.step(lr, net, grads)
+        };
+        for s in loader {
+            let points: usize = pending.iter().map(|p| p.points.len()).sum();
+            if rule.closes_before(pending.len(), points, s.points.len()) {
+                net = step(&mut pending, net);
+            }
+            pending.push(s);
+        }
+        if !pending.is_empty() {
+            net = step(&mut pending, net);
         }
         let secs = t0.elapsed().as_secs_f64();
         let r = EpochReport {
@@ -298,7 +313,7 @@ pub fn train(
             loss_init: sum_i / steps.max(1) as f64,
             loss_prop: sum_p / steps.max(1) as f64,
             loss_3d: sum_3 / steps.max(1) as f64,
-            samples_per_s: (steps * cfg.batch) as f64 / secs.max(1e-9),
+            samples_per_s: served as f64 / secs.max(1e-9),
             lr,
         };
         // Atomic checkpoint: write beside, then rename over.
