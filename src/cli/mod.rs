@@ -6,6 +6,7 @@
 mod annotate;
 mod cache;
 mod ingest;
+mod lineage;
 mod run;
 mod simulate;
 mod train;
@@ -47,8 +48,12 @@ enum Command {
     Eval(annotate::EvalArgs),
     /// Pictures (PNG).
     Plot(annotate::PlotArgs),
-    /// Run a pipeline file (pipelines/default.toml is the main job).
+    /// Run a pipeline file (pipelines/default.toml is the main job); unchanged stages are skipped.
     Run(run::Args),
+    /// List the recorded stage runs (the `runs` table).
+    Runs(lineage::RunsArgs),
+    /// The lineage of a model, a table version or a run: which runs and inputs made it.
+    Lineage(lineage::LineageArgs),
     /// Benchmarks that print a table (or JSON with --json).
     Bench(BenchArgs),
 }
@@ -113,6 +118,8 @@ pub fn main() -> ExitCode {
         Command::Eval(a) => annotate::eval(&ctx, a),
         Command::Plot(a) => annotate::plot(&ctx, a),
         Command::Run(a) => run::run(&ctx, a),
+        Command::Runs(a) => lineage::runs(&ctx, a),
+        Command::Lineage(a) => lineage::lineage(&ctx, a),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),

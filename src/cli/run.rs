@@ -1,13 +1,19 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
 //! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (KPConv
-//! back-end and 2D front-end, checkpoint under `<warehouse>/models/<pipeline name>/`), eval (per-step AP on
-//! the held-out session).
+//! back-end and 2D front-end, checkpoint under `<warehouse>/models/<stage key>/`), eval
+//! (per-step AP on the held-out session).
+//!
+//! Every stage is keyed (`pipeline::lineage`) and recorded in the `runs` table; a stage whose
+//! key and outputs are unchanged since an earlier run is skipped and says which run it reuses.
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions};
 use crate::pipeline::Pipeline;
-use crate::warehouse::Warehouse;
-use std::path::PathBuf;
+use crate::pipeline::lineage::{self, RunRecord};
+use crate::warehouse::{Table, Warehouse};
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -18,62 +24,252 @@ pub struct Args {
     inbox: Option<PathBuf>,
 }
 
+const ANNOTATE_OUT: [Table; 5] = [Table::Poses, Table::MapPoints, Table::PermanentMap, Table::Labels, Table::AnnotationRuns];
+
+/// Digest of a set of log files: names, sizes and contents (length-prefixed).
+fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
+    let mut h = blake3::Hasher::new();
+    for f in files {
+        let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        h.update(&(name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        let mut fh = blake3::Hasher::new();
+        fh.update_reader(std::fs::File::open(f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?)?;
+        h.update(fh.finalize().as_bytes());
+    }
+    Ok(h.finalize().to_hex()[..16].to_string())
+}
+
+/// Runs stages against one warehouse and records each in `runs`.
+struct Stages<'a> {
+    wh: &'a Warehouse,
+    pipeline: String,
+    history: Vec<RunRecord>,
+    /// What this invocation did, stage by stage, for `--json`.
+    report: Vec<serde_json::Value>,
+    /// Current value of a recorded output: a table's version, the logs' digest, a model folder.
+    logs: Vec<PathBuf>,
+}
+
+enum Done<T> {
+    Ran(T),
+    /// Reused an earlier run (its record).
+    Skipped(Box<RunRecord>),
+}
+
+impl Stages<'_> {
+    fn current(&self, name: &str) -> Option<String> {
+        if let Some(t) = Table::from_name(name) {
+            return self.wh.version(t).ok().map(|v| v.map_or("-".into(), |v| v.to_string()));
+        }
+        match name {
+            "logs" => logs_digest(&self.logs).ok(),
+            "model" => None,
+            _ => None,
+        }
+    }
+
+    /// Runs `body` unless an earlier run with the same key still holds; records the run.
+    fn stage<T: serde::Serialize>(
+        &mut self,
+        stage: &str,
+        params: serde_json::Value,
+        inputs: BTreeMap<String, String>,
+        body: impl FnOnce(&mut RunRecord) -> anyhow::Result<T>,
+    ) -> anyhow::Result<Done<T>> {
+        let mut rec = RunRecord::start(&self.pipeline, stage, params, inputs);
+        let wh = self.wh;
+        let reuse = lineage::reusable(&self.history, stage, &rec.key, |k| match k {
+            "model" => rec_model(wh, &rec),
+            k => self.current(k),
+        })
+        .cloned();
+        if let Some(prev) = reuse {
+            eprintln!("{stage}: skipped: inputs, parameters and code unchanged since run {}", prev.run_id);
+            rec.status = "skipped".into();
+            rec.outputs = prev.outputs.clone();
+            rec.detail = json!({ "same_as": prev.run_id });
+            lineage::record(self.wh, &rec)?;
+            self.report.push(json!({ "stage": stage, "status": "skipped", "run_id": rec.run_id, "same_as": prev.run_id, "key": rec.key }));
+            self.history.push(rec);
+            return Ok(Done::Skipped(Box::new(prev)));
+        }
+        let t0 = std::time::Instant::now();
+        let out = body(&mut rec);
+        rec.seconds = t0.elapsed().as_secs_f64();
+        match out {
+            Ok(v) => {
+                if rec.detail.is_null() {
+                    rec.detail = serde_json::to_value(&v)?;
+                }
+                lineage::record(self.wh, &rec)?;
+                self.report.push(json!({ "stage": stage, "status": rec.status, "run_id": rec.run_id, "key": rec.key, "result": v }));
+                self.history.push(rec);
+                Ok(Done::Ran(v))
+            }
+            Err(e) => {
+                rec.status = "failed".into();
+                rec.detail = json!({ "error": format!("{e:#}") });
+                // The failure is recorded when the warehouse still takes writes; the error
+                // that stopped the stage is the one reported either way.
+                let _ = lineage::record(self.wh, &rec);
+                Err(e)
+            }
+        }
+    }
+}
+
+/// The model folder a train run recorded, if its checkpoint is still there.
+fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
+    let name = &rec.key[..16];
+    wh.root().join("models").join(name).join("checkpoint.safetensors").exists().then(|| name.to_string())
+}
+
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
-    let mut stages = Vec::new();
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let mut st = Stages { wh: &wh, pipeline: p.name.clone(), history: lineage::runs(&wh)?, report: vec![], logs: vec![] };
     let inputs = match (&a.inbox, &p.simulate) {
         (Some(inbox), _) => vec![inbox.clone()],
         (None, Some(sim)) => {
-            let pb = super::bar(sim.sessions as u64, "simulate");
-            let r = crate::sim::run(sim, &p.logs, &|d, _| pb.set_position(d as u64))?;
-            pb.finish_and_clear();
-            eprintln!("simulate: {} sessions, {} frames in {:.1} s", r.files.len(), r.frames, r.seconds);
-            stages.push(serde_json::json!({ "stage": "simulate", "result": r }));
+            let world = std::fs::read(&sim.world).map_err(|e| anyhow::anyhow!("world {}: {e}", sim.world.display()))?;
+            let params = json!({ "simulate": sim, "logs": p.logs, "world_blake3": blake3::hash(&world).to_hex().to_string() });
+            // The logs' digest is the output: deleting or editing a log reruns the simulation.
+            st.logs = ingest::collect_inputs(std::slice::from_ref(&p.logs));
+            let logs = p.logs.clone();
+            st.stage("simulate", params, BTreeMap::new(), |rec| {
+                let pb = super::bar(sim.sessions as u64, "simulate");
+                let r = crate::sim::run(sim, &logs, &|d, _| pb.set_position(d as u64))?;
+                pb.finish_and_clear();
+                eprintln!("simulate: {} sessions, {} frames in {:.1} s", r.files.len(), r.frames, r.seconds);
+                rec.outputs.insert("logs".into(), logs_digest(&ingest::collect_inputs(std::slice::from_ref(&logs)))?);
+                Ok(r)
+            })?;
             vec![p.logs.clone()]
         }
         (None, None) => anyhow::bail!("{}: no [simulate] section and no --inbox: nothing to ingest", a.pipeline.display()),
     };
     let files = ingest::collect_inputs(&inputs);
-    let wh = Warehouse::open(&ctx.warehouse)?;
-    let pb = super::bar(files.len() as u64, "ingest");
-    let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
-    pb.finish_and_clear();
-    for r in &reports {
-        eprintln!("ingest: {:<8} {:>6} frames {:>9} points  {}", r.status, r.lidar_frames, r.lidar_points, r.path);
-    }
-    let mut lossy = reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
-    stages.push(serde_json::json!({ "stage": "ingest", "inputs": reports }));
-    let ann = crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
-    super::annotate::print_report(&ann);
-    lossy |= !ann.failed.is_empty();
-    stages.push(serde_json::json!({ "stage": "annotate", "result": ann }));
-    let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
-    super::cache::print_report(&cache);
-    stages.push(serde_json::json!({ "stage": "cache", "result": cache }));
-    let model_dir = wh.root().join("models").join(&p.name);
-    match crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &model_dir, &super::annotate::progress()) {
-        // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
-        // the data stages above are kept, training and evaluation are skipped with the reason.
-        Err(crate::train::TrainError::Usage(why)) => {
-            eprintln!("train: skipped: {why}");
-            stages.push(serde_json::json!({ "stage": "train", "skipped": why }));
-        }
-        Err(e) => return Err(e.into()),
-        Ok(tr) => {
-            for e in &tr.epochs {
-                eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
+    st.logs = files.clone();
+    let mut lossy = false;
+    let ingest_in = BTreeMap::from([("logs".to_string(), logs_digest(&files)?)]);
+    let done = st.stage("ingest", json!({ "lidar_topic": null }), ingest_in, |rec| {
+        let pb = super::bar(files.len() as u64, "ingest");
+        let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
+        pb.finish_and_clear();
+        for r in &reports {
+            eprintln!("ingest: {:<8} {:>6} frames {:>9} points  {}", r.status, r.lidar_frames, r.lidar_points, r.path);
+            if r.status != "clean" && r.status != "skipped" {
+                rec.warnings.push(format!("{}: {} {}", r.path, r.status, r.error.clone().unwrap_or_default()));
             }
-            stages.push(serde_json::json!({ "stage": "train", "result": tr }));
-            let val: Vec<String> = crate::annotate::annotated_sessions(&wh)?.into_iter().rev().take(p.train.val_sessions.max(1)).collect();
-            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val)?;
-            for (k, v) in &ev.predictors {
-                eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", v.ap_1s, v.ap_2s, v.ap_tot, v.mse, ev.frames);
-            }
-            stages.push(serde_json::json!({ "stage": "eval", "result": ev }));
         }
+        rec.outputs = lineage::versions(&wh, &Table::INGEST)?;
+        Ok(reports)
+    })?;
+    if let Done::Ran(reports) = &done {
+        lossy |= reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
     }
-    emit(ctx, &serde_json::json!({ "pipeline": p.name, "stages": stages }), || {
-        format!("pipeline {} done; `sogm sessions` lists the warehouse", p.name)
+    let params = json!({ "slam": p.slam, "annotate": p.annotate });
+    let done = st.stage("annotate", params, lineage::versions(&wh, &Table::INGEST)?, |rec| {
+        let ann = crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
+        super::annotate::print_report(&ann);
+        rec.warnings.extend(ann.failed.iter().map(|f| format!("{f:?}")));
+        rec.outputs = lineage::versions(&wh, &ANNOTATE_OUT)?;
+        Ok(ann)
+    })?;
+    if let Done::Ran(ann) = &done {
+        lossy |= !ann.failed.is_empty();
+    }
+    let params = json!({ "slam": p.slam, "sogm": p.sogm });
+    let cache_in = lineage::versions(&wh, &[Table::LidarPoints, Table::Poses, Table::Labels, Table::AnnotationRuns])?;
+    st.stage("cache", params, cache_in, |rec| {
+        let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
+        super::cache::print_report(&cache);
+        rec.outputs = lineage::versions(&wh, &[Table::Frames2d])?;
+        Ok(cache)
+    })?;
+    // The training data: every annotated session but the held-out ones, at these versions.
+    let sessions = crate::annotate::annotated_sessions(&wh)?;
+    // As `train::train` splits them: the last `val_sessions` are held out when there are more;
+    // with a single session it is also the one evaluated (and the report says so by its name).
+    let n_val = p.train.val_sessions.max(1).min(sessions.len());
+    let val_s = &sessions[sessions.len() - n_val..];
+    let train_s = if sessions.len() > p.train.val_sessions { &sessions[..sessions.len() - p.train.val_sessions] } else { &sessions[..] };
+    let data = lineage::versions(&wh, &[Table::Frames2d, Table::Labels, Table::Poses, Table::AnnotationRuns])?;
+    let params = json!({ "train": p.train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
+    let done = st.stage("train", params, data.clone(), |rec| {
+        let name = rec.key[..16].to_string();
+        let dir = wh.root().join("models").join(&name);
+        match crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &dir, &super::annotate::progress()) {
+            // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
+            // the data stages above are kept, training and evaluation are skipped with the reason.
+            Err(crate::train::TrainError::Usage(why)) => {
+                eprintln!("train: skipped: {why}");
+                rec.status = "skipped".into();
+                rec.detail = json!({ "reason": why });
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
+            Ok(tr) => {
+                for e in &tr.epochs {
+                    eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
+                }
+                let weights = std::fs::read(&tr.checkpoint)?;
+                let model_id = blake3::hash(&weights).to_hex()[..16].to_string();
+                write_model_card(&dir, rec, &model_id)?;
+                rec.outputs.insert("model".into(), name);
+                Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))
+            }
+        }
+    })?;
+    let model = match &done {
+        Done::Ran(Some(_)) => st.history.last().and_then(|r| r.outputs.get("model").cloned()),
+        Done::Ran(None) => None,
+        Done::Skipped(prev) => prev.outputs.get("model").cloned(),
+    };
+    if let Some(model) = model {
+        let mut eval_in = data;
+        eval_in.insert("model".into(), model.clone());
+        let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
+        let model_dir = wh.root().join("models").join(&model);
+        let done = st.stage("eval", params, eval_in, |_| {
+            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), val_s)?;
+            Ok(ev)
+        })?;
+        let detail = match &done {
+            Done::Ran(ev) => serde_json::to_value(ev)?,
+            Done::Skipped(prev) => prev.detail.clone(),
+        };
+        print_eval(&detail);
+    }
+    emit(ctx, &json!({ "pipeline": p.name, "stages": st.report }), || {
+        let ran: Vec<&str> = st.report.iter().filter(|s| s["status"] != "skipped").filter_map(|s| s["stage"].as_str()).collect();
+        format!("pipeline {} done: ran {}; `sogm runs` lists every stage run, `sogm sessions` the sessions", p.name, if ran.is_empty() { "nothing new".into() } else { ran.join(", ") })
     });
     Ok(if lossy { Outcome::DataLoss } else { Outcome::Ok })
+}
+
+fn print_eval(ev: &serde_json::Value) {
+    let Some(preds) = ev["predictors"].as_object() else { return };
+    for (k, v) in preds {
+        let f = |n: &str| v[n].as_f64().unwrap_or(f64::NAN);
+        eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", f("ap_1s"), f("ap_2s"), f("ap_tot"), f("mse"), ev["frames"]);
+    }
+}
+
+/// `lineage.json` beside the checkpoint: what the model was trained on and with, so the folder
+/// says where it came from even when copied out of the warehouse.
+fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> anyhow::Result<()> {
+    let card = json!({
+        "model_id": model_id,
+        "run_id": rec.run_id,
+        "stage_key": rec.key,
+        "dataset": rec.inputs,
+        "params": rec.params,
+        "code_version": rec.code_version,
+    });
+    let tmp = dir.join("lineage.json.partial");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&card)?)?;
+    std::fs::rename(&tmp, dir.join("lineage.json"))?;
+    Ok(())
 }

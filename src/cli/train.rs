@@ -42,6 +42,9 @@ pub struct Args {
     mask: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Fine-tune from this model folder's weights instead of a random start.
+    #[arg(long)]
+    init_from: Option<PathBuf>,
     /// Checkpoint folder (resumed when it holds a checkpoint).
     #[arg(long, default_value = "models/latest")]
     out: PathBuf,
@@ -60,7 +63,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "active" => Mask::Active,
         m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
     };
-    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), batch_points: a.batch_points, mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
+    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), batch_points: a.batch_points, init_from: a.init_from.clone(), mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {

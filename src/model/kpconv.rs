@@ -169,51 +169,59 @@ mod tests {
         assert!(g[8].abs() < 1e-9 && g[9].abs() < 1e-9);
     }
 
-    /// The tensor layer against a direct scalar evaluation of the KPConv sum.
+    /// The tensor layer (f32) against a direct float64 evaluation of the KPConv sum on a random
+    /// cloud with random neighbour lists, padding included.
     #[test]
-    fn forward_matches_the_kpconv_sum() {
+    fn forward_matches_a_float64_kpconv_sum_on_random_clouds() {
+        use rand::{Rng, SeedableRng};
         let device = Device::default();
-        let (c_in, c_out, radius, sigma, nk) = (2usize, 3usize, 0.3f32, 0.15f32, 15usize);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (c_in, c_out, radius, sigma, nk) = (3usize, 4usize, 0.3f32, 0.15f32, 15usize);
         let conv = KpConv::new(c_in, c_out, radius, sigma, nk, &device);
-        let support: Vec<[f32; 3]> = (0..6).map(|i| [0.05 * i as f32, 0.03 * (i % 3) as f32, -0.02 * i as f32]).collect();
-        let feats: Vec<[f32; 2]> = (0..6).map(|i| [1.0 + i as f32, 0.5 - 0.1 * i as f32]).collect();
-        let queries = [[0.0f32, 0.0, 0.0], [0.1, 0.05, -0.05]];
-        let k = 4;
-        let nb: Vec<i64> = vec![0, 1, 2, 6, 3, 4, 5, 1];
+        let (ns, nq, k) = (40usize, 12usize, 9usize);
+        let support: Vec<[f32; 3]> = (0..ns).map(|_| [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)]).collect();
+        let feats: Vec<Vec<f32>> = (0..ns).map(|_| (0..c_in).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let queries: Vec<[f32; 3]> = (0..nq).map(|_| [rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1)]).collect();
+        // Random neighbours; about one in five slots is padding (the shadow index ns).
+        let nb: Vec<i64> = (0..nq * k).map(|_| if rng.random_bool(0.2) { ns as i64 } else { rng.random_range(0..ns as i64) }).collect();
         let mut s_flat: Vec<f32> = support.iter().flatten().copied().collect();
         s_flat.extend([1e6, 1e6, 1e6]);
         let mut x_flat: Vec<f32> = feats.iter().flatten().copied().collect();
-        x_flat.extend([0.0, 0.0]);
+        x_flat.extend(std::iter::repeat_n(0.0, c_in));
         let out = conv.forward(
-            Tensor::<2>::from_data(TensorData::new(queries.iter().flatten().copied().collect::<Vec<f32>>(), [2, 3]), &device),
-            Tensor::<2>::from_data(TensorData::new(s_flat, [7, 3]), &device),
-            Tensor::<2>::from_data(TensorData::new(x_flat, [7, 2]), &device),
-            Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [8]), &device),
+            Tensor::<2>::from_data(TensorData::new(queries.iter().flatten().copied().collect::<Vec<f32>>(), [nq, 3]), &device),
+            Tensor::<2>::from_data(TensorData::new(s_flat, [ns + 1, 3]), &device),
+            Tensor::<2>::from_data(TensorData::new(x_flat, [ns + 1, c_in]), &device),
+            Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [nq * k]), &device),
             k,
         );
         let got = out.into_data().try_to_vec::<f32>().unwrap_or_default();
         // Weight of the linear map: [nk * c_in, c_out] as Burn stores it ([d_input, d_output]).
         let w = conv.weights.weight.val().into_data().try_to_vec::<f32>().unwrap_or_default();
-        let kp: Vec<[f32; 3]> = kernel_points(nk).iter().map(|p| p.map(|v| v * radius)).collect();
+        let kp: Vec<[f64; 3]> = kernel_points(nk).iter().map(|p| p.map(|v| v as f64 * radius as f64)).collect();
+        let mut checked = 0;
         for (qi, q) in queries.iter().enumerate() {
             for o in 0..c_out {
-                let mut sum = 0.0f32;
+                let mut sum = 0.0f64;
                 for kk in 0..k {
                     let j = nb[qi * k + kk] as usize;
-                    if j >= support.len() {
+                    if j >= ns {
                         continue;
                     }
-                    let rel = [support[j][0] - q[0], support[j][1] - q[1], support[j][2] - q[2]];
+                    let rel: [f64; 3] = std::array::from_fn(|a| support[j][a] as f64 - q[a] as f64);
                     for (m, p) in kp.iter().enumerate() {
                         let d = ((rel[0] - p[0]).powi(2) + (rel[1] - p[1]).powi(2) + (rel[2] - p[2]).powi(2)).sqrt();
-                        let infl = (1.0 - d / sigma).max(0.0);
+                        let infl = (1.0 - d / sigma as f64).max(0.0);
                         for c in 0..c_in {
-                            sum += infl * feats[j][c] * w[(m * c_in + c) * c_out + o];
+                            sum += infl * feats[j][c] as f64 * w[(m * c_in + c) * c_out + o] as f64;
                         }
                     }
                 }
-                assert!((got[qi * c_out + o] - sum).abs() < 1e-4, "query {qi} out {o}: {} vs {sum}", got[qi * c_out + o]);
+                let g = got[qi * c_out + o] as f64;
+                assert!((g - sum).abs() < 1e-5 + 1e-4 * sum.abs(), "query {qi} out {o}: {g} vs {sum}");
+                checked += (sum != 0.0) as usize;
             }
         }
+        assert!(checked > nq * c_out / 2, "most outputs are non-zero, so the comparison means something");
     }
 }

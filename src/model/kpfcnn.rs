@@ -243,3 +243,66 @@ pub fn cross_entropy_3d(logits: Tensor<2>, c: &CloudTensors) -> Tensor<1> {
     let m = c.target_mask.clone();
     (picked * m.clone()).sum().neg().div(m.sum().add_scalar(1e-6))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    /// Central finite differences of `f` at `x0` against autodiff, on every coordinate.
+    fn check_gradient(x0: &[f32], shape: [usize; 2], f: impl Fn(Tensor<2>) -> Tensor<1>, what: &str) {
+        let device = Device::default().autodiff();
+        let x = Tensor::<2>::from_data(TensorData::new(x0.to_vec(), shape), &device).require_grad();
+        let grads = f(x.clone()).backward();
+        let g = x.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        assert_eq!(g.len(), x0.len(), "{what}: a gradient for every input");
+        let eps = 1e-3f32;
+        for i in 0..x0.len() {
+            let at = |d: f32| {
+                let mut v = x0.to_vec();
+                v[i] += d;
+                f(Tensor::<2>::from_data(TensorData::new(v, shape), &device)).into_scalar::<f32>()
+            };
+            let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+            assert!((fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()), "{what}, input {i}: autodiff {} vs finite difference {fd}", g[i]);
+        }
+    }
+
+    #[test]
+    fn max_pool_projection_gradients_match_finite_differences() {
+        let device = Device::default().autodiff();
+        // 4 points, 2 channels, 3 cells of up to 2 points (index 4 is the shadow row); values
+        // are distinct so every max is away from a tie.
+        let x0: Vec<f32> = vec![0.3, -0.2, 1.1, 0.5, -0.7, 0.15, 0.25, 0.9];
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(vec![0i64, 1, 2, 4, 3, 1], [6]), &device);
+        let r = Tensor::<2>::from_data(TensorData::new(vec![0.4f32, -1.0, 0.7, 0.2, 0.5, -0.3], [3, 2]), &device);
+        check_gradient(&x0, [4, 2], |x| (max_pool(x, idx.clone(), 3, 2) * r.clone()).sum(), "max pool");
+    }
+
+    #[test]
+    fn cross_entropy_3d_gradients_match_finite_differences_and_ignore_masked_points() {
+        let device = Device::default().autodiff();
+        let ints = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [v.len()]), &device);
+        let c = CloudTensors {
+            levels: vec![],
+            features: Tensor::<2>::zeros([3, 3], &device),
+            targets: ints(vec![2, 0, 3]),
+            // The second point is uncertain: ignored.
+            target_mask: Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 0.0, 1.0], [3]), &device),
+            pools_2d: ints(vec![0]),
+            grid: 1,
+            max_2d_pools: 1,
+        };
+        let x0: Vec<f32> = vec![0.2, -0.4, 1.3, 0.1, 2.0, 0.3, -1.0, 0.5, -0.6, 0.8, 0.0, 1.7];
+        check_gradient(&x0, [3, 4], |x| cross_entropy_3d(x, &c), "3D cross-entropy");
+        // The value: mean over the two certain points of -log softmax at their targets.
+        let ce = |row: &[f32], t: usize| {
+            let m = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            let lse = m + row.iter().map(|v| (v - m).exp()).sum::<f32>().ln();
+            lse - row[t]
+        };
+        let want = (ce(&x0[0..4], 2) + ce(&x0[8..12], 3)) / 2.0;
+        let got = cross_entropy_3d(Tensor::<2>::from_data(TensorData::new(x0.clone(), [3, 4]), &device), &c).into_scalar::<f32>();
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+}

@@ -1,8 +1,10 @@
-//! Pipeline files (`pipelines/*.toml`): which stages run, with which settings.
+//! Pipeline files (`pipelines/*.toml`): which stages run, with which settings; `lineage` keys
+//! each stage run and records it in the `runs` table.
 //!
-//! Today a pipeline simulates sessions (unless an inbox of real logs is given), ingests them and
-//! annotates them (SLAM, ray tracing, labels); the later stages (cache, train, eval) and run
-//! lineage are not built yet.
+//! A pipeline simulates sessions (unless an inbox of real logs is given), ingests them,
+//! annotates them (SLAM, ray tracing, labels), builds the 2D cache, trains and evaluates.
+
+pub mod lineage;
 
 use crate::sim::SimConfig;
 use serde::Deserialize;

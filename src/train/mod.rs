@@ -71,6 +71,9 @@ pub struct TrainConfig {
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
     pub seed: u64,
+    /// Fine-tune: start from this model folder's weights (with a fresh optimiser) instead of a
+    /// random initialisation. Ignored when resuming a checkpoint of the run itself.
+    pub init_from: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -92,6 +95,7 @@ impl Default for TrainConfig {
             neg_pos_ratio: 1.0,
             val_sessions: 1,
             seed: 0,
+            init_from: None,
         }
     }
 }
@@ -262,6 +266,14 @@ pub fn train(
         let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
         start = v["epochs_done"].as_u64().unwrap_or(0) as usize;
         resumed = Some(start);
+    } else if let Some(parent) = &cfg.init_from {
+        use burn::store::{ModuleSnapshot, SafetensorsStore};
+        let from = parent.join("checkpoint.safetensors");
+        if !from.exists() {
+            return Err(werr(&from, "no checkpoint to fine-tune from: train that model first, or drop init_from".into()));
+        }
+        let mut store = SafetensorsStore::from_file(&from);
+        net.load_from(&mut store).map_err(|e| werr(&from, format!("{e:?}: was it trained with the same [train.model] settings?")))?;
     }
     let mut optim = SgdConfig::new()
         .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
@@ -331,4 +343,46 @@ pub fn train(
         reports.push(r);
     }
     Ok(TrainReport { epochs: reports, checkpoint: ckpt.display().to_string(), resumed_from_epoch: resumed, samples: all.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The masked future loss under each mask: autodiff against central finite differences
+    /// (the same generator state for every evaluation, so the random negatives do not move).
+    #[test]
+    fn masked_bce_gradients_match_finite_differences() {
+        let device = Device::default().autodiff();
+        let shape = [1, 1, 3, 4];
+        let x0: Vec<f32> = vec![-2.0, -0.3, 0.4, 1.5, -4.0, -1.2, 0.9, -3.0, 2.2, -0.8, -5.0, 0.1];
+        let y = Tensor::<4>::from_data(TensorData::new(vec![0.0f32, 0.0, 0.75, 1.0, 0.0, 0.0, 0.6, 0.0, 0.9, 0.0, 0.0, 0.0], shape), &device);
+        for mask in [Mask::None, Mask::Gt, Mask::Active] {
+            let cfg = TrainConfig { mask, ..TrainConfig::default() };
+            let f = |x: &[f32], grad: bool| {
+                let mut t = Tensor::<4>::from_data(TensorData::new(x.to_vec(), shape), &device);
+                if grad {
+                    t = t.require_grad();
+                }
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+                (masked_bce(t.clone(), y.clone(), &cfg, &mut rng), t)
+            };
+            let (l, t) = f(&x0, true);
+            let grads = l.backward();
+            let g = t.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+            assert_eq!(g.len(), x0.len());
+            let eps = 1e-3f32;
+            for i in 0..x0.len() {
+                let (mut a, mut b) = (x0.clone(), x0.clone());
+                a[i] += eps;
+                b[i] -= eps;
+                let fd = (f(&a, false).0.into_scalar::<f32>() - f(&b, false).0.into_scalar::<f32>()) / (2.0 * eps);
+                assert!((fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()), "{mask:?} pixel {i}: autodiff {} vs finite difference {fd}", g[i]);
+            }
+            // Under the GT mask, pixels outside it (and not drawn as negatives) carry no gradient.
+            if mask == Mask::Gt {
+                assert!(g.iter().filter(|v| v.abs() < 1e-12).count() > 0, "some pixels are masked out");
+            }
+        }
+    }
 }

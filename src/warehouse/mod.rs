@@ -63,6 +63,7 @@ pub enum Table {
     Labels,
     AnnotationRuns,
     Frames2d,
+    Runs,
 }
 
 #[derive(Debug, Deserialize)]
@@ -83,7 +84,7 @@ struct FieldSpec {
 }
 
 impl Table {
-    pub const ALL: [Table; 13] = [
+    pub const ALL: [Table; 14] = [
         Table::Sessions,
         Table::Topics,
         Table::LidarFrames,
@@ -97,6 +98,7 @@ impl Table {
         Table::Labels,
         Table::AnnotationRuns,
         Table::Frames2d,
+        Table::Runs,
     ];
     /// Tables written by `ingest`, one session per commit.
     pub const INGEST: [Table; 7] =
@@ -117,7 +119,13 @@ impl Table {
             Table::Labels => "labels",
             Table::AnnotationRuns => "annotation_runs",
             Table::Frames2d => "frames_2d",
+            Table::Runs => "runs",
         }
+    }
+
+    /// The table of a name as `name()` spells it.
+    pub fn from_name(name: &str) -> Option<Table> {
+        Table::ALL.into_iter().find(|t| t.name() == name)
     }
 
     fn declaration(self) -> &'static str {
@@ -135,6 +143,7 @@ impl Table {
             Table::Labels => include_str!("../../schemas/labels.json"),
             Table::AnnotationRuns => include_str!("../../schemas/annotation_runs.json"),
             Table::Frames2d => include_str!("../../schemas/frames_2d.json"),
+            Table::Runs => include_str!("../../schemas/runs.json"),
         }
     }
 
@@ -488,7 +497,10 @@ mod tests {
             assert!(!s.fields().is_empty(), "{}", t.name());
             assert!(s.fields().iter().all(|f| f.data_type() != &DataType::Null), "{}: unknown type", t.name());
             assert_eq!(s.metadata().get("sogm.table").map(String::as_str), Some(t.name()));
-            assert_eq!(s.field(0).name(), "session_id");
+            // Every table is per session but the stage runs, which span sessions.
+            if t != Table::Runs {
+                assert_eq!(s.field(0).name(), "session_id");
+            }
             assert!(t.schema_version() >= 1);
         }
     }

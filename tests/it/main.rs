@@ -2,6 +2,7 @@
 
 mod annotate;
 mod ingest;
+mod pipeline;
 mod sim;
 mod sogm;
 mod train;

@@ -33,8 +33,15 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     assert!((ev.predictors["true_future"].ap_tot - 100.0).abs() < 1e-9);
     assert!(ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite());
     // Same seed, fresh folder: the same first-epoch loss.
-    let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
+    let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg.clone() }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
     assert!((again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0), "{} vs {}", again.epochs[0].loss, r.epochs[0].loss);
+    // Fine-tuning starts from the trained weights: its first epoch is below a fresh start's.
+    let tune = TrainConfig { epochs: 1, init_from: Some(out.clone()), ..cfg.clone() };
+    let ft = train::train(&wh, &slam, &sc, &tune, &dir.path().join("tuned"), &|_, _, _| {}).expect("fine-tune");
+    assert!(ft.epochs[0].loss < again.epochs[0].loss, "fine-tuned {} vs fresh {}", ft.epochs[0].loss, again.epochs[0].loss);
+    let missing = TrainConfig { epochs: 1, init_from: Some(dir.path().join("nothing")), ..cfg };
+    let err = train::train(&wh, &slam, &sc, &missing, &dir.path().join("x"), &|_, _, _| {}).expect_err("no parent model");
+    assert!(err.to_string().contains("fine-tune"), "{err}");
 }
 
 #[test]

@@ -1,0 +1,302 @@
+//! Stage keys and the `runs` table: what every pipeline stage read, wrote and was run with.
+//!
+//! A stage run is keyed by BLAKE3 over a length-prefixed encoding of the stage name, the code
+//! version (crate version and git commit), the resolved parameters (canonical JSON) and the
+//! exact versions of its inputs. `sogm run` skips a stage whose key matches an earlier run that
+//! ran, as long as the outputs that run recorded are still the current ones (nobody rewrote them
+//! since). Each run is one row of `runs`, committed when the stage ends, so a killed stage
+//! leaves no row and reruns.
+
+use crate::warehouse::{Table, Warehouse, WarehouseError, column};
+use arrow::array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LineageError {
+    #[error(transparent)]
+    Warehouse(#[from] WarehouseError),
+    #[error("table runs: {0}")]
+    Corrupt(String),
+    #[error("{0}")]
+    NotFound(String),
+}
+
+/// The crate version and the git commit it was built from.
+pub fn code_version() -> String {
+    format!("{}+{}", env!("CARGO_PKG_VERSION"), git_commit())
+}
+
+pub fn git_commit() -> &'static str {
+    env!("SOGM_GIT_COMMIT")
+}
+
+/// Stage key: BLAKE3 (hex) over the length-prefixed stage, code version, parameters and inputs.
+pub fn stage_key(stage: &str, params: &serde_json::Value, inputs: &BTreeMap<String, String>) -> String {
+    let mut h = blake3::Hasher::new();
+    let mut part = |b: &[u8]| {
+        h.update(&(b.len() as u64).to_le_bytes());
+        h.update(b);
+    };
+    part(b"sogm-stage-key/1");
+    part(stage.as_bytes());
+    part(code_version().as_bytes());
+    part(canonical(params).as_bytes());
+    part(&(inputs.len() as u64).to_le_bytes());
+    for (k, v) in inputs {
+        part(k.as_bytes());
+        part(v.as_bytes());
+    }
+    h.finalize().to_hex().to_string()
+}
+
+/// JSON with object keys sorted at every depth, so equal parameters give equal bytes.
+fn canonical(v: &serde_json::Value) -> String {
+    fn sort(v: &serde_json::Value) -> serde_json::Value {
+        match v {
+            serde_json::Value::Object(m) => {
+                let sorted: BTreeMap<&String, serde_json::Value> = m.iter().map(|(k, v)| (k, sort(v))).collect();
+                serde_json::Value::Object(sorted.into_iter().map(|(k, v)| (k.clone(), v)).collect())
+            }
+            serde_json::Value::Array(a) => serde_json::Value::Array(a.iter().map(sort).collect()),
+            x => x.clone(),
+        }
+    }
+    sort(v).to_string()
+}
+
+/// Current versions of `tables` as lineage inputs or outputs ("-" for a table never written).
+pub fn versions(wh: &Warehouse, tables: &[Table]) -> Result<BTreeMap<String, String>, LineageError> {
+    let mut m = BTreeMap::new();
+    for t in tables {
+        m.insert(t.name().to_string(), wh.version(*t)?.map_or("-".into(), |v| v.to_string()));
+    }
+    Ok(m)
+}
+
+/// One row of `runs`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunRecord {
+    pub run_id: String,
+    pub pipeline: String,
+    pub stage: String,
+    pub key: String,
+    /// "ran", "skipped" (same key as `detail.same_as`) or "failed".
+    pub status: String,
+    pub started_unix_ms: i64,
+    pub seconds: f64,
+    pub params: serde_json::Value,
+    pub inputs: BTreeMap<String, String>,
+    pub outputs: BTreeMap<String, String>,
+    pub code_version: String,
+    pub git_commit: String,
+    pub warnings: Vec<String>,
+    pub detail: serde_json::Value,
+}
+
+impl RunRecord {
+    /// A record for a stage starting now.
+    pub fn start(pipeline: &str, stage: &str, params: serde_json::Value, inputs: BTreeMap<String, String>) -> RunRecord {
+        let key = stage_key(stage, &params, &inputs);
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0);
+        RunRecord {
+            run_id: format!("{stage}-{}-{now}", &key[..8]),
+            pipeline: pipeline.into(),
+            stage: stage.into(),
+            key,
+            status: "ran".into(),
+            started_unix_ms: now,
+            seconds: 0.0,
+            params,
+            inputs,
+            outputs: BTreeMap::new(),
+            code_version: code_version(),
+            git_commit: git_commit().into(),
+            warnings: vec![],
+            detail: serde_json::Value::Null,
+        }
+    }
+}
+
+/// Appends `r` to `runs` (one Delta commit).
+pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
+    let t = Table::Runs;
+    let s = |v: &str| Arc::new(StringArray::from(vec![v.to_string()])) as ArrayRef;
+    let j = |v: &dyn erased::Json| Arc::new(StringArray::from(vec![v.json()])) as ArrayRef;
+    let cols: Vec<ArrayRef> = vec![
+        s(&r.run_id),
+        s(&r.pipeline),
+        s(&r.stage),
+        s(&r.key),
+        s(&r.status),
+        Arc::new(Int64Array::from(vec![r.started_unix_ms])),
+        Arc::new(Float64Array::from(vec![r.seconds])),
+        j(&r.params),
+        j(&r.inputs),
+        j(&r.outputs),
+        s(&r.code_version),
+        s(&r.git_commit),
+        j(&r.warnings),
+        j(&r.detail),
+    ];
+    let b = RecordBatch::try_new(t.file_schema(), cols).map_err(|e| LineageError::Corrupt(e.to_string()))?;
+    let staged = wh.stage(t, "runs", &r.run_id, 0, &mut std::iter::once(b))?;
+    wh.commit(t, &[staged], &[])?;
+    Ok(())
+}
+
+mod erased {
+    /// Serialises the JSON columns; every value here is plain data, so this cannot fail.
+    pub trait Json {
+        fn json(&self) -> String;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> String {
+            serde_json::to_string(self).unwrap_or_default()
+        }
+    }
+}
+
+/// Every run, in commit order.
+pub fn runs(wh: &Warehouse) -> Result<Vec<RunRecord>, LineageError> {
+    let t = Table::Runs;
+    if wh.version(t)?.is_none() {
+        return Ok(vec![]);
+    }
+    let bad = |c: &str, e: serde_json::Error| LineageError::Corrupt(format!("column {c}: {e}"));
+    let mut out = Vec::new();
+    for b in wh.read(t, None)? {
+        let st = |n: &str| column::<StringArray>(t, &b, n);
+        let (id, pl, stage, key, status) = (st("run_id")?, st("pipeline")?, st("stage")?, st("key")?, st("status")?);
+        let (params, inputs, outputs, code, git, warn, detail) =
+            (st("params")?, st("inputs")?, st("outputs")?, st("code_version")?, st("git_commit")?, st("warnings")?, st("detail")?);
+        let started = column::<Int64Array>(t, &b, "started_unix_ms")?;
+        let secs = column::<Float64Array>(t, &b, "seconds")?;
+        for i in 0..b.num_rows() {
+            out.push(RunRecord {
+                run_id: id.value(i).into(),
+                pipeline: pl.value(i).into(),
+                stage: stage.value(i).into(),
+                key: key.value(i).into(),
+                status: status.value(i).into(),
+                started_unix_ms: started.value(i),
+                seconds: secs.value(i),
+                params: serde_json::from_str(params.value(i)).map_err(|e| bad("params", e))?,
+                inputs: serde_json::from_str(inputs.value(i)).map_err(|e| bad("inputs", e))?,
+                outputs: serde_json::from_str(outputs.value(i)).map_err(|e| bad("outputs", e))?,
+                code_version: code.value(i).into(),
+                git_commit: git.value(i).into(),
+                warnings: serde_json::from_str(warn.value(i)).map_err(|e| bad("warnings", e))?,
+                detail: serde_json::from_str(detail.value(i)).map_err(|e| bad("detail", e))?,
+            });
+        }
+    }
+    // Files come back in path order; the start time (then the id) restores commit order.
+    out.sort_by(|a, b| a.started_unix_ms.cmp(&b.started_unix_ms).then(a.run_id.cmp(&b.run_id)));
+    Ok(out)
+}
+
+/// The latest run of `stage` with `key` that ran, if its outputs are still current: `current`
+/// maps each recorded output to its value now.
+pub fn reusable<'a>(all: &'a [RunRecord], stage: &str, key: &str, current: impl Fn(&str) -> Option<String>) -> Option<&'a RunRecord> {
+    all.iter()
+        .rev()
+        .find(|r| r.stage == stage && r.key == key && r.status == "ran")
+        .filter(|r| r.outputs.iter().all(|(k, v)| current(k).as_deref() == Some(v.as_str())))
+}
+
+/// The lineage of a target (`table@version`, a model folder name or a run id) as a graph:
+/// the run that produced it, then, for each of its inputs, the run that produced that, and so on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Lineage {
+    /// (artifact, producing run id or None when it was written outside a pipeline run).
+    pub nodes: Vec<(String, Option<String>)>,
+    pub runs: Vec<RunRecord>,
+    /// (input artifact, run that read it).
+    pub edges: Vec<(String, String)>,
+}
+
+pub fn lineage(wh: &Warehouse, target: &str) -> Result<Lineage, LineageError> {
+    let all: Vec<RunRecord> = runs(wh)?.into_iter().filter(|r| r.status == "ran").collect();
+    let producer = |artifact: &str| -> Option<&RunRecord> {
+        let (name, ver) = artifact.split_once('@')?;
+        all.iter().rev().find(|r| r.outputs.get(name).map(String::as_str) == Some(ver))
+    };
+    let root = if let Some(r) = all.iter().find(|r| r.run_id == target) {
+        r.clone()
+    } else if target.contains('@') {
+        producer(target).cloned().ok_or_else(|| LineageError::NotFound(format!("no pipeline run wrote {target} (see `sogm runs`)")))?
+    } else {
+        producer(&format!("model@{target}"))
+            .cloned()
+            .ok_or_else(|| LineageError::NotFound(format!("{target:?} is neither a run id, a table@version nor a model of a pipeline run (see `sogm runs`)")))?
+    };
+    let mut out = Lineage { nodes: vec![], runs: vec![], edges: vec![] };
+    let mut todo = vec![root];
+    let mut seen = std::collections::BTreeSet::new();
+    while let Some(r) = todo.pop() {
+        if !seen.insert(r.run_id.clone()) {
+            continue;
+        }
+        for (name, ver) in &r.inputs {
+            let art = format!("{name}@{ver}");
+            out.edges.push((art.clone(), r.run_id.clone()));
+            let p = producer(&art).filter(|p| p.run_id != r.run_id);
+            if !out.nodes.iter().any(|n| n.0 == art) {
+                out.nodes.push((art, p.map(|p| p.run_id.clone())));
+            }
+            if let Some(p) = p {
+                todo.push(p.clone());
+            }
+        }
+        out.runs.push(r);
+    }
+    Ok(out)
+}
+
+impl Lineage {
+    /// The graph in Graphviz DOT: runs are boxes, artifacts ellipses.
+    pub fn dot(&self) -> String {
+        let q = |s: &str| format!("\"{}\"", s.replace('"', "'"));
+        let mut s = String::from("digraph lineage {\n  rankdir=LR;\n");
+        for r in &self.runs {
+            s += &format!("  {} [shape=box label={}];\n", q(&r.run_id), q(&format!("{}\\n{}", r.stage, &r.key[..12])));
+            for (name, ver) in &r.outputs {
+                s += &format!("  {} -> {};\n", q(&r.run_id), q(&format!("{name}@{ver}")));
+            }
+        }
+        for (art, run) in &self.edges {
+            s += &format!("  {} -> {};\n", q(art), q(run));
+        }
+        s + "}\n"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_are_injective_over_their_parts_and_ignore_key_order() {
+        let p = serde_json::json!({ "a": 1, "b": { "y": 2, "x": [1, 2] } });
+        let q = serde_json::json!({ "b": { "x": [1, 2], "y": 2 }, "a": 1 });
+        let i = |v: &[(&str, &str)]| v.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect::<BTreeMap<_, _>>();
+        let k = stage_key("cache", &p, &i(&[("labels", "3")]));
+        assert_eq!(k, stage_key("cache", &q, &i(&[("labels", "3")])), "parameter key order does not matter");
+        assert_ne!(k, stage_key("cache", &p, &i(&[("labels", "4")])), "an input version does");
+        assert_ne!(k, stage_key("train", &p, &i(&[("labels", "3")])), "so does the stage");
+        // Concatenation would make these two equal; the length prefixes keep them apart.
+        assert_ne!(stage_key("s", &p, &i(&[("ab", "c")])), stage_key("s", &p, &i(&[("a", "bc")])));
+    }
+
+    #[test]
+    fn a_run_is_reusable_only_while_its_outputs_are_current() {
+        let mut r = RunRecord::start("p", "cache", serde_json::json!({}), BTreeMap::new());
+        r.outputs.insert("frames_2d".into(), "4".into());
+        let all = vec![r.clone()];
+        assert!(reusable(&all, "cache", &r.key, |_| Some("4".into())).is_some());
+        assert!(reusable(&all, "cache", &r.key, |_| Some("5".into())).is_none(), "someone rewrote the output");
+        assert!(reusable(&all, "cache", "other", |_| Some("4".into())).is_none());
+    }
+}

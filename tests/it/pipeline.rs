@@ -1,0 +1,70 @@
+//! Pipeline stages, their keys and the `runs` table, through the `sogm` binary.
+
+use crate::util;
+use serde_json::Value;
+use std::path::Path;
+
+fn sogm(wh: &Path, args: &[&str]) -> Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm")).arg("--json").arg("--warehouse").arg(wh).args(args).output().expect("run sogm");
+    assert!(out.status.success(), "sogm {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("one JSON value on stdout")
+}
+
+fn statuses(run: &Value) -> Vec<(String, String)> {
+    run["stages"].as_array().expect("stages").iter().map(|s| (s["stage"].as_str().unwrap_or("").to_string(), s["status"].as_str().unwrap_or("").to_string())).collect()
+}
+
+#[test]
+fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    let pipeline = dir.path().join("p.toml");
+    let world = util::repo().join("pipelines/worlds/office.toml");
+    let text = format!(
+        "name = \"t\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 10\nduration_s = 7.0\nseed = 3\nsessions = 2\n\
+         [train]\nepochs = 1\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n",
+        dir.path().join("logs"),
+        world
+    );
+    std::fs::write(&pipeline, text).expect("write pipeline");
+    let p = pipeline.to_str().expect("utf8 path");
+
+    let first = sogm(&wh, &["run", p]);
+    let all_ran: Vec<(String, String)> = ["simulate", "ingest", "annotate", "cache", "train", "eval"].iter().map(|s| (s.to_string(), "ran".to_string())).collect();
+    assert_eq!(statuses(&first), all_ran, "a fresh warehouse runs every stage");
+
+    let again = sogm(&wh, &["run", p]);
+    assert!(statuses(&again).iter().all(|(_, st)| st == "skipped"), "nothing changed, nothing reruns: {:?}", statuses(&again));
+    // A skipped stage names the run it reuses, which has the same key.
+    let runs = sogm(&wh, &["runs"]);
+    let runs = runs.as_array().expect("runs");
+    for s in again["stages"].as_array().expect("stages") {
+        let same = runs.iter().find(|r| r["run_id"] == s["same_as"]).expect("the reused run is recorded");
+        assert_eq!(same["key"], s["key"]);
+    }
+
+    // One new session through an inbox: every stage after ingest depends on it.
+    let inbox = dir.path().join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    util::write_session(&util::short_config(11, 7.0), &inbox);
+    let third = sogm(&wh, &["run", p, "--inbox", inbox.to_str().expect("utf8")]);
+    let ran: Vec<String> = statuses(&third).into_iter().filter(|(_, st)| st == "ran").map(|(s, _)| s).collect();
+    assert_eq!(ran, ["ingest", "annotate", "cache", "train", "eval"]);
+    let sessions = sogm(&wh, &["sessions"]);
+    assert_eq!(sessions.as_array().map(Vec::len), Some(3));
+
+    // The new model's lineage reaches back through the stages that made its data.
+    let train = third["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "train").expect("train").clone();
+    let model = train["result"]["model"].as_str().expect("model folder").to_string();
+    assert!(wh.join("models").join(&model).join("lineage.json").exists(), "the model folder says where it came from");
+    let dot = dir.path().join("l.dot");
+    let g = sogm(&wh, &["lineage", &model, "--dot", dot.to_str().expect("utf8")]);
+    let stages: Vec<&str> = g["runs"].as_array().expect("runs").iter().filter_map(|r| r["stage"].as_str()).collect();
+    for s in ["train", "cache", "annotate", "ingest"] {
+        assert!(stages.contains(&s), "lineage of the model includes {s}: {stages:?}");
+    }
+    let labels_read = g["runs"].as_array().expect("runs").iter().find(|r| r["stage"] == "train").expect("train")["inputs"]["labels"].clone();
+    let annotate = g["runs"].as_array().expect("runs").iter().find(|r| r["stage"] == "annotate").expect("annotate");
+    assert_eq!(annotate["outputs"]["labels"], labels_read, "the annotate run in the lineage wrote the labels version training read");
+    assert!(std::fs::read_to_string(&dot).expect("dot").starts_with("digraph lineage"));
+}
