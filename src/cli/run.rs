@@ -47,7 +47,7 @@ struct Stages<'a> {
     history: Vec<RunRecord>,
     /// What this invocation did, stage by stage, for `--json`.
     report: Vec<serde_json::Value>,
-    /// Current value of a recorded output: a table's version, the logs' digest, a model folder.
+    /// The log files whose digest is the simulate stage's output and the ingest stage's input.
     logs: Vec<PathBuf>,
 }
 
@@ -58,15 +58,13 @@ enum Done<T> {
 }
 
 impl Stages<'_> {
+    /// The current value of a recorded output: a table's version or the logs' digest (model
+    /// folders are checked by `rec_model`).
     fn current(&self, name: &str) -> Option<String> {
         if let Some(t) = Table::from_name(name) {
             return self.wh.version(t).ok().map(|v| v.map_or("-".into(), |v| v.to_string()));
         }
-        match name {
-            "logs" => logs_digest(&self.logs).ok(),
-            "model" => None,
-            _ => None,
-        }
+        (name == "logs").then(|| logs_digest(&self.logs).ok()).flatten()
     }
 
     /// Runs `body` unless an earlier run with the same key still holds; records the run.

@@ -211,8 +211,8 @@ impl DenseGrid {
 
     /// Nearest point of `pts` to every query (ties by index), exact: a point outside a query's
     /// 27-cell stencil is at least a cell away, so a candidate nearer than a cell settles it;
-    /// otherwise every point is searched (never seen: coarse points lie within a cell
-    /// diagonal of their fine points, under the 2.5-cell radius this grid is built at).
+    /// otherwise every point is searched. On a grid at the coarse spacing that fallback needs a
+    /// fine point with no coarse point within one spacing; it never happened in 40 samples.
     fn nearest_lists(&self, pts: &[[f32; 3]], queries: &[[f32; 3]]) -> Vec<u32> {
         let mut out = vec![pts.len() as u32; queries.len()];
         if pts.is_empty() {

@@ -83,3 +83,55 @@ fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     }
     assert!(last_v < first_v, "3D cross-entropy goes down on the sample: {first_v} -> {last_v}");
 }
+
+/// Binary entropy averaged over a tensor: the floor BCE cannot go under with soft targets.
+fn entropy(t: &burn::tensor::Tensor<4>) -> f64 {
+    let v = t.clone().into_data().try_to_vec::<f32>().unwrap_or_default();
+    let h = |y: f64| if y <= 0.0 || y >= 1.0 { 0.0 } else { -(y * y.ln() + (1.0 - y) * (1.0 - y).ln()) };
+    v.iter().map(|&y| h(y as f64)).sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Overfitting two samples with the cpu preset (2-2-1, width 16, KPConv back-end on): the loss
+/// above its floor (the targets' own entropy, since the SOGM targets are soft, in [0.5, 1])
+/// falls by at least 90% within 150 steps. Adam at 2e-3 rather than the reference's SGD keeps
+/// the step count small; it measured 49.4 -> 4.8 in 60 steps.
+#[test]
+fn the_3d_2d_network_overfits_two_samples() {
+    use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+    use sogm::model::SogmNet;
+    use sogm::model::kpfcnn::CloudTensors;
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = annotated_warehouse(&short_config(51, 6.0), dir.path());
+    let slam = SlamConfig::default();
+    // A 3 m crop keeps each step short; the network and losses are the full ones.
+    let sc = SogmConfig { in_radius_m: 3.0, ..SogmConfig::default() };
+    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
+    let valid = src.valid(&sc);
+    let samples: Vec<_> = [valid[0], valid[valid.len() / 2]].iter().map(|&k| src.sample(k, &sc, 0, &limits, false)).collect();
+    let cfg = TrainConfig { mask: train::Mask::None, ..TrainConfig::default() };
+    assert_eq!(cfg.model, sogm::model::ModelConfig::preset("2-2-1", "cpu").expect("preset"));
+    let device = burn::tensor::Device::default().autodiff();
+    device.seed(7);
+    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    let b = train::batch(&samples, &device);
+    let clouds: Vec<CloudTensors> = samples.iter().map(|s| CloudTensors::new(s, &device)).collect();
+    let floor = entropy(&b.gt0) + entropy(&b.merged) + cfg.prop_weight * b.future.iter().map(entropy).sum::<f64>() / b.future.len() as f64;
+    let mut optim = AdamConfig::new().init();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    let mut excess = Vec::new();
+    for _ in 0..150 {
+        let (l, _, _, _) = train::loss(&net, &b, &clouds, &cfg, &mut rng);
+        excess.push(l.clone().into_scalar::<f64>() - floor);
+        if excess.last().copied().unwrap_or(f64::MAX) <= 0.1 * excess[0] {
+            break;
+        }
+        let grads = GradientsParams::from_grads(l.backward(), &net);
+        net = optim.step(2e-3, net, grads);
+    }
+    let (first, last) = (excess[0], excess[excess.len() - 1]);
+    eprintln!("overfit: loss above its floor {floor:.4}: {first:.4} -> {last:.4} in {} steps", excess.len());
+    assert!(first > 0.0 && last <= 0.1 * first, "loss above its floor {floor:.3}: {first:.3} -> {last:.3} in {} steps", excess.len());
+}
