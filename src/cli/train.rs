@@ -67,17 +67,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {
-        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr);
+        let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
+        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr);
     }
-    // Validation on the held-out sessions (the last `val_sessions` annotated ones).
-    let sessions = crate::annotate::annotated_sessions(&wh)?;
-    let val: Vec<String> = if sessions.len() > cfg.val_sessions { sessions[sessions.len() - cfg.val_sessions..].to_vec() } else { vec![] };
-    let val_ap_tot = if val.is_empty() {
-        None
-    } else {
-        let ev = crate::eval::sogm::evaluate(&wh, &slam, &sc, Some(&a.out), &val)?;
-        ev.predictors.get("model").map(|m| m.ap_tot)
-    };
+    // Validation ran after every epoch on the held-out sessions (the last `val_sessions`).
+    let val_ap_tot = r.epochs.last().and_then(|e| e.val_ap_tot);
     let bytes = std::fs::read(&r.checkpoint)?;
     let model_id = blake3::hash(&bytes).to_hex()[..16].to_string();
     let v = serde_json::json!({
@@ -85,7 +79,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "epochs": r.epochs,
         "samples_per_s": r.epochs.last().map(|e| e.samples_per_s),
         "val_ap_tot": val_ap_tot,
-        "val_sessions": val,
+        "val_sessions": r.val_sessions,
         "checkpoint": r.checkpoint,
         "resumed_from_epoch": r.resumed_from_epoch,
     });

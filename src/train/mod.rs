@@ -31,6 +31,8 @@ pub enum TrainError {
     Checkpoint { path: String, msg: String },
     #[error("{0}")]
     Usage(String),
+    #[error("validation on the held-out sessions: {0}")]
+    Validation(String),
 }
 
 /// Loss masks of the future steps (reference `loss2D_version` 0, 1, 2).
@@ -109,6 +111,8 @@ pub struct EpochReport {
     pub loss_3d: f64,
     pub samples_per_s: f64,
     pub lr: f64,
+    /// Dynamic AP_tot of this epoch's checkpoint on the held-out sessions (none held out: None).
+    pub val_ap_tot: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -117,6 +121,8 @@ pub struct TrainReport {
     pub checkpoint: String,
     pub resumed_from_epoch: Option<usize>,
     pub samples: usize,
+    /// The held-out sessions validated on after each epoch.
+    pub val_sessions: Vec<String>,
 }
 
 /// A batch of samples as tensors: input [B, C, G, G], t = 0 GT [B, 3, G, G], merged GT, and the
@@ -235,8 +241,9 @@ pub fn train(
     if sessions.is_empty() {
         return Err(TrainError::Usage("no annotated session: run `sogm annotate` and `sogm cache` first".into()));
     }
+    let mut val = Vec::new();
     if sessions.len() > cfg.val_sessions {
-        sessions.truncate(sessions.len() - cfg.val_sessions);
+        val = sessions.split_off(sessions.len() - cfg.val_sessions);
     }
     let sources: Vec<SampleSource> = sessions.iter().map(|s| SampleSource::load(wh, s, slam_cfg)).collect::<Result<_, _>>()?;
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
@@ -327,6 +334,7 @@ pub fn train(
             loss_3d: sum_3 / steps.max(1) as f64,
             samples_per_s: served as f64 / secs.max(1e-9),
             lr,
+            val_ap_tot: None,
         };
         // Atomic checkpoint: write beside, then rename over.
         {
@@ -340,9 +348,15 @@ pub fn train(
             std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
             std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
         }
+        // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
+        let mut r = r;
+        if !val.is_empty() {
+            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), &val).map_err(|e| TrainError::Validation(e.to_string()))?;
+            r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
+        }
         reports.push(r);
     }
-    Ok(TrainReport { epochs: reports, checkpoint: ckpt.display().to_string(), resumed_from_epoch: resumed, samples: all.len() })
+    Ok(TrainReport { epochs: reports, checkpoint: ckpt.display().to_string(), resumed_from_epoch: resumed, samples: all.len(), val_sessions: val })
 }
 
 #[cfg(test)]

@@ -56,6 +56,8 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     // The new model's lineage reaches back through the stages that made its data.
     let train = third["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "train").expect("train").clone();
     let model = train["result"]["model"].as_str().expect("model folder").to_string();
+    let eval = third["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "eval").expect("eval").clone();
+    assert_eq!(train["result"]["train"]["epochs"][0]["val_ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"], "validation after the epoch scores the model as eval does: {eval}");
     assert!(wh.join("models").join(&model).join("lineage.json").exists(), "the model folder says where it came from");
     let dot = dir.path().join("l.dot");
     let g = sogm(&wh, &["lineage", &model, "--dot", dot.to_str().expect("utf8")]);
