@@ -47,8 +47,10 @@ struct Stages<'a> {
     history: Vec<RunRecord>,
     /// What this invocation did, stage by stage, for `--json`.
     report: Vec<serde_json::Value>,
-    /// The log files whose digest is the simulate stage's output and the ingest stage's input.
+    /// The log files whose digest is the simulate stage's output and the ingest stage's input,
+    /// and that digest once computed (hashing the logs is most of a run that skips everything).
     logs: Vec<PathBuf>,
+    digest: std::cell::OnceCell<String>,
 }
 
 enum Done<T> {
@@ -64,7 +66,23 @@ impl Stages<'_> {
         if let Some(t) = Table::from_name(name) {
             return self.wh.version(t).ok().map(|v| v.map_or("-".into(), |v| v.to_string()));
         }
-        (name == "logs").then(|| logs_digest(&self.logs).ok()).flatten()
+        (name == "logs").then(|| self.logs_digest().ok()).flatten()
+    }
+
+    /// The logs from here on; a different list is hashed again.
+    fn set_logs(&mut self, files: Vec<PathBuf>) {
+        if files != self.logs {
+            self.logs = files;
+            self.digest = Default::default();
+        }
+    }
+
+    fn logs_digest(&self) -> anyhow::Result<String> {
+        if let Some(d) = self.digest.get() {
+            return Ok(d.clone());
+        }
+        let d = logs_digest(&self.logs)?;
+        Ok(self.digest.get_or_init(|| d).clone())
     }
 
     /// Runs `body` unless an earlier run with the same key still holds; records the run.
@@ -126,16 +144,16 @@ fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let mut st = Stages { wh: &wh, pipeline: p.name.clone(), history: lineage::runs(&wh)?, report: vec![], logs: vec![] };
+    let mut st = Stages { wh: &wh, pipeline: p.name.clone(), history: lineage::runs(&wh)?, report: vec![], logs: vec![], digest: Default::default() };
     let inputs = match (&a.inbox, &p.simulate) {
         (Some(inbox), _) => vec![inbox.clone()],
         (None, Some(sim)) => {
             let world = std::fs::read(&sim.world).map_err(|e| anyhow::anyhow!("world {}: {e}", sim.world.display()))?;
             let params = json!({ "simulate": sim, "logs": p.logs, "world_blake3": blake3::hash(&world).to_hex().to_string() });
             // The logs' digest is the output: deleting or editing a log reruns the simulation.
-            st.logs = ingest::collect_inputs(std::slice::from_ref(&p.logs));
+            st.set_logs(ingest::collect_inputs(std::slice::from_ref(&p.logs)));
             let logs = p.logs.clone();
-            st.stage("simulate", params, BTreeMap::new(), |rec| {
+            let ran = st.stage("simulate", params, BTreeMap::new(), |rec| {
                 let pb = super::bar(sim.sessions as u64, "simulate");
                 let r = crate::sim::run(sim, &logs, &|d, _| pb.set_position(d as u64))?;
                 pb.finish_and_clear();
@@ -143,14 +161,18 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
                 rec.outputs.insert("logs".into(), logs_digest(&ingest::collect_inputs(std::slice::from_ref(&logs)))?);
                 Ok(r)
             })?;
+            if matches!(ran, Done::Ran(_)) {
+                // The simulation rewrote the logs: the digest taken before is stale.
+                st.digest = Default::default();
+            }
             vec![p.logs.clone()]
         }
         (None, None) => anyhow::bail!("{}: no [simulate] section and no --inbox: nothing to ingest", a.pipeline.display()),
     };
     let files = ingest::collect_inputs(&inputs);
-    st.logs = files.clone();
+    st.set_logs(files.clone());
     let mut lossy = false;
-    let ingest_in = BTreeMap::from([("logs".to_string(), logs_digest(&files)?)]);
+    let ingest_in = BTreeMap::from([("logs".to_string(), st.logs_digest()?)]);
     let done = st.stage("ingest", json!({ "lidar_topic": null }), ingest_in, |rec| {
         let pb = super::bar(files.len() as u64, "ingest");
         let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
@@ -188,11 +210,14 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     })?;
     // The training data: every annotated session but the held-out ones, at these versions.
     let sessions = crate::annotate::annotated_sessions(&wh)?;
-    // As `train::train` splits them: the last `val_sessions` are held out when there are more;
-    // with a single session it is also the one evaluated (and the report says so by its name).
-    let n_val = p.train.val_sessions.max(1).min(sessions.len());
-    let val_s = &sessions[sessions.len() - n_val..];
-    let train_s = if sessions.len() > p.train.val_sessions { &sessions[..sessions.len() - p.train.val_sessions] } else { &sessions[..] };
+    // Split as `train::train` does; with no session held out, the last (at least one) training
+    // sessions are also the ones evaluated (the report names them).
+    let mut train_s = sessions.clone();
+    let mut val_s = crate::train::held_out(&mut train_s, p.train.val_sessions);
+    if val_s.is_empty() {
+        let n = p.train.val_sessions.max(1).min(sessions.len());
+        val_s = sessions[sessions.len() - n..].to_vec();
+    }
     let data = lineage::versions(&wh, &[Table::Frames2d, Table::Labels, Table::Poses, Table::AnnotationRuns])?;
     let params = json!({ "train": p.train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
     let done = st.stage("train", params, data.clone(), |rec| {
@@ -232,7 +257,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
         let model_dir = wh.root().join("models").join(&model);
         let done = st.stage("eval", params, eval_in, |_| {
-            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), val_s)?;
+            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val_s)?;
             Ok(ev)
         })?;
         let detail = match &done {

@@ -123,7 +123,10 @@ impl RunRecord {
 pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
     let t = Table::Runs;
     let s = |v: &str| Arc::new(StringArray::from(vec![v.to_string()])) as ArrayRef;
-    let j = |v: &dyn erased::Json| Arc::new(StringArray::from(vec![v.json()])) as ArrayRef;
+    // Every JSON column holds plain data (maps, strings, numbers), so serialising cannot fail.
+    fn j<T: Serialize>(v: &T) -> ArrayRef {
+        Arc::new(StringArray::from(vec![serde_json::to_string(v).unwrap_or_default()]))
+    }
     let cols: Vec<ArrayRef> = vec![
         s(&r.run_id),
         s(&r.pipeline),
@@ -144,18 +147,6 @@ pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
     let staged = wh.stage(t, "runs", &r.run_id, 0, &mut std::iter::once(b))?;
     wh.commit(t, &[staged], &[])?;
     Ok(())
-}
-
-mod erased {
-    /// Serialises the JSON columns; every value here is plain data, so this cannot fail.
-    pub trait Json {
-        fn json(&self) -> String;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn json(&self) -> String {
-            serde_json::to_string(self).unwrap_or_default()
-        }
-    }
 }
 
 /// Every run, in commit order.

@@ -31,15 +31,13 @@ pub struct Limits {
     pub pools: Vec<usize>,
 }
 
-/// Points bucketed by counting sort into a dense box of cubic cells with a margin of `ring`
-/// cells. Cells are numbered z fastest, so the z-neighbours of a column are one contiguous run
-/// of `items`: a (2 ring + 1)^3 stencil is (2 ring + 1)^2 slices found by array reads, no
-/// hashing. A sample's cloud lies in an 8 m sphere, so the finest level's box is under a
+/// Points bucketed by counting sort into a dense box of cubic cells with a one-cell margin.
+/// Cells are numbered z fastest, so the z-neighbours of a column are one contiguous run of
+/// `items`: a 27-cell stencil is 9 slices found by array reads, no hashing. A sample's cloud lies in an 8 m sphere, so the finest level's box is under a
 /// hundred thousand cells.
 struct DenseGrid {
     inv: f32,
     lo: [f32; 3],
-    ring: usize,
     /// Cells per axis, margins included.
     dims: [usize; 3],
     /// start[c]..start[c + 1] is cell c's run of `items`.
@@ -53,8 +51,8 @@ struct DenseGrid {
 const MAX_CELLS: usize = 1 << 25;
 
 impl DenseGrid {
-    /// Grid of cell `cell_m` over `pts`, sized to also hold `queries` with `ring` cells around.
-    fn build(cell_m: f32, ring: usize, pts: &[[f32; 3]], queries: &[[f32; 3]]) -> DenseGrid {
+    /// Grid of cell `cell_m` over `pts`, sized to also hold `queries` with a cell around.
+    fn build(cell_m: f32, pts: &[[f32; 3]], queries: &[[f32; 3]]) -> DenseGrid {
         let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
         for p in pts.iter().chain(queries) {
             for a in 0..3 {
@@ -69,10 +67,10 @@ impl DenseGrid {
         let inv = 1.0 / cell_m;
         let mut dims = [0usize; 3];
         for a in 0..3 {
-            dims[a] = ((hi[a] - lo[a]) * inv) as usize + 1 + 2 * ring;
+            dims[a] = ((hi[a] - lo[a]) * inv) as usize + 3;
         }
         assert!(dims.iter().product::<usize>() <= MAX_CELLS, "a sample cloud spans {dims:?} cells of {cell_m} m: its points are not cropped");
-        let mut g = DenseGrid { inv, lo, ring, dims, start: vec![], items: vec![], packed: vec![] };
+        let mut g = DenseGrid { inv, lo, dims, start: vec![], items: vec![], packed: vec![] };
         let cells: Vec<u32> = pts.iter().map(|p| g.cell(*p)).collect();
         (g.start, g.items) = bucket(&cells, g.dims.iter().product());
         g.packed = g.items.iter().map(|&i| pts[i as usize]).zip(&g.items).map(|(p, &i)| [p[0], p[1], p[2], f32::from_bits(i)]).collect();
@@ -80,22 +78,22 @@ impl DenseGrid {
     }
     #[inline]
     fn cell(&self, p: [f32; 3]) -> u32 {
-        let i = |a: usize| ((p[a] - self.lo[a]) * self.inv) as usize + self.ring;
+        let i = |a: usize| ((p[a] - self.lo[a]) * self.inv) as usize + 1;
         ((i(0) * self.dims[1] + i(1)) * self.dims[2] + i(2)) as u32
     }
-    /// The z-runs of the (2k + 1)^3 cells around cell `c` (k at most the grid's ring).
+    /// The nine z-runs of the 27 cells around cell `c` (an interior cell).
     #[inline]
-    fn stencil(&self, c: usize, k: usize) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
-        let (sx, sy, w) = (self.dims[1] * self.dims[2], self.dims[2], 2 * k + 1);
-        (0..w * w).map(move |m| {
-            let b = c + (m / w) * sx + (m % w) * sy - k * sx - k * sy;
-            self.start[b - k] as usize..self.start[b + k + 1] as usize
+    fn stencil(&self, c: usize) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let (sx, sy) = (self.dims[1] * self.dims[2], self.dims[2]);
+        (0..9).map(move |m| {
+            let b = c + (m / 3) * sx + (m % 3) * sy - sx - sy;
+            self.start[b - 1] as usize..self.start[b + 2] as usize
         })
     }
     /// Visits `queries` grouped by cell: `f(the queries of one cell, the candidates of its
-    /// 27-cell stencil, the cell)`. Candidates are gathered once per cell in structure-of-arrays
-    /// form, so each query's distance loop runs over contiguous lanes.
-    fn groups(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], mut f: impl FnMut(&[u32], &Candidates, usize)) {
+    /// 27-cell stencil)`. Candidates are gathered once per cell into one contiguous array, so
+    /// each query's distance loop runs over contiguous memory.
+    fn groups(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], mut f: impl FnMut(&[u32], &Candidates)) {
         // Queries that are the points themselves are already bucketed.
         let owned;
         let (qstart, qitems) = if std::ptr::eq(pts, queries) {
@@ -111,8 +109,8 @@ impl DenseGrid {
             if members.is_empty() {
                 continue;
             }
-            cand.gather(self, self.stencil(c, 1));
-            f(members, &cand, c);
+            cand.gather(self, self.stencil(c));
+            f(members, &cand);
         }
     }
 }
@@ -169,7 +167,7 @@ impl DenseGrid {
         let mut out = vec![shadow; queries.len() * limit];
         let r2 = r * r;
         let mut buf: Vec<(u32, f32)> = Vec::new();
-        self.groups(pts, queries, |members, cand, _| {
+        self.groups(pts, queries, |members, cand| {
             for &qi in members {
                 let qi = qi as usize;
                 // Distances and a branch-free compaction in one pass: about half the
@@ -200,7 +198,7 @@ impl DenseGrid {
     fn radius_counts(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32) -> Vec<usize> {
         let mut out = vec![0; queries.len()];
         let mut d = Vec::new();
-        self.groups(pts, queries, |members, cand, _| {
+        self.groups(pts, queries, |members, cand| {
             for &qi in members {
                 cand.distances(queries[qi as usize], &mut d);
                 out[qi as usize] = d.iter().filter(|&&x| x <= r * r).count();
@@ -228,12 +226,11 @@ impl DenseGrid {
         };
         let mut d = Vec::new();
         let mut all = Candidates::default();
-        self.groups(pts, queries, |members, cand, _| {
+        self.groups(pts, queries, |members, cand| {
             for &qi in members {
                 let q = queries[qi as usize];
                 let mut best = argmin(cand, q, &mut d);
                 if best.1 >= cell2 {
-                    if std::env::var("PYR2").is_ok() { eprintln!("fallback"); }
                     if all.0.is_empty() {
                         all.gather(self, std::iter::once(0..self.items.len()));
                     }
@@ -246,14 +243,14 @@ impl DenseGrid {
     }
 }
 
-/// Builds the pyramid over `points` (already subsampled at `first_dl`). One grid per level,
-/// at the level's radius, serves its neighbours, its pooling lists into the next level and the
-/// upsampling of the level above.
+/// Builds the pyramid over `points` (already subsampled at `first_dl`). One grid per level, at
+/// the level's radius, serves its neighbours and its pooling lists into the next level; the
+/// upsampling into the next level searches a grid at the coarse spacing.
 pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Limits) -> Vec<Level> {
     let n_levels = limits.neighbors.len();
     let mut levels: Vec<Level> = Vec::with_capacity(n_levels);
     let mut pts = points;
-    let mut grid = DenseGrid::build(conv_radius * first_dl, 1, &pts, &[]);
+    let mut grid = DenseGrid::build(conv_radius * first_dl, &pts, &[]);
     for l in 0..n_levels {
         let dl = first_dl * (1u32 << l) as f32;
         let r = conv_radius * dl;
@@ -267,8 +264,8 @@ pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Li
             level.pool_limit = pool_limit;
             // Nearest coarse point of every fine point, on a grid of the coarse spacing (about
             // one coarse point per cell, so a query weighs a dozen candidates).
-            level.upsamples = DenseGrid::build(2.0 * dl, 1, &next, &pts).nearest_lists(&next, &pts);
-            grid = DenseGrid::build(2.0 * r, 1, &next, &[]);
+            level.upsamples = DenseGrid::build(2.0 * dl, &next, &pts).nearest_lists(&next, &pts);
+            grid = DenseGrid::build(2.0 * r, &next, &[]);
             level.points = std::mem::replace(&mut pts, next);
         } else {
             level.points = std::mem::take(&mut pts);
@@ -285,7 +282,7 @@ pub fn sizes(points: &[[f32; 3]], first_dl: f32, conv_radius: f32, n_levels: usi
     for l in 0..n_levels {
         let dl = first_dl * (1u32 << l) as f32;
         let r = conv_radius * dl;
-        let grid = DenseGrid::build(r, 1, &pts, &[]);
+        let grid = DenseGrid::build(r, &pts, &[]);
         nb.push(grid.radius_counts(&pts, &pts, r));
         if l + 1 < n_levels {
             let next = grid_subsample(&pts, 2.0 * dl, 0.0, f32::INFINITY);

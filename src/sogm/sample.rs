@@ -116,8 +116,7 @@ impl GridFrame {
         let (x, y) = (self.cos * dx - self.sin * dy, self.sin * dx + self.cos * dy);
         // Centres within dl/√2 are at most 0.71 cells away per axis: one or two per axis.
         let (u, v) = ((x - self.ticks[0]) / self.dl, (y - self.ticks[0]) / self.dl);
-        let span = |u: f32| ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1));
-        let ((i0, i1), (j0, j1)) = (span(u), span(v));
+        let ((i0, i1), (j0, j1)) = (reach(u, g as usize), reach(v, g as usize));
         for i in i0..=i1 {
             for j in j0..=j1 {
                 let (i, j) = (i as usize, j as usize);
@@ -129,8 +128,12 @@ impl GridFrame {
     }
 }
 
-/// Reach of a cell's membership disk (radius dl/√2) in cells.
-const REACH: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// The first and last of `g` cell centres along an axis within dl/√2 (a cell's membership
+/// disk) of fractional cell coordinate `u`: one or two, or none (first > last) off the grid.
+fn reach(u: f32, g: usize) -> (i32, i32) {
+    const REACH: f32 = std::f32::consts::FRAC_1_SQRT_2;
+    ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1))
+}
 
 /// SOGM channel of a label: permanent, movable, dynamic.
 pub(crate) fn channel(label: i8) -> Option<usize> {
@@ -521,11 +524,10 @@ pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
     let mut out = vec![pts.len() as u32; g * g * m];
     let (Some(&t0), dl) = (ticks.first(), cfg.dl_2d_m) else { return out };
     let r2 = dl * dl / 2.0;
-    let span = |u: f32| ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1));
     let mut entries: Vec<(u32, f32, u32)> = Vec::with_capacity(pts.len() * 2);
     for (k, p) in pts.iter().enumerate() {
         let (u, v) = ((p[0] - t0) / dl, (p[1] - t0) / dl);
-        let ((i0, i1), (j0, j1)) = (span(u), span(v));
+        let ((i0, i1), (j0, j1)) = (reach(u, g), reach(v, g));
         for i in i0..=i1 {
             for j in j0..=j1 {
                 let (dx, dy) = (p[0] - ticks[i as usize], p[1] - ticks[j as usize]);

@@ -228,6 +228,12 @@ fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chac
     (crate::model::bce_logits_map(x, y) * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
 }
 
+/// Splits off the last `n` sessions for validation when more than `n` exist (otherwise none:
+/// every session trains). Returns the held-out ones; `sessions` keeps the training ones.
+pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
+    if sessions.len() > n { sessions.split_off(sessions.len() - n) } else { vec![] }
+}
+
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
 pub fn train(
     wh: &crate::warehouse::Warehouse,
@@ -241,10 +247,7 @@ pub fn train(
     if sessions.is_empty() {
         return Err(TrainError::Usage("no annotated session: run `sogm annotate` and `sogm cache` first".into()));
     }
-    let mut val = Vec::new();
-    if sessions.len() > cfg.val_sessions {
-        val = sessions.split_off(sessions.len() - cfg.val_sessions);
-    }
+    let val = held_out(&mut sessions, cfg.val_sessions);
     let sources: Vec<SampleSource> = sessions.iter().map(|s| SampleSource::load(wh, s, slam_cfg)).collect::<Result<_, _>>()?;
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let mut all: Vec<(usize, usize)> = Vec::new();

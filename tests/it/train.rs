@@ -44,17 +44,24 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     assert!(err.to_string().contains("fine-tune"), "{err}");
 }
 
+/// A simulated 6 s session annotated and cached under `sc`, as a sample source (the folder
+/// lives as long as the returned guard).
+fn sample_source(seed: u64, sc: &SogmConfig) -> (tempfile::TempDir, sogm::warehouse::Warehouse, sogm::sogm::sample::SampleSource) {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = annotated_warehouse(&short_config(seed, 6.0), dir.path());
+    let slam = SlamConfig::default();
+    cache::build_cache(&wh, &slam, sc, &|_, _, _| {}).expect("cache");
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    (dir, wh, src)
+}
+
 #[test]
 fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     use burn::optim::{GradientsParams, SgdConfig};
     use sogm::model::kpfcnn::{CloudTensors, Kpfcnn, cross_entropy_3d};
-    let dir = tempfile::tempdir().expect("tmp");
-    let (_, wh) = annotated_warehouse(&short_config(41, 6.0), dir.path());
-    let slam = SlamConfig::default();
     let sc = SogmConfig::default();
-    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
-    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    let (_dir, wh, src) = sample_source(41, &sc);
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
     let k = src.valid(&sc)[0];
     let sample = src.sample(k, &sc, 0, &limits, false);
@@ -97,17 +104,12 @@ fn entropy(t: &burn::tensor::Tensor<4>) -> f64 {
 /// the step count small; it measured 49.4 -> 4.8 in 60 steps.
 #[test]
 fn the_3d_2d_network_overfits_two_samples() {
-    use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+    use burn::optim::{AdamConfig, GradientsParams};
     use sogm::model::SogmNet;
     use sogm::model::kpfcnn::CloudTensors;
-    let dir = tempfile::tempdir().expect("tmp");
-    let (_, wh) = annotated_warehouse(&short_config(51, 6.0), dir.path());
-    let slam = SlamConfig::default();
     // A 3 m crop keeps each step short; the network and losses are the full ones.
     let sc = SogmConfig { in_radius_m: 3.0, ..SogmConfig::default() };
-    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
-    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    let (_dir, wh, src) = sample_source(51, &sc);
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
     let valid = src.valid(&sc);
     let samples: Vec<_> = [valid[0], valid[valid.len() / 2]].iter().map(|&k| src.sample(k, &sc, 0, &limits, false)).collect();
