@@ -21,6 +21,7 @@ pub mod eval;
 pub mod ingest;
 pub mod model;
 pub mod pipeline;
+pub mod risk;
 pub mod ros;
 pub mod sim;
 pub mod slam;

@@ -19,12 +19,22 @@ pub const NAMES: [&str; 5] = ["uncertain", "ground", "permanent", "movable", "dy
 
 /// Fraction of observations in which a point was passed through; -2 under `min_rays`.
 pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {
-    if seen < min_rays.max(1) { -2.0 } else { passes as f32 / seen as f32 }
+    if seen < min_rays.max(1) {
+        -2.0
+    } else {
+        passes as f32 / seen as f32
+    }
 }
 
 /// RANSAC plane (3-point draws, most inliers within `thresh`) over the points `cand` of `pts`;
 /// inliers are counted on a stride of at most 20 000 candidates. Deterministic for a seed.
-pub(crate) fn ransac_plane(pts: &[[f32; 3]], cand: &[u32], draws: usize, thresh: f32, seed: u64) -> Option<[f32; 4]> {
+pub(crate) fn ransac_plane(
+    pts: &[[f32; 3]],
+    cand: &[u32],
+    draws: usize,
+    thresh: f32,
+    seed: u64,
+) -> Option<[f32; 4]> {
     if cand.len() < 3 {
         return None;
     }
@@ -33,18 +43,27 @@ pub(crate) fn ransac_plane(pts: &[[f32; 3]], cand: &[u32], draws: usize, thresh:
     // Inliers are counted on a stride of the candidates: 100 draws over millions of points.
     let stride = (cand.len() / 20_000).max(1);
     for _ in 0..draws {
-        let pick = |rng: &mut rand_chacha::ChaCha8Rng| pts[cand[rng.random_range(0..cand.len())] as usize];
+        let pick =
+            |rng: &mut rand_chacha::ChaCha8Rng| pts[cand[rng.random_range(0..cand.len())] as usize];
         let (a, b, c) = (pick(&mut rng), pick(&mut rng), pick(&mut rng));
         let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
         let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        let n = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
         let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
         if len < 1e-6 {
             continue;
         }
         let n = [n[0] / len, n[1] / len, n[2] / len];
         let plane = [n[0], n[1], n[2], -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2])];
-        let count = cand.iter().step_by(stride).filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < thresh).count();
+        let count = cand
+            .iter()
+            .step_by(stride)
+            .filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < thresh)
+            .count();
         if best.is_none_or(|(_, c)| count > c) {
             best = Some((plane, count));
         }
@@ -55,25 +74,43 @@ pub(crate) fn ransac_plane(pts: &[[f32; 3]], cand: &[u32], draws: usize, thresh:
 /// Ground points: RANSAC plane over points whose normal is within `vertical_deg` of vertical,
 /// every point within `dist` of it, minus those within `remove` of a non-ground point
 /// (reference `dev_slam.py: extract_ground`). Deterministic for a seed.
-pub(crate) fn ground(pts: &[[f32; 3]], normals: &[[f32; 3]], cfg: &AnnotateConfig, seed: u64) -> (Vec<bool>, Option<[f32; 4]>) {
+pub(crate) fn ground(
+    pts: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    cfg: &AnnotateConfig,
+    seed: u64,
+) -> (Vec<bool>, Option<[f32; 4]>) {
     let cosv = cfg.vertical_normal_ground_deg.to_radians().cos();
-    let cand: Vec<u32> = (0..pts.len() as u32).filter(|&i| normals[i as usize][2].abs() >= cosv).collect();
+    let cand: Vec<u32> = (0..pts.len() as u32)
+        .filter(|&i| normals[i as usize][2].abs() >= cosv)
+        .collect();
     if cand.len() < 3 {
         return (vec![false; pts.len()], None);
     }
     let Some(plane) = ransac_plane(pts, &cand, cfg.ransac_draws, cfg.ground_dist_m, seed) else {
         return (vec![false; pts.len()], None);
     };
-    let mut is_ground: Vec<bool> = pts.par_iter().map(|p| plane_dist(&plane, *p).abs() < cfg.ground_dist_m).collect();
+    let mut is_ground: Vec<bool> = pts
+        .par_iter()
+        .map(|p| plane_dist(&plane, *p).abs() < cfg.ground_dist_m)
+        .collect();
     if cfg.ground_remove_m > 0.0 {
-        let others: Vec<[f32; 3]> = pts.iter().zip(&is_ground).filter(|(_, g)| !**g).map(|(p, _)| *p).collect();
+        let others: Vec<[f32; 3]> = pts
+            .iter()
+            .zip(&is_ground)
+            .filter(|(_, g)| !**g)
+            .map(|(p, _)| *p)
+            .collect();
         let grid = Grid::build(cfg.ground_remove_m.max(0.01), &others);
         let r = cfg.ground_remove_m;
-        is_ground.par_iter_mut().zip(pts.par_iter()).for_each(|(g, p)| {
-            if *g && grid.nearest(&others, *p, r).is_some() {
-                *g = false;
-            }
-        });
+        is_ground
+            .par_iter_mut()
+            .zip(pts.par_iter())
+            .for_each(|(g, p)| {
+                if *g && grid.nearest(&others, *p, r).is_some() {
+                    *g = false;
+                }
+            });
     }
     (is_ground, Some(plane))
 }
@@ -102,7 +139,11 @@ pub(crate) struct PermIndex<'a> {
 
 impl<'a> PermIndex<'a> {
     pub fn new(ids: &[i64], pts: &'a [[f32; 3]], cfg: &AnnotateConfig) -> PermIndex<'a> {
-        PermIndex { ids: ids.iter().copied().collect(), pts, grid: Grid::build(cfg.still_margin_m, pts) }
+        PermIndex {
+            ids: ids.iter().copied().collect(),
+            pts,
+            grid: Grid::build(cfg.still_margin_m, pts),
+        }
     }
 }
 
@@ -133,7 +174,10 @@ pub(crate) fn label_map(d: &DayMap, perm: &PermIndex, cfg: &AnnotateConfig, seed
         .collect();
     let non: Vec<[f32; 3]> = (0..n).filter(|&i| !cand[i]).map(|i| d.pts[i]).collect();
     let ngrid = Grid::build(margin, &non);
-    let still: Vec<bool> = (0..n).into_par_iter().map(|i| cand[i] && ngrid.nearest(&non, d.pts[i], margin).is_none()).collect();
+    let still: Vec<bool> = (0..n)
+        .into_par_iter()
+        .map(|i| cand[i] && ngrid.nearest(&non, d.pts[i], margin).is_none())
+        .collect();
     for i in 0..n {
         if still[i] {
             lab[i] = PERMANENT;
@@ -150,14 +194,29 @@ pub(crate) fn label_map(d: &DayMap, perm: &PermIndex, cfg: &AnnotateConfig, seed
 
 /// Index of the nearest day-map point of every world point (-1 when none within `rings` cells).
 #[cfg(test)]
-pub(crate) fn nearest_points(grid: &Grid, map_pts: &[[f32; 3]], world: &[[f32; 3]], rings: i32) -> Vec<i32> {
-    world.par_iter().with_min_len(4096).map(|q| grid.nearest_far(map_pts, *q, rings).map(|(i, _)| i as i32).unwrap_or(-1)).collect()
+pub(crate) fn nearest_points(
+    grid: &Grid,
+    map_pts: &[[f32; 3]],
+    world: &[[f32; 3]],
+    rings: i32,
+) -> Vec<i32> {
+    world
+        .par_iter()
+        .with_min_len(4096)
+        .map(|q| {
+            grid.nearest_far(map_pts, *q, rings)
+                .map(|(i, _)| i as i32)
+                .unwrap_or(-1)
+        })
+        .collect()
 }
 
 /// Brute-force nearest neighbour, for tests.
 #[cfg(test)]
 pub(crate) fn brute_nearest(pts: &[[f32; 3]], q: [f32; 3]) -> usize {
-    (0..pts.len()).min_by(|a, b| d2(pts[*a], q).total_cmp(&d2(pts[*b], q))).unwrap_or(0)
+    (0..pts.len())
+        .min_by(|a, b| d2(pts[*a], q).total_cmp(&d2(pts[*b], q)))
+        .unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -170,7 +229,11 @@ mod tests {
         let mut nrm = Vec::new();
         for i in 0..100 {
             for j in 0..100 {
-                pts.push([i as f32 * 0.05, j as f32 * 0.05, 0.003 * ((i * 7 + j) % 3) as f32]);
+                pts.push([
+                    i as f32 * 0.05,
+                    j as f32 * 0.05,
+                    0.003 * ((i * 7 + j) % 3) as f32,
+                ]);
                 nrm.push([0.0, 0.0, 1.0]);
             }
         }
@@ -180,7 +243,10 @@ mod tests {
                 nrm.push([0.0, -1.0, 0.0]);
             }
         }
-        let cfg = AnnotateConfig { ground_remove_m: 0.0, ..Default::default() };
+        let cfg = AnnotateConfig {
+            ground_remove_m: 0.0,
+            ..Default::default()
+        };
         let (g, plane) = ground(&pts, &nrm, &cfg, 1);
         let plane = plane.expect("plane");
         assert!(plane[2].abs() > 0.999);
@@ -197,19 +263,35 @@ mod tests {
 
     #[test]
     fn labels_follow_the_reference_rules() {
-        let pts = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0], [3.0, 0.0, 1.0], [3.05, 0.0, 1.0], [5.0, 0.0, 1.0]];
+        let pts = [
+            [0.0, 0.0, 1.0],
+            [1.0, 0.0, 1.0],
+            [2.0, 0.0, 1.0],
+            [3.0, 0.0, 1.0],
+            [3.05, 0.0, 1.0],
+            [5.0, 0.0, 1.0],
+        ];
         let normals = [[1.0, 0.0, 0.0]; 6];
         let perm_id = [7, -1, -1, -1, -1, 9];
         let seen = [20, 20, 20, 5, 20, 20];
         let passes = [19, 2, 10, 0, 1, 0];
-        let d = DayMap { pts: &pts, normals: &normals, perm_id: &perm_id, seen: &seen, passes: &passes };
+        let d = DayMap {
+            pts: &pts,
+            normals: &normals,
+            perm_id: &perm_id,
+            seen: &seen,
+            passes: &passes,
+        };
         let cfg = AnnotateConfig::default();
         let p1 = [[0.0, 0.0, 1.0]];
         let l = label_map(&d, &PermIndex::new(&[7], &p1, &cfg), &cfg, 0);
         // 0: in the permanent map, permanent although seen through (refinement removes it, not labelling).
         // 1: occupied, not near the permanent map: movable. 2: half seen through: uncertain.
         // 3: too few rays: uncertain. 4: movable. 5: its id left the permanent map: movable.
-        assert_eq!(l, vec![PERMANENT, MOVABLE, UNCERTAIN, UNCERTAIN, MOVABLE, MOVABLE]);
+        assert_eq!(
+            l,
+            vec![PERMANENT, MOVABLE, UNCERTAIN, UNCERTAIN, MOVABLE, MOVABLE]
+        );
         let p2 = [[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]];
         let l2 = label_map(&d, &PermIndex::new(&[7], &p2, &cfg), &cfg, 0);
         // 3 and 4 are within 0.1 m of the permanent map but 3 is within 0.1 m of 4 and vice versa: both candidates.
@@ -221,8 +303,24 @@ mod tests {
     fn back_projection_matches_brute_force() {
         use rand::Rng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let map: Vec<[f32; 3]> = (0..2000).map(|_| [rng.random_range(0.0..3.0), rng.random_range(0.0..3.0), rng.random_range(0.0..1.0)]).collect();
-        let q: Vec<[f32; 3]> = (0..300).map(|_| [rng.random_range(0.0..3.0), rng.random_range(0.0..3.0), rng.random_range(0.0..1.0)]).collect();
+        let map: Vec<[f32; 3]> = (0..2000)
+            .map(|_| {
+                [
+                    rng.random_range(0.0..3.0),
+                    rng.random_range(0.0..3.0),
+                    rng.random_range(0.0..1.0),
+                ]
+            })
+            .collect();
+        let q: Vec<[f32; 3]> = (0..300)
+            .map(|_| {
+                [
+                    rng.random_range(0.0..3.0),
+                    rng.random_range(0.0..3.0),
+                    rng.random_range(0.0..1.0),
+                ]
+            })
+            .collect();
         let g = Grid::build(0.1, &map);
         let nn = nearest_points(&g, &map, &q, 10);
         for (k, p) in q.iter().enumerate() {

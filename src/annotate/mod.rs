@@ -192,15 +192,19 @@ pub(crate) struct DayState {
 
 /// Sessions of the warehouse with lidar frames, by start time.
 pub(crate) fn lidar_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> {
-    use arrow::array::{Int64Array, StringArray};
     use crate::warehouse::column;
+    use arrow::array::{Int64Array, StringArray};
     let mut v: Vec<(i64, String)> = Vec::new();
     if wh.version(Table::Sessions)?.is_none() {
         return Ok(vec![]);
     }
     for b in wh.read(Table::Sessions, None)? {
         let t = Table::Sessions;
-        let (id, start, frames) = (column::<StringArray>(t, &b, "session_id")?, column::<Int64Array>(t, &b, "start_ns")?, column::<Int64Array>(t, &b, "lidar_frames")?);
+        let (id, start, frames) = (
+            column::<StringArray>(t, &b, "session_id")?,
+            column::<Int64Array>(t, &b, "start_ns")?,
+            column::<Int64Array>(t, &b, "lidar_frames")?,
+        );
         for i in 0..b.num_rows() {
             if frames.value(i) > 0 {
                 v.push((start.value(i), id.value(i).to_string()));
@@ -221,10 +225,16 @@ pub fn annotate(
     let started = std::time::Instant::now();
     let mut rep = AnnotateReport::default();
     let last = tables::last_run(wh)?;
-    let done: Vec<String> = last.as_ref().map(|r| r.sessions.clone()).unwrap_or_default();
+    let done: Vec<String> = last
+        .as_ref()
+        .map(|r| r.sessions.clone())
+        .unwrap_or_default();
     tables::remove_unlisted(wh, &done)?;
     let all = lidar_sessions(wh)?;
-    let mut mapping = last.as_ref().map(|r| r.mapping_session.clone()).filter(|s| !s.is_empty());
+    let mut mapping = last
+        .as_ref()
+        .map(|r| r.mapping_session.clone())
+        .filter(|s| !s.is_empty());
     let mut todo: Vec<String> = all.iter().filter(|s| !done.contains(s)).cloned().collect();
     if mapping.is_none() {
         let m = match &cfg.mapping_session {
@@ -253,25 +263,47 @@ pub fn annotate(
     let perm_before = perm.id.len();
     let mut perm_created = 0usize;
     let mut states: Vec<DayState> = Vec::new();
-    let time = |k: &str, t: f64, rep: &mut AnnotateReport| *rep.timings.entry(k.to_string()).or_default() += t;
+    let time = |k: &str, t: f64, rep: &mut AnnotateReport| {
+        *rep.timings.entry(k.to_string()).or_default() += t
+    };
     for (ord, s) in todo.iter().enumerate() {
         let ordinal = (done.len() + ord) as i64;
         let t0 = std::time::Instant::now();
         let input = SessionInput::load(wh, s, slam_cfg, Isometry3::identity())?;
-        let mut map = PointMap::new(slam_cfg.map_dl_m, slam_cfg.target_dl_m, slam_cfg.max_pairing_m);
+        let mut map = PointMap::new(
+            slam_cfg.map_dl_m,
+            slam_cfg.target_dl_m,
+            slam_cfg.max_pairing_m,
+        );
         for i in 0..perm.id.len() {
-            map.insert(perm.pts[i], perm.normals[i], perm.scores[i], -1, perm.id[i], slam_cfg.min_target_score);
+            map.insert(
+                perm.pts[i],
+                perm.normals[i],
+                perm.scores[i],
+                -1,
+                perm.id[i],
+                slam_cfg.min_target_score,
+            );
         }
         let nf = input.frames.len() as u64;
-        let r = slam::run(slam_cfg, &input, map, &|k| progress(&format!("slam {}", &s[..8.min(s.len())]), k as u64, nf));
+        let r = slam::run(slam_cfg, &input, map, &|k| {
+            progress(&format!("slam {}", &s[..8.min(s.len())]), k as u64, nf)
+        });
         time("load", t0.elapsed().as_secs_f64() - r.seconds, &mut rep);
         time("slam", r.seconds, &mut rep);
         for (k, v) in &r.parts {
             time(&format!("slam.{k}"), *v, &mut rep);
         }
-        rep.warnings.extend(r.warnings.iter().map(|w| format!("{}: {w}", &s[..8.min(s.len())])));
+        rep.warnings.extend(
+            r.warnings
+                .iter()
+                .map(|w| format!("{}: {w}", &s[..8.min(s.len())])),
+        );
         if let Some(reason) = r.failure {
-            rep.failed.push(FailedSession { session: s.clone(), reason });
+            rep.failed.push(FailedSession {
+                session: s.clone(),
+                reason,
+            });
             if perm.id.is_empty() {
                 // Without the mapping session there is no map frame to localise the rest in.
                 break;
@@ -307,14 +339,21 @@ pub fn annotate(
             poses: None,
         };
         for (k, v) in per_frame.into_iter().enumerate() {
-            st.point_frame.extend(std::iter::repeat_n(input.frames[k].index, v.len()));
+            st.point_frame
+                .extend(std::iter::repeat_n(input.frames[k].index, v.len()));
             st.point_map.extend(v);
         }
         time("backproject", t2.elapsed().as_secs_f64(), &mut rep);
         let t3 = std::time::Instant::now();
         if perm.id.is_empty() {
             // Mapping session: its non-dynamic points are the first permanent map.
-            let d = DayMap { pts: &st.pts, normals: &st.normals, perm_id: &st.perm_id, seen: &st.seen, passes: &st.passes };
+            let d = DayMap {
+                pts: &st.pts,
+                normals: &st.normals,
+                perm_id: &st.perm_id,
+                seen: &st.seen,
+                passes: &st.passes,
+            };
             let lab = labels::label_map(&d, &labels::PermIndex::new(&[], &[], cfg), cfg, cfg.seed);
             for i in 0..st.pts.len() {
                 if lab[i] != labels::DYNAMIC {
@@ -325,7 +364,8 @@ pub fn annotate(
                     perm.normals.push(st.normals[i]);
                     perm.scores.push(st.scores[i]);
                     perm.session.push(s.clone());
-                    perm.max_ratio.push(labels::pass_ratio(st.seen[i], st.passes[i], cfg.min_rays));
+                    perm.max_ratio
+                        .push(labels::pass_ratio(st.seen[i], st.passes[i], cfg.min_rays));
                     perm_created += 1;
                 }
             }
@@ -334,17 +374,27 @@ pub fn annotate(
         }
         time("refine", t3.elapsed().as_secs_f64(), &mut rep);
         let fits = r.fits.clone();
-        let path: f64 = r.poses.windows(2).map(|w| (w[1].translation.vector - w[0].translation.vector).norm()).sum();
+        let path: f64 = r
+            .poses
+            .windows(2)
+            .map(|w| (w[1].translation.vector - w[0].translation.vector).norm())
+            .sum();
         rep.slam.push(SlamSummary {
             session: s.clone(),
             frames: r.poses.len(),
             frames_per_s: r.poses.len() as f64 / r.seconds.max(1e-9),
-            mean_iterations: fits.iter().map(|f| f.iterations as f64).sum::<f64>() / fits.len().max(1) as f64,
+            mean_iterations: fits.iter().map(|f| f.iterations as f64).sum::<f64>()
+                / fits.len().max(1) as f64,
             untrusted_frames: fits.iter().filter(|f| !f.trusted).count(),
             path_length_m: path,
             map_points: st.pts.len(),
         });
-        st.poses = Some((input.frames.iter().map(|f| f.index).collect(), input.frames.iter().map(|f| f.stamp_ns).collect(), r.poses, fits));
+        st.poses = Some((
+            input.frames.iter().map(|f| f.index).collect(),
+            input.frames.iter().map(|f| f.stamp_ns).collect(),
+            r.poses,
+            fits,
+        ));
         rep.added.push(s.clone());
         states.push(st);
     }
@@ -382,7 +432,12 @@ pub fn annotate(
 /// Nearest day-map point of every frame point. Most points lie within one voxel of a map point
 /// (frames built the map), so the voxel neighbourhood answers exactly when its best is within
 /// one voxel size; the rest search a coarse grid.
-fn backproject(cfg: &AnnotateConfig, map: &PointMap, frames: &[Vec<[f32; 3]>], poses: &[Isometry3<f64>]) -> Vec<Vec<i32>> {
+fn backproject(
+    cfg: &AnnotateConfig,
+    map: &PointMap,
+    frames: &[Vec<[f32; 3]>],
+    poses: &[Isometry3<f64>],
+) -> Vec<Vec<i32>> {
     let grid = Grid::build(cfg.backproject_cell_m, &map.pts);
     let dl2 = map.dl * map.dl;
     frames
@@ -402,7 +457,9 @@ fn backproject(cfg: &AnnotateConfig, map: &PointMap, frames: &[Vec<[f32; 3]>], p
                     if best.1 <= dl2 {
                         return best.0;
                     }
-                    grid.nearest_far(&map.pts, q, cfg.backproject_rings).map(|(i, _)| i as i32).unwrap_or(-1)
+                    grid.nearest_far(&map.pts, q, cfg.backproject_rings)
+                        .map(|(i, _)| i as i32)
+                        .unwrap_or(-1)
                 })
                 .collect()
         })
@@ -412,7 +469,8 @@ fn backproject(cfg: &AnnotateConfig, map: &PointMap, frames: &[Vec<[f32; 3]>], p
 /// Section 1.5: max pass ratio over sessions per permanent point, removal at the threshold,
 /// ground protected.
 fn refine(perm: &mut Permanent, st: &DayState, cfg: &AnnotateConfig) {
-    let pos: std::collections::HashMap<i64, usize> = perm.id.iter().enumerate().map(|(i, id)| (*id, i)).collect();
+    let pos: std::collections::HashMap<i64, usize> =
+        perm.id.iter().enumerate().map(|(i, id)| (*id, i)).collect();
     for i in 0..st.pts.len() {
         if st.perm_id[i] >= 0 {
             if let Some(&j) = pos.get(&st.perm_id[i]) {
@@ -422,7 +480,9 @@ fn refine(perm: &mut Permanent, st: &DayState, cfg: &AnnotateConfig) {
         }
     }
     let (ground, _) = labels::ground(&perm.pts, &perm.normals, cfg, cfg.seed);
-    let keep: Vec<bool> = (0..perm.id.len()).map(|j| ground[j] || perm.max_ratio[j] < cfg.refine_threshold).collect();
+    let keep: Vec<bool> = (0..perm.id.len())
+        .map(|j| ground[j] || perm.max_ratio[j] < cfg.refine_threshold)
+        .collect();
     let mut k = 0;
     for j in 0..perm.id.len() {
         if keep[j] {
@@ -451,10 +511,30 @@ fn label_session(
     rep: &mut AnnotateReport,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> u64 {
-    progress(&format!("label {}", &st.session[..8.min(st.session.len())]), 0, 1);
-    let d = DayMap { pts: &st.pts, normals: &st.normals, perm_id: &st.perm_id, seen: &st.seen, passes: &st.passes };
+    progress(
+        &format!("label {}", &st.session[..8.min(st.session.len())]),
+        0,
+        1,
+    );
+    let d = DayMap {
+        pts: &st.pts,
+        normals: &st.normals,
+        perm_id: &st.perm_id,
+        seen: &st.seen,
+        passes: &st.passes,
+    };
     let lab = labels::label_map(&d, perm, cfg, cfg.seed);
-    let point_labels: Vec<i8> = st.point_map.par_iter().map(|&j| if j >= 0 { lab[j as usize] } else { labels::UNCERTAIN }).collect();
+    let point_labels: Vec<i8> = st
+        .point_map
+        .par_iter()
+        .map(|&j| {
+            if j >= 0 {
+                lab[j as usize]
+            } else {
+                labels::UNCERTAIN
+            }
+        })
+        .collect();
     let mut changed = 0u64;
     match &st.point_labels {
         Some(old) => {
@@ -463,7 +543,9 @@ fn label_session(
                 if old.get(i) != Some(&point_labels[i]) {
                     changed += 1;
                     frames.insert(st.point_frame[i]);
-                    *rep.points_changed.entry(labels::NAMES[point_labels[i] as usize].to_string()).or_default() += 1;
+                    *rep.points_changed
+                        .entry(labels::NAMES[point_labels[i] as usize].to_string())
+                        .or_default() += 1;
                 }
             }
             rep.frames_relabelled += frames.len() as u64;
@@ -476,13 +558,19 @@ fn label_session(
     }
     st.map_labels = Some(lab);
     st.point_labels = Some(point_labels);
-    progress(&format!("label {}", &st.session[..8.min(st.session.len())]), 1, 1);
+    progress(
+        &format!("label {}", &st.session[..8.min(st.session.len())]),
+        1,
+        1,
+    );
     changed
 }
 
 /// Sessions the last committed annotation run lists, in annotation order.
 pub fn annotated_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> {
-    Ok(tables::last_run(wh)?.map(|r| r.sessions).unwrap_or_default())
+    Ok(tables::last_run(wh)?
+        .map(|r| r.sessions)
+        .unwrap_or_default())
 }
 
 /// Number of the last committed annotation run (0 when none).

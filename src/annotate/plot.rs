@@ -18,26 +18,59 @@ pub struct MapPlot {
     pub points: usize,
 }
 
-const COLOURS: [[u8; 3]; 5] = [[215, 215, 225], [235, 228, 210], [40, 40, 40], [230, 140, 20], [220, 30, 60]];
-const TRACKS: [[u8; 3]; 6] = [[20, 110, 220], [30, 160, 60], [150, 60, 200], [0, 170, 170], [200, 120, 0], [90, 90, 90]];
+const COLOURS: [[u8; 3]; 5] = [
+    [215, 215, 225],
+    [235, 228, 210],
+    [40, 40, 40],
+    [230, 140, 20],
+    [220, 30, 60],
+];
+const TRACKS: [[u8; 3]; 6] = [
+    [20, 110, 220],
+    [30, 160, 60],
+    [150, 60, 200],
+    [0, 170, 170],
+    [200, 120, 0],
+    [90, 90, 90],
+];
 
-pub fn map_png(wh: &Warehouse, session: Option<&str>, out: &Path, res: f32) -> Result<MapPlot, AnnotateError> {
+pub fn map_png(
+    wh: &Warehouse,
+    session: Option<&str>,
+    out: &Path,
+    res: f32,
+) -> Result<MapPlot, AnnotateError> {
     let sessions = super::annotated_sessions(wh)?;
     let s = match session {
         Some(p) => {
             let m: Vec<&String> = sessions.iter().filter(|s| s.starts_with(p)).collect();
             match m.as_slice() {
                 [one] => (*one).clone(),
-                [] => return Err(AnnotateError::Usage(format!("no annotated session starts with {p:?} (see `sogm sessions`)"))),
-                _ => return Err(AnnotateError::Usage(format!("{p:?} matches several annotated sessions; give more of the id"))),
+                [] => {
+                    return Err(AnnotateError::Usage(format!(
+                        "no annotated session starts with {p:?} (see `sogm sessions`)"
+                    )));
+                }
+                _ => {
+                    return Err(AnnotateError::Usage(format!(
+                        "{p:?} matches several annotated sessions; give more of the id"
+                    )));
+                }
             }
         }
-        None => sessions.last().cloned().ok_or_else(|| AnnotateError::Usage("no annotated session; run `sogm annotate` first".into()))?,
+        None => sessions.last().cloned().ok_or_else(|| {
+            AnnotateError::Usage("no annotated session; run `sogm annotate` first".into())
+        })?,
     };
     let t = Table::MapPoints;
     let mut pts = Vec::new();
     for b in wh.read_session(t, &s, None)? {
-        let (x, y, z, l) = (column::<Float32Array>(t, &b, "x")?, column::<Float32Array>(t, &b, "y")?, column::<Float32Array>(t, &b, "z")?, column::<Int8Array>(t, &b, "label")?);
+        let (x, y, z, l) = (
+            column::<Float32Array>(t, &b, "x")?,
+            column::<Float32Array>(t, &b, "y")?,
+            column::<Float32Array>(t, &b, "z")?,
+            column::<Int8Array>(t, &b, "label")?,
+        );
         for i in 0..b.num_rows() {
             pts.push((x.value(i), y.value(i), z.value(i), l.value(i)));
         }
@@ -47,7 +80,10 @@ pub fn map_png(wh: &Warehouse, session: Option<&str>, out: &Path, res: f32) -> R
         let t = Table::Poses;
         let mut tr = Vec::new();
         for b in wh.read_session(t, s2, None)? {
-            let (x, y) = (column::<Float64Array>(t, &b, "x")?, column::<Float64Array>(t, &b, "y")?);
+            let (x, y) = (
+                column::<Float64Array>(t, &b, "x")?,
+                column::<Float64Array>(t, &b, "y")?,
+            );
             for i in 0..b.num_rows() {
                 tr.push((x.value(i) as f32, y.value(i) as f32));
             }
@@ -63,10 +99,16 @@ pub fn map_png(wh: &Warehouse, session: Option<&str>, out: &Path, res: f32) -> R
         lo = [0.0; 2];
         hi = [1.0; 2];
     }
-    let (w, h) = ((((hi[0] - lo[0]) / res) as u32 + 3).min(8000), (((hi[1] - lo[1]) / res) as u32 + 3).min(8000));
+    let (w, h) = (
+        (((hi[0] - lo[0]) / res) as u32 + 3).min(8000),
+        (((hi[1] - lo[1]) / res) as u32 + 3).min(8000),
+    );
     let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
     let px = |x: f32, y: f32| -> Option<(u32, u32)> {
-        let (a, b) = (((x - lo[0]) / res) as i64 + 1, h as i64 - 2 - ((y - lo[1]) / res) as i64);
+        let (a, b) = (
+            ((x - lo[0]) / res) as i64 + 1,
+            h as i64 - 2 - ((y - lo[1]) / res) as i64,
+        );
         (a >= 0 && b >= 0 && a < w as i64 && b < h as i64).then_some((a as u32, b as u32))
     };
     // Draw classes in order of importance so dynamic and movable points stay visible.
@@ -97,8 +139,20 @@ pub fn map_png(wh: &Warehouse, session: Option<&str>, out: &Path, res: f32) -> R
         }
     }
     if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| AnnotateError::Write { path: dir.display().to_string(), msg: e.to_string() })?;
+        std::fs::create_dir_all(dir).map_err(|e| AnnotateError::Write {
+            path: dir.display().to_string(),
+            msg: e.to_string(),
+        })?;
     }
-    img.save(out).map_err(|e| AnnotateError::Write { path: out.display().to_string(), msg: e.to_string() })?;
-    Ok(MapPlot { session: s, path: out.display().to_string(), width: w, height: h, points: pts.len() })
+    img.save(out).map_err(|e| AnnotateError::Write {
+        path: out.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    Ok(MapPlot {
+        session: s,
+        path: out.display().to_string(),
+        width: w,
+        height: h,
+        points: pts.len(),
+    })
 }

@@ -33,7 +33,8 @@ pub(crate) fn fast_atan2(y: f32, x: f32) -> f32 {
     let a = mn / mx;
     let s = a * a;
     // Minimax polynomial for atan on [0, 1] (Abramowitz-Stegun 4.4.49 form, error ~1e-5).
-    let mut r = a * (0.999_866 + s * (-0.330_299_5 + s * (0.180_141 + s * (-0.085_133 + s * 0.020_835_1))));
+    let mut r =
+        a * (0.999_866 + s * (-0.330_299_5 + s * (0.180_141 + s * (-0.085_133 + s * 0.020_835_1))));
     if ay > ax {
         r = FRAC_PI_2 - r;
     }
@@ -71,7 +72,10 @@ impl Frustum {
     }
 
     fn build(pts: &[[f32; 3]], cfg: &AnnotateConfig) -> Option<Frustum> {
-        let mut thetas: Vec<f32> = pts.iter().map(|p| fast_atan2((p[0] * p[0] + p[1] * p[1]).sqrt(), p[2])).collect();
+        let mut thetas: Vec<f32> = pts
+            .iter()
+            .map(|p| fast_atan2((p[0] * p[0] + p[1] * p[1]).sqrt(), p[2]))
+            .collect();
         if thetas.is_empty() {
             return None;
         }
@@ -79,11 +83,22 @@ impl Frustum {
         // Robust extremes of the vertical field of view (a few stray points do not stretch it).
         let lo = thetas[thetas.len() / 2000];
         let hi = thetas[thetas.len() - 1 - thetas.len() / 2000];
-        let theta_dl = if cfg.lidar_lines > 1 { ((hi - lo) / (cfg.lidar_lines - 1) as f32).max(1e-4) } else { cfg.theta_dl_deg.to_radians() };
+        let theta_dl = if cfg.lidar_lines > 1 {
+            ((hi - lo) / (cfg.lidar_lines - 1) as f32).max(1e-4)
+        } else {
+            cfg.theta_dl_deg.to_radians()
+        };
         let n_theta = (((hi - lo) / theta_dl).round() as usize + 1).max(1);
         let phi_dl = cfg.phi_dl_deg.to_radians();
         let n_phi = (std::f32::consts::TAU / phi_dl).ceil() as usize;
-        let mut f = Frustum { theta0: lo, theta_dl, phi_dl, n_theta, n_phi, range: vec![0.0; n_theta * n_phi] };
+        let mut f = Frustum {
+            theta0: lo,
+            theta_dl,
+            phi_dl,
+            n_theta,
+            n_phi,
+            range: vec![0.0; n_theta * n_phi],
+        };
         for p in pts {
             if let Some((c, rho)) = f.cell(*p) {
                 let r = &mut f.range[c];
@@ -110,7 +125,12 @@ pub(crate) struct Buckets {
 
 impl Buckets {
     pub fn new(map: &PointMap) -> Buckets {
-        let mut keyed: Vec<(u64, u32)> = map.pts.iter().enumerate().map(|(i, p)| (pack(cell(*p, 1.0)), i as u32)).collect();
+        let mut keyed: Vec<(u64, u32)> = map
+            .pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (pack(cell(*p, 1.0)), i as u32))
+            .collect();
         keyed.sort_unstable();
         let order: Vec<u32> = keyed.iter().map(|k| k.1).collect();
         let mut slot = vec![0u32; map.len()];
@@ -134,12 +154,24 @@ impl Buckets {
             cells.push((a, b, lo..hi));
             lo = hi;
         }
-        Buckets { cells, order, slot, pts, normals }
+        Buckets {
+            cells,
+            order,
+            slot,
+            pts,
+            normals,
+        }
     }
 }
 
 /// Ray-traces every frame (lidar-frame points, deskewed) at its pose against `map`.
-pub(crate) fn trace(cfg: &AnnotateConfig, map: &PointMap, frames: &[Vec<[f32; 3]>], poses: &[Isometry3<f64>], progress: &(dyn Fn() + Sync)) -> RayCounts {
+pub(crate) fn trace(
+    cfg: &AnnotateConfig,
+    map: &PointMap,
+    frames: &[Vec<[f32; 3]>],
+    poses: &[Isometry3<f64>],
+    progress: &(dyn Fn() + Sync),
+) -> RayCounts {
     let n = map.len();
     let buckets = Buckets::new(map);
     let threads = rayon::current_num_threads().max(1);
@@ -148,16 +180,33 @@ pub(crate) fn trace(cfg: &AnnotateConfig, map: &PointMap, frames: &[Vec<[f32; 3]
     ks.par_chunks(per)
         .map(|chunk| {
             // Counts here are by bucket slot; mapped back to map points below.
-            let mut acc = RayCounts { seen: vec![0; n], passes: vec![0; n], checks: 0 };
+            let mut acc = RayCounts {
+                seen: vec![0; n],
+                passes: vec![0; n],
+                checks: 0,
+            };
             let mut hit_at = vec![u32::MAX; n];
             for &k in chunk {
-                trace_frame(cfg, map, &buckets, &frames[k], &poses[k], k as u32, &mut hit_at, &mut acc);
+                trace_frame(
+                    cfg,
+                    map,
+                    &buckets,
+                    &frames[k],
+                    &poses[k],
+                    k as u32,
+                    &mut hit_at,
+                    &mut acc,
+                );
                 progress();
             }
             acc
         })
         .reduce(
-            || RayCounts { seen: vec![0; n], passes: vec![0; n], checks: 0 },
+            || RayCounts {
+                seen: vec![0; n],
+                passes: vec![0; n],
+                checks: 0,
+            },
             |mut a, b| {
                 for i in 0..n {
                     a.seen[i] += b.seen[i];
@@ -178,7 +227,11 @@ impl RayCounts {
             seen[i as usize] = self.seen[s];
             passes[i as usize] = self.passes[s];
         }
-        RayCounts { seen, passes, checks: self.checks }
+        RayCounts {
+            seen,
+            passes,
+            checks: self.checks,
+        }
     }
 }
 
@@ -193,11 +246,16 @@ fn trace_frame(
     hit_at: &mut [u32],
     acc: &mut RayCounts,
 ) {
-    let Some(fr) = Frustum::build(pts, cfg) else { return };
+    let Some(fr) = Frustum::build(pts, cfg) else {
+        return;
+    };
     let dl = map.dl;
     // Hits: the 3x3x3 voxel neighbourhood of every frame point.
     let rot = pose.rotation.to_rotation_matrix();
-    let (r, t) = (rot.matrix().cast::<f32>(), pose.translation.vector.cast::<f32>());
+    let (r, t) = (
+        rot.matrix().cast::<f32>(),
+        pose.translation.vector.cast::<f32>(),
+    );
     // The box of the frame includes the sensor: rays start there.
     let (mut lo, mut hi) = ([t.x, t.y, t.z], [t.x, t.y, t.z]);
     for p in pts {
@@ -232,7 +290,9 @@ fn trace_frame(
             let m = buckets.pts[j];
             let v = ri * nalgebra::Vector3::new(m[0], m[1], m[2]) + ti;
             acc.checks += 1;
-            let Some((c, rho)) = fr.cell([v.x, v.y, v.z]) else { continue };
+            let Some((c, rho)) = fr.cell([v.x, v.y, v.z]) else {
+                continue;
+            };
             let first = fr.range[c];
             if first <= 0.0 {
                 continue;
@@ -273,14 +333,21 @@ mod tests {
     /// is passed through; a point behind the wall is not; a wall point is seen.
     #[test]
     fn points_in_front_of_returns_are_passed_through() {
-        let cfg = AnnotateConfig { lidar_lines: 0, ..Default::default() };
+        let cfg = AnnotateConfig {
+            lidar_lines: 0,
+            ..Default::default()
+        };
         let mut frame = Vec::new();
         for i in 0..200 {
             for j in 0..9 {
                 let az = (i as f32 - 100.0) * 0.1f32.to_radians();
                 let el = (j as f32 - 4.0) * 1.29f32.to_radians();
                 let r = 5.0 / (az.cos() * el.cos());
-                frame.push([r * el.cos() * az.cos(), r * el.cos() * az.sin(), r * el.sin()]);
+                frame.push([
+                    r * el.cos() * az.cos(),
+                    r * el.cos() * az.sin(),
+                    r * el.sin(),
+                ]);
             }
         }
         let mut map = PointMap::new(0.03, 0.06, 0.3);

@@ -3,7 +3,10 @@
 
 use super::{AnnotateError, AnnotateReport, DayState, Permanent};
 use crate::warehouse::{Staged, Table, Warehouse, column};
-use arrow::array::{ArrayRef, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::array::{
+    ArrayRef, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array, Int64Array,
+    RecordBatch, StringArray,
+};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -31,7 +34,12 @@ pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError>
             if best.as_ref().is_none_or(|r| run.value(i) > r.run) {
                 best = Some(LastRun {
                     run: run.value(i),
-                    sessions: sess.value(i).split(',').filter(|s| !s.is_empty()).map(str::to_string).collect(),
+                    sessions: sess
+                        .value(i)
+                        .split(',')
+                        .filter(|s| !s.is_empty())
+                        .map(str::to_string)
+                        .collect(),
                     mapping_session: map.value(i).to_string(),
                     permanent_version: pv.value(i).max(0) as u64,
                 });
@@ -44,8 +52,15 @@ pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError>
 /// Removes files that an interrupted run committed for sessions no committed run lists.
 pub(crate) fn remove_unlisted(wh: &Warehouse, done: &[String]) -> Result<(), AnnotateError> {
     for t in [Table::Poses, Table::MapPoints, Table::Labels] {
-        let stale: Vec<String> =
-            wh.files(t, None)?.into_iter().filter(|p| p.split('/').nth(1).is_some_and(|s| !done.iter().any(|d| d == s))).collect();
+        let stale: Vec<String> = wh
+            .files(t, None)?
+            .into_iter()
+            .filter(|p| {
+                p.split('/')
+                    .nth(1)
+                    .is_some_and(|s| !done.iter().any(|d| d == s))
+            })
+            .collect();
         if !stale.is_empty() {
             wh.commit(t, &[], &stale)?;
         }
@@ -59,13 +74,16 @@ pub(crate) fn read_permanent(wh: &Warehouse, version: u64) -> Result<Permanent, 
     for b in wh.read(t, Some(version))? {
         let sess = column::<StringArray>(t, &b, "session_id")?;
         let id = column::<Int64Array>(t, &b, "perm_id")?;
-        let f: Vec<&Float32Array> =
-            ["x", "y", "z", "nx", "ny", "nz", "score", "max_pass_ratio"].iter().map(|n| column::<Float32Array>(t, &b, n)).collect::<Result<_, _>>()?;
+        let f: Vec<&Float32Array> = ["x", "y", "z", "nx", "ny", "nz", "score", "max_pass_ratio"]
+            .iter()
+            .map(|n| column::<Float32Array>(t, &b, n))
+            .collect::<Result<_, _>>()?;
         for i in 0..b.num_rows() {
             p.id.push(id.value(i));
             p.session.push(sess.value(i).to_string());
             p.pts.push([f[0].value(i), f[1].value(i), f[2].value(i)]);
-            p.normals.push([f[3].value(i), f[4].value(i), f[5].value(i)]);
+            p.normals
+                .push([f[3].value(i), f[4].value(i), f[5].value(i)]);
             p.scores.push(f[6].value(i));
             p.max_ratio.push(f[7].value(i));
         }
@@ -92,8 +110,10 @@ pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, 
     let t = Table::MapPoints;
     let mut labels = Vec::new();
     for b in wh.read_session(t, session, None)? {
-        let f: Vec<&Float32Array> =
-            ["x", "y", "z", "nx", "ny", "nz", "score"].iter().map(|n| column::<Float32Array>(t, &b, n)).collect::<Result<_, _>>()?;
+        let f: Vec<&Float32Array> = ["x", "y", "z", "nx", "ny", "nz", "score"]
+            .iter()
+            .map(|n| column::<Float32Array>(t, &b, n))
+            .collect::<Result<_, _>>()?;
         let (ff, pid, seen, passes, lab) = (
             column::<Int32Array>(t, &b, "first_frame")?,
             column::<Int64Array>(t, &b, "perm_id")?,
@@ -103,7 +123,8 @@ pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, 
         );
         for i in 0..b.num_rows() {
             st.pts.push([f[0].value(i), f[1].value(i), f[2].value(i)]);
-            st.normals.push([f[3].value(i), f[4].value(i), f[5].value(i)]);
+            st.normals
+                .push([f[3].value(i), f[4].value(i), f[5].value(i)]);
             st.scores.push(f[6].value(i));
             st.first_frame.push(ff.value(i));
             st.perm_id.push(pid.value(i));
@@ -116,13 +137,20 @@ pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, 
     let t = Table::Labels;
     let mut pl = Vec::new();
     for b in wh.read_session(t, session, None)? {
-        let (fr, lab, mp) = (column::<Int32Array>(t, &b, "frame")?, column::<Int8Array>(t, &b, "label")?, column::<Int32Array>(t, &b, "map_point")?);
+        let (fr, lab, mp) = (
+            column::<Int32Array>(t, &b, "frame")?,
+            column::<Int8Array>(t, &b, "label")?,
+            column::<Int32Array>(t, &b, "map_point")?,
+        );
         for i in 0..b.num_rows() {
             st.point_frame.push(fr.value(i));
             pl.push(lab.value(i));
             let j = mp.value(i);
             if j >= st.pts.len() as i32 {
-                return Err(AnnotateError::Corrupt { table: "labels".into(), msg: format!("session {session}: map point {j} beyond its day map") });
+                return Err(AnnotateError::Corrupt {
+                    table: "labels".into(),
+                    msg: format!("session {session}: map point {j} beyond its day map"),
+                });
             }
             st.point_map.push(j);
         }
@@ -146,12 +174,20 @@ fn f64a(v: impl Iterator<Item = f64>) -> ArrayRef {
     Arc::new(Float64Array::from_iter_values(v))
 }
 fn batch(t: Table, cols: Vec<ArrayRef>) -> Result<RecordBatch, AnnotateError> {
-    RecordBatch::try_new(t.file_schema(), cols).map_err(|e| AnnotateError::Corrupt { table: t.name().into(), msg: e.to_string() })
+    RecordBatch::try_new(t.file_schema(), cols).map_err(|e| AnnotateError::Corrupt {
+        table: t.name().into(),
+        msg: e.to_string(),
+    })
 }
 
 impl<'a> Writes<'a> {
     pub fn new(wh: &'a Warehouse, run: i64) -> Writes<'a> {
-        Writes { wh, run, adds: HashMap::new(), removes: HashMap::new() }
+        Writes {
+            wh,
+            run,
+            adds: HashMap::new(),
+            removes: HashMap::new(),
+        }
     }
 
     /// A folder name under `data/<session>/` no earlier attempt used.
@@ -159,7 +195,11 @@ impl<'a> Writes<'a> {
         let base = self.wh.table_dir(t).join("data").join(session);
         let mut k = 0;
         loop {
-            let a = if k == 0 { format!("r{}", self.run) } else { format!("r{}.{k}", self.run) };
+            let a = if k == 0 {
+                format!("r{}", self.run)
+            } else {
+                format!("r{}.{k}", self.run)
+            };
             if !base.join(&a).exists() {
                 return a;
             }
@@ -167,9 +207,16 @@ impl<'a> Writes<'a> {
         }
     }
 
-    fn stage(&mut self, t: Table, session: &str, batches: Vec<RecordBatch>) -> Result<(), AnnotateError> {
+    fn stage(
+        &mut self,
+        t: Table,
+        session: &str,
+        batches: Vec<RecordBatch>,
+    ) -> Result<(), AnnotateError> {
         let attempt = self.attempt(t, session);
-        let s = self.wh.stage(t, session, &attempt, 0, &mut batches.into_iter())?;
+        let s = self
+            .wh
+            .stage(t, session, &attempt, 0, &mut batches.into_iter())?;
         let old = self.wh.session_files(t, session, None)?;
         self.removes.entry(t).or_default().extend(old);
         self.adds.entry(t).or_default().push(s);
@@ -195,10 +242,18 @@ impl<'a> Writes<'a> {
                     f32a(r.clone().map(|i| st.normals[i][1])),
                     f32a(r.clone().map(|i| st.normals[i][2])),
                     f32a(r.clone().map(|i| st.scores[i])),
-                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.first_frame[i]))),
-                    Arc::new(Int64Array::from_iter_values(r.clone().map(|i| st.perm_id[i]))),
-                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.seen[i] as i32))),
-                    Arc::new(Int32Array::from_iter_values(r.clone().map(|i| st.passes[i] as i32))),
+                    Arc::new(Int32Array::from_iter_values(
+                        r.clone().map(|i| st.first_frame[i]),
+                    )),
+                    Arc::new(Int64Array::from_iter_values(
+                        r.clone().map(|i| st.perm_id[i]),
+                    )),
+                    Arc::new(Int32Array::from_iter_values(
+                        r.clone().map(|i| st.seen[i] as i32),
+                    )),
+                    Arc::new(Int32Array::from_iter_values(
+                        r.clone().map(|i| st.passes[i] as i32),
+                    )),
                     Arc::new(Int8Array::from_iter_values(r.clone().map(|i| lab[i]))),
                 ],
             )?);
@@ -231,7 +286,10 @@ impl<'a> Writes<'a> {
             let b = batch(
                 Table::Poses,
                 vec![
-                    Arc::new(StringArray::from_iter_values(std::iter::repeat_n(st.session.as_str(), n))),
+                    Arc::new(StringArray::from_iter_values(std::iter::repeat_n(
+                        st.session.as_str(),
+                        n,
+                    ))),
                     Arc::new(Int32Array::from(frames[..n].to_vec())),
                     Arc::new(Int64Array::from(stamps[..n].to_vec())),
                     f64a((0..n).map(|k| poses[k].translation.x)),
@@ -241,9 +299,14 @@ impl<'a> Writes<'a> {
                     f64a((0..n).map(|k| q(k)[1])),
                     f64a((0..n).map(|k| q(k)[2])),
                     f64a((0..n).map(|k| q(k)[3])),
-                    Arc::new(Int16Array::from_iter_values(fits.iter().map(|f| f.iterations as i16))),
+                    Arc::new(Int16Array::from_iter_values(
+                        fits.iter().map(|f| f.iterations as i16),
+                    )),
                     f32a(fits.iter().map(|f| f.inlier_ratio)),
-                    f32a(fits.iter().map(|f| if f.rmse_m.is_finite() { f.rmse_m } else { -1.0 })),
+                    f32a(
+                        fits.iter()
+                            .map(|f| if f.rmse_m.is_finite() { f.rmse_m } else { -1.0 }),
+                    ),
                 ],
             )?;
             self.stage(Table::Poses, &st.session, vec![b])?;
@@ -268,7 +331,9 @@ impl<'a> Writes<'a> {
             pb.push(batch(
                 t,
                 vec![
-                    Arc::new(StringArray::from_iter_values(r.clone().map(|i| perm.session[i].as_str()))),
+                    Arc::new(StringArray::from_iter_values(
+                        r.clone().map(|i| perm.session[i].as_str()),
+                    )),
                     Arc::new(Int64Array::from_iter_values(r.clone().map(|i| perm.id[i]))),
                     f32a(r.clone().map(|i| perm.pts[i][0])),
                     f32a(r.clone().map(|i| perm.pts[i][1])),
@@ -282,19 +347,28 @@ impl<'a> Writes<'a> {
             )?);
         }
         let attempt = self.attempt(t, "permanent");
-        let staged = self.wh.stage(t, "permanent", &attempt, 0, &mut pb.into_iter())?;
+        let staged = self
+            .wh
+            .stage(t, "permanent", &attempt, 0, &mut pb.into_iter())?;
         let old = self.wh.files(t, None)?;
         let pv = self.wh.commit(t, &[staged], &old)?;
         let changed: String = serde_json::to_string(&rep.points_changed).unwrap_or_default();
         let t = Table::AnnotationRuns;
-        let last = rep.added.last().or(rep.sessions.last()).cloned().unwrap_or_default();
+        let last = rep
+            .added
+            .last()
+            .or(rep.sessions.last())
+            .cloned()
+            .unwrap_or_default();
         let b = batch(
             t,
             vec![
                 Arc::new(StringArray::from(vec![last.clone()])),
                 Arc::new(Int64Array::from(vec![rep.run])),
                 Arc::new(StringArray::from(vec![rep.sessions.join(",")])),
-                Arc::new(StringArray::from(vec![rep.mapping_session.clone().unwrap_or_default()])),
+                Arc::new(StringArray::from(vec![
+                    rep.mapping_session.clone().unwrap_or_default(),
+                ])),
                 Arc::new(Int32Array::from(vec![rep.added.len() as i32])),
                 Arc::new(Int64Array::from(vec![rep.frames_labelled as i64])),
                 Arc::new(Int64Array::from(vec![rep.frames_relabelled as i64])),
@@ -307,7 +381,9 @@ impl<'a> Writes<'a> {
             ],
         )?;
         let attempt = self.attempt(t, "runs");
-        let staged = self.wh.stage(t, "runs", &attempt, 0, &mut std::iter::once(b))?;
+        let staged = self
+            .wh
+            .stage(t, "runs", &attempt, 0, &mut std::iter::once(b))?;
         self.wh.commit(t, &[staged], &[])?;
         Ok(())
     }

@@ -86,8 +86,14 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = annotate::annotate(&wh, &slam, &cfg, &progress())?;
     print_report(&r);
-    emit(ctx, &serde_json::to_value(&r)?, || format!("annotated sessions: {}", r.sessions.len()));
-    Ok(if r.failed.is_empty() { Outcome::Ok } else { Outcome::DataLoss })
+    emit(ctx, &serde_json::to_value(&r)?, || {
+        format!("annotated sessions: {}", r.sessions.len())
+    });
+    Ok(if r.failed.is_empty() {
+        Outcome::Ok
+    } else {
+        Outcome::DataLoss
+    })
 }
 
 #[derive(clap::Args, Debug)]
@@ -121,7 +127,11 @@ enum EvalWhat {
 
 pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
     match a.what {
-        EvalWhat::Sogm { pipeline, model, session } => {
+        EvalWhat::Sogm {
+            pipeline,
+            model,
+            session,
+        } => {
             let p = Pipeline::load_or_default(pipeline.as_deref())?;
             let (slam, sc) = (p.slam, p.sogm);
             let wh = Warehouse::open(&ctx.warehouse)?;
@@ -129,20 +139,44 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             let chosen: Vec<String> = if session.is_empty() {
                 all.last().cloned().into_iter().collect()
             } else {
-                session.iter().map(|p| all.iter().find(|s| s.starts_with(p.as_str())).cloned().ok_or_else(|| anyhow::anyhow!("no annotated session starts with {p:?}"))).collect::<anyhow::Result<_>>()?
+                session
+                    .iter()
+                    .map(|p| {
+                        all.iter()
+                            .find(|s| s.starts_with(p.as_str()))
+                            .cloned()
+                            .ok_or_else(|| {
+                                anyhow::anyhow!("no annotated session starts with {p:?}")
+                            })
+                    })
+                    .collect::<anyhow::Result<_>>()?
             };
-            anyhow::ensure!(!chosen.is_empty(), "no annotated session in {}: run `sogm annotate` and `sogm cache` first", ctx.warehouse.display());
+            anyhow::ensure!(
+                !chosen.is_empty(),
+                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
+                ctx.warehouse.display()
+            );
             let r = crate::eval::sogm::evaluate(&wh, &slam, &sc, model.as_deref(), &chosen)?;
             emit(ctx, &serde_json::to_value(&r)?, || {
-                let mut s = format!("{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n", r.frames, r.sessions.len());
+                let mut s = format!(
+                    "{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n",
+                    r.frames,
+                    r.sessions.len()
+                );
                 for (k, v) in &r.predictors {
-                    s.push_str(&format!("| {k} | {:.1} | {:.1} | {:.1} | {:.1} |\n", v.ap_1s, v.ap_2s, v.ap_tot, v.mse));
+                    s.push_str(&format!(
+                        "| {k} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+                        v.ap_1s, v.ap_2s, v.ap_tot, v.mse
+                    ));
                 }
                 s
             });
             Ok(Outcome::Ok)
         }
-        EvalWhat::Labels { pipeline, truth_topic } => {
+        EvalWhat::Labels {
+            pipeline,
+            truth_topic,
+        } => {
             let slam = Pipeline::load_or_default(pipeline.as_deref())?.slam;
             let wh = Warehouse::open(&ctx.warehouse)?;
             let r = crate::eval::labels(&wh, &slam, &truth_topic)?;
@@ -186,10 +220,16 @@ enum PlotWhat {
 
 pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
     match a.what {
-        PlotWhat::Map { session, out, resolution } => {
+        PlotWhat::Map {
+            session,
+            out,
+            resolution,
+        } => {
             let wh = Warehouse::open(&ctx.warehouse)?;
             let r = crate::annotate::plot::map_png(&wh, session.as_deref(), &out, resolution)?;
-            emit(ctx, &serde_json::to_value(&r)?, || format!("wrote {}", out.display()));
+            emit(ctx, &serde_json::to_value(&r)?, || {
+                format!("wrote {}", out.display())
+            });
             Ok(Outcome::Ok)
         }
         PlotWhat::Sample(a) => super::cache::plot_sample(ctx, a),
@@ -231,18 +271,30 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     pb.finish_and_clear();
     let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
     files.sort();
-    let last = files.pop().ok_or_else(|| anyhow::anyhow!("the simulator wrote no session"))?;
+    let last = files
+        .pop()
+        .ok_or_else(|| anyhow::anyhow!("the simulator wrote no session"))?;
     let (slam, ann) = (SlamConfig::default(), AnnotateConfig::default());
     let quiet = |_: &str, _: u64, _: u64| {};
     let wh = Warehouse::open(&dir.join("wh"))?;
     ingest::ingest(&wh, &files, &IngestOptions::default(), &|| {});
     eprintln!("annotating {} sessions ...", files.len());
     let base = annotate::annotate(&wh, &slam, &ann, &quiet)?;
-    ingest::ingest(&wh, std::slice::from_ref(&last), &IngestOptions::default(), &|| {});
+    ingest::ingest(
+        &wh,
+        std::slice::from_ref(&last),
+        &IngestOptions::default(),
+        &|| {},
+    );
     eprintln!("adding one ...");
     let add = annotate::annotate(&wh, &slam, &ann, &quiet)?;
     let alone_wh = Warehouse::open(&dir.join("alone"))?;
-    ingest::ingest(&alone_wh, std::slice::from_ref(&last), &IngestOptions::default(), &|| {});
+    ingest::ingest(
+        &alone_wh,
+        std::slice::from_ref(&last),
+        &IngestOptions::default(),
+        &|| {},
+    );
     eprintln!("annotating it alone ...");
     let alone = annotate::annotate(&alone_wh, &slam, &ann, &quiet)?;
     drop((wh, alone_wh));
@@ -268,13 +320,34 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     });
     emit(ctx, &v, || {
         let mut s = String::from("| what | value |\n|---|---|\n");
-        s += &format!("| sessions annotated first | {} ({} frames, {} s each) |\n", a.sessions, frames, a.duration);
-        s += &format!("| SLAM frames/s (32 x 1024 lidar, {} threads) | {:.1} |\n", rayon::current_num_threads(), slam_fps);
-        s += &format!("| ray tracing map-point checks/s | {:.3e} |\n", checks_per_s);
-        s += &format!("| annotate {} sessions, one run | {:.1} s |\n", a.sessions, base.seconds);
-        s += &format!("| add session {} (relabels {} frames of earlier sessions) | {:.1} s |\n", a.sessions + 1, add.frames_relabelled, add.seconds);
+        s += &format!(
+            "| sessions annotated first | {} ({} frames, {} s each) |\n",
+            a.sessions, frames, a.duration
+        );
+        s += &format!(
+            "| SLAM frames/s (32 x 1024 lidar, {} threads) | {:.1} |\n",
+            rayon::current_num_threads(),
+            slam_fps
+        );
+        s += &format!(
+            "| ray tracing map-point checks/s | {:.3e} |\n",
+            checks_per_s
+        );
+        s += &format!(
+            "| annotate {} sessions, one run | {:.1} s |\n",
+            a.sessions, base.seconds
+        );
+        s += &format!(
+            "| add session {} (relabels {} frames of earlier sessions) | {:.1} s |\n",
+            a.sessions + 1,
+            add.frames_relabelled,
+            add.seconds
+        );
         s += &format!("| annotate that session alone | {:.1} s |\n", alone.seconds);
-        s += &format!("| add / alone | {:.2} |\n", add.seconds / alone.seconds.max(1e-9));
+        s += &format!(
+            "| add / alone | {:.2} |\n",
+            add.seconds / alone.seconds.max(1e-9)
+        );
         s
     });
     Ok(Outcome::Ok)

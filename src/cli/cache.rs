@@ -23,22 +23,43 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = sogm::build_cache(&wh, &slam, &cfg, &super::annotate::progress())?;
     print_report(&r);
-    emit(ctx, &serde_json::to_value(&r)?, || format!("2D cache: {} sessions, {} frames", r.sessions, r.frames));
+    emit(ctx, &serde_json::to_value(&r)?, || {
+        format!("2D cache: {} sessions, {} frames", r.sessions, r.frames)
+    });
     Ok(Outcome::Ok)
 }
 
 pub(crate) fn print_report(r: &sogm::CacheReport) {
     eprintln!(
         "cache: {} sessions ({} rewritten), {} frames ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
-        r.sessions, r.sessions_rewritten, r.frames, r.frames_rebuilt, r.points_2d, r.bytes_per_frame_2d, r.bytes_per_frame_raw, r.seconds
+        r.sessions,
+        r.sessions_rewritten,
+        r.frames,
+        r.frames_rebuilt,
+        r.points_2d,
+        r.bytes_per_frame_2d,
+        r.bytes_per_frame_raw,
+        r.seconds
     );
 }
 
-fn source(wh: &Warehouse, slam: &crate::slam::SlamConfig, session: Option<&str>) -> anyhow::Result<SampleSource> {
+fn source(
+    wh: &Warehouse,
+    slam: &crate::slam::SlamConfig,
+    session: Option<&str>,
+) -> anyhow::Result<SampleSource> {
     let sessions = crate::annotate::annotated_sessions(wh)?;
     let s = match session {
-        Some(p) => sessions.iter().find(|s| s.starts_with(p)).cloned().ok_or_else(|| anyhow::anyhow!("no annotated session starts with {p:?} (see `sogm sessions`)"))?,
-        None => sessions.first().cloned().ok_or_else(|| anyhow::anyhow!("no annotated session: run `sogm annotate` and `sogm cache` first"))?,
+        Some(p) => sessions
+            .iter()
+            .find(|s| s.starts_with(p))
+            .cloned()
+            .ok_or_else(|| {
+                anyhow::anyhow!("no annotated session starts with {p:?} (see `sogm sessions`)")
+            })?,
+        None => sessions.first().cloned().ok_or_else(|| {
+            anyhow::anyhow!("no annotated session: run `sogm annotate` and `sogm cache` first")
+        })?,
     };
     Ok(SampleSource::load(wh, &s, slam)?)
 }
@@ -62,9 +83,19 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let src = source(&wh, &slam, a.session.as_deref())?;
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
     let valid = src.valid(&cfg);
-    anyhow::ensure!(!valid.is_empty(), "session {} has no frame with {} s of future", src.session, cfg.horizon_s);
+    anyhow::ensure!(
+        !valid.is_empty(),
+        "session {} has no frame with {} s of future",
+        src.session,
+        cfg.horizon_s
+    );
     let step = (valid.len() / a.samples.max(1)).max(1);
-    let picks: Vec<usize> = valid.iter().copied().step_by(step).take(a.samples).collect();
+    let picks: Vec<usize> = valid
+        .iter()
+        .copied()
+        .step_by(step)
+        .take(a.samples)
+        .collect();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     // Passes over the same frames: the first also reduces each frame to its input cells
     // (once per frame per run, as the first epoch of a training run does), the second is the
@@ -81,7 +112,11 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
                     parts[i] += s.timings[i];
                 }
             }
-            (t.elapsed().as_secs_f64() * 1e3 / picks.len() as f64, points, parts)
+            (
+                t.elapsed().as_secs_f64() * 1e3 / picks.len() as f64,
+                points,
+                parts,
+            )
         })
     };
     // The machines this runs on are noisy: the steady state is the median of three passes.
@@ -134,15 +169,47 @@ pub(crate) fn plot_sample(ctx: &Ctx, a: PlotSampleArgs) -> anyhow::Result<Outcom
     let src = source(&wh, &slam, a.session.as_deref())?;
     let valid = src.valid(&cfg);
     let k = match a.frame {
-        Some(f) => *valid.iter().find(|&&k| src.frames[k].frame == f).ok_or_else(|| anyhow::anyhow!("frame {f} has no full {} s horizon in session {}", cfg.horizon_s, src.session))?,
-        None => *valid.get(valid.len() / 2).ok_or_else(|| anyhow::anyhow!("session {} has no frame with a full horizon", src.session))?,
+        Some(f) => *valid
+            .iter()
+            .find(|&&k| src.frames[k].frame == f)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "frame {f} has no full {} s horizon in session {}",
+                    cfg.horizon_s,
+                    src.session
+                )
+            })?,
+        None => *valid.get(valid.len() / 2).ok_or_else(|| {
+            anyhow::anyhow!("session {} has no frame with a full horizon", src.session)
+        })?,
     };
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
-    let s = src.sample(k, &cfg, a.augment_epoch.unwrap_or(0), &limits, a.augment_epoch.is_some());
+    let s = src.sample(
+        k,
+        &cfg,
+        a.augment_epoch.unwrap_or(0),
+        &limits,
+        a.augment_epoch.is_some(),
+    );
     sogm::sample_png(&s, &a.out)?;
-    let dynamic = (0..s.stamps.len()).map(|t| (0..s.grid * s.grid).filter(|c| s.sogm[(t * s.grid * s.grid + c) * 3 + 2] >= 0.5).count()).collect::<Vec<_>>();
-    emit(ctx, &serde_json::json!({ "session": s.session, "frame": s.frame, "path": a.out, "points": s.points.len(), "dynamic_cells_per_stamp": dynamic }), || {
-        format!("wrote {} (session {}, frame {})", a.out.display(), &s.session[..8.min(s.session.len())], s.frame)
-    });
+    let dynamic = (0..s.stamps.len())
+        .map(|t| {
+            (0..s.grid * s.grid)
+                .filter(|c| s.sogm[(t * s.grid * s.grid + c) * 3 + 2] >= 0.5)
+                .count()
+        })
+        .collect::<Vec<_>>();
+    emit(
+        ctx,
+        &serde_json::json!({ "session": s.session, "frame": s.frame, "path": a.out, "points": s.points.len(), "dynamic_cells_per_stamp": dynamic }),
+        || {
+            format!(
+                "wrote {} (session {}, frame {})",
+                a.out.display(),
+                &s.session[..8.min(s.session.len())],
+                s.frame
+            )
+        },
+    );
     Ok(Outcome::Ok)
 }

@@ -25,16 +25,27 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             anyhow::bail!("input {} does not exist", i.display());
         }
     }
-    let wh = Warehouse::open(&ctx.warehouse).with_context(|| format!("opening warehouse {}", ctx.warehouse.display()))?;
+    let wh = Warehouse::open(&ctx.warehouse)
+        .with_context(|| format!("opening warehouse {}", ctx.warehouse.display()))?;
     let pb = super::bar(files.len() as u64, "ingest");
-    let reports = ingest::ingest(&wh, &files, &IngestOptions { lidar_topic: a.lidar_topic }, &|| pb.inc(1));
+    let reports = ingest::ingest(
+        &wh,
+        &files,
+        &IngestOptions {
+            lidar_topic: a.lidar_topic,
+        },
+        &|| pb.inc(1),
+    );
     pb.finish_and_clear();
     let failed = reports.iter().any(|r| r.status == "failed");
     let lossy = reports.iter().any(|r| r.status == "lossy");
     emit(ctx, &serde_json::json!({ "inputs": reports }), || {
         let mut s = String::from("status   frames    points  messages  path\n");
         for r in &reports {
-            s.push_str(&format!("{:<8} {:>6} {:>9} {:>9}  {}\n", r.status, r.lidar_frames, r.lidar_points, r.messages, r.path));
+            s.push_str(&format!(
+                "{:<8} {:>6} {:>9} {:>9}  {}\n",
+                r.status, r.lidar_frames, r.lidar_points, r.messages, r.path
+            ));
             if let Some(e) = &r.error {
                 s.push_str(&format!("         error: {e}\n"));
             }
@@ -52,7 +63,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         }
         std::process::exit(1);
     }
-    Ok(if lossy { Outcome::DataLoss } else { Outcome::Ok })
+    Ok(if lossy {
+        Outcome::DataLoss
+    } else {
+        Outcome::Ok
+    })
 }
 
 #[derive(clap::Args, Debug)]
@@ -67,9 +82,19 @@ pub(crate) fn inspect(ctx: &Ctx, a: InspectArgs) -> anyhow::Result<Outcome> {
     let i = ingest::inspect(&a.file, a.messages)?;
     let v = serde_json::to_value(&i)?;
     emit(ctx, &v, || {
-        let mut s = format!("{} ({}, profile {:?}): {} messages, status {}\n", i.path, i.format.name(), i.profile, i.messages, i.status);
+        let mut s = format!(
+            "{} ({}, profile {:?}): {} messages, status {}\n",
+            i.path,
+            i.format.name(),
+            i.profile,
+            i.messages,
+            i.status
+        );
         if let (Some(a), Some(b)) = (i.start_ns, i.end_ns) {
-            s.push_str(&format!("time range: {a} .. {b} ns ({:.3} s)\n", (b - a) as f64 * 1e-9));
+            s.push_str(&format!(
+                "time range: {a} .. {b} ns ({:.3} s)\n",
+                (b - a) as f64 * 1e-9
+            ));
         }
         for t in &i.topics {
             s.push_str(&format!("{:>8}  {:<40} {}\n", t.count, t.topic, t.ty));
@@ -79,7 +104,11 @@ pub(crate) fn inspect(ctx: &Ctx, a: InspectArgs) -> anyhow::Result<Outcome> {
         }
         s
     });
-    Ok(if i.status == "clean" { Outcome::Ok } else { Outcome::DataLoss })
+    Ok(if i.status == "clean" {
+        Outcome::Ok
+    } else {
+        Outcome::DataLoss
+    })
 }
 
 pub(crate) fn sessions(ctx: &Ctx) -> anyhow::Result<Outcome> {
@@ -87,12 +116,23 @@ pub(crate) fn sessions(ctx: &Ctx) -> anyhow::Result<Outcome> {
     let mut rows = Vec::new();
     if wh.version(Table::Sessions)?.is_some() {
         for b in wh.read(Table::Sessions, None)? {
-            let s = |name: &str| b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
-            let n = |name: &str| b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned());
-            let (id, path, status, fmt) = (s("session_id"), s("source_path"), s("status"), s("format"));
+            let s = |name: &str| {
+                b.column_by_name(name)
+                    .and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned())
+            };
+            let n = |name: &str| {
+                b.column_by_name(name)
+                    .and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned())
+            };
+            let (id, path, status, fmt) =
+                (s("session_id"), s("source_path"), s("status"), s("format"));
             let (frames, points, msgs) = (n("lidar_frames"), n("lidar_points"), n("messages"));
             for i in 0..b.num_rows() {
-                let gs = |c: &Option<StringArray>| c.as_ref().map(|c| c.value(i).to_string()).unwrap_or_default();
+                let gs = |c: &Option<StringArray>| {
+                    c.as_ref()
+                        .map(|c| c.value(i).to_string())
+                        .unwrap_or_default()
+                };
                 let gn = |c: &Option<Int64Array>| c.as_ref().map(|c| c.value(i)).unwrap_or(0);
                 rows.push(serde_json::json!({
                     "session_id": gs(&id), "source_path": gs(&path), "status": gs(&status), "format": gs(&fmt),
@@ -134,7 +174,10 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let file = match a.file {
         Some(f) => f,
         None => {
-            let cfg = crate::sim::SimConfig { duration_s: super::simulate::parse_duration(&a.duration)?, ..Default::default() };
+            let cfg = crate::sim::SimConfig {
+                duration_s: super::simulate::parse_duration(&a.duration)?,
+                ..Default::default()
+            };
             let world = crate::sim::world::World::load(&cfg.world)?;
             let s = crate::sim::simulate(&cfg, &world, 0)?;
             let p = dir.join("bench.mcap");
@@ -145,7 +188,12 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let bytes = std::fs::metadata(&file)?.len();
     let wh = Warehouse::open(&dir.join("warehouse"))?;
     let t = std::time::Instant::now();
-    let r = ingest::ingest(&wh, std::slice::from_ref(&file), &IngestOptions::default(), &|| {});
+    let r = ingest::ingest(
+        &wh,
+        std::slice::from_ref(&file),
+        &IngestOptions::default(),
+        &|| {},
+    );
     let secs = t.elapsed().as_secs_f64();
     let points = r.first().map(|r| r.lidar_points).unwrap_or(0);
     let rss = peak_rss_kb();
@@ -164,9 +212,21 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     emit(ctx, &v, || {
         format!(
             "| what | value |\n|---|---|\n| file | {:.1} MB |\n| sogm ingest | {:.2} s, {:.1} MB/s, {:.2e} points/s |\n| peak RSS | {} MB |\n| python reference | {} |\n| zstd -d floor | {} |",
-            bytes as f64 / 1e6, secs, bytes as f64 / 1e6 / secs, points as f64 / secs, rss / 1024,
-            py.map(|p| format!("{p:.2} s (sogm {:.1}x faster)", p / secs)).unwrap_or_else(|| "not run (python3 with mcap, mcap-ros2-support, pyarrow needed)".into()),
-            floor.map(|f| format!("{f:.1} MB/s (sogm at {:.0}% of it)", 100.0 * bytes as f64 / 1e6 / secs / f)).unwrap_or_else(|| "zstd not installed".into()),
+            bytes as f64 / 1e6,
+            secs,
+            bytes as f64 / 1e6 / secs,
+            points as f64 / secs,
+            rss / 1024,
+            py.map(|p| format!("{p:.2} s (sogm {:.1}x faster)", p / secs))
+                .unwrap_or_else(|| {
+                    "not run (python3 with mcap, mcap-ros2-support, pyarrow needed)".into()
+                }),
+            floor
+                .map(|f| format!(
+                    "{f:.1} MB/s (sogm at {:.0}% of it)",
+                    100.0 * bytes as f64 / 1e6 / secs / f
+                ))
+                .unwrap_or_else(|| "zstd not installed".into()),
         )
     });
     Ok(Outcome::Ok)
@@ -176,15 +236,31 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
 pub(crate) fn peak_rss_kb() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
         .unwrap_or(0)
 }
 
 fn python_reference(file: &std::path::Path, dir: &std::path::Path) -> Option<f64> {
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ingest_reference.py");
-    let out = std::process::Command::new("python3").arg(script).arg(file).arg(dir.join("ref.parquet")).output().ok()?;
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ingest_reference.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .arg(file)
+        .arg(dir.join("ref.parquet"))
+        .output()
+        .ok()?;
     if !out.status.success() {
-        eprintln!("python reference failed: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+        eprintln!(
+            "python reference failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        );
         return None;
     }
     serde_json::from_slice::<serde_json::Value>(&out.stdout).ok()?["seconds"].as_f64()
@@ -205,7 +281,12 @@ fn zstd_floor(file: &std::path::Path, dir: &std::path::Path) -> Option<f64> {
     let zst = dir.join("chunks.zst");
     std::fs::write(&zst, &frames).ok()?;
     let t = std::time::Instant::now();
-    let ok = std::process::Command::new("zstd").args(["-d", "-q", "-c", "-T1"]).arg(&zst).stdout(std::process::Stdio::null()).status().ok()?;
+    let ok = std::process::Command::new("zstd")
+        .args(["-d", "-q", "-c", "-T1"])
+        .arg(&zst)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .ok()?;
     let secs = t.elapsed().as_secs_f64();
     ok.success().then(|| bytes.len() as f64 / 1e6 / secs)
 }

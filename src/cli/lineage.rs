@@ -15,12 +15,25 @@ pub struct RunsArgs {
 
 pub(crate) fn runs(ctx: &Ctx, a: RunsArgs) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let all: Vec<lineage::RunRecord> = lineage::runs(&wh)?.into_iter().filter(|r| a.stage.as_ref().is_none_or(|s| *s == r.stage)).collect();
+    let all: Vec<lineage::RunRecord> = lineage::runs(&wh)?
+        .into_iter()
+        .filter(|r| a.stage.as_ref().is_none_or(|s| *s == r.stage))
+        .collect();
     emit(ctx, &serde_json::to_value(&all)?, || {
-        let mut s = String::from("| run | stage | status | key | seconds | outputs |\n|---|---|---|---|---|---|\n");
+        let mut s = String::from(
+            "| run | stage | status | key | seconds | outputs |\n|---|---|---|---|---|---|\n",
+        );
         for r in &all {
             let outs: Vec<String> = r.outputs.iter().map(|(k, v)| format!("{k}@{v}")).collect();
-            s += &format!("| {} | {} | {} | {} | {:.1} | {} |\n", r.run_id, r.stage, r.status, &r.key[..12], r.seconds, outs.join(" "));
+            s += &format!(
+                "| {} | {} | {} | {} | {:.1} | {} |\n",
+                r.run_id,
+                r.stage,
+                r.status,
+                &r.key[..12],
+                r.seconds,
+                outs.join(" ")
+            );
         }
         s
     });
@@ -49,7 +62,15 @@ pub(crate) fn lineage(ctx: &Ctx, a: LineageArgs) -> anyhow::Result<Outcome> {
         for r in &g.runs {
             let outs: Vec<String> = r.outputs.iter().map(|(k, v)| format!("{k}@{v}")).collect();
             let ins: Vec<String> = r.inputs.iter().map(|(k, v)| format!("{k}@{v}")).collect();
-            s += &format!("{} ({}, key {}, code {})\n  wrote {}\n  read  {}\n", r.run_id, r.stage, &r.key[..12], r.code_version, outs.join(" "), ins.join(" "));
+            s += &format!(
+                "{} ({}, key {}, code {})\n  wrote {}\n  read  {}\n",
+                r.run_id,
+                r.stage,
+                &r.key[..12],
+                r.code_version,
+                outs.join(" "),
+                ins.join(" ")
+            );
         }
         for (art, by) in &g.nodes {
             if by.is_none() {

@@ -7,6 +7,7 @@ mod annotate;
 mod cache;
 mod ingest;
 mod lineage;
+mod risk;
 mod run;
 mod simulate;
 mod train;
@@ -16,7 +17,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
-#[command(name = "sogm", version, about = "Spatiotemporal occupancy grid maps from robot logs")]
+#[command(
+    name = "sogm",
+    version,
+    about = "Spatiotemporal occupancy grid maps from robot logs"
+)]
 pub struct Cli {
     /// Print one JSON object with the result on stdout.
     #[arg(long, global = true)]
@@ -54,6 +59,10 @@ enum Command {
     Runs(lineage::RunsArgs),
     /// The lineage of a model, a table version or a run: which runs and inputs made it.
     Lineage(lineage::LineageArgs),
+    /// Spatiotemporal risk map of one frame (a model's prediction or the true future): PNG, and the risk_maps table with --store.
+    Risk(risk::Args),
+    /// Closed-loop navigation among simulated people: planners with static, constant-velocity, SOGM and true-future predictions.
+    Navigate(risk::NavigateArgs),
     /// Benchmarks that print a table (or JSON with --json).
     Bench(BenchArgs),
 }
@@ -74,6 +83,8 @@ enum BenchWhat {
     Annotate(annotate::BenchArgs),
     /// Milliseconds per training sample on one core.
     Sample(cache::BenchArgs),
+    /// Milliseconds per spatiotemporal risk map on one core.
+    Srm(risk::BenchArgs),
 }
 
 /// How a command ended.
@@ -106,7 +117,10 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    let ctx = Ctx { json: cli.json, warehouse: cli.warehouse };
+    let ctx = Ctx {
+        json: cli.json,
+        warehouse: cli.warehouse,
+    };
     let result = match cli.command {
         Command::Simulate(a) => simulate::run(&ctx, a),
         Command::Ingest(a) => ingest::run(&ctx, a),
@@ -120,11 +134,14 @@ pub fn main() -> ExitCode {
         Command::Run(a) => run::run(&ctx, a),
         Command::Runs(a) => lineage::runs(&ctx, a),
         Command::Lineage(a) => lineage::lineage(&ctx, a),
+        Command::Risk(a) => risk::run(&ctx, a),
+        Command::Navigate(a) => risk::navigate(&ctx, a),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),
             BenchWhat::Annotate(a) => annotate::bench(&ctx, a),
             BenchWhat::Sample(a) => cache::bench(&ctx, a),
+            BenchWhat::Srm(a) => risk::bench(&ctx, a),
         },
     };
     match result {
@@ -142,7 +159,9 @@ pub fn main() -> ExitCode {
 
 pub(crate) fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len);
-    if let Ok(style) = indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}") {
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+    ) {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_message(what.to_string());

@@ -24,17 +24,28 @@ pub struct Args {
     inbox: Option<PathBuf>,
 }
 
-const ANNOTATE_OUT: [Table; 5] = [Table::Poses, Table::MapPoints, Table::PermanentMap, Table::Labels, Table::AnnotationRuns];
+const ANNOTATE_OUT: [Table; 5] = [
+    Table::Poses,
+    Table::MapPoints,
+    Table::PermanentMap,
+    Table::Labels,
+    Table::AnnotationRuns,
+];
 
 /// Digest of a set of log files: names, sizes and contents (length-prefixed).
 fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
     let mut h = blake3::Hasher::new();
     for f in files {
-        let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = f
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         h.update(&(name.len() as u64).to_le_bytes());
         h.update(name.as_bytes());
         let mut fh = blake3::Hasher::new();
-        fh.update_reader(std::fs::File::open(f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?)?;
+        fh.update_reader(
+            std::fs::File::open(f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?,
+        )?;
         h.update(fh.finalize().as_bytes());
     }
     Ok(h.finalize().to_hex()[..16].to_string())
@@ -64,7 +75,11 @@ impl Stages<'_> {
     /// folders are checked by `rec_model`).
     fn current(&self, name: &str) -> Option<String> {
         if let Some(t) = Table::from_name(name) {
-            return self.wh.version(t).ok().map(|v| v.map_or("-".into(), |v| v.to_string()));
+            return self
+                .wh
+                .version(t)
+                .ok()
+                .map(|v| v.map_or("-".into(), |v| v.to_string()));
         }
         (name == "logs").then(|| self.logs_digest().ok()).flatten()
     }
@@ -101,7 +116,10 @@ impl Stages<'_> {
         })
         .cloned();
         if let Some(prev) = reuse {
-            eprintln!("{stage}: skipped: inputs, parameters and code unchanged since run {}", prev.run_id);
+            eprintln!(
+                "{stage}: skipped: inputs, parameters and code unchanged since run {}",
+                prev.run_id
+            );
             rec.status = "skipped".into();
             rec.outputs = prev.outputs.clone();
             rec.detail = json!({ "same_as": prev.run_id });
@@ -138,17 +156,30 @@ impl Stages<'_> {
 /// The model folder a train run recorded, if its checkpoint is still there.
 fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
     let name = &rec.key[..16];
-    wh.root().join("models").join(name).join("checkpoint.safetensors").exists().then(|| name.to_string())
+    wh.root()
+        .join("models")
+        .join(name)
+        .join("checkpoint.safetensors")
+        .exists()
+        .then(|| name.to_string())
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let mut st = Stages { wh: &wh, pipeline: p.name.clone(), history: lineage::runs(&wh)?, report: vec![], logs: vec![], digest: Default::default() };
+    let mut st = Stages {
+        wh: &wh,
+        pipeline: p.name.clone(),
+        history: lineage::runs(&wh)?,
+        report: vec![],
+        logs: vec![],
+        digest: Default::default(),
+    };
     let inputs = match (&a.inbox, &p.simulate) {
         (Some(inbox), _) => vec![inbox.clone()],
         (None, Some(sim)) => {
-            let world = std::fs::read(&sim.world).map_err(|e| anyhow::anyhow!("world {}: {e}", sim.world.display()))?;
+            let world = std::fs::read(&sim.world)
+                .map_err(|e| anyhow::anyhow!("world {}: {e}", sim.world.display()))?;
             let params = json!({ "simulate": sim, "logs": p.logs, "world_blake3": blake3::hash(&world).to_hex().to_string() });
             // The logs' digest is the output: deleting or editing a log reruns the simulation.
             st.set_logs(ingest::collect_inputs(std::slice::from_ref(&p.logs)));
@@ -157,8 +188,16 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
                 let pb = super::bar(sim.sessions as u64, "simulate");
                 let r = crate::sim::run(sim, &logs, &|d, _| pb.set_position(d as u64))?;
                 pb.finish_and_clear();
-                eprintln!("simulate: {} sessions, {} frames in {:.1} s", r.files.len(), r.frames, r.seconds);
-                rec.outputs.insert("logs".into(), logs_digest(&ingest::collect_inputs(std::slice::from_ref(&logs)))?);
+                eprintln!(
+                    "simulate: {} sessions, {} frames in {:.1} s",
+                    r.files.len(),
+                    r.frames,
+                    r.seconds
+                );
+                rec.outputs.insert(
+                    "logs".into(),
+                    logs_digest(&ingest::collect_inputs(std::slice::from_ref(&logs)))?,
+                );
                 Ok(r)
             })?;
             if matches!(ran, Done::Ran(_)) {
@@ -167,7 +206,10 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             }
             vec![p.logs.clone()]
         }
-        (None, None) => anyhow::bail!("{}: no [simulate] section and no --inbox: nothing to ingest", a.pipeline.display()),
+        (None, None) => anyhow::bail!(
+            "{}: no [simulate] section and no --inbox: nothing to ingest",
+            a.pipeline.display()
+        ),
     };
     let files = ingest::collect_inputs(&inputs);
     st.set_logs(files.clone());
@@ -178,30 +220,55 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
         pb.finish_and_clear();
         for r in &reports {
-            eprintln!("ingest: {:<8} {:>6} frames {:>9} points  {}", r.status, r.lidar_frames, r.lidar_points, r.path);
+            eprintln!(
+                "ingest: {:<8} {:>6} frames {:>9} points  {}",
+                r.status, r.lidar_frames, r.lidar_points, r.path
+            );
             if r.status != "clean" && r.status != "skipped" {
-                rec.warnings.push(format!("{}: {} {}", r.path, r.status, r.error.clone().unwrap_or_default()));
+                rec.warnings.push(format!(
+                    "{}: {} {}",
+                    r.path,
+                    r.status,
+                    r.error.clone().unwrap_or_default()
+                ));
             }
         }
         rec.outputs = lineage::versions(&wh, &Table::INGEST)?;
         Ok(reports)
     })?;
     if let Done::Ran(reports) = &done {
-        lossy |= reports.iter().any(|r| r.status != "clean" && r.status != "skipped");
+        lossy |= reports
+            .iter()
+            .any(|r| r.status != "clean" && r.status != "skipped");
     }
     let params = json!({ "slam": p.slam, "annotate": p.annotate });
-    let done = st.stage("annotate", params, lineage::versions(&wh, &Table::INGEST)?, |rec| {
-        let ann = crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
-        super::annotate::print_report(&ann);
-        rec.warnings.extend(ann.failed.iter().map(|f| format!("{f:?}")));
-        rec.outputs = lineage::versions(&wh, &ANNOTATE_OUT)?;
-        Ok(ann)
-    })?;
+    let done = st.stage(
+        "annotate",
+        params,
+        lineage::versions(&wh, &Table::INGEST)?,
+        |rec| {
+            let ann =
+                crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
+            super::annotate::print_report(&ann);
+            rec.warnings
+                .extend(ann.failed.iter().map(|f| format!("{f:?}")));
+            rec.outputs = lineage::versions(&wh, &ANNOTATE_OUT)?;
+            Ok(ann)
+        },
+    )?;
     if let Done::Ran(ann) = &done {
         lossy |= !ann.failed.is_empty();
     }
     let params = json!({ "slam": p.slam, "sogm": p.sogm });
-    let cache_in = lineage::versions(&wh, &[Table::LidarPoints, Table::Poses, Table::Labels, Table::AnnotationRuns])?;
+    let cache_in = lineage::versions(
+        &wh,
+        &[
+            Table::LidarPoints,
+            Table::Poses,
+            Table::Labels,
+            Table::AnnotationRuns,
+        ],
+    )?;
     st.stage("cache", params, cache_in, |rec| {
         let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
         super::cache::print_report(&cache);
@@ -218,7 +285,15 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         let n = p.train.val_sessions.max(1).min(sessions.len());
         val_s = sessions[sessions.len() - n..].to_vec();
     }
-    let data = lineage::versions(&wh, &[Table::Frames2d, Table::Labels, Table::Poses, Table::AnnotationRuns])?;
+    let data = lineage::versions(
+        &wh,
+        &[
+            Table::Frames2d,
+            Table::Labels,
+            Table::Poses,
+            Table::AnnotationRuns,
+        ],
+    )?;
     let params = json!({ "train": p.train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
     let done = st.stage("train", params, data.clone(), |rec| {
         let name = rec.key[..16].to_string();
@@ -247,7 +322,10 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         }
     })?;
     let model = match &done {
-        Done::Ran(Some(_)) => st.history.last().and_then(|r| r.outputs.get("model").cloned()),
+        Done::Ran(Some(_)) => st
+            .history
+            .last()
+            .and_then(|r| r.outputs.get("model").cloned()),
         Done::Ran(None) => None,
         Done::Skipped(prev) => prev.outputs.get("model").cloned(),
     };
@@ -266,18 +344,48 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         };
         print_eval(&detail);
     }
-    emit(ctx, &json!({ "pipeline": p.name, "stages": st.report }), || {
-        let ran: Vec<&str> = st.report.iter().filter(|s| s["status"] != "skipped").filter_map(|s| s["stage"].as_str()).collect();
-        format!("pipeline {} done: ran {}; `sogm runs` lists every stage run, `sogm sessions` the sessions", p.name, if ran.is_empty() { "nothing new".into() } else { ran.join(", ") })
-    });
-    Ok(if lossy { Outcome::DataLoss } else { Outcome::Ok })
+    emit(
+        ctx,
+        &json!({ "pipeline": p.name, "stages": st.report }),
+        || {
+            let ran: Vec<&str> = st
+                .report
+                .iter()
+                .filter(|s| s["status"] != "skipped")
+                .filter_map(|s| s["stage"].as_str())
+                .collect();
+            format!(
+                "pipeline {} done: ran {}; `sogm runs` lists every stage run, `sogm sessions` the sessions",
+                p.name,
+                if ran.is_empty() {
+                    "nothing new".into()
+                } else {
+                    ran.join(", ")
+                }
+            )
+        },
+    );
+    Ok(if lossy {
+        Outcome::DataLoss
+    } else {
+        Outcome::Ok
+    })
 }
 
 fn print_eval(ev: &serde_json::Value) {
-    let Some(preds) = ev["predictors"].as_object() else { return };
+    let Some(preds) = ev["predictors"].as_object() else {
+        return;
+    };
     for (k, v) in preds {
         let f = |n: &str| v[n].as_f64().unwrap_or(f64::NAN);
-        eprintln!("eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)", f("ap_1s"), f("ap_2s"), f("ap_tot"), f("mse"), ev["frames"]);
+        eprintln!(
+            "eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)",
+            f("ap_1s"),
+            f("ap_2s"),
+            f("ap_tot"),
+            f("mse"),
+            ev["frames"]
+        );
     }
 }
 

@@ -44,7 +44,10 @@ pub(crate) fn parse_duration(s: &str) -> anyhow::Result<f64> {
     } else {
         (s, 1.0)
     };
-    let v: f64 = num.trim().parse().with_context(|| format!("duration {s:?}: expected a number with s, m or ms"))?;
+    let v: f64 = num
+        .trim()
+        .parse()
+        .with_context(|| format!("duration {s:?}: expected a number with s, m or ms"))?;
     Ok(v * mul)
 }
 
@@ -93,7 +96,12 @@ pub struct BenchArgs {
 
 /// Times motion + lidar (no file writing) and then the MCAP writing, for one session.
 pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
-    let cfg = SimConfig { world: a.world.clone(), actors: a.actors, duration_s: parse_duration(&a.duration)?, ..SimConfig::default() };
+    let cfg = SimConfig {
+        world: a.world.clone(),
+        actors: a.actors,
+        duration_s: parse_duration(&a.duration)?,
+        ..SimConfig::default()
+    };
     let world = sim::world::World::load(&cfg.world)?;
     let t = std::time::Instant::now();
     let s = sim::simulate(&cfg, &world, 0)?;
@@ -116,7 +124,14 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     emit(ctx, &v, || {
         format!(
             "| what | value |\n|---|---|\n| frames | {} |\n| rays | {:.0} |\n| simulate (motion + lidar) | {:.2} s |\n| rays/s | {:.2e} |\n| frames/s | {:.1} |\n| MCAP write (zstd-1) | {:.2} s, {:.1} MB/s of file |\n| threads | {} |",
-            s.frames.len(), rays, sim_s, rays / sim_s, s.frames.len() as f64 / sim_s, write_s, bytes as f64 / 1e6 / write_s, rayon::current_num_threads()
+            s.frames.len(),
+            rays,
+            sim_s,
+            rays / sim_s,
+            s.frames.len() as f64 / sim_s,
+            write_s,
+            bytes as f64 / 1e6 / write_s,
+            rayon::current_num_threads()
         )
     });
     Ok(Outcome::Ok)

@@ -53,8 +53,13 @@ pub struct Args {
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
     let (slam, sc) = (p.slam, p.sogm);
-    let mut model = ModelConfig::preset(&a.arch, &a.width)
-        .ok_or_else(|| anyhow::anyhow!("--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})", a.arch, a.width))?;
+    let mut model = ModelConfig::preset(&a.arch, &a.width).ok_or_else(|| {
+        anyhow::anyhow!(
+            "--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})",
+            a.arch,
+            a.width
+        )
+    })?;
     model.shared = a.shared;
     model.kpconv = !a.grids_only;
     let mask = match a.mask.as_str() {
@@ -63,12 +68,28 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "active" => Mask::Active,
         m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
     };
-    let cfg = TrainConfig { model, epochs: a.epochs, steps_per_epoch: a.steps, batch: a.batch.max(1), batch_points: a.batch_points, init_from: a.init_from.clone(), mask, seed: a.seed, loss_3d: !a.no_3d_loss, ..TrainConfig::default() };
+    let cfg = TrainConfig {
+        model,
+        epochs: a.epochs,
+        steps_per_epoch: a.steps,
+        batch: a.batch.max(1),
+        batch_points: a.batch_points,
+        init_from: a.init_from.clone(),
+        mask,
+        seed: a.seed,
+        loss_3d: !a.no_3d_loss,
+        ..TrainConfig::default()
+    };
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {
-        let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
-        eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr);
+        let val = e
+            .val_ap_tot
+            .map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
+        eprintln!(
+            "train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}",
+            e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr
+        );
     }
     // Validation ran after every epoch on the held-out sessions (the last `val_sessions`).
     let val_ap_tot = r.epochs.last().and_then(|e| e.val_ap_tot);
@@ -83,6 +104,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "checkpoint": r.checkpoint,
         "resumed_from_epoch": r.resumed_from_epoch,
     });
-    emit(ctx, &v, || format!("model {model_id}: checkpoint {}, validation AP_tot {:?}", r.checkpoint, val_ap_tot));
+    emit(ctx, &v, || {
+        format!(
+            "model {model_id}: checkpoint {}, validation AP_tot {:?}",
+            r.checkpoint, val_ap_tot
+        )
+    });
     Ok(Outcome::Ok)
 }

@@ -65,7 +65,9 @@ pub(crate) fn align(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Isometry3<f64> {
         h += (p - ca) * (q - cb).transpose();
     }
     let svd = h.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return Isometry3::identity() };
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return Isometry3::identity();
+    };
     let mut d = Matrix3::identity();
     if (vt.transpose() * u.transpose()).determinant() < 0.0 {
         d[(2, 2)] = -1.0;
@@ -77,15 +79,25 @@ pub(crate) fn align(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Isometry3<f64> {
 }
 
 fn rmse(a: &[Vector3<f64>], b: &[Vector3<f64>], t: &Isometry3<f64>) -> f64 {
-    let s: f64 = a.iter().zip(b).map(|(p, q)| (t * nalgebra::Point3::from(*p) - nalgebra::Point3::from(*q)).norm_squared()).sum();
+    let s: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| (t * nalgebra::Point3::from(*p) - nalgebra::Point3::from(*q)).norm_squared())
+        .sum();
     (s / a.len().max(1) as f64).sqrt()
 }
 
 /// Evaluates poses and labels of every annotated session.
-pub fn labels(wh: &Warehouse, slam_cfg: &SlamConfig, truth_topic: &str) -> Result<LabelEval, EvalError> {
+pub fn labels(
+    wh: &Warehouse,
+    slam_cfg: &SlamConfig,
+    truth_topic: &str,
+) -> Result<LabelEval, EvalError> {
     let sessions = crate::annotate::annotated_sessions(wh)?;
     if sessions.is_empty() {
-        return Err(EvalError::Nothing("no annotated session; run `sogm annotate` first".into()));
+        return Err(EvalError::Nothing(
+            "no annotated session; run `sogm annotate` first".into(),
+        ));
     }
     let (mut est, mut odo, mut gt) = (Vec::new(), Vec::new(), Vec::new());
     let mut per_session = Vec::new();
@@ -99,11 +111,19 @@ pub fn labels(wh: &Warehouse, slam_cfg: &SlamConfig, truth_topic: &str) -> Resul
             let t = Table::Odometry;
             let topic = column::<StringArray>(t, &b, "topic")?;
             let st = column::<Int64Array>(t, &b, "stamp_ns")?;
-            let c: Vec<&Float64Array> =
-                ["x", "y", "z", "qx", "qy", "qz", "qw"].iter().map(|n| column::<Float64Array>(t, &b, n)).collect::<Result<_, _>>()?;
+            let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+                .iter()
+                .map(|n| column::<Float64Array>(t, &b, n))
+                .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 if topic.value(i) == truth_topic {
-                    truth.push((st.value(i), iso([c[0].value(i), c[1].value(i), c[2].value(i)], [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)])));
+                    truth.push((
+                        st.value(i),
+                        iso(
+                            [c[0].value(i), c[1].value(i), c[2].value(i)],
+                            [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                        ),
+                    ));
                 }
             }
         }
@@ -113,10 +133,16 @@ pub fn labels(wh: &Warehouse, slam_cfg: &SlamConfig, truth_topic: &str) -> Resul
         let _ = hi;
         for b in wh.read_session(t, s, None)? {
             let st = column::<Int64Array>(t, &b, "stamp_ns")?;
-            let c: Vec<&Float64Array> = ["x", "y", "z"].iter().map(|n| column::<Float64Array>(t, &b, n)).collect::<Result<_, _>>()?;
+            let c: Vec<&Float64Array> = ["x", "y", "z"]
+                .iter()
+                .map(|n| column::<Float64Array>(t, &b, n))
+                .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 let stamp = st.value(i);
-                let (Some(g), Some(o)) = (interpolate(&truth, stamp), input.odometry_lidar(stamp)) else { continue };
+                let (Some(g), Some(o)) = (interpolate(&truth, stamp), input.odometry_lidar(stamp))
+                else {
+                    continue;
+                };
                 let g = g * input.base_to_lidar;
                 est.push(Vector3::new(c[0].value(i), c[1].value(i), c[2].value(i)));
                 odo.push(o.translation.vector);
@@ -137,7 +163,10 @@ pub fn labels(wh: &Warehouse, slam_cfg: &SlamConfig, truth_topic: &str) -> Resul
             let tc = column::<Int8Array>(Table::LidarPoints, &b, "truth_class")?;
             let _ = column::<Int32Array>(Table::LidarPoints, &b, "frame")?;
             for i in 0..b.num_rows() {
-                let (Some(tl), Some(&p)) = ((!tc.is_null(i)).then(|| truth_label(tc.value(i))).flatten(), lab.get(row)) else {
+                let (Some(tl), Some(&p)) = (
+                    (!tc.is_null(i)).then(|| truth_label(tc.value(i))).flatten(),
+                    lab.get(row),
+                ) else {
                     row += 1;
                     continue;
                 };
@@ -148,23 +177,44 @@ pub fn labels(wh: &Warehouse, slam_cfg: &SlamConfig, truth_topic: &str) -> Resul
         }
     }
     if est.is_empty() {
-        return Err(EvalError::Nothing(format!("no poses with truth on {truth_topic} (is this a simulated warehouse?)")));
+        return Err(EvalError::Nothing(format!(
+            "no poses with truth on {truth_topic} (is this a simulated warehouse?)"
+        )));
     }
     let a = align(&est, &gt);
     let ate = rmse(&est, &gt, &a);
     let ao = align(&odo, &gt);
     let odom_ate = rmse(&odo, &gt, &ao);
-    let per_session_ate_m = per_session.iter().map(|(s, lo, hi)| (s.clone(), rmse(&est[*lo..*hi], &gt[*lo..*hi], &a))).collect();
+    let per_session_ate_m = per_session
+        .iter()
+        .map(|(s, lo, hi)| (s.clone(), rmse(&est[*lo..*hi], &gt[*lo..*hi], &a)))
+        .collect();
     let mut iou = BTreeMap::new();
     let mut confusion = BTreeMap::new();
     for c in 1..5 {
         let tp = conf[c][c] as f64;
         let fn_: f64 = conf[c].iter().sum::<u64>() as f64 - tp;
         let fp: f64 = (1..5).filter(|r| *r != c).map(|r| conf[r][c]).sum::<u64>() as f64;
-        iou.insert(NAMES[c].to_string(), if tp + fn_ + fp > 0.0 { tp / (tp + fn_ + fp) } else { f64::NAN });
+        iou.insert(
+            NAMES[c].to_string(),
+            if tp + fn_ + fp > 0.0 {
+                tp / (tp + fn_ + fp)
+            } else {
+                f64::NAN
+            },
+        );
         confusion.insert(NAMES[c].to_string(), conf[c]);
     }
-    Ok(LabelEval { sessions: sessions.len(), frames, points, ate_rmse_m: ate, odom_ate_rmse_m: odom_ate, iou, confusion, per_session_ate_m })
+    Ok(LabelEval {
+        sessions: sessions.len(),
+        frames,
+        points,
+        ate_rmse_m: ate,
+        odom_ate_rmse_m: odom_ate,
+        iou,
+        confusion,
+        per_session_ate_m,
+    })
 }
 
 #[cfg(test)]
@@ -174,8 +224,13 @@ mod tests {
     #[test]
     fn alignment_recovers_a_rigid_motion() {
         let t = Isometry3::new(Vector3::new(1.0, -2.0, 0.5), Vector3::new(0.0, 0.0, 0.7));
-        let a: Vec<Vector3<f64>> = (0..50).map(|i| Vector3::new(i as f64 * 0.1, (i as f64 * 0.3).sin(), 0.01 * i as f64)).collect();
-        let b: Vec<Vector3<f64>> = a.iter().map(|p| (t * nalgebra::Point3::from(*p)).coords).collect();
+        let a: Vec<Vector3<f64>> = (0..50)
+            .map(|i| Vector3::new(i as f64 * 0.1, (i as f64 * 0.3).sin(), 0.01 * i as f64))
+            .collect();
+        let b: Vec<Vector3<f64>> = a
+            .iter()
+            .map(|p| (t * nalgebra::Point3::from(*p)).coords)
+            .collect();
         let r = align(&a, &b);
         assert!(rmse(&a, &b, &r) < 1e-9);
     }

@@ -31,14 +31,23 @@ pub struct Counts {
 
 impl Counts {
     pub fn new(steps: usize) -> Counts {
-        Counts { steps, tp: vec![0; steps * THRESHOLDS], fp: vec![0; steps * THRESHOLDS], fn_: vec![0; steps * THRESHOLDS], se: vec![0.0; steps], frames: 0, pixels: 0 }
+        Counts {
+            steps,
+            tp: vec![0; steps * THRESHOLDS],
+            fp: vec![0; steps * THRESHOLDS],
+            fn_: vec![0; steps * THRESHOLDS],
+            se: vec![0.0; steps],
+            frames: 0,
+            pixels: 0,
+        }
     }
     /// `pred[t][pixel]` probabilities and `gt[t][pixel]` booleans of one frame.
     pub fn add(&mut self, pred: &[Vec<f32>], gt: &[Vec<bool>]) {
         for t in 0..self.steps {
             for (x, &g) in pred[t].iter().zip(&gt[t]) {
                 // Thresholds 1 - k/100: x > thr for k > (1 - x) * 100.
-                let first = (((1.0 - x) * THRESHOLDS as f32).floor() as i64 + 1).clamp(0, THRESHOLDS as i64) as usize;
+                let first = (((1.0 - x) * THRESHOLDS as f32).floor() as i64 + 1)
+                    .clamp(0, THRESHOLDS as i64) as usize;
                 let base = t * THRESHOLDS;
                 if g {
                     for k in 0..first {
@@ -68,7 +77,11 @@ impl Counts {
                 }
                 let (mut ap, mut r_prev) = (0.0, 0.0);
                 for k in 0..THRESHOLDS {
-                    let (tp, fp, fn_) = (self.tp[base + k] as f64, self.fp[base + k] as f64, self.fn_[base + k] as f64);
+                    let (tp, fp, fn_) = (
+                        self.tp[base + k] as f64,
+                        self.fp[base + k] as f64,
+                        self.fn_[base + k] as f64,
+                    );
                     let p = if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 };
                     let r = if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 };
                     ap += (r - r_prev) * p;
@@ -79,7 +92,8 @@ impl Counts {
             .collect()
     }
     pub fn mse(&self) -> f64 {
-        self.se.iter().sum::<f64>() / (self.frames.max(1) * self.steps.max(1) * self.pixels.max(1)) as f64
+        self.se.iter().sum::<f64>()
+            / (self.frames.max(1) * self.steps.max(1) * self.pixels.max(1)) as f64
     }
 }
 
@@ -104,16 +118,40 @@ fn score(c: &Counts) -> PredictorScore {
     let at = |i: usize| ap.get(i).copied().unwrap_or(f64::NAN) * 100.0;
     // Steps without any positive pixel have no AP and are left out of the mean.
     let defined: Vec<f64> = ap.iter().copied().filter(|a| a.is_finite()).collect();
-    let ap_tot = if defined.is_empty() { f64::NAN } else { 100.0 * defined.iter().sum::<f64>() / defined.len() as f64 };
-    PredictorScore { ap_1s: at(9), ap_2s: at(19), ap_tot, mse: c.mse() * 1e4, ap_per_step: ap }
+    let ap_tot = if defined.is_empty() {
+        f64::NAN
+    } else {
+        100.0 * defined.iter().sum::<f64>() / defined.len() as f64
+    };
+    PredictorScore {
+        ap_1s: at(9),
+        ap_2s: at(19),
+        ap_tot,
+        mse: c.mse() * 1e4,
+        ap_per_step: ap,
+    }
 }
 
 /// The dynamic channel of the future stamps: (probability-free GT booleans per step).
 fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
     let cells = s.grid * s.grid;
     let now = s.stamps.iter().position(|t| t.abs() < 1e-6).unwrap_or(0);
-    let gt = (now + 1..s.stamps.len()).map(|st| (0..cells).map(|c| s.sogm[(st * cells + c) * 3 + 2] > 0.01).collect()).collect();
-    let now_map = (0..cells).map(|c| if s.sogm[(now * cells + c) * 3 + 2] > 0.01 { 1.0 } else { 0.0 }).collect();
+    let gt = (now + 1..s.stamps.len())
+        .map(|st| {
+            (0..cells)
+                .map(|c| s.sogm[(st * cells + c) * 3 + 2] > 0.01)
+                .collect()
+        })
+        .collect();
+    let now_map = (0..cells)
+        .map(|c| {
+            if s.sogm[(now * cells + c) * 3 + 2] > 0.01 {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
     (gt, now_map)
 }
 
@@ -121,21 +159,45 @@ fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
 /// velocity to it from its nearest dynamic point of the previous frame (within 0.4 m, else it
 /// stays), and the moved points are rasterised per future step like the ground truth
 /// (counts clipped at 10 and scaled). No learning.
-fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &SogmConfig) -> Vec<Vec<f32>> {
+fn constant_velocity(
+    src: &SampleSource,
+    k: usize,
+    sample: &SogmSample,
+    sc: &SogmConfig,
+) -> Vec<Vec<f32>> {
     use crate::annotate::labels::DYNAMIC;
-    let grid_frame = crate::sogm::sample::GridFrame::new(sc, [sample.origin[0] as f32, sample.origin[1] as f32], sample.rotation, sample.scale);
+    let grid_frame = crate::sogm::sample::GridFrame::new(
+        sc,
+        [sample.origin[0] as f32, sample.origin[1] as f32],
+        sample.rotation,
+        sample.scale,
+    );
     let cells = grid_frame.size() * grid_frame.size();
     let steps = sc.n_2d_layers;
     let dt_step = sc.horizon_s / steps as f32;
     let mut out = vec![vec![0f32; cells]; steps];
-    let (Some(cur), Some(prev)) = (src.frames_2d.get(k), k.checked_sub(1).and_then(|i| src.frames_2d.get(i))) else { return out };
+    let (Some(cur), Some(prev)) = (
+        src.frames_2d.get(k),
+        k.checked_sub(1).and_then(|i| src.frames_2d.get(i)),
+    ) else {
+        return out;
+    };
     let dt = ((cur.stamp_ns - prev.stamp_ns) as f32 * 1e-9).max(1e-3);
-    let dyn_pts = |f: &crate::sogm::Frame2d| -> Vec<[f32; 3]> { f.xy.iter().zip(&f.label).filter(|(_, l)| **l == DYNAMIC).map(|(p, _)| [p[0], p[1], 0.0]).collect() };
+    let dyn_pts = |f: &crate::sogm::Frame2d| -> Vec<[f32; 3]> {
+        f.xy.iter()
+            .zip(&f.label)
+            .filter(|(_, l)| **l == DYNAMIC)
+            .map(|(p, _)| [p[0], p[1], 0.0])
+            .collect()
+    };
     let (now, before) = (dyn_pts(cur), dyn_pts(prev));
     let grid = crate::slam::map::Grid::build(0.4, &before);
     for p in &now {
         let v = match grid.nearest(&before, *p, 0.4) {
-            Some((j, _)) => [(p[0] - before[j as usize][0]) / dt, (p[1] - before[j as usize][1]) / dt],
+            Some((j, _)) => [
+                (p[0] - before[j as usize][0]) / dt,
+                (p[1] - before[j as usize][1]) / dt,
+            ],
             None => [0.0, 0.0],
         };
         for (t, grid_t) in out.iter_mut().enumerate() {
@@ -151,57 +213,119 @@ fn constant_velocity(src: &SampleSource, k: usize, sample: &SogmSample, sc: &Sog
     out
 }
 
-/// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
-pub fn evaluate(wh: &Warehouse, slam: &crate::slam::SlamConfig, sc: &SogmConfig, model_dir: Option<&std::path::Path>, sessions: &[String]) -> Result<SogmEval, super::EvalError> {
-    let net = match model_dir {
-        Some(dir) => {
-            use burn::store::{ModuleSnapshot, SafetensorsStore};
-            let text = std::fs::read_to_string(dir.join("checkpoint.json")).map_err(|e| super::EvalError::Nothing(format!("{}: {e}; train a model first (sogm train --out DIR)", dir.display())))?;
-            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| super::EvalError::Nothing(format!("{}: {e}", dir.display())))?;
-            let cfg: ModelConfig = serde_json::from_value(v["model"].clone()).map_err(|e| super::EvalError::Nothing(format!("{}: model settings: {e}", dir.display())))?;
-            let device = Device::default();
-            let mut net = SogmNet::new(&cfg, sc.levels, sc.first_dl_m, &device);
-            let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
-            net.load_from(&mut store).map_err(|e| super::EvalError::Nothing(format!("{}: {e:?}", dir.display())))?;
-            Some((net, device))
+/// A trained network loaded for inference (CPU device, no autodiff).
+pub struct Predictor {
+    net: SogmNet,
+    device: Device,
+}
+
+impl Predictor {
+    /// Loads a checkpoint folder of `sogm train --out` (its `checkpoint.json` names the model
+    /// settings).
+    pub fn load(dir: &std::path::Path, sc: &SogmConfig) -> Result<Predictor, super::EvalError> {
+        use burn::store::{ModuleSnapshot, SafetensorsStore};
+        let bad = |e: String| super::EvalError::Nothing(format!("{}: {e}", dir.display()));
+        let text = std::fs::read_to_string(dir.join("checkpoint.json"))
+            .map_err(|e| bad(format!("{e}; train a model first (sogm train --out DIR)")))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let cfg: ModelConfig = serde_json::from_value(v["model"].clone())
+            .map_err(|e| bad(format!("model settings: {e}")))?;
+        let device = Device::default();
+        let mut net = SogmNet::new(&cfg, sc.levels, sc.first_dl_m, &device);
+        let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
+        net.load_from(&mut store)
+            .map_err(|e| bad(format!("{e:?}")))?;
+        Ok(Predictor { net, device })
+    }
+
+    /// Occupancy probabilities `[1 + steps][3][grid][grid]`: layer 0 from the t = 0 head, then
+    /// one layer per propagation step.
+    pub fn predict(&self, sample: &SogmSample, steps: usize) -> Vec<f32> {
+        let b = crate::train::batch(std::slice::from_ref(sample), &self.device);
+        let clouds = if self.net.has_back_end() {
+            vec![crate::model::kpfcnn::CloudTensors::new(
+                sample,
+                &self.device,
+            )]
+        } else {
+            vec![]
+        };
+        let out = self.net.forward(b.input, &clouds, steps).out;
+        let probs = |x| {
+            burn::tensor::activation::sigmoid(x)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default()
+        };
+        let mut v = probs(out.init);
+        for x in out.future {
+            v.extend(probs(x));
         }
-        None => None,
-    };
+        v
+    }
+}
+
+/// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
+pub fn evaluate(
+    wh: &Warehouse,
+    slam: &crate::slam::SlamConfig,
+    sc: &SogmConfig,
+    model_dir: Option<&std::path::Path>,
+    sessions: &[String],
+) -> Result<SogmEval, super::EvalError> {
+    let net = model_dir.map(|d| Predictor::load(d, sc)).transpose()?;
     let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
     let steps = sc.n_2d_layers;
     let mut frames = 0;
     for s in sessions {
-        let src = SampleSource::load(wh, s, slam).map_err(|e| super::EvalError::Nothing(e.to_string()))?;
-        let limits = sogm::neighbour_limits(wh, &src, sc).map_err(|e| super::EvalError::Nothing(e.to_string()))?;
+        let src = SampleSource::load(wh, s, slam)
+            .map_err(|e| super::EvalError::Nothing(e.to_string()))?;
+        let limits = sogm::neighbour_limits(wh, &src, sc)
+            .map_err(|e| super::EvalError::Nothing(e.to_string()))?;
         for &k in src.valid(sc).iter().step_by(10) {
             let sample = src.sample(k, sc, 0, &limits, false);
             let (gt, now_map) = future_gt(&sample);
             frames += 1;
-            counts.entry("static".into()).or_insert_with(|| Counts::new(steps)).add(&vec![now_map.clone(); steps], &gt);
-            counts.entry("constant_velocity".into()).or_insert_with(|| Counts::new(steps)).add(&constant_velocity(&src, k, &sample, sc), &gt);
-            let truth: Vec<Vec<f32>> = gt.iter().map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect()).collect();
-            counts.entry("true_future".into()).or_insert_with(|| Counts::new(steps)).add(&truth, &gt);
-            if let Some((net, device)) = &net {
-                let b = crate::train::batch(std::slice::from_ref(&sample), device);
-                let clouds = if net.has_back_end() { vec![crate::model::kpfcnn::CloudTensors::new(&sample, device)] } else { vec![] };
-                let out = net.forward(b.input, &clouds, steps).out;
+            counts
+                .entry("static".into())
+                .or_insert_with(|| Counts::new(steps))
+                .add(&vec![now_map.clone(); steps], &gt);
+            counts
+                .entry("constant_velocity".into())
+                .or_insert_with(|| Counts::new(steps))
+                .add(&constant_velocity(&src, k, &sample, sc), &gt);
+            let truth: Vec<Vec<f32>> = gt
+                .iter()
+                .map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect())
+                .collect();
+            counts
+                .entry("true_future".into())
+                .or_insert_with(|| Counts::new(steps))
+                .add(&truth, &gt);
+            if let Some(net) = &net {
+                let probs = net.predict(&sample, steps);
                 let cells = sample.grid * sample.grid;
-                let pred: Vec<Vec<f32>> = out
-                    .future
-                    .into_iter()
-                    .map(|x| {
-                        let p = burn::tensor::activation::sigmoid(x).into_data().try_to_vec::<f32>().unwrap_or_default();
-                        p[2 * cells..3 * cells].to_vec()
-                    })
+                // Layers 1.. are the future steps; channel 2 is the dynamic one.
+                let pred: Vec<Vec<f32>> = (1..=steps)
+                    .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
                     .collect();
-                counts.entry("model".into()).or_insert_with(|| Counts::new(steps)).add(&pred, &gt);
+                counts
+                    .entry("model".into())
+                    .or_insert_with(|| Counts::new(steps))
+                    .add(&pred, &gt);
             }
         }
     }
     if frames == 0 {
-        return Err(super::EvalError::Nothing("no validation frame with a full horizon".into()));
+        return Err(super::EvalError::Nothing(
+            "no validation frame with a full horizon".into(),
+        ));
     }
-    Ok(SogmEval { sessions: sessions.to_vec(), frames, predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect() })
+    Ok(SogmEval {
+        sessions: sessions.to_vec(),
+        frames,
+        predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect(),
+    })
 }
 
 #[cfg(test)]
@@ -220,7 +344,10 @@ mod tests {
         assert!(inverse.ap()[0] < 0.6, "{}", inverse.ap()[0]);
         let mut flat = Counts::new(1);
         flat.add(&[vec![0.5; 4]], &gt);
-        assert!((flat.ap()[0] - 0.5).abs() < 1e-12, "constant prediction: AP = positive rate");
+        assert!(
+            (flat.ap()[0] - 0.5).abs() < 1e-12,
+            "constant prediction: AP = positive rate"
+        );
         assert!((perfect.mse() - (0.01 + 0.01 + 0.04 + 0.04) / 4.0).abs() < 1e-9);
     }
 }

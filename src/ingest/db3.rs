@@ -11,8 +11,19 @@ use std::path::Path;
 pub struct Db3Reader;
 
 fn open(path: &Path) -> rusqlite::Result<Connection> {
-    let uri = format!("file:{}?immutable=1", path.display().to_string().replace('?', "%3f").replace('#', "%23"));
-    Connection::open_with_flags(uri, OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_URI | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+    let uri = format!(
+        "file:{}?immutable=1",
+        path.display()
+            .to_string()
+            .replace('?', "%3f")
+            .replace('#', "%23")
+    );
+    Connection::open_with_flags(
+        uri,
+        OpenFlags::SQLITE_OPEN_READ_ONLY
+            | OpenFlags::SQLITE_OPEN_URI
+            | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
 }
 
 impl LogReader for Db3Reader {
@@ -26,8 +37,16 @@ impl LogReader for Db3Reader {
             Err(e) => return ReadEnd::fatal(0, &format!("cannot open as SQLite: {e}")),
         };
         let mut defs: HashMap<String, (String, Vec<u8>)> = HashMap::new();
-        if let Ok(mut stmt) = conn.prepare("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions") {
-            if let Ok(rows) = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, String>(2)?))) {
+        if let Ok(mut stmt) = conn.prepare(
+            "SELECT topic_type, encoding, encoded_message_definition FROM message_definitions",
+        ) {
+            if let Ok(rows) = stmt.query_map([], |r| {
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                ))
+            }) {
                 for (ty, enc, text) in rows.flatten() {
                     if !text.is_empty() {
                         defs.insert(ty, (enc, text.into_bytes()));
@@ -37,25 +56,45 @@ impl LogReader for Db3Reader {
         }
         let topics: Vec<(i64, String, String, String)> = match conn
             .prepare("SELECT id, name, type, serialization_format FROM topics ORDER BY id")
-            .and_then(|mut s| s.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))?.collect())
-        {
+            .and_then(|mut s| {
+                s.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))?
+                    .collect()
+            }) {
             Ok(t) => t,
-            Err(e) => return ReadEnd::fatal(0, &format!("not a rosbag2 database (topics table): {e}")),
+            Err(e) => {
+                return ReadEnd::fatal(0, &format!("not a rosbag2 database (topics table): {e}"));
+            }
         };
         for (id, name, ty, ser) in &topics {
             let (enc, schema) = match defs.get(ty) {
                 Some((enc, text)) => (enc.clone(), text.clone()),
-                None => ("ros2msg".into(), crate::ros::builtin::ros2msg_schema(ty).unwrap_or_default().into_bytes()),
+                None => (
+                    "ros2msg".into(),
+                    crate::ros::builtin::ros2msg_schema(ty)
+                        .unwrap_or_default()
+                        .into_bytes(),
+                ),
             };
             sink.channel(
                 *id as u32,
-                SourceChannel { topic: name.clone(), ty: ty.clone(), message_encoding: ser.clone(), schema_encoding: enc, schema, source_id: *id as u32 },
+                SourceChannel {
+                    topic: name.clone(),
+                    ty: ty.clone(),
+                    message_encoding: ser.clone(),
+                    schema_encoding: enc,
+                    schema,
+                    source_id: *id as u32,
+                },
             );
         }
         let mut end = ReadEnd::default();
-        let mut stmt = match conn.prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id") {
+        let mut stmt = match conn
+            .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+        {
             Ok(s) => s,
-            Err(e) => return ReadEnd::fatal(0, &format!("not a rosbag2 database (messages table): {e}")),
+            Err(e) => {
+                return ReadEnd::fatal(0, &format!("not a rosbag2 database (messages table): {e}"));
+            }
         };
         let mut rows = match stmt.query([]) {
             Ok(r) => r,

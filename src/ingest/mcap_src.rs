@@ -22,14 +22,18 @@ struct State {
 fn note_record(rec: Record<'_>, st: &mut State, sink: &mut dyn Sink) -> Result<(), String> {
     match rec {
         Record::Schema { header, data } => {
-            st.schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+            st.schemas
+                .insert(header.id, (header.name, header.encoding, data.into_owned()));
         }
         Record::Channel(c) => {
             if st.channels.contains_key(&c.id) {
                 return Ok(());
             }
-            let (ty, schema_encoding, schema) =
-                st.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| (String::new(), String::new(), Vec::new()));
+            let (ty, schema_encoding, schema) = st
+                .schemas
+                .get(&c.schema_id)
+                .cloned()
+                .unwrap_or_else(|| (String::new(), String::new(), Vec::new()));
             let id = st.next_channel;
             st.next_channel += 1;
             st.channels.insert(c.id, id);
@@ -46,7 +50,13 @@ fn note_record(rec: Record<'_>, st: &mut State, sink: &mut dyn Sink) -> Result<(
             );
         }
         Record::Message { header, data } => match st.channels.get(&header.channel_id) {
-            Some(&id) => sink.message(id, header.sequence, header.log_time as i64, header.publish_time as i64, &data),
+            Some(&id) => sink.message(
+                id,
+                header.sequence,
+                header.log_time as i64,
+                header.publish_time as i64,
+                &data,
+            ),
             None => return Err(format!("message on unknown channel {}", header.channel_id)),
         },
         Record::Metadata(m) => sink.metadata(&m.name, &m.metadata),
@@ -58,23 +68,34 @@ fn note_record(rec: Record<'_>, st: &mut State, sink: &mut dyn Sink) -> Result<(
 
 fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, String> {
     if size > MAX_RECORD {
-        return Err(format!("chunk claims {size} uncompressed bytes, over the {MAX_RECORD} limit"));
+        return Err(format!(
+            "chunk claims {size} uncompressed bytes, over the {MAX_RECORD} limit"
+        ));
     }
     let mut out = Vec::with_capacity(size as usize);
     match compression {
         "" => out.extend_from_slice(data),
         "zstd" => {
             let mut d = zstd::stream::read::Decoder::new(data).map_err(|e| e.to_string())?;
-            (&mut d).take(size + 1).read_to_end(&mut out).map_err(|e| format!("zstd: {e}"))?;
+            (&mut d)
+                .take(size + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("zstd: {e}"))?;
         }
         "lz4" => {
             let mut d = lz4_flex::frame::FrameDecoder::new(data);
-            (&mut d).take(size + 1).read_to_end(&mut out).map_err(|e| format!("lz4: {e}"))?;
+            (&mut d)
+                .take(size + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
         }
         other => return Err(format!("unsupported chunk compression {other:?}")),
     }
     if out.len() as u64 != size {
-        return Err(format!("chunk decompressed to {} bytes, header says {size}", out.len()));
+        return Err(format!(
+            "chunk decompressed to {} bytes, header says {size}",
+            out.len()
+        ));
     }
     Ok(out)
 }
@@ -89,8 +110,12 @@ fn walk_chunk(buf: &[u8], st: &mut State, sink: &mut dyn Sink) -> Result<(), Str
         let op = buf[pos];
         let len = u64::from_le_bytes(buf[pos + 1..pos + 9].try_into().map_err(|_| "header")?);
         let start = pos + 9;
-        let end = start.checked_add(len as usize).filter(|&e| e <= buf.len()).ok_or_else(|| format!("chunk record of {len} bytes at {pos} overruns the chunk"))?;
-        let rec = mcap::parse_record(op, &buf[start..end]).map_err(|e| format!("record at chunk offset {pos}: {e}"))?;
+        let end = start
+            .checked_add(len as usize)
+            .filter(|&e| e <= buf.len())
+            .ok_or_else(|| format!("chunk record of {len} bytes at {pos} overruns the chunk"))?;
+        let rec = mcap::parse_record(op, &buf[start..end])
+            .map_err(|e| format!("record at chunk offset {pos}: {e}"))?;
         note_record(rec, st, sink)?;
         pos = end;
     }
@@ -108,7 +133,11 @@ impl LogReader for McapReader {
             Err(e) => return ReadEnd::fatal(0, &format!("cannot open: {e}")),
         };
         let file: &mut dyn Read = &mut file;
-        let mut st = State { schemas: HashMap::new(), channels: HashMap::new(), next_channel: 0 };
+        let mut st = State {
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            next_channel: 0,
+        };
         let mut magic = [0u8; 8];
         if file.read_exact(&mut magic).is_err() || &magic != mcap::MAGIC {
             return ReadEnd::fatal(0, "not an MCAP file (bad magic)");
@@ -119,9 +148,17 @@ impl LogReader for McapReader {
         loop {
             let mut head = [0u8; 9];
             match read_full(file, &mut head) {
-                Ok(0) => return end.cut(pos, total, "file ends without a footer (truncated recording)"),
+                Ok(0) => {
+                    return end.cut(
+                        pos,
+                        total,
+                        "file ends without a footer (truncated recording)",
+                    );
+                }
                 Ok(9) => {}
-                Ok(_) | Err(_) => return end.cut(pos, total, "record header cut short (truncated recording)"),
+                Ok(_) | Err(_) => {
+                    return end.cut(pos, total, "record header cut short (truncated recording)");
+                }
             }
             let op = head[0];
             let len = u64::from_le_bytes(head[1..9].try_into().unwrap_or([0; 8]));
@@ -129,7 +166,11 @@ impl LogReader for McapReader {
                 return end.finish(total);
             }
             if len > total.saturating_sub(pos + 9) || len > MAX_RECORD {
-                return end.cut(pos, total, &format!("record of {len} bytes at offset {pos} runs past the end of the file"));
+                return end.cut(
+                    pos,
+                    total,
+                    &format!("record of {len} bytes at offset {pos} runs past the end of the file"),
+                );
             }
             body.resize(len as usize, 0);
             if file.read_exact(&mut body).is_err() {
@@ -138,18 +179,25 @@ impl LogReader for McapReader {
             let rec = match mcap::parse_record(op, &body) {
                 Ok(r) => r,
                 Err(e) => {
-                    end.skip(9 + len, format!("corrupt record (opcode {op:#04x}) at offset {pos}: {e}"));
+                    end.skip(
+                        9 + len,
+                        format!("corrupt record (opcode {op:#04x}) at offset {pos}: {e}"),
+                    );
                     pos += 9 + len;
                     continue;
                 }
             };
             let res = match rec {
-                Record::Chunk { header, data } => decompress(&header.compression, &data, header.uncompressed_size)
-                    .and_then(|buf| walk_chunk(&buf, &mut st, sink))
-                    .map_err(|e| format!("chunk at offset {pos}: {e}")),
+                Record::Chunk { header, data } => {
+                    decompress(&header.compression, &data, header.uncompressed_size)
+                        .and_then(|buf| walk_chunk(&buf, &mut st, sink))
+                        .map_err(|e| format!("chunk at offset {pos}: {e}"))
+                }
                 // Summary and index records repeat what the data section said.
                 Record::DataEnd(_) => return end.finish(total),
-                other => note_record(other, &mut st, sink).map_err(|e| format!("at offset {pos}: {e}")),
+                other => {
+                    note_record(other, &mut st, sink).map_err(|e| format!("at offset {pos}: {e}"))
+                }
             };
             // A corrupt chunk loses its own messages only: the framing around it is intact.
             if let Err(e) = res {

@@ -27,12 +27,21 @@ pub enum IngestError {
     Unreadable { path: String, msg: String },
     #[error("{path}: several lidar topics ({candidates}); choose one with --lidar-topic")]
     AmbiguousLidar { path: String, candidates: String },
-    #[error("{path}: lidar topic {topic} named by --lidar-topic is not a PointCloud2 topic of this log (PointCloud2 topics: {candidates})")]
-    NoSuchLidar { path: String, topic: String, candidates: String },
+    #[error(
+        "{path}: lidar topic {topic} named by --lidar-topic is not a PointCloud2 topic of this log (PointCloud2 topics: {candidates})"
+    )]
+    NoSuchLidar {
+        path: String,
+        topic: String,
+        candidates: String,
+    },
     #[error(transparent)]
     Warehouse(#[from] WarehouseError),
     #[error("{path}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 /// Log formats.
@@ -56,7 +65,9 @@ impl Format {
     /// Detects the format from the first bytes (and the extension for db3 folders).
     pub fn detect(path: &Path) -> Option<Format> {
         let mut head = [0u8; 16];
-        let n = std::fs::File::open(path).and_then(|mut f| std::io::Read::read(&mut f, &mut head)).unwrap_or(0);
+        let n = std::fs::File::open(path)
+            .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+            .unwrap_or(0);
         let head = &head[..n];
         if head.starts_with(&mcap::MAGIC[..5]) {
             Some(Format::Mcap)
@@ -114,7 +125,11 @@ pub struct ReadEnd {
 
 impl ReadEnd {
     pub fn fatal(offset: u64, msg: &str) -> ReadEnd {
-        ReadEnd { fatal: true, bytes_unread: 0, errors: vec![format!("at offset {offset}: {msg}")] }
+        ReadEnd {
+            fatal: true,
+            bytes_unread: 0,
+            errors: vec![format!("at offset {offset}: {msg}")],
+        }
     }
     /// A damaged region of `n` bytes was skipped.
     pub fn skip(&mut self, n: u64, msg: String) {
@@ -164,12 +179,17 @@ pub fn collect_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
     let mut out = Vec::new();
     fn walk(p: &Path, out: &mut Vec<PathBuf>) {
         if p.is_dir() {
-            let mut entries: Vec<PathBuf> = std::fs::read_dir(p).map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect()).unwrap_or_default();
+            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
+                .map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect())
+                .unwrap_or_default();
             entries.sort();
             for e in entries {
                 walk(&e, out);
             }
-        } else if matches!(p.extension().and_then(|e| e.to_str()), Some("mcap" | "bag" | "db3")) {
+        } else if matches!(
+            p.extension().and_then(|e| e.to_str()),
+            Some("mcap" | "bag" | "db3")
+        ) {
             out.push(p.to_path_buf());
         }
     }
@@ -186,15 +206,29 @@ pub fn collect_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
 /// BLAKE3 of the file bytes, streamed.
 pub fn session_id(path: &Path) -> Result<String, IngestError> {
     let mut h = blake3::Hasher::new();
-    let f = std::fs::File::open(path).map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
-    h.update_reader(f).map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
+    let f = std::fs::File::open(path).map_err(|e| IngestError::Io {
+        path: path.display().to_string(),
+        source: e,
+    })?;
+    h.update_reader(f).map_err(|e| IngestError::Io {
+        path: path.display().to_string(),
+        source: e,
+    })?;
     Ok(h.finalize().to_hex().to_string())
 }
 
 /// Ingests every input in parallel; a failing input does not stop the others.
-pub fn ingest(wh: &Warehouse, inputs: &[PathBuf], opts: &IngestOptions, progress: &(dyn Fn() + Sync)) -> Vec<InputReport> {
+pub fn ingest(
+    wh: &Warehouse,
+    inputs: &[PathBuf],
+    opts: &IngestOptions,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<InputReport> {
     // Hash first, so that duplicates within one run are ingested once and in a stable order.
-    let ids: Vec<(PathBuf, Result<String, IngestError>)> = inputs.par_iter().map(|p| (p.clone(), session_id(p))).collect();
+    let ids: Vec<(PathBuf, Result<String, IngestError>)> = inputs
+        .par_iter()
+        .map(|p| (p.clone(), session_id(p)))
+        .collect();
     let known = session::committed_sessions(wh).unwrap_or_default();
     let mut seen = std::collections::BTreeSet::new();
     let jobs: Vec<(PathBuf, Result<String, IngestError>, bool)> = ids
@@ -278,13 +312,25 @@ pub fn inspect(path: &Path, list_messages: bool) -> Result<Inspection, IngestErr
         path: path.display().to_string(),
         msg: "not an MCAP, ROS 1 bag or ROS 2 db3 file".into(),
     })?;
-    let total = std::fs::metadata(path).map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?.len();
+    let total = std::fs::metadata(path)
+        .map_err(|e| IngestError::Io {
+            path: path.display().to_string(),
+            source: e,
+        })?
+        .len();
     let mut cat = session::Catalogue::new(list_messages);
     let end = format.reader().read(path, total, &mut cat);
     if end.fatal {
-        return Err(IngestError::Unreadable { path: path.display().to_string(), msg: end.errors.join("; ") });
+        return Err(IngestError::Unreadable {
+            path: path.display().to_string(),
+            msg: end.errors.join("; "),
+        });
     }
-    let status = if end.errors.is_empty() { "clean" } else { "lossy" };
+    let status = if end.errors.is_empty() {
+        "clean"
+    } else {
+        "lossy"
+    };
     Ok(Inspection {
         path: path.display().to_string(),
         format,

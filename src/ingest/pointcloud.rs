@@ -59,7 +59,11 @@ impl Reader {
             ($t:ty, $n:literal) => {{
                 let mut b = [0u8; $n];
                 b.copy_from_slice(&p[o..o + $n]);
-                if self.big { <$t>::from_be_bytes(b) } else { <$t>::from_le_bytes(b) }
+                if self.big {
+                    <$t>::from_be_bytes(b)
+                } else {
+                    <$t>::from_le_bytes(b)
+                }
             }};
         }
         match self.datatype {
@@ -93,28 +97,54 @@ pub fn decode(m: &View) -> Result<Cloud, CloudError> {
         if !(1..=8).contains(&datatype) {
             return Err(CloudError::Datatype { name, datatype });
         }
-        let r = Reader { offset: f.u64("offset")? as usize, datatype: datatype as u8, big };
+        let r = Reader {
+            offset: f.u64("offset")? as usize,
+            datatype: datatype as u8,
+            big,
+        };
         fields.push((name, r));
     }
-    let find = |names: &[&str]| fields.iter().find(|(n, _)| names.contains(&n.as_str())).map(|(_, r)| *r);
+    let find = |names: &[&str]| {
+        fields
+            .iter()
+            .find(|(n, _)| names.contains(&n.as_str()))
+            .map(|(_, r)| *r)
+    };
     let fx = find(&["x"]).ok_or(CloudError::MissingField("x"))?;
     let fy = find(&["y"]).ok_or(CloudError::MissingField("y"))?;
     let fz = find(&["z"]).ok_or(CloudError::MissingField("z"))?;
     let fi = find(&["intensity", "i", "reflectivity"]);
     let fr = find(&["ring", "channel", "laser_id"]);
-    let ft = fields.iter().find(|(n, _)| matches!(n.as_str(), "time" | "t" | "timestamp" | "time_offset")).cloned();
+    let ft = fields
+        .iter()
+        .find(|(n, _)| matches!(n.as_str(), "time" | "t" | "timestamp" | "time_offset"))
+        .cloned();
     let max_end = fields.iter().map(|(_, r)| r.end()).max().unwrap_or(0);
-    let n = height.checked_mul(width).ok_or_else(|| CloudError::Layout("height x width overflows".into()))?;
+    let n = height
+        .checked_mul(width)
+        .ok_or_else(|| CloudError::Layout("height x width overflows".into()))?;
     if n > 0 {
         if point_step < max_end {
-            return Err(CloudError::Layout(format!("point_step {point_step} is smaller than the fields ({max_end} bytes)")));
+            return Err(CloudError::Layout(format!(
+                "point_step {point_step} is smaller than the fields ({max_end} bytes)"
+            )));
         }
-        let row_len = width.checked_mul(point_step).ok_or_else(|| CloudError::Layout("width x point_step overflows".into()))?;
-        let row_stride = if height > 1 { row_step } else { row_step.max(row_len) };
+        let row_len = width
+            .checked_mul(point_step)
+            .ok_or_else(|| CloudError::Layout("width x point_step overflows".into()))?;
+        let row_stride = if height > 1 {
+            row_step
+        } else {
+            row_step.max(row_len)
+        };
         if height > 1 && row_step < row_len {
-            return Err(CloudError::Layout(format!("row_step {row_step} < width {width} x point_step {point_step}")));
+            return Err(CloudError::Layout(format!(
+                "row_step {row_step} < width {width} x point_step {point_step}"
+            )));
         }
-        let need = (height - 1).checked_mul(row_stride).and_then(|v| v.checked_add(row_len));
+        let need = (height - 1)
+            .checked_mul(row_stride)
+            .and_then(|v| v.checked_add(row_len));
         if need.is_none_or(|need| need > data.len()) {
             return Err(CloudError::Layout(format!(
                 "{height} x {width} points of {point_step} bytes need more than the {} data bytes",

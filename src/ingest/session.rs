@@ -57,19 +57,23 @@ impl Catalogue {
 
 impl Sink for Catalogue {
     fn channel(&mut self, id: u32, c: SourceChannel) {
-        self.rows.entry(c.topic.clone()).or_insert_with(|| TopicRow {
-            topic: c.topic.clone(),
-            ty: normalize_type_name(&c.ty),
-            message_encoding: c.message_encoding.clone(),
-            schema_encoding: c.schema_encoding.clone(),
-            schema_hash: blake3::hash(&c.schema).to_hex()[..16].to_string(),
-            ..TopicRow::default()
-        });
+        self.rows
+            .entry(c.topic.clone())
+            .or_insert_with(|| TopicRow {
+                topic: c.topic.clone(),
+                ty: normalize_type_name(&c.ty),
+                message_encoding: c.message_encoding.clone(),
+                schema_encoding: c.schema_encoding.clone(),
+                schema_hash: blake3::hash(&c.schema).to_hex()[..16].to_string(),
+                ..TopicRow::default()
+            });
         self.channels.insert(id, c);
     }
 
     fn message(&mut self, id: u32, sequence: u32, log_time: i64, publish_time: i64, data: &[u8]) {
-        let Some(c) = self.channels.get(&id) else { return };
+        let Some(c) = self.channels.get(&id) else {
+            return;
+        };
         self.messages += 1;
         self.start = Some(self.start.map_or(log_time, |s| s.min(log_time)));
         self.end = Some(self.end.map_or(log_time, |s| s.max(log_time)));
@@ -151,7 +155,9 @@ pub struct SessionBuilder<'w> {
 fn kind_of(ty: &str, topic: &str) -> Option<Kind> {
     Some(match normalize_type_name(ty).as_str() {
         "sensor_msgs/PointCloud2" => Kind::Cloud,
-        "tf2_msgs/TFMessage" | "tf/tfMessage" => Kind::Tf { is_static: topic == "/tf_static" || topic.ends_with("/tf_static") },
+        "tf2_msgs/TFMessage" | "tf/tfMessage" => Kind::Tf {
+            is_static: topic == "/tf_static" || topic.ends_with("/tf_static"),
+        },
         "nav_msgs/Odometry" => Kind::Odometry,
         "sogm_msgs/PointTruth" => Kind::Truth,
         "sogm_msgs/ActorStates" => Kind::Actors,
@@ -179,13 +185,20 @@ impl<'w> SessionBuilder<'w> {
         }
     }
 
-    fn stage(&mut self, table: Table, batches: &mut dyn Iterator<Item = arrow::array::RecordBatch>) -> Option<Staged> {
+    fn stage(
+        &mut self,
+        table: Table,
+        batches: &mut dyn Iterator<Item = arrow::array::RecordBatch>,
+    ) -> Option<Staged> {
         if self.write_error.is_some() {
             return None;
         }
         let part = self.part;
         self.part += 1;
-        match self.wh.stage(table, &self.session, &self.attempt, part, batches) {
+        match self
+            .wh
+            .stage(table, &self.session, &self.attempt, part, batches)
+        {
             Ok(s) => Some(s),
             Err(e) => {
                 self.write_error = Some(e.into());
@@ -194,21 +207,37 @@ impl<'w> SessionBuilder<'w> {
         }
     }
 
-    fn decode_into(&mut self, kind: Kind, topic: &str, m: &View, log_time: i64) -> Result<(), String> {
+    fn decode_into(
+        &mut self,
+        kind: Kind,
+        topic: &str,
+        m: &View,
+        log_time: i64,
+    ) -> Result<(), String> {
         let e = |e: decode::DecodeError| e.to_string();
         match kind {
             Kind::Cloud => {
                 let cloud = pointcloud::decode(m).map_err(|e| e.to_string())?;
-                let truth = self.truth.remove(&cloud.stamp_ns).filter(|t| t.0.len() == cloud.x.len());
-                let stream = self.lidar.entry(topic.to_string()).or_insert_with(|| LidarStream {
-                    frames: tables::Frames::default(),
-                    pending: VecDeque::new(),
-                    ready: Vec::new(),
-                    staged: Vec::new(),
-                    points: 0,
-                    dropped: 0,
+                let truth = self
+                    .truth
+                    .remove(&cloud.stamp_ns)
+                    .filter(|t| t.0.len() == cloud.x.len());
+                let stream = self
+                    .lidar
+                    .entry(topic.to_string())
+                    .or_insert_with(|| LidarStream {
+                        frames: tables::Frames::default(),
+                        pending: VecDeque::new(),
+                        ready: Vec::new(),
+                        staged: Vec::new(),
+                        points: 0,
+                        dropped: 0,
+                    });
+                stream.pending.push_back(Frame {
+                    cloud,
+                    log_time,
+                    truth,
                 });
-                stream.pending.push_back(Frame { cloud, log_time, truth });
                 // Truth of a sweep follows it closely in log order; four sweeps is ample.
                 while stream.pending.len() > 4 {
                     if let Some(f) = stream.pending.pop_front() {
@@ -220,18 +249,36 @@ impl<'w> SessionBuilder<'w> {
                 }
             }
             Kind::Truth => {
-                let stamp = m.msg("header").and_then(|h| h.stamp_ns("stamp")).map_err(e)?;
-                let class: Vec<i8> = m.bytes("class").map_err(e)?.iter().map(|b| *b as i8).collect();
+                let stamp = m
+                    .msg("header")
+                    .and_then(|h| h.stamp_ns("stamp"))
+                    .map_err(e)?;
+                let class: Vec<i8> = m
+                    .bytes("class")
+                    .map_err(e)?
+                    .iter()
+                    .map(|b| *b as i8)
+                    .collect();
                 let object: Vec<i32> = match m.get("object_id").map_err(e)? {
-                    decode::Value::Array(v) => v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect(),
+                    decode::Value::Array(v) => {
+                        v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect()
+                    }
                     _ => Vec::new(),
                 };
                 if class.len() != object.len() {
-                    return Err(format!("truth with {} classes and {} object ids", class.len(), object.len()));
+                    return Err(format!(
+                        "truth with {} classes and {} object ids",
+                        class.len(),
+                        object.len()
+                    ));
                 }
                 let mut attached = false;
                 for s in self.lidar.values_mut() {
-                    if let Some(f) = s.pending.iter_mut().find(|f| f.cloud.stamp_ns == stamp && f.cloud.x.len() == class.len()) {
+                    if let Some(f) = s
+                        .pending
+                        .iter_mut()
+                        .find(|f| f.cloud.stamp_ns == stamp && f.cloud.x.len() == class.len())
+                    {
                         f.truth = Some((class.clone(), object.clone()));
                         attached = true;
                     }
@@ -244,13 +291,34 @@ impl<'w> SessionBuilder<'w> {
                 for t in m.msgs("transforms").map_err(e)? {
                     let h = t.msg("header").map_err(e)?;
                     let tr = t.msg("transform").map_err(e)?;
-                    let (p, q) = (tr.msg("translation").map_err(e)?, tr.msg("rotation").map_err(e)?);
+                    let (p, q) = (
+                        tr.msg("translation").map_err(e)?,
+                        tr.msg("rotation").map_err(e)?,
+                    );
                     self.tf.stamp_ns.push(h.stamp_ns("stamp").map_err(e)?);
                     self.tf.log_time_ns.push(log_time);
-                    self.tf.parent.push(h.str("frame_id").map_err(e)?.trim_start_matches('/').to_string());
-                    self.tf.child.push(t.str("child_frame_id").map_err(e)?.trim_start_matches('/').to_string());
+                    self.tf.parent.push(
+                        h.str("frame_id")
+                            .map_err(e)?
+                            .trim_start_matches('/')
+                            .to_string(),
+                    );
+                    self.tf.child.push(
+                        t.str("child_frame_id")
+                            .map_err(e)?
+                            .trim_start_matches('/')
+                            .to_string(),
+                    );
                     self.tf.is_static.push(is_static);
-                    let vals = [p.f64("x"), p.f64("y"), p.f64("z"), q.f64("x"), q.f64("y"), q.f64("z"), q.f64("w")];
+                    let vals = [
+                        p.f64("x"),
+                        p.f64("y"),
+                        p.f64("z"),
+                        q.f64("x"),
+                        q.f64("y"),
+                        q.f64("z"),
+                        q.f64("w"),
+                    ];
                     for (col, v) in self.tf.values.iter_mut().zip(vals) {
                         col.push(v.map_err(e)?);
                     }
@@ -260,33 +328,72 @@ impl<'w> SessionBuilder<'w> {
                 let h = m.msg("header").map_err(e)?;
                 let pose = m.msg("pose").and_then(|p| p.msg("pose")).map_err(e)?;
                 let twist = m.msg("twist").and_then(|p| p.msg("twist")).map_err(e)?;
-                let (p, q) = (pose.msg("position").map_err(e)?, pose.msg("orientation").map_err(e)?);
-                let (l, a) = (twist.msg("linear").map_err(e)?, twist.msg("angular").map_err(e)?);
+                let (p, q) = (
+                    pose.msg("position").map_err(e)?,
+                    pose.msg("orientation").map_err(e)?,
+                );
+                let (l, a) = (
+                    twist.msg("linear").map_err(e)?,
+                    twist.msg("angular").map_err(e)?,
+                );
                 let vals = [
-                    p.f64("x"), p.f64("y"), p.f64("z"), q.f64("x"), q.f64("y"), q.f64("z"), q.f64("w"),
-                    l.f64("x"), l.f64("y"), l.f64("z"), a.f64("x"), a.f64("y"), a.f64("z"),
+                    p.f64("x"),
+                    p.f64("y"),
+                    p.f64("z"),
+                    q.f64("x"),
+                    q.f64("y"),
+                    q.f64("z"),
+                    q.f64("w"),
+                    l.f64("x"),
+                    l.f64("y"),
+                    l.f64("z"),
+                    a.f64("x"),
+                    a.f64("y"),
+                    a.f64("z"),
                 ];
                 let vals: Vec<f64> = vals.into_iter().collect::<Result<_, _>>().map_err(e)?;
                 self.odom.topic.push(topic.to_string());
                 self.odom.stamp_ns.push(h.stamp_ns("stamp").map_err(e)?);
                 self.odom.log_time_ns.push(log_time);
-                self.odom.frame_id.push(h.str("frame_id").map_err(e)?.trim_start_matches('/').to_string());
-                self.odom.child.push(m.str("child_frame_id").map_err(e)?.trim_start_matches('/').to_string());
+                self.odom.frame_id.push(
+                    h.str("frame_id")
+                        .map_err(e)?
+                        .trim_start_matches('/')
+                        .to_string(),
+                );
+                self.odom.child.push(
+                    m.str("child_frame_id")
+                        .map_err(e)?
+                        .trim_start_matches('/')
+                        .to_string(),
+                );
                 for (col, v) in self.odom.values.iter_mut().zip(vals) {
                     col.push(v);
                 }
             }
             Kind::Actors => {
-                let stamp = m.msg("header").and_then(|h| h.stamp_ns("stamp")).map_err(e)?;
+                let stamp = m
+                    .msg("header")
+                    .and_then(|h| h.stamp_ns("stamp"))
+                    .map_err(e)?;
                 let ids: Vec<i32> = match m.get("id").map_err(e)? {
-                    decode::Value::Array(v) => v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect(),
+                    decode::Value::Array(v) => {
+                        v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect()
+                    }
                     _ => Vec::new(),
                 };
-                let f = |n: &str| m.floats(n).map(|v| v.iter().map(|x| *x as f32).collect::<Vec<f32>>()).map_err(e);
+                let f = |n: &str| {
+                    m.floats(n)
+                        .map(|v| v.iter().map(|x| *x as f32).collect::<Vec<f32>>())
+                        .map_err(e)
+                };
                 let (x, y, vx, vy) = (f("x")?, f("y")?, f("vx")?, f("vy")?);
                 let b = m.bytes("behaviour").map_err(e)?;
                 let n = ids.len();
-                if [x.len(), y.len(), vx.len(), vy.len(), b.len()].iter().any(|&k| k != n) {
+                if [x.len(), y.len(), vx.len(), vy.len(), b.len()]
+                    .iter()
+                    .any(|&k| k != n)
+                {
                     return Err("actor arrays of different lengths".into());
                 }
                 self.actors.stamp_ns.extend(std::iter::repeat_n(stamp, n));
@@ -303,7 +410,9 @@ impl<'w> SessionBuilder<'w> {
 
     /// Stages the ready frames of one lidar topic as one file, row groups of 10 frames.
     fn flush_lidar(&mut self, topic: &str) {
-        let Some(stream) = self.lidar.get_mut(topic) else { return };
+        let Some(stream) = self.lidar.get_mut(topic) else {
+            return;
+        };
         if stream.ready.is_empty() {
             return;
         }
@@ -319,41 +428,44 @@ impl<'w> SessionBuilder<'w> {
             stream.points += f.cloud.x.len() as i64;
             stream.dropped += f.cloud.dropped as i64;
         }
-        let mut groups = ready.chunks(FRAMES_PER_GROUP).enumerate().map(|(g, chunk)| {
-            let mut p = tables::Points::default();
-            for (k, f) in chunk.iter().enumerate() {
-                let idx = first + (g * FRAMES_PER_GROUP + k) as i32;
-                let c = &f.cloud;
-                let n = c.x.len();
-                p.frame.append_value_n(idx, n);
-                p.x.append_slice(&c.x);
-                p.y.append_slice(&c.y);
-                p.z.append_slice(&c.z);
-                match &c.intensity {
-                    Some(v) => p.intensity.append_slice(v),
-                    None => p.intensity.append_nulls(n),
-                }
-                match &c.ring {
-                    Some(v) => p.ring.append_slice(v),
-                    None => p.ring.append_nulls(n),
-                }
-                match &c.time {
-                    Some(v) => p.time.append_slice(v),
-                    None => p.time.append_nulls(n),
-                }
-                match &f.truth {
-                    Some((cl, ob)) => {
-                        p.class.append_slice(cl);
-                        p.object.append_slice(ob);
+        let mut groups = ready
+            .chunks(FRAMES_PER_GROUP)
+            .enumerate()
+            .map(|(g, chunk)| {
+                let mut p = tables::Points::default();
+                for (k, f) in chunk.iter().enumerate() {
+                    let idx = first + (g * FRAMES_PER_GROUP + k) as i32;
+                    let c = &f.cloud;
+                    let n = c.x.len();
+                    p.frame.append_value_n(idx, n);
+                    p.x.append_slice(&c.x);
+                    p.y.append_slice(&c.y);
+                    p.z.append_slice(&c.z);
+                    match &c.intensity {
+                        Some(v) => p.intensity.append_slice(v),
+                        None => p.intensity.append_nulls(n),
                     }
-                    None => {
-                        p.class.append_nulls(n);
-                        p.object.append_nulls(n);
+                    match &c.ring {
+                        Some(v) => p.ring.append_slice(v),
+                        None => p.ring.append_nulls(n),
+                    }
+                    match &c.time {
+                        Some(v) => p.time.append_slice(v),
+                        None => p.time.append_nulls(n),
+                    }
+                    match &f.truth {
+                        Some((cl, ob)) => {
+                            p.class.append_slice(cl);
+                            p.object.append_slice(ob);
+                        }
+                        None => {
+                            p.class.append_nulls(n);
+                            p.object.append_nulls(n);
+                        }
                     }
                 }
-            }
-            p.batch()
-        });
+                p.batch()
+            });
         if let Some(s) = self.stage(Table::LidarPoints, &mut groups) {
             if let Some(stream) = self.lidar.get_mut(topic) {
                 stream.staged.push(s);
@@ -378,13 +490,25 @@ impl Sink for SessionBuilder<'_> {
             };
             match (wire, Schema::parse(&c.ty, &text)) {
                 (Some(wire), Ok(schema)) => {
-                    self.decoders.insert(id, Decoder { kind, schema: Arc::new(schema), wire, topic: c.topic.clone() });
+                    self.decoders.insert(
+                        id,
+                        Decoder {
+                            kind,
+                            schema: Arc::new(schema),
+                            wire,
+                            topic: c.topic.clone(),
+                        },
+                    );
                 }
                 (None, _) => {
-                    self.notes.insert(format!("{}: message encoding {:?} is not decoded", c.topic, c.message_encoding));
+                    self.notes.insert(format!(
+                        "{}: message encoding {:?} is not decoded",
+                        c.topic, c.message_encoding
+                    ));
                 }
                 (_, Err(e)) => {
-                    self.notes.insert(format!("{}: schema not usable: {e}", c.topic));
+                    self.notes
+                        .insert(format!("{}: schema not usable: {e}", c.topic));
                 }
             }
         }
@@ -393,17 +517,23 @@ impl Sink for SessionBuilder<'_> {
 
     fn message(&mut self, id: u32, sequence: u32, log_time: i64, publish_time: i64, data: &[u8]) {
         self.cat.message(id, sequence, log_time, publish_time, data);
-        let Some(d) = self.decoders.get(&id) else { return };
+        let Some(d) = self.decoders.get(&id) else {
+            return;
+        };
         let (kind, schema, wire, topic) = (d.kind, d.schema.clone(), d.wire, d.topic.clone());
-        let res = decode::decode(&schema, wire, data).map_err(|e| e.to_string()).and_then(|m| {
-            let root = m.root();
-            self.decode_into(kind, &topic, &root, log_time)
-        });
+        let res = decode::decode(&schema, wire, data)
+            .map_err(|e| e.to_string())
+            .and_then(|m| {
+                let root = m.root();
+                self.decode_into(kind, &topic, &root, log_time)
+            });
         match res {
             Ok(()) => self.cat.set_decoded(&topic),
             Err(e) => {
                 self.dropped_messages += 1;
-                self.notes.insert(format!("{topic}: message at log time {log_time} not decoded: {e}"));
+                self.notes.insert(format!(
+                    "{topic}: message at log time {log_time} not decoded: {e}"
+                ));
             }
         }
     }
@@ -441,7 +571,11 @@ fn remove_orphans(wh: &Warehouse, session: &str) -> Result<(), IngestError> {
         if wh.version(t)?.is_none() {
             continue;
         }
-        let orphans: Vec<String> = wh.files(t, None)?.into_iter().filter(|p| p.starts_with(&prefix)).collect();
+        let orphans: Vec<String> = wh
+            .files(t, None)?
+            .into_iter()
+            .filter(|p| p.starts_with(&prefix))
+            .collect();
         if !orphans.is_empty() {
             wh.commit(t, &[], &orphans)?;
         }
@@ -449,24 +583,45 @@ fn remove_orphans(wh: &Warehouse, session: &str) -> Result<(), IngestError> {
     Ok(())
 }
 
-pub fn ingest_one(wh: &Warehouse, path: &Path, session: &str, opts: &IngestOptions) -> Result<InputReport, IngestError> {
+pub fn ingest_one(
+    wh: &Warehouse,
+    path: &Path,
+    session: &str,
+    opts: &IngestOptions,
+) -> Result<InputReport, IngestError> {
     let pstr = path.display().to_string();
-    let format = Format::detect(path)
-        .ok_or_else(|| IngestError::Unreadable { path: pstr.clone(), msg: "not an MCAP, ROS 1 bag or ROS 2 db3 file".into() })?;
-    let total = std::fs::metadata(path).map_err(|e| IngestError::Io { path: pstr.clone(), source: e })?.len();
+    let format = Format::detect(path).ok_or_else(|| IngestError::Unreadable {
+        path: pstr.clone(),
+        msg: "not an MCAP, ROS 1 bag or ROS 2 db3 file".into(),
+    })?;
+    let total = std::fs::metadata(path)
+        .map_err(|e| IngestError::Io {
+            path: pstr.clone(),
+            source: e,
+        })?
+        .len();
     remove_orphans(wh, session)?;
     let session_dir = wh.table_dir(Table::LidarPoints).join("data").join(session);
-    let attempt = format!("a{}", std::fs::read_dir(&session_dir).map(|r| r.count()).unwrap_or(0));
+    let attempt = format!(
+        "a{}",
+        std::fs::read_dir(&session_dir)
+            .map(|r| r.count())
+            .unwrap_or(0)
+    );
     let mut b = SessionBuilder::new(wh, session, attempt.clone());
     let end = format.reader().read(path, total, &mut b);
     let discard = |wh: &Warehouse| {
         for t in Table::INGEST {
-            let _ = std::fs::remove_dir_all(wh.table_dir(t).join("data").join(session).join(&attempt));
+            let _ =
+                std::fs::remove_dir_all(wh.table_dir(t).join("data").join(session).join(&attempt));
         }
     };
     if end.fatal {
         discard(wh);
-        return Err(IngestError::Unreadable { path: pstr, msg: end.errors.join("; ") });
+        return Err(IngestError::Unreadable {
+            path: pstr,
+            msg: end.errors.join("; "),
+        });
     }
     // Everything still buffered is complete now.
     let topics: Vec<String> = b.lidar.keys().cloned().collect();
@@ -477,35 +632,55 @@ pub fn ingest_one(wh: &Warehouse, path: &Path, session: &str, opts: &IngestOptio
         }
         b.flush_lidar(t);
     }
-    let candidates: Vec<String> = b.cat.rows().into_iter().filter(|r| r.ty == "sensor_msgs/PointCloud2").map(|r| r.topic).collect();
+    let candidates: Vec<String> = b
+        .cat
+        .rows()
+        .into_iter()
+        .filter(|r| r.ty == "sensor_msgs/PointCloud2")
+        .map(|r| r.topic)
+        .collect();
     let lidar_topic = match &opts.lidar_topic {
         Some(t) if candidates.contains(t) => Some(t.clone()),
         Some(t) => {
             discard(wh);
-            return Err(IngestError::NoSuchLidar { path: pstr, topic: t.clone(), candidates: candidates.join(", ") });
+            return Err(IngestError::NoSuchLidar {
+                path: pstr,
+                topic: t.clone(),
+                candidates: candidates.join(", "),
+            });
         }
         None if candidates.len() > 1 => {
             discard(wh);
-            return Err(IngestError::AmbiguousLidar { path: pstr, candidates: candidates.join(", ") });
+            return Err(IngestError::AmbiguousLidar {
+                path: pstr,
+                candidates: candidates.join(", "),
+            });
         }
         None => candidates.first().cloned(),
     };
     if lidar_topic.is_none() {
-        b.notes.insert("no PointCloud2 lidar topic: lidar tables get no rows for this session".into());
+        b.notes
+            .insert("no PointCloud2 lidar topic: lidar tables get no rows for this session".into());
     }
     let lidar = lidar_topic.as_ref().and_then(|t| b.lidar.remove(t));
     let session_s = session.to_string();
     let mut staged: Vec<Staged> = Vec::new();
     let rows = b.cat.rows();
     if !rows.is_empty() {
-        staged.extend(b.stage(Table::Topics, &mut std::iter::once(tables::topics_batch(&session_s, &rows))));
+        staged.extend(b.stage(
+            Table::Topics,
+            &mut std::iter::once(tables::topics_batch(&session_s, &rows)),
+        ));
     }
     let (mut frames, mut points, mut pdrop) = (0i64, 0i64, 0i64);
     if let Some(l) = &lidar {
         frames = l.frames.frame.len() as i64;
         points = l.points;
         pdrop = l.dropped;
-        staged.extend(b.stage(Table::LidarFrames, &mut std::iter::once(l.frames.batch(&session_s))));
+        staged.extend(b.stage(
+            Table::LidarFrames,
+            &mut std::iter::once(l.frames.batch(&session_s)),
+        ));
         staged.extend(l.staged.iter().cloned());
     }
     if !b.odom.stamp_ns.is_empty() {
@@ -533,7 +708,8 @@ pub fn ingest_one(wh: &Warehouse, path: &Path, session: &str, opts: &IngestOptio
     let lossy = !end.errors.is_empty() || b.dropped_messages > 0;
     let mut notes: Vec<String> = b.notes.iter().cloned().collect();
     notes.extend(end.errors.iter().cloned());
-    let topic_counts: BTreeMap<&str, i64> = rows.iter().map(|r| (r.topic.as_str(), r.count)).collect();
+    let topic_counts: BTreeMap<&str, i64> =
+        rows.iter().map(|r| (r.topic.as_str(), r.count)).collect();
     let row = tables::SessionRow {
         session_id: session_s.clone(),
         source_path: pstr.clone(),

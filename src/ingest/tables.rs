@@ -2,13 +2,17 @@
 //! `schemas/`. Unsigned wire types are stored signed (Delta has no unsigned integers).
 
 use crate::warehouse::Table;
-use arrow::array::{ArrayRef, BooleanArray, Float32Builder, Int8Builder, Int16Builder, Int32Builder, Float32Array, Float64Array, Int8Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::array::{
+    ArrayRef, BooleanArray, Float32Array, Float32Builder, Float64Array, Int8Array, Int8Builder,
+    Int16Builder, Int32Array, Int32Builder, Int64Array, RecordBatch, StringArray,
+};
 use std::sync::Arc;
 
 fn batch(table: Table, cols: Vec<ArrayRef>) -> RecordBatch {
     // Column order and types are fixed by the builders below and checked by tests; a mismatch
     // is a programming error caught by `Warehouse::stage` as a SchemaMismatch.
-    RecordBatch::try_new(table.file_schema(), cols).unwrap_or_else(|_| RecordBatch::new_empty(table.file_schema()))
+    RecordBatch::try_new(table.file_schema(), cols)
+        .unwrap_or_else(|_| RecordBatch::new_empty(table.file_schema()))
 }
 
 fn repeat(s: &str, n: usize) -> ArrayRef {
@@ -104,7 +108,14 @@ pub struct Odometry {
 
 impl Odometry {
     pub fn batch(&self, session: &str) -> RecordBatch {
-        let mut cols = vec![repeat(session, self.stamp_ns.len()), strs(&self.topic), i64s(&self.stamp_ns), i64s(&self.log_time_ns), strs(&self.frame_id), strs(&self.child)];
+        let mut cols = vec![
+            repeat(session, self.stamp_ns.len()),
+            strs(&self.topic),
+            i64s(&self.stamp_ns),
+            i64s(&self.log_time_ns),
+            strs(&self.frame_id),
+            strs(&self.child),
+        ];
         cols.extend(self.values.iter().map(|v| f64s(v)));
         batch(Table::Odometry, cols)
     }
@@ -186,15 +197,31 @@ pub fn topics_batch(session: &str, rows: &[TopicRow]) -> RecordBatch {
         Table::Topics,
         vec![
             repeat(session, n),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.topic.as_str()))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.ty.as_str()))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.message_encoding.as_str()))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.schema_encoding.as_str()))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.schema_hash.as_str()))),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.topic.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.ty.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.message_encoding.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.schema_encoding.as_str()),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.schema_hash.as_str()),
+            )),
             Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.count))),
-            Arc::new(Int64Array::from(rows.iter().map(|r| r.first_ns).collect::<Vec<_>>())),
-            Arc::new(Int64Array::from(rows.iter().map(|r| r.last_ns).collect::<Vec<_>>())),
-            Arc::new(BooleanArray::from(rows.iter().map(|r| r.decoded).collect::<Vec<_>>())),
+            Arc::new(Int64Array::from(
+                rows.iter().map(|r| r.first_ns).collect::<Vec<_>>(),
+            )),
+            Arc::new(Int64Array::from(
+                rows.iter().map(|r| r.last_ns).collect::<Vec<_>>(),
+            )),
+            Arc::new(BooleanArray::from(
+                rows.iter().map(|r| r.decoded).collect::<Vec<_>>(),
+            )),
         ],
     )
 }
@@ -263,10 +290,25 @@ mod tests {
     #[test]
     fn every_builder_matches_its_declared_schema() {
         let row = SessionRow {
-            session_id: "s".into(), source_path: "p".into(), format: "mcap".into(), profile: "ros2".into(),
-            start_ns: None, end_ns: Some(1), messages: 0, topic_counts: "{}".into(), status: "clean".into(),
-            messages_dropped: 0, bytes_unread: 0, bytes_total: 0, error: None, lidar_topic: None,
-            lidar_frames: 0, lidar_points: 0, points_dropped: 0, notes: None, sogm_version: "0".into(),
+            session_id: "s".into(),
+            source_path: "p".into(),
+            format: "mcap".into(),
+            profile: "ros2".into(),
+            start_ns: None,
+            end_ns: Some(1),
+            messages: 0,
+            topic_counts: "{}".into(),
+            status: "clean".into(),
+            messages_dropped: 0,
+            bytes_unread: 0,
+            bytes_total: 0,
+            error: None,
+            lidar_topic: None,
+            lidar_frames: 0,
+            lidar_points: 0,
+            points_dropped: 0,
+            notes: None,
+            sogm_version: "0".into(),
         };
         let mut p = Points::default();
         p.frame.append_value(0);
@@ -289,9 +331,15 @@ mod tests {
         ];
         for (t, b) in batches {
             // An empty fallback batch would mean try_new rejected the columns.
-            let expect_rows = matches!(t, Table::Sessions | Table::Topics | Table::LidarPoints) as usize;
+            let expect_rows =
+                matches!(t, Table::Sessions | Table::Topics | Table::LidarPoints) as usize;
             assert_eq!(b.num_rows(), expect_rows, "{}", t.name());
-            assert_eq!(b.schema().fields(), t.file_schema().fields(), "{}", t.name());
+            assert_eq!(
+                b.schema().fields(),
+                t.file_schema().fields(),
+                "{}",
+                t.name()
+            );
         }
     }
 }

@@ -48,7 +48,9 @@ pub fn kernel_points(n: usize) -> Vec<[f32; 3]> {
             }
         }
         for i in 0..m {
-            let norm = (f[i][0].powi(2) + f[i][1].powi(2) + f[i][2].powi(2)).sqrt().max(1e-12);
+            let norm = (f[i][0].powi(2) + f[i][1].powi(2) + f[i][2].powi(2))
+                .sqrt()
+                .max(1e-12);
             for k in 0..3 {
                 p[i][k] += step * f[i][k] / norm;
             }
@@ -60,7 +62,10 @@ pub fn kernel_points(n: usize) -> Vec<[f32; 3]> {
             }
         }
     }
-    std::iter::once([0.0f32; 3]).chain(p.iter().map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])).take(n).collect()
+    std::iter::once([0.0f32; 3])
+        .chain(p.iter().map(|v| [v[0] as f32, v[1] as f32, v[2] as f32]))
+        .take(n)
+        .collect()
 }
 
 /// A KPConv layer.
@@ -77,11 +82,23 @@ pub struct KpConv {
 
 impl KpConv {
     /// `radius`: conv radius (2.5 cells); `sigma`: kernel point influence extent (1.2 cells).
-    pub fn new(c_in: usize, c_out: usize, radius: f32, sigma: f32, n_kernel: usize, device: &Device) -> KpConv {
-        let kp: Vec<f32> = kernel_points(n_kernel).iter().flat_map(|p| p.map(|v| v * radius)).collect();
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        radius: f32,
+        sigma: f32,
+        n_kernel: usize,
+        device: &Device,
+    ) -> KpConv {
+        let kp: Vec<f32> = kernel_points(n_kernel)
+            .iter()
+            .flat_map(|p| p.map(|v| v * radius))
+            .collect();
         KpConv {
             kernel: Tensor::<2>::from_data(TensorData::new(kp, [n_kernel, 3]), device),
-            weights: LinearConfig::new(n_kernel * c_in, c_out).with_bias(false).init(device),
+            weights: LinearConfig::new(n_kernel * c_in, c_out)
+                .with_bias(false)
+                .init(device),
             sigma,
             n_kernel,
             c_in,
@@ -91,13 +108,28 @@ impl KpConv {
     /// `q`: [Nq, 3] output points; `s`: [Ns + 1, 3] support points whose last row is the shadow
     /// (far away); `x`: [Ns + 1, c_in] features, last row zero; `neighbors`: [Nq * K] support
     /// indices, K per output point, padded with the shadow index. Returns [Nq, c_out].
-    pub fn forward(&self, q: Tensor<2>, s: Tensor<2>, x: Tensor<2>, neighbors: Tensor<1, Int>, k: usize) -> Tensor<2> {
+    pub fn forward(
+        &self,
+        q: Tensor<2>,
+        s: Tensor<2>,
+        x: Tensor<2>,
+        neighbors: Tensor<1, Int>,
+        k: usize,
+    ) -> Tensor<2> {
         let [nq, _] = q.dims();
         let nk = self.n_kernel;
         let rel = s.select(0, neighbors.clone()).reshape([nq, k, 3]) - q.reshape([nq, 1, 3]);
         // [Nq, K, 1, 3] - [1, 1, nk, 3] -> distances [Nq, K, nk]
-        let d = (rel.reshape([nq, k, 1, 3]) - self.kernel.clone().reshape([1, 1, nk, 3])).powi_scalar(2).sum_dim(3).sqrt().reshape([nq, k, nk]);
-        let w = d.div_scalar(self.sigma).neg().add_scalar(1.0).clamp_min(0.0);
+        let d = (rel.reshape([nq, k, 1, 3]) - self.kernel.clone().reshape([1, 1, nk, 3]))
+            .powi_scalar(2)
+            .sum_dim(3)
+            .sqrt()
+            .reshape([nq, k, nk]);
+        let w = d
+            .div_scalar(self.sigma)
+            .neg()
+            .add_scalar(1.0)
+            .clamp_min(0.0);
         let f = x.select(0, neighbors).reshape([nq, k, self.c_in]);
         // [Nq, nk, K] x [Nq, K, c_in] -> [Nq, nk, c_in]
         let wf = w.swap_dims(1, 2).matmul(f).reshape([nq, nk * self.c_in]);
@@ -114,16 +146,25 @@ mod tests {
         let kp = kernel_points(15);
         assert_eq!(kp.len(), 15);
         assert_eq!(kp[0], [0.0; 3]);
-        let r: Vec<f32> = kp[1..].iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).collect();
+        let r: Vec<f32> = kp[1..]
+            .iter()
+            .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt())
+            .collect();
         assert!(r.iter().all(|r| *r <= 1.0 + 1e-5 && *r > 0.3), "{r:?}");
         let mut min = f32::MAX;
         for i in 0..15 {
             for j in i + 1..15 {
-                let d = ((kp[i][0] - kp[j][0]).powi(2) + (kp[i][1] - kp[j][1]).powi(2) + (kp[i][2] - kp[j][2]).powi(2)).sqrt();
+                let d = ((kp[i][0] - kp[j][0]).powi(2)
+                    + (kp[i][1] - kp[j][1]).powi(2)
+                    + (kp[i][2] - kp[j][2]).powi(2))
+                .sqrt();
                 min = min.min(d);
             }
         }
-        assert!(min > 0.3, "kernel points repel each other (closest pair {min})");
+        assert!(
+            min > 0.3,
+            "kernel points repel each other (closest pair {min})"
+        );
         assert_eq!(kernel_points(15), kp, "deterministic");
     }
 
@@ -134,7 +175,9 @@ mod tests {
         let device = Device::default().autodiff();
         device.seed(11);
         let conv = KpConv::new(2, 3, 0.3, 0.15, 15, &device);
-        let s: Vec<f32> = vec![0.0, 0.0, 0.0, 0.05, 0.02, 0.0, -0.04, 0.06, 0.03, 0.1, -0.05, 0.02, 1e6, 1e6, 1e6];
+        let s: Vec<f32> = vec![
+            0.0, 0.0, 0.0, 0.05, 0.02, 0.0, -0.04, 0.06, 0.03, 0.1, -0.05, 0.02, 1e6, 1e6, 1e6,
+        ];
         let q: Vec<f32> = vec![0.0, 0.0, 0.0, 0.03, 0.01, 0.01];
         let nb: Vec<i64> = vec![0, 1, 2, 4, 1, 2, 3, 0];
         let x0: Vec<f32> = vec![0.3, -0.2, 1.0, 0.5, -0.7, 0.1, 0.2, 0.9, 0.0, 0.0];
@@ -151,19 +194,31 @@ mod tests {
                 Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [8]), &device),
                 4,
             );
-            ((out * Tensor::<2>::from_data(TensorData::new(r.clone(), [2, 3]), &device)).sum(), xt)
+            (
+                (out * Tensor::<2>::from_data(TensorData::new(r.clone(), [2, 3]), &device)).sum(),
+                xt,
+            )
         };
         let (l, xt) = loss(&x0, true);
         let grads = l.backward();
-        let g = xt.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        let g = xt
+            .grad(&grads)
+            .map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default())
+            .unwrap_or_default();
         assert_eq!(g.len(), x0.len());
         let eps = 1e-2f32;
         for i in 0..8 {
             let (mut a, mut b) = (x0.clone(), x0.clone());
             a[i] += eps;
             b[i] -= eps;
-            let fd = (loss(&a, false).0.into_scalar::<f32>() - loss(&b, false).0.into_scalar::<f32>()) / (2.0 * eps);
-            assert!((fd - g[i]).abs() < 1e-3 * (1.0 + fd.abs()), "feature {i}: autodiff {} vs finite difference {fd}", g[i]);
+            let fd = (loss(&a, false).0.into_scalar::<f32>()
+                - loss(&b, false).0.into_scalar::<f32>())
+                / (2.0 * eps);
+            assert!(
+                (fd - g[i]).abs() < 1e-3 * (1.0 + fd.abs()),
+                "feature {i}: autodiff {} vs finite difference {fd}",
+                g[i]
+            );
         }
         // The shadow row's features never matter.
         assert!(g[8].abs() < 1e-9 && g[9].abs() < 1e-9);
@@ -179,17 +234,49 @@ mod tests {
         let (c_in, c_out, radius, sigma, nk) = (3usize, 4usize, 0.3f32, 0.15f32, 15usize);
         let conv = KpConv::new(c_in, c_out, radius, sigma, nk, &device);
         let (ns, nq, k) = (40usize, 12usize, 9usize);
-        let support: Vec<[f32; 3]> = (0..ns).map(|_| [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)]).collect();
-        let feats: Vec<Vec<f32>> = (0..ns).map(|_| (0..c_in).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
-        let queries: Vec<[f32; 3]> = (0..nq).map(|_| [rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1)]).collect();
+        let support: Vec<[f32; 3]> = (0..ns)
+            .map(|_| {
+                [
+                    rng.random_range(-0.3..0.3),
+                    rng.random_range(-0.3..0.3),
+                    rng.random_range(-0.3..0.3),
+                ]
+            })
+            .collect();
+        let feats: Vec<Vec<f32>> = (0..ns)
+            .map(|_| (0..c_in).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let queries: Vec<[f32; 3]> = (0..nq)
+            .map(|_| {
+                [
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                ]
+            })
+            .collect();
         // Random neighbours; about one in five slots is padding (the shadow index ns).
-        let nb: Vec<i64> = (0..nq * k).map(|_| if rng.random_bool(0.2) { ns as i64 } else { rng.random_range(0..ns as i64) }).collect();
+        let nb: Vec<i64> = (0..nq * k)
+            .map(|_| {
+                if rng.random_bool(0.2) {
+                    ns as i64
+                } else {
+                    rng.random_range(0..ns as i64)
+                }
+            })
+            .collect();
         let mut s_flat: Vec<f32> = support.iter().flatten().copied().collect();
         s_flat.extend([1e6, 1e6, 1e6]);
         let mut x_flat: Vec<f32> = feats.iter().flatten().copied().collect();
         x_flat.extend(std::iter::repeat_n(0.0, c_in));
         let out = conv.forward(
-            Tensor::<2>::from_data(TensorData::new(queries.iter().flatten().copied().collect::<Vec<f32>>(), [nq, 3]), &device),
+            Tensor::<2>::from_data(
+                TensorData::new(
+                    queries.iter().flatten().copied().collect::<Vec<f32>>(),
+                    [nq, 3],
+                ),
+                &device,
+            ),
             Tensor::<2>::from_data(TensorData::new(s_flat, [ns + 1, 3]), &device),
             Tensor::<2>::from_data(TensorData::new(x_flat, [ns + 1, c_in]), &device),
             Tensor::<1, Int>::from_data(TensorData::new(nb.clone(), [nq * k]), &device),
@@ -197,8 +284,17 @@ mod tests {
         );
         let got = out.into_data().try_to_vec::<f32>().unwrap_or_default();
         // Weight of the linear map: [nk * c_in, c_out] as Burn stores it ([d_input, d_output]).
-        let w = conv.weights.weight.val().into_data().try_to_vec::<f32>().unwrap_or_default();
-        let kp: Vec<[f64; 3]> = kernel_points(nk).iter().map(|p| p.map(|v| v as f64 * radius as f64)).collect();
+        let w = conv
+            .weights
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        let kp: Vec<[f64; 3]> = kernel_points(nk)
+            .iter()
+            .map(|p| p.map(|v| v as f64 * radius as f64))
+            .collect();
         let mut checked = 0;
         for (qi, q) in queries.iter().enumerate() {
             for o in 0..c_out {
@@ -210,7 +306,10 @@ mod tests {
                     }
                     let rel: [f64; 3] = std::array::from_fn(|a| support[j][a] as f64 - q[a] as f64);
                     for (m, p) in kp.iter().enumerate() {
-                        let d = ((rel[0] - p[0]).powi(2) + (rel[1] - p[1]).powi(2) + (rel[2] - p[2]).powi(2)).sqrt();
+                        let d = ((rel[0] - p[0]).powi(2)
+                            + (rel[1] - p[1]).powi(2)
+                            + (rel[2] - p[2]).powi(2))
+                        .sqrt();
                         let infl = (1.0 - d / sigma as f64).max(0.0);
                         for c in 0..c_in {
                             sum += infl * feats[j][c] as f64 * w[(m * c_in + c) * c_out + o] as f64;
@@ -218,10 +317,16 @@ mod tests {
                     }
                 }
                 let g = got[qi * c_out + o] as f64;
-                assert!((g - sum).abs() < 1e-5 + 1e-4 * sum.abs(), "query {qi} out {o}: {g} vs {sum}");
+                assert!(
+                    (g - sum).abs() < 1e-5 + 1e-4 * sum.abs(),
+                    "query {qi} out {o}: {g} vs {sum}"
+                );
                 checked += (sum != 0.0) as usize;
             }
         }
-        assert!(checked > nq * c_out / 2, "most outputs are non-zero, so the comparison means something");
+        assert!(
+            checked > nq * c_out / 2,
+            "most outputs are non-zero, so the comparison means something"
+        );
     }
 }

@@ -21,11 +21,16 @@ struct PointBn {
 
 impl PointBn {
     fn new(c: usize, momentum: f64, device: &Device) -> PointBn {
-        PointBn { bn: BatchNormConfig::new(c).with_momentum(momentum).init(device) }
+        PointBn {
+            bn: BatchNormConfig::new(c).with_momentum(momentum).init(device),
+        }
     }
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let [n, c] = x.dims();
-        self.bn.forward(x.swap_dims(0, 1).reshape([1, c, n])).reshape([c, n]).swap_dims(0, 1)
+        self.bn
+            .forward(x.swap_dims(0, 1).reshape([1, c, n]))
+            .reshape([c, n])
+            .swap_dims(0, 1)
     }
 }
 
@@ -39,7 +44,11 @@ struct Unary {
 
 impl Unary {
     fn new(cin: usize, cout: usize, relu: bool, m: f64, device: &Device) -> Unary {
-        Unary { lin: LinearConfig::new(cin, cout).with_bias(false).init(device), bn: PointBn::new(cout, m, device), relu }
+        Unary {
+            lin: LinearConfig::new(cin, cout).with_bias(false).init(device),
+            bn: PointBn::new(cout, m, device),
+            relu,
+        }
     }
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let y = self.bn.forward(self.lin.forward(x));
@@ -79,7 +88,15 @@ impl CloudTensors {
                 let n = l.points.len();
                 let mut p: Vec<f32> = l.points.iter().flatten().copied().collect();
                 p.extend([1e6, 1e6, 1e6]);
-                let ints = |v: &[u32]| Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|x| *x as i64).collect::<Vec<i64>>(), [v.len()]), device);
+                let ints = |v: &[u32]| {
+                    Tensor::<1, Int>::from_data(
+                        TensorData::new(
+                            v.iter().map(|x| *x as i64).collect::<Vec<i64>>(),
+                            [v.len()],
+                        ),
+                        device,
+                    )
+                };
                 LevelTensors {
                     pts: Tensor::<2>::from_data(TensorData::new(p, [n + 1, 3]), device),
                     n,
@@ -93,14 +110,24 @@ impl CloudTensors {
         let n0 = s.points.len();
         let f: Vec<f32> = s.features.iter().flatten().copied().collect();
         let targets: Vec<i64> = s.labels.iter().map(|l| (*l as i64 - 1).max(0)).collect();
-        let mask: Vec<f32> = s.labels.iter().map(|l| if *l >= 1 { 1.0 } else { 0.0 }).collect();
+        let mask: Vec<f32> = s
+            .labels
+            .iter()
+            .map(|l| if *l >= 1 { 1.0 } else { 0.0 })
+            .collect();
         let m = s.pools_2d.len() / (s.grid * s.grid).max(1);
         CloudTensors {
             levels,
             features: Tensor::<2>::from_data(TensorData::new(f, [n0, 3]), device),
             targets: Tensor::<1, Int>::from_data(TensorData::new(targets, [n0]), device),
             target_mask: Tensor::<1>::from_data(TensorData::new(mask, [n0]), device),
-            pools_2d: Tensor::<1, Int>::from_data(TensorData::new(s.pools_2d.iter().map(|x| *x as i64).collect::<Vec<i64>>(), [s.pools_2d.len()]), device),
+            pools_2d: Tensor::<1, Int>::from_data(
+                TensorData::new(
+                    s.pools_2d.iter().map(|x| *x as i64).collect::<Vec<i64>>(),
+                    [s.pools_2d.len()],
+                ),
+                device,
+            ),
             grid: s.grid,
             max_2d_pools: m,
         }
@@ -116,7 +143,11 @@ fn pad(x: Tensor<2>) -> Tensor<2> {
 /// Max of the (padded) features over each row of neighbours: [Nq * K] -> [Nq, C].
 fn max_pool(x: Tensor<2>, idx: Tensor<1, Int>, nq: usize, k: usize) -> Tensor<2> {
     let [_, c] = x.dims();
-    pad(x).select(0, idx).reshape([nq, k, c]).max_dim(1).reshape([nq, c])
+    pad(x)
+        .select(0, idx)
+        .reshape([nq, k, c])
+        .max_dim(1)
+        .reshape([nq, c])
 }
 
 /// ResNet bottleneck KPConv block, strided (level l -> l + 1 through the pooling lists) or not.
@@ -146,12 +177,23 @@ impl Resnetb {
     fn forward(&self, x: Tensor<2>, lv: &LevelTensors, next: Option<&LevelTensors>) -> Tensor<2> {
         let y = self.u1.forward(x.clone());
         let (q, nq, idx, k) = match (self.strided, next, &lv.pools) {
-            (true, Some(nx), Some((pools, pk))) => (nx.pts.clone().narrow(0, 0, nx.n), nx.n, pools.clone(), *pk),
-            _ => (lv.pts.clone().narrow(0, 0, lv.n), lv.n, lv.neighbors.clone(), lv.k),
+            (true, Some(nx), Some((pools, pk))) => {
+                (nx.pts.clone().narrow(0, 0, nx.n), nx.n, pools.clone(), *pk)
+            }
+            _ => (
+                lv.pts.clone().narrow(0, 0, lv.n),
+                lv.n,
+                lv.neighbors.clone(),
+                lv.k,
+            ),
         };
         let y = self.conv.forward(q, lv.pts.clone(), pad(y), idx.clone(), k);
         let y = self.u2.forward(leaky_relu(self.bn.forward(y), SLOPE));
-        let s = if self.strided { max_pool(x, idx, nq, k) } else { x };
+        let s = if self.strided {
+            max_pool(x, idx, nq, k)
+        } else {
+            x
+        };
         let s = match &self.shortcut {
             Some(u) => u.forward(s),
             None => s,
@@ -179,8 +221,21 @@ impl Kpfcnn {
         let w = |l: usize| width << l; // output of level l: 2^l x width (level 0: width/2 skip)
         let half = (width / 2).max(1);
         let dl = |l: usize| first_dl * (1u32 << l) as f32;
-        let strided = (1..levels).map(|l| Resnetb::new(if l == 1 { half } else { w(l - 1) }, w(l - 1), dl(l - 1), true, m, device)).collect();
-        let blocks = (1..levels).map(|l| Resnetb::new(w(l - 1), w(l), dl(l), false, m, device)).collect();
+        let strided = (1..levels)
+            .map(|l| {
+                Resnetb::new(
+                    if l == 1 { half } else { w(l - 1) },
+                    w(l - 1),
+                    dl(l - 1),
+                    true,
+                    m,
+                    device,
+                )
+            })
+            .collect();
+        let blocks = (1..levels)
+            .map(|l| Resnetb::new(w(l - 1), w(l), dl(l), false, m, device))
+            .collect();
         // Decoder: from level l (w(l)) up to l - 1, concatenated with its skip.
         let skip = |l: usize| if l == 0 { half } else { w(l) };
         let decoder = (1..levels)
@@ -207,7 +262,16 @@ impl Kpfcnn {
     pub fn forward(&self, c: &CloudTensors) -> (Tensor<2>, Tensor<2>) {
         let l0 = &c.levels[0];
         let q0 = l0.pts.clone().narrow(0, 0, l0.n);
-        let mut x = leaky_relu(self.simple_bn.forward(self.simple.forward(q0, l0.pts.clone(), pad(c.features.clone()), l0.neighbors.clone(), l0.k)), SLOPE);
+        let mut x = leaky_relu(
+            self.simple_bn.forward(self.simple.forward(
+                q0,
+                l0.pts.clone(),
+                pad(c.features.clone()),
+                l0.neighbors.clone(),
+                l0.k,
+            )),
+            SLOPE,
+        );
         let mut skips = vec![x.clone()];
         for l in 1..c.levels.len() {
             x = self.strided[l - 1].forward(x, &c.levels[l - 1], Some(&c.levels[l]));
@@ -239,9 +303,14 @@ impl Kpfcnn {
 pub fn cross_entropy_3d(logits: Tensor<2>, c: &CloudTensors) -> Tensor<1> {
     let [n, _] = logits.dims();
     let logp = burn::tensor::activation::log_softmax(logits, 1);
-    let picked = logp.gather(1, c.targets.clone().reshape([n, 1])).reshape([n]);
+    let picked = logp
+        .gather(1, c.targets.clone().reshape([n, 1]))
+        .reshape([n]);
     let m = c.target_mask.clone();
-    (picked * m.clone()).sum().neg().div(m.sum().add_scalar(1e-6))
+    (picked * m.clone())
+        .sum()
+        .neg()
+        .div(m.sum().add_scalar(1e-6))
 }
 
 #[cfg(test)]
@@ -250,11 +319,19 @@ mod tests {
     use burn::tensor::TensorData;
 
     /// Central finite differences of `f` at `x0` against autodiff, on every coordinate.
-    fn check_gradient(x0: &[f32], shape: [usize; 2], f: impl Fn(Tensor<2>) -> Tensor<1>, what: &str) {
+    fn check_gradient(
+        x0: &[f32],
+        shape: [usize; 2],
+        f: impl Fn(Tensor<2>) -> Tensor<1>,
+        what: &str,
+    ) {
         let device = Device::default().autodiff();
         let x = Tensor::<2>::from_data(TensorData::new(x0.to_vec(), shape), &device).require_grad();
         let grads = f(x.clone()).backward();
-        let g = x.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        let g = x
+            .grad(&grads)
+            .map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default())
+            .unwrap_or_default();
         assert_eq!(g.len(), x0.len(), "{what}: a gradient for every input");
         let eps = 1e-3f32;
         for i in 0..x0.len() {
@@ -264,7 +341,11 @@ mod tests {
                 f(Tensor::<2>::from_data(TensorData::new(v, shape), &device)).into_scalar::<f32>()
             };
             let fd = (at(eps) - at(-eps)) / (2.0 * eps);
-            assert!((fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()), "{what}, input {i}: autodiff {} vs finite difference {fd}", g[i]);
+            assert!(
+                (fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()),
+                "{what}, input {i}: autodiff {} vs finite difference {fd}",
+                g[i]
+            );
         }
     }
 
@@ -274,26 +355,42 @@ mod tests {
         // 4 points, 2 channels, 3 cells of up to 2 points (index 4 is the shadow row); values
         // are distinct so every max is away from a tie.
         let x0: Vec<f32> = vec![0.3, -0.2, 1.1, 0.5, -0.7, 0.15, 0.25, 0.9];
-        let idx = Tensor::<1, Int>::from_data(TensorData::new(vec![0i64, 1, 2, 4, 3, 1], [6]), &device);
-        let r = Tensor::<2>::from_data(TensorData::new(vec![0.4f32, -1.0, 0.7, 0.2, 0.5, -0.3], [3, 2]), &device);
-        check_gradient(&x0, [4, 2], |x| (max_pool(x, idx.clone(), 3, 2) * r.clone()).sum(), "max pool");
+        let idx =
+            Tensor::<1, Int>::from_data(TensorData::new(vec![0i64, 1, 2, 4, 3, 1], [6]), &device);
+        let r = Tensor::<2>::from_data(
+            TensorData::new(vec![0.4f32, -1.0, 0.7, 0.2, 0.5, -0.3], [3, 2]),
+            &device,
+        );
+        check_gradient(
+            &x0,
+            [4, 2],
+            |x| (max_pool(x, idx.clone(), 3, 2) * r.clone()).sum(),
+            "max pool",
+        );
     }
 
     #[test]
     fn cross_entropy_3d_gradients_match_finite_differences_and_ignore_masked_points() {
         let device = Device::default().autodiff();
-        let ints = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [v.len()]), &device);
+        let ints = |v: Vec<i64>| {
+            Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [v.len()]), &device)
+        };
         let c = CloudTensors {
             levels: vec![],
             features: Tensor::<2>::zeros([3, 3], &device),
             targets: ints(vec![2, 0, 3]),
             // The second point is uncertain: ignored.
-            target_mask: Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 0.0, 1.0], [3]), &device),
+            target_mask: Tensor::<1>::from_data(
+                TensorData::new(vec![1.0f32, 0.0, 1.0], [3]),
+                &device,
+            ),
             pools_2d: ints(vec![0]),
             grid: 1,
             max_2d_pools: 1,
         };
-        let x0: Vec<f32> = vec![0.2, -0.4, 1.3, 0.1, 2.0, 0.3, -1.0, 0.5, -0.6, 0.8, 0.0, 1.7];
+        let x0: Vec<f32> = vec![
+            0.2, -0.4, 1.3, 0.1, 2.0, 0.3, -1.0, 0.5, -0.6, 0.8, 0.0, 1.7,
+        ];
         check_gradient(&x0, [3, 4], |x| cross_entropy_3d(x, &c), "3D cross-entropy");
         // The value: mean over the two certain points of -log softmax at their targets.
         let ce = |row: &[f32], t: usize| {
@@ -302,7 +399,11 @@ mod tests {
             lse - row[t]
         };
         let want = (ce(&x0[0..4], 2) + ce(&x0[8..12], 3)) / 2.0;
-        let got = cross_entropy_3d(Tensor::<2>::from_data(TensorData::new(x0.clone(), [3, 4]), &device), &c).into_scalar::<f32>();
+        let got = cross_entropy_3d(
+            Tensor::<2>::from_data(TensorData::new(x0.clone(), [3, 4]), &device),
+            &c,
+        )
+        .into_scalar::<f32>();
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
     }
 }

@@ -47,7 +47,17 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { levels: 2, resnets: 2, prop_resnets: 1, width: 16, steps: 30, shared: false, in_channels: 9, bn_momentum: 0.02, kpconv: true }
+        ModelConfig {
+            levels: 2,
+            resnets: 2,
+            prop_resnets: 1,
+            width: 16,
+            steps: 30,
+            shared: false,
+            in_channels: 9,
+            bn_momentum: 0.02,
+            kpconv: true,
+        }
     }
 }
 
@@ -65,7 +75,13 @@ impl ModelConfig {
             "cpu" => 16,
             _ => return None,
         };
-        Some(ModelConfig { levels, resnets, prop_resnets, width, ..ModelConfig::default() })
+        Some(ModelConfig {
+            levels,
+            resnets,
+            prop_resnets,
+            width,
+            ..ModelConfig::default()
+        })
     }
 }
 
@@ -77,11 +93,28 @@ struct ConvBn {
 }
 
 impl ConvBn {
-    fn new(cin: usize, cout: usize, k: usize, stride: usize, momentum: f64, device: &Device) -> ConvBn {
-        let pad = if k == 3 { PaddingConfig2d::Explicit(1, 1, 1, 1) } else { PaddingConfig2d::Valid };
+    fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        momentum: f64,
+        device: &Device,
+    ) -> ConvBn {
+        let pad = if k == 3 {
+            PaddingConfig2d::Explicit(1, 1, 1, 1)
+        } else {
+            PaddingConfig2d::Valid
+        };
         ConvBn {
-            conv: Conv2dConfig::new([cin, cout], [k, k]).with_stride([stride, stride]).with_padding(pad).with_bias(false).init(device),
-            bn: BatchNormConfig::new(cout).with_momentum(momentum).init(device),
+            conv: Conv2dConfig::new([cin, cout], [k, k])
+                .with_stride([stride, stride])
+                .with_padding(pad)
+                .with_bias(false)
+                .init(device),
+            bn: BatchNormConfig::new(cout)
+                .with_momentum(momentum)
+                .init(device),
         }
     }
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -106,7 +139,8 @@ impl Resnet2d {
             a: ConvBn::new(cin, mid, 1, 1, m, device),
             b: ConvBn::new(mid, mid, 3, stride, m, device),
             c: ConvBn::new(mid, cout, 1, 1, m, device),
-            shortcut: (cin != cout || stride != 1).then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
+            shortcut: (cin != cout || stride != 1)
+                .then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
         }
     }
     /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
@@ -143,7 +177,9 @@ impl Unet2d {
                     .collect()
             })
             .collect();
-        let up = (0..cfg.levels.saturating_sub(1)).map(|l| ConvBn::new(w(l + 1) + w(l), w(l), 1, 1, cfg.bn_momentum, device)).collect();
+        let up = (0..cfg.levels.saturating_sub(1))
+            .map(|l| ConvBn::new(w(l + 1) + w(l), w(l), 1, 1, cfg.bn_momentum, device))
+            .collect();
         Unet2d { down, up }
     }
     /// [B, w, H, W] -> [B, w, H, W]
@@ -160,9 +196,14 @@ impl Unet2d {
         for (l, unary) in self.up.iter().enumerate().rev() {
             let skip = &skips[l];
             let [_, _, h, w] = skip.dims();
-            let opts = InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(true).with_output_size([h, w]);
+            let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(true)
+                .with_output_size([h, w]);
             let upx = interpolate(x, opts);
-            x = leaky_relu(unary.forward(Tensor::cat(vec![upx, skip.clone()], 1)), SLOPE);
+            x = leaky_relu(
+                unary.forward(Tensor::cat(vec![upx, skip.clone()], 1)),
+                SLOPE,
+            );
         }
         x
     }
@@ -199,7 +240,13 @@ impl Net2d {
             unet: Unet2d::new(cfg, device),
             init_head: head(),
             merge_head: head(),
-            props: (0..n_props).map(|_| (0..cfg.prop_resnets.max(1)).map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum, device)).collect()).collect(),
+            props: (0..n_props)
+                .map(|_| {
+                    (0..cfg.prop_resnets.max(1))
+                        .map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum, device))
+                        .collect()
+                })
+                .collect(),
             heads: (0..n_props).map(|_| head()).collect(),
         }
     }
@@ -219,7 +266,11 @@ impl Net2d {
             }
             future.push(self.heads[k].forward(x.clone()));
         }
-        Output { init, merged, future }
+        Output {
+            init,
+            merged,
+            future,
+        }
     }
 }
 
@@ -239,22 +290,37 @@ pub struct NetOutput {
 
 impl SogmNet {
     /// `pyramid_levels` and `first_dl` describe the samples' KPConv pyramid.
-    pub fn new(cfg: &ModelConfig, pyramid_levels: usize, first_dl: f32, device: &Device) -> SogmNet {
+    pub fn new(
+        cfg: &ModelConfig,
+        pyramid_levels: usize,
+        first_dl: f32,
+        device: &Device,
+    ) -> SogmNet {
         let mut front_cfg = cfg.clone();
         if cfg.kpconv {
             front_cfg.in_channels = cfg.width;
         }
         SogmNet {
-            back: cfg.kpconv.then(|| kpfcnn::Kpfcnn::new(cfg.width, pyramid_levels, first_dl, cfg.bn_momentum, device)),
+            back: cfg.kpconv.then(|| {
+                kpfcnn::Kpfcnn::new(cfg.width, pyramid_levels, first_dl, cfg.bn_momentum, device)
+            }),
             front: Net2d::new(&front_cfg, device),
         }
     }
 
     /// `grids`: [B, in_channels, G, G] past grids (used without the back-end); `clouds`: the
     /// samples' 3D inputs (used with it). `steps` future maps.
-    pub fn forward(&self, grids: Tensor<4>, clouds: &[kpfcnn::CloudTensors], steps: usize) -> NetOutput {
+    pub fn forward(
+        &self,
+        grids: Tensor<4>,
+        clouds: &[kpfcnn::CloudTensors],
+        steps: usize,
+    ) -> NetOutput {
         match &self.back {
-            None => NetOutput { out: self.front.forward(grids, steps), logits_3d: vec![] },
+            None => NetOutput {
+                out: self.front.forward(grids, steps),
+                logits_3d: vec![],
+            },
             Some(back) => {
                 let mut maps = Vec::with_capacity(clouds.len());
                 let mut logits_3d = Vec::with_capacity(clouds.len());
@@ -263,7 +329,10 @@ impl SogmNet {
                     maps.push(kpfcnn::Kpfcnn::project(feats, c));
                     logits_3d.push(logits);
                 }
-                NetOutput { out: self.front.forward(Tensor::cat(maps, 0), steps), logits_3d }
+                NetOutput {
+                    out: self.front.forward(Tensor::cat(maps, 0), steps),
+                    logits_3d,
+                }
             }
         }
     }
@@ -305,7 +374,13 @@ mod tests {
             if grad {
                 t = t.require_grad();
             }
-            (bce_logits(t.clone(), Tensor::<4>::from_data(TensorData::new(ys.clone(), [1, 1, 2, 3]), &device)), t)
+            (
+                bce_logits(
+                    t.clone(),
+                    Tensor::<4>::from_data(TensorData::new(ys.clone(), [1, 1, 2, 3]), &device),
+                ),
+                t,
+            )
         };
         let want: f32 = xs
             .iter()
@@ -318,12 +393,16 @@ mod tests {
             / 6.0;
         let (l, t) = f(&xs, true);
         assert!((l.clone().into_scalar::<f32>() - want).abs() < 1e-5);
-        let g = t.grad(&l.backward()).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+        let g = t
+            .grad(&l.backward())
+            .map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default())
+            .unwrap_or_default();
         for i in 0..6 {
             let (mut a, mut b) = (xs.clone(), xs.clone());
             a[i] += 1e-2;
             b[i] -= 1e-2;
-            let fd = (f(&a, false).0.into_scalar::<f32>() - f(&b, false).0.into_scalar::<f32>()) / 2e-2;
+            let fd =
+                (f(&a, false).0.into_scalar::<f32>() - f(&b, false).0.into_scalar::<f32>()) / 2e-2;
             assert!((fd - g[i]).abs() < 1e-3, "logit {i}: {} vs {fd}", g[i]);
             // d/dx mean BCE = (sigmoid(x) - y) / n
             let analytic = (1.0 / (1.0 + (-xs[i]).exp()) - ys[i]) / 6.0;

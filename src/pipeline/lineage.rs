@@ -33,7 +33,11 @@ pub fn git_commit() -> &'static str {
 }
 
 /// Stage key: BLAKE3 (hex) over the length-prefixed stage, code version, parameters and inputs.
-pub fn stage_key(stage: &str, params: &serde_json::Value, inputs: &BTreeMap<String, String>) -> String {
+pub fn stage_key(
+    stage: &str,
+    params: &serde_json::Value,
+    inputs: &BTreeMap<String, String>,
+) -> String {
     let mut h = blake3::Hasher::new();
     let mut part = |b: &[u8]| {
         h.update(&(b.len() as u64).to_le_bytes());
@@ -56,7 +60,8 @@ fn canonical(v: &serde_json::Value) -> String {
     fn sort(v: &serde_json::Value) -> serde_json::Value {
         match v {
             serde_json::Value::Object(m) => {
-                let sorted: BTreeMap<&String, serde_json::Value> = m.iter().map(|(k, v)| (k, sort(v))).collect();
+                let sorted: BTreeMap<&String, serde_json::Value> =
+                    m.iter().map(|(k, v)| (k, sort(v))).collect();
                 serde_json::Value::Object(sorted.into_iter().map(|(k, v)| (k.clone(), v)).collect())
             }
             serde_json::Value::Array(a) => serde_json::Value::Array(a.iter().map(sort).collect()),
@@ -67,10 +72,16 @@ fn canonical(v: &serde_json::Value) -> String {
 }
 
 /// Current versions of `tables` as lineage inputs or outputs ("-" for a table never written).
-pub fn versions(wh: &Warehouse, tables: &[Table]) -> Result<BTreeMap<String, String>, LineageError> {
+pub fn versions(
+    wh: &Warehouse,
+    tables: &[Table],
+) -> Result<BTreeMap<String, String>, LineageError> {
     let mut m = BTreeMap::new();
     for t in tables {
-        m.insert(t.name().to_string(), wh.version(*t)?.map_or("-".into(), |v| v.to_string()));
+        m.insert(
+            t.name().to_string(),
+            wh.version(*t)?.map_or("-".into(), |v| v.to_string()),
+        );
     }
     Ok(m)
 }
@@ -97,9 +108,17 @@ pub struct RunRecord {
 
 impl RunRecord {
     /// A record for a stage starting now.
-    pub fn start(pipeline: &str, stage: &str, params: serde_json::Value, inputs: BTreeMap<String, String>) -> RunRecord {
+    pub fn start(
+        pipeline: &str,
+        stage: &str,
+        params: serde_json::Value,
+        inputs: BTreeMap<String, String>,
+    ) -> RunRecord {
         let key = stage_key(stage, &params, &inputs);
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0);
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as i64)
+            .unwrap_or(0);
         RunRecord {
             run_id: format!("{stage}-{}-{now}", &key[..8]),
             pipeline: pipeline.into(),
@@ -125,7 +144,9 @@ pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
     let s = |v: &str| Arc::new(StringArray::from(vec![v.to_string()])) as ArrayRef;
     // Every JSON column holds plain data (maps, strings, numbers), so serialising cannot fail.
     fn j<T: Serialize>(v: &T) -> ArrayRef {
-        Arc::new(StringArray::from(vec![serde_json::to_string(v).unwrap_or_default()]))
+        Arc::new(StringArray::from(vec![
+            serde_json::to_string(v).unwrap_or_default(),
+        ]))
     }
     let cols: Vec<ArrayRef> = vec![
         s(&r.run_id),
@@ -143,7 +164,8 @@ pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
         j(&r.warnings),
         j(&r.detail),
     ];
-    let b = RecordBatch::try_new(t.file_schema(), cols).map_err(|e| LineageError::Corrupt(e.to_string()))?;
+    let b = RecordBatch::try_new(t.file_schema(), cols)
+        .map_err(|e| LineageError::Corrupt(e.to_string()))?;
     let staged = wh.stage(t, "runs", &r.run_id, 0, &mut std::iter::once(b))?;
     wh.commit(t, &[staged], &[])?;
     Ok(())
@@ -159,9 +181,22 @@ pub fn runs(wh: &Warehouse) -> Result<Vec<RunRecord>, LineageError> {
     let mut out = Vec::new();
     for b in wh.read(t, None)? {
         let st = |n: &str| column::<StringArray>(t, &b, n);
-        let (id, pl, stage, key, status) = (st("run_id")?, st("pipeline")?, st("stage")?, st("key")?, st("status")?);
-        let (params, inputs, outputs, code, git, warn, detail) =
-            (st("params")?, st("inputs")?, st("outputs")?, st("code_version")?, st("git_commit")?, st("warnings")?, st("detail")?);
+        let (id, pl, stage, key, status) = (
+            st("run_id")?,
+            st("pipeline")?,
+            st("stage")?,
+            st("key")?,
+            st("status")?,
+        );
+        let (params, inputs, outputs, code, git, warn, detail) = (
+            st("params")?,
+            st("inputs")?,
+            st("outputs")?,
+            st("code_version")?,
+            st("git_commit")?,
+            st("warnings")?,
+            st("detail")?,
+        );
         let started = column::<Int64Array>(t, &b, "started_unix_ms")?;
         let secs = column::<Float64Array>(t, &b, "seconds")?;
         for i in 0..b.num_rows() {
@@ -184,17 +219,30 @@ pub fn runs(wh: &Warehouse) -> Result<Vec<RunRecord>, LineageError> {
         }
     }
     // Files come back in path order; the start time (then the id) restores commit order.
-    out.sort_by(|a, b| a.started_unix_ms.cmp(&b.started_unix_ms).then(a.run_id.cmp(&b.run_id)));
+    out.sort_by(|a, b| {
+        a.started_unix_ms
+            .cmp(&b.started_unix_ms)
+            .then(a.run_id.cmp(&b.run_id))
+    });
     Ok(out)
 }
 
 /// The latest run of `stage` with `key` that ran, if its outputs are still current: `current`
 /// maps each recorded output to its value now.
-pub fn reusable<'a>(all: &'a [RunRecord], stage: &str, key: &str, current: impl Fn(&str) -> Option<String>) -> Option<&'a RunRecord> {
+pub fn reusable<'a>(
+    all: &'a [RunRecord],
+    stage: &str,
+    key: &str,
+    current: impl Fn(&str) -> Option<String>,
+) -> Option<&'a RunRecord> {
     all.iter()
         .rev()
         .find(|r| r.stage == stage && r.key == key && r.status == "ran")
-        .filter(|r| r.outputs.iter().all(|(k, v)| current(k).as_deref() == Some(v.as_str())))
+        .filter(|r| {
+            r.outputs
+                .iter()
+                .all(|(k, v)| current(k).as_deref() == Some(v.as_str()))
+        })
 }
 
 /// The lineage of a target (`table@version`, a model folder name or a run id) as a graph:
@@ -209,21 +257,32 @@ pub struct Lineage {
 }
 
 pub fn lineage(wh: &Warehouse, target: &str) -> Result<Lineage, LineageError> {
-    let all: Vec<RunRecord> = runs(wh)?.into_iter().filter(|r| r.status == "ran").collect();
+    let all: Vec<RunRecord> = runs(wh)?
+        .into_iter()
+        .filter(|r| r.status == "ran")
+        .collect();
     let producer = |artifact: &str| -> Option<&RunRecord> {
         let (name, ver) = artifact.split_once('@')?;
-        all.iter().rev().find(|r| r.outputs.get(name).map(String::as_str) == Some(ver))
+        all.iter()
+            .rev()
+            .find(|r| r.outputs.get(name).map(String::as_str) == Some(ver))
     };
     let root = if let Some(r) = all.iter().find(|r| r.run_id == target) {
         r.clone()
     } else if target.contains('@') {
-        producer(target).cloned().ok_or_else(|| LineageError::NotFound(format!("no pipeline run wrote {target} (see `sogm runs`)")))?
+        producer(target).cloned().ok_or_else(|| {
+            LineageError::NotFound(format!("no pipeline run wrote {target} (see `sogm runs`)"))
+        })?
     } else {
         producer(&format!("model@{target}"))
             .cloned()
             .ok_or_else(|| LineageError::NotFound(format!("{target:?} is neither a run id, a table@version nor a model of a pipeline run (see `sogm runs`)")))?
     };
-    let mut out = Lineage { nodes: vec![], runs: vec![], edges: vec![] };
+    let mut out = Lineage {
+        nodes: vec![],
+        runs: vec![],
+        edges: vec![],
+    };
     let mut todo = vec![root];
     let mut seen = std::collections::BTreeSet::new();
     while let Some(r) = todo.pop() {
@@ -252,7 +311,11 @@ impl Lineage {
         let q = |s: &str| format!("\"{}\"", s.replace('"', "'"));
         let mut s = String::from("digraph lineage {\n  rankdir=LR;\n");
         for r in &self.runs {
-            s += &format!("  {} [shape=box label={}];\n", q(&r.run_id), q(&format!("{}\\n{}", r.stage, &r.key[..12])));
+            s += &format!(
+                "  {} [shape=box label={}];\n",
+                q(&r.run_id),
+                q(&format!("{}\\n{}", r.stage, &r.key[..12]))
+            );
             for (name, ver) in &r.outputs {
                 s += &format!("  {} -> {};\n", q(&r.run_id), q(&format!("{name}@{ver}")));
             }
@@ -272,13 +335,32 @@ mod tests {
     fn keys_are_injective_over_their_parts_and_ignore_key_order() {
         let p = serde_json::json!({ "a": 1, "b": { "y": 2, "x": [1, 2] } });
         let q = serde_json::json!({ "b": { "x": [1, 2], "y": 2 }, "a": 1 });
-        let i = |v: &[(&str, &str)]| v.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect::<BTreeMap<_, _>>();
+        let i = |v: &[(&str, &str)]| {
+            v.iter()
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .collect::<BTreeMap<_, _>>()
+        };
         let k = stage_key("cache", &p, &i(&[("labels", "3")]));
-        assert_eq!(k, stage_key("cache", &q, &i(&[("labels", "3")])), "parameter key order does not matter");
-        assert_ne!(k, stage_key("cache", &p, &i(&[("labels", "4")])), "an input version does");
-        assert_ne!(k, stage_key("train", &p, &i(&[("labels", "3")])), "so does the stage");
+        assert_eq!(
+            k,
+            stage_key("cache", &q, &i(&[("labels", "3")])),
+            "parameter key order does not matter"
+        );
+        assert_ne!(
+            k,
+            stage_key("cache", &p, &i(&[("labels", "4")])),
+            "an input version does"
+        );
+        assert_ne!(
+            k,
+            stage_key("train", &p, &i(&[("labels", "3")])),
+            "so does the stage"
+        );
         // Concatenation would make these two equal; the length prefixes keep them apart.
-        assert_ne!(stage_key("s", &p, &i(&[("ab", "c")])), stage_key("s", &p, &i(&[("a", "bc")])));
+        assert_ne!(
+            stage_key("s", &p, &i(&[("ab", "c")])),
+            stage_key("s", &p, &i(&[("a", "bc")]))
+        );
     }
 
     #[test]
@@ -287,7 +369,10 @@ mod tests {
         r.outputs.insert("frames_2d".into(), "4".into());
         let all = vec![r.clone()];
         assert!(reusable(&all, "cache", &r.key, |_| Some("4".into())).is_some());
-        assert!(reusable(&all, "cache", &r.key, |_| Some("5".into())).is_none(), "someone rewrote the output");
+        assert!(
+            reusable(&all, "cache", &r.key, |_| Some("5".into())).is_none(),
+            "someone rewrote the output"
+        );
         assert!(reusable(&all, "cache", "other", |_| Some("4".into())).is_none());
     }
 }

@@ -34,6 +34,10 @@ pub struct Pipeline {
     pub sogm: crate::sogm::SogmConfig,
     #[serde(default)]
     pub train: crate::train::TrainConfig,
+    #[serde(default)]
+    pub risk: crate::risk::RiskConfig,
+    #[serde(default)]
+    pub navigate: crate::risk::navigate::NavigateConfig,
 }
 
 fn default_logs() -> PathBuf {
@@ -51,6 +55,8 @@ impl Default for Pipeline {
             annotate: Default::default(),
             sogm: Default::default(),
             train: Default::default(),
+            risk: Default::default(),
+            navigate: Default::default(),
         }
     }
 }
@@ -62,15 +68,28 @@ impl Pipeline {
     }
 
     pub fn load(path: &Path) -> Result<Pipeline, PipelineError> {
-        let err = |msg: String| PipelineError::File { path: path.display().to_string(), msg };
+        let err = |msg: String| PipelineError::File {
+            path: path.display().to_string(),
+            msg,
+        };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let mut p: Pipeline = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
         // World paths are relative to the repository root (the pipeline folder's parent).
         if let Some(sim) = p.simulate.as_mut() {
             if sim.world.is_relative() {
-                let base = path.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+                let base = path
+                    .parent()
+                    .and_then(Path::parent)
+                    .unwrap_or(Path::new("."));
                 sim.world = base.join(&sim.world);
             }
+        }
+        if p.navigate.world.is_relative() {
+            let base = path
+                .parent()
+                .and_then(Path::parent)
+                .unwrap_or(Path::new("."));
+            p.navigate.world = base.join(&p.navigate.world);
         }
         Ok(p)
     }

@@ -6,22 +6,46 @@
 const DEFS: &[(&str, &str)] = &[
     ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n"),
     ("builtin_interfaces/Duration", "int32 sec\nuint32 nanosec\n"),
-    ("std_msgs/Header", "builtin_interfaces/Time stamp\nstring frame_id\n"),
+    (
+        "std_msgs/Header",
+        "builtin_interfaces/Time stamp\nstring frame_id\n",
+    ),
     ("std_msgs/String", "string data\n"),
     ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
     ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
-    ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
-    ("geometry_msgs/Pose", "Point position\nQuaternion orientation\n"),
-    ("geometry_msgs/PoseStamped", "std_msgs/Header header\nPose pose\n"),
-    ("geometry_msgs/PoseWithCovariance", "Pose pose\nfloat64[36] covariance\n"),
+    (
+        "geometry_msgs/Quaternion",
+        "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+    ),
+    (
+        "geometry_msgs/Pose",
+        "Point position\nQuaternion orientation\n",
+    ),
+    (
+        "geometry_msgs/PoseStamped",
+        "std_msgs/Header header\nPose pose\n",
+    ),
+    (
+        "geometry_msgs/PoseWithCovariance",
+        "Pose pose\nfloat64[36] covariance\n",
+    ),
     ("geometry_msgs/Twist", "Vector3 linear\nVector3 angular\n"),
-    ("geometry_msgs/TwistWithCovariance", "Twist twist\nfloat64[36] covariance\n"),
-    ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
+    (
+        "geometry_msgs/TwistWithCovariance",
+        "Twist twist\nfloat64[36] covariance\n",
+    ),
+    (
+        "geometry_msgs/Transform",
+        "Vector3 translation\nQuaternion rotation\n",
+    ),
     (
         "geometry_msgs/TransformStamped",
         "std_msgs/Header header\nstring child_frame_id\nTransform transform\n",
     ),
-    ("tf2_msgs/TFMessage", "geometry_msgs/TransformStamped[] transforms\n"),
+    (
+        "tf2_msgs/TFMessage",
+        "geometry_msgs/TransformStamped[] transforms\n",
+    ),
     (
         "nav_msgs/Odometry",
         "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n\
@@ -89,18 +113,36 @@ fn deps(text: &str, pkg: &str) -> Vec<String> {
     let mut out = Vec::new();
     for line in text.lines() {
         let line = line.split('#').next().unwrap_or("").trim();
-        let Some(ty) = line.split_whitespace().next() else { continue };
+        let Some(ty) = line.split_whitespace().next() else {
+            continue;
+        };
         if line.contains('=') {
             continue;
         }
         let base = ty.split('[').next().unwrap_or(ty);
         let prim = matches!(
             base,
-            "bool" | "int8" | "uint8" | "byte" | "char" | "int16" | "uint16" | "int32" | "uint32"
-                | "int64" | "uint64" | "float32" | "float64" | "string"
+            "bool"
+                | "int8"
+                | "uint8"
+                | "byte"
+                | "char"
+                | "int16"
+                | "uint16"
+                | "int32"
+                | "uint32"
+                | "int64"
+                | "uint64"
+                | "float32"
+                | "float64"
+                | "string"
         );
         if !prim {
-            out.push(if base.contains('/') { base.to_string() } else { format!("{pkg}/{base}") });
+            out.push(if base.contains('/') {
+                base.to_string()
+            } else {
+                format!("{pkg}/{base}")
+            });
         }
     }
     out

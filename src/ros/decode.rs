@@ -13,7 +13,12 @@ pub enum DecodeError {
     #[error("message ends at byte {at} while reading {what} ({len} bytes total)")]
     Truncated { what: String, at: usize, len: usize },
     #[error("length {n} of {what} at byte {at} exceeds the {left} bytes left")]
-    OversizedLength { what: String, n: u64, at: usize, left: usize },
+    OversizedLength {
+        what: String,
+        n: u64,
+        at: usize,
+        left: usize,
+    },
     #[error("unsupported CDR encapsulation {0:#06x}")]
     Encapsulation(u16),
     #[error("field {field} missing or of unexpected type in {ty}")]
@@ -104,8 +109,16 @@ pub struct View<'s, 'v, 'a> {
 impl<'s, 'a> Msg<'s, 'a> {
     pub fn root<'v>(&'v self) -> View<'s, 'v, 'a> {
         match &self.value {
-            Value::Msg(f, t) => View { schema: self.schema, fields: f, ty: *t },
-            _ => View { schema: self.schema, fields: &[], ty: 0 },
+            Value::Msg(f, t) => View {
+                schema: self.schema,
+                fields: f,
+                ty: *t,
+            },
+            _ => View {
+                schema: self.schema,
+                fields: &[],
+                ty: 0,
+            },
         }
     }
 }
@@ -115,10 +128,15 @@ impl<'s, 'v, 'a> View<'s, 'v, 'a> {
         &self.schema.types[self.ty].name
     }
     fn err(&self, field: &str) -> DecodeError {
-        DecodeError::Field { ty: self.type_name().to_string(), field: field.to_string() }
+        DecodeError::Field {
+            ty: self.type_name().to_string(),
+            field: field.to_string(),
+        }
     }
     pub fn get(&self, name: &str) -> Result<&'v Value<'a>, DecodeError> {
-        let i = self.schema.types[self.ty].index_of(name).ok_or_else(|| self.err(name))?;
+        let i = self.schema.types[self.ty]
+            .index_of(name)
+            .ok_or_else(|| self.err(name))?;
         self.fields.get(i).ok_or_else(|| self.err(name))
     }
     pub fn has(&self, name: &str) -> bool {
@@ -126,7 +144,11 @@ impl<'s, 'v, 'a> View<'s, 'v, 'a> {
     }
     pub fn msg(&self, name: &str) -> Result<View<'s, 'v, 'a>, DecodeError> {
         match self.get(name)? {
-            Value::Msg(f, t) => Ok(View { schema: self.schema, fields: f, ty: *t }),
+            Value::Msg(f, t) => Ok(View {
+                schema: self.schema,
+                fields: f,
+                ty: *t,
+            }),
             _ => Err(self.err(name)),
         }
     }
@@ -160,7 +182,11 @@ impl<'s, 'v, 'a> View<'s, 'v, 'a> {
             Value::Array(items) => items
                 .iter()
                 .map(|v| match v {
-                    Value::Msg(f, t) => Ok(View { schema: self.schema, fields: f, ty: *t }),
+                    Value::Msg(f, t) => Ok(View {
+                        schema: self.schema,
+                        fields: f,
+                        ty: *t,
+                    }),
                     _ => Err(self.err(name)),
                 })
                 .collect(),
@@ -192,9 +218,15 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], DecodeError> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.buf.len()).ok_or_else(|| {
-            DecodeError::Truncated { what: what.to_string(), at: self.pos, len: self.buf.len() }
-        })?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.buf.len())
+            .ok_or_else(|| DecodeError::Truncated {
+                what: what.to_string(),
+                at: self.pos,
+                len: self.buf.len(),
+            })?;
         let s = &self.buf[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -225,7 +257,12 @@ impl<'a> Reader<'a> {
         let n = self.u32(what)? as usize;
         let left = self.buf.len() - self.pos;
         if n.saturating_mul(min_elem.max(1)) > left {
-            return Err(DecodeError::OversizedLength { what: what.into(), n: n as u64, at, left });
+            return Err(DecodeError::OversizedLength {
+                what: what.into(),
+                n: n as u64,
+                at,
+                left,
+            });
         }
         Ok(n)
     }
@@ -246,7 +283,11 @@ impl<'a> Reader<'a> {
                 let n = self.len(what, 1)?;
                 let raw = self.take(n, what)?;
                 // CDR counts the NUL terminator; ROS 1 does not write one.
-                let raw = if self.origin.is_some() { raw.strip_suffix(&[0]).unwrap_or(raw) } else { raw };
+                let raw = if self.origin.is_some() {
+                    raw.strip_suffix(&[0]).unwrap_or(raw)
+                } else {
+                    raw
+                };
                 Value::Str(String::from_utf8_lossy(raw))
             }
             Prim::Time => {
@@ -301,7 +342,13 @@ impl<'a> Reader<'a> {
         Ok(Value::Msg(out, ty))
     }
 
-    fn one(&mut self, schema: &Schema, ty: &FieldType, name: &str, depth: usize) -> Result<Value<'a>, DecodeError> {
+    fn one(
+        &mut self,
+        schema: &Schema,
+        ty: &FieldType,
+        name: &str,
+        depth: usize,
+    ) -> Result<Value<'a>, DecodeError> {
         match ty {
             FieldType::Prim(p) => self.prim(*p, name),
             FieldType::Msg(i) => self.msg(schema, *i, depth + 1),
@@ -310,12 +357,20 @@ impl<'a> Reader<'a> {
 }
 
 /// Decodes one message body.
-pub fn decode<'s, 'a>(schema: &'s Schema, wire: Wire, data: &'a [u8]) -> Result<Msg<'s, 'a>, DecodeError> {
+pub fn decode<'s, 'a>(
+    schema: &'s Schema,
+    wire: Wire,
+    data: &'a [u8],
+) -> Result<Msg<'s, 'a>, DecodeError> {
     let (origin, big) = match wire {
         Wire::Ros1 => (None, false),
         Wire::Cdr => {
             if data.len() < 4 {
-                return Err(DecodeError::Truncated { what: "CDR header".into(), at: 0, len: data.len() });
+                return Err(DecodeError::Truncated {
+                    what: "CDR header".into(),
+                    at: 0,
+                    len: data.len(),
+                });
             }
             let kind = u16::from_be_bytes([data[0], data[1]]);
             match kind {
@@ -325,7 +380,12 @@ pub fn decode<'s, 'a>(schema: &'s Schema, wire: Wire, data: &'a [u8]) -> Result<
             }
         }
     };
-    let mut r = Reader { buf: data, pos: origin.unwrap_or(0), origin, big };
+    let mut r = Reader {
+        buf: data,
+        pos: origin.unwrap_or(0),
+        origin,
+        big,
+    };
     let value = r.msg(schema, 0, 0)?;
     Ok(Msg { schema, value })
 }
@@ -356,7 +416,10 @@ mod tests {
         let h = root.msg("header").expect("header");
         assert_eq!(h.stamp_ns("stamp").expect("stamp"), 12_000_000_034);
         assert_eq!(h.str("frame_id").expect("frame"), "odom");
-        let p = root.msg("pose").and_then(|p| p.msg("position")).expect("pos");
+        let p = root
+            .msg("pose")
+            .and_then(|p| p.msg("position"))
+            .expect("pos");
         assert_eq!(p.f64("z").expect("z"), 3.0);
     }
 

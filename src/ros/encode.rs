@@ -32,8 +32,14 @@ pub fn point_cloud2(c: &CloudRef) -> Vec<u8> {
     header(&mut w, c.stamp_ns, c.frame_id);
     w.u32(1);
     w.u32(n as u32);
-    let fields: [(&str, u32, u8); 6] =
-        [("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 12, FLOAT32), ("ring", 16, UINT16), ("time", 18, FLOAT32)];
+    let fields: [(&str, u32, u8); 6] = [
+        ("x", 0, FLOAT32),
+        ("y", 4, FLOAT32),
+        ("z", 8, FLOAT32),
+        ("intensity", 12, FLOAT32),
+        ("ring", 16, UINT16),
+        ("time", 18, FLOAT32),
+    ];
     w.seq_len(fields.len());
     for (name, off, ty) in fields {
         w.string(name);

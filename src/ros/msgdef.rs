@@ -139,7 +139,8 @@ impl Schema {
         for line in text.lines() {
             let t = line.trim();
             if t.len() >= 3 && t.chars().all(|c| c == '=') {
-                raw.entry(current.clone()).or_insert(std::mem::take(&mut body));
+                raw.entry(current.clone())
+                    .or_insert(std::mem::take(&mut body));
                 continue;
             }
             if let Some(rest) = t.strip_prefix("MSG:") {
@@ -174,12 +175,18 @@ impl Schema {
             None => match super::builtin::definition(name) {
                 Some(t) => t.to_string(),
                 None => {
-                    return Err(DefError::Missing { ty: "schema".into(), missing: name.to_string() });
+                    return Err(DefError::Missing {
+                        ty: "schema".into(),
+                        missing: name.to_string(),
+                    });
                 }
             },
         };
         let slot = self.types.len();
-        self.types.push(MsgType { name: name.to_string(), fields: Vec::new() });
+        self.types.push(MsgType {
+            name: name.to_string(),
+            fields: Vec::new(),
+        });
         index.insert(name.to_string(), slot);
         let mut fields = Vec::new();
         for line in text.lines() {
@@ -189,7 +196,10 @@ impl Schema {
             }
             let mut it = line.split_whitespace();
             let (Some(ty), Some(fname)) = (it.next(), it.next()) else {
-                return Err(DefError::BadLine { ty: name.into(), line: line.into() });
+                return Err(DefError::BadLine {
+                    ty: name.into(),
+                    line: line.into(),
+                });
             };
             // Constants (`int32 X=1`, or `X = 1`) carry no data on the wire.
             if fname.contains('=') || it.next() == Some("=") || ty.replace("<=", "").contains('=') {
@@ -203,7 +213,12 @@ impl Schema {
                     } else {
                         match inner.parse::<usize>() {
                             Ok(n) => Shape::Fixed(n),
-                            Err(_) => return Err(DefError::BadLine { ty: name.into(), line: line.into() }),
+                            Err(_) => {
+                                return Err(DefError::BadLine {
+                                    ty: name.into(),
+                                    line: line.into(),
+                                });
+                            }
                         }
                     };
                     (&ty[..p], shape)
@@ -222,16 +237,24 @@ impl Schema {
                 } else {
                     format!("{}/{}", package_of(name), base)
                 };
-                let full = if raw.contains_key(&full) || super::builtin::definition(&full).is_some() {
+                let full = if raw.contains_key(&full) || super::builtin::definition(&full).is_some()
+                {
                     full
                 } else if raw.contains_key(base) {
                     base.to_string()
                 } else {
-                    return Err(DefError::Missing { ty: name.into(), missing: full });
+                    return Err(DefError::Missing {
+                        ty: name.into(),
+                        missing: full,
+                    });
                 };
                 FieldType::Msg(self.resolve(&full, raw, index, depth + 1)?)
             };
-            fields.push(Field { name: fname.to_string(), ty: fty, shape });
+            fields.push(Field {
+                name: fname.to_string(),
+                ty: fty,
+                shape,
+            });
         }
         self.types[slot].fields = fields;
         Ok(slot)

@@ -31,6 +31,7 @@ pub struct Actor {
     goal: usize,
 }
 
+#[derive(Clone)]
 pub struct Crowd {
     pub actors: Vec<Actor>,
     fields: Vec<Vec<f32>>,
@@ -42,13 +43,21 @@ fn norm(v: [f64; 2]) -> f64 {
 
 fn clamp_len(v: [f64; 2], max: f64) -> [f64; 2] {
     let n = norm(v);
-    if n > max { [v[0] * max / n, v[1] * max / n] } else { v }
+    if n > max {
+        [v[0] * max / n, v[1] * max / n]
+    } else {
+        v
+    }
 }
 
 /// Specular reflection of `v` about a surface of normal `n`, only when moving into it.
 fn bounce(v: [f64; 2], n: [f64; 2]) -> [f64; 2] {
     let d = v[0] * n[0] + v[1] * n[1];
-    if d < 0.0 { [v[0] - 2.0 * d * n[0], v[1] - 2.0 * d * n[1]] } else { v }
+    if d < 0.0 {
+        [v[0] - 2.0 * d * n[0], v[1] - 2.0 * d * n[1]]
+    } else {
+        v
+    }
 }
 
 impl Crowd {
@@ -62,33 +71,54 @@ impl Crowd {
         robot: [f64; 2],
         rng: &mut ChaCha8Rng,
     ) -> Result<Crowd, super::SimError> {
-        let fields: Vec<Vec<f32>> = goals.iter().map(|g| grid.value_field(*g, ACTOR_RADIUS, 0.8, 0.2)).collect();
+        let fields: Vec<Vec<f32>> = goals
+            .iter()
+            .map(|g| grid.value_field(*g, ACTOR_RADIUS, 0.8, 0.2))
+            .collect();
         let mut actors: Vec<Actor> = Vec::new();
         for (i, &behaviour) in behaviours.iter().enumerate() {
             let speed: f64 = match behaviour {
                 Behaviour::Flow => 0.9,
                 _ => 1.0,
             };
-            let max_speed = Normal::new(speed, 0.2).map(|n| n.sample(rng)).unwrap_or(speed).clamp(0.3, 1.6);
+            let max_speed = Normal::new(speed, 0.2)
+                .map(|n| n.sample(rng))
+                .unwrap_or(speed)
+                .clamp(0.3, 1.6);
             // Rejection sampling of a free spot; a crowded floor may take a few hundred tries.
             let mut pos = None;
             for _ in 0..2000 {
-                let p = [rng.random_range(bounds[0]..bounds[2]), rng.random_range(bounds[1]..bounds[3])];
+                let p = [
+                    rng.random_range(bounds[0]..bounds[2]),
+                    rng.random_range(bounds[1]..bounds[3]),
+                ];
                 let ok = layout.clearance(p).0 > ACTOR_RADIUS + 0.2
                     && norm([p[0] - robot[0], p[1] - robot[1]]) > 2.0
-                    && actors.iter().all(|a| norm([a.pos[0] - p[0], a.pos[1] - p[1]]) > 1.0)
+                    && actors
+                        .iter()
+                        .all(|a| norm([a.pos[0] - p[0], a.pos[1] - p[1]]) > 1.0)
                     && (behaviour != Behaviour::Flow
-                        || fields.first().and_then(|f: &Vec<f32>| grid.cell(p).map(|c| f[c].is_finite())).unwrap_or(true));
+                        || fields
+                            .first()
+                            .and_then(|f: &Vec<f32>| grid.cell(p).map(|c| f[c].is_finite()))
+                            .unwrap_or(true));
                 if ok {
                     pos = Some(p);
                     break;
                 }
             }
             let pos = pos.ok_or_else(|| {
-                super::SimError::Setting(format!("no free spot for actor {i} of {}: too many actors for this floor", behaviours.len()))
+                super::SimError::Setting(format!(
+                    "no free spot for actor {i} of {}: too many actors for this floor",
+                    behaviours.len()
+                ))
             })?;
             let heading: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let goal = if goals.is_empty() { 0 } else { rng.random_range(0..goals.len()) };
+            let goal = if goals.is_empty() {
+                0
+            } else {
+                rng.random_range(0..goals.len())
+            };
             actors.push(Actor {
                 id: 10_000 + i as u32,
                 behaviour,
@@ -103,8 +133,16 @@ impl Crowd {
     }
 
     /// Advances every actor by `dt` seconds.
-    pub fn step(&mut self, layout: &Layout, grid: &Grid, robot: [f64; 2], dt: f64, rng: &mut ChaCha8Rng) {
-        let snapshot: Vec<([f64; 2], [f64; 2])> = self.actors.iter().map(|a| (a.pos, a.vel)).collect();
+    pub fn step(
+        &mut self,
+        layout: &Layout,
+        grid: &Grid,
+        robot: [f64; 2],
+        dt: f64,
+        rng: &mut ChaCha8Rng,
+    ) {
+        let snapshot: Vec<([f64; 2], [f64; 2])> =
+            self.actors.iter().map(|a| (a.pos, a.vel)).collect();
         let n_goals = self.fields.len();
         for (i, a) in self.actors.iter_mut().enumerate() {
             let (clear, n_obs) = layout.clearance(a.pos);
@@ -130,7 +168,11 @@ impl Crowd {
                 }
                 Behaviour::Wanderer | Behaviour::Flow => {
                     let mut f = [0.0, 0.0];
-                    let mass = if a.behaviour == Behaviour::Flow { 0.2 } else { 1.0 };
+                    let mass = if a.behaviour == Behaviour::Flow {
+                        0.2
+                    } else {
+                        1.0
+                    };
                     if a.behaviour == Behaviour::Wanderer {
                         a.wander += rng.random_range(-0.4..0.4);
                         let s = norm(a.vel).max(1e-9);
@@ -138,17 +180,24 @@ impl Crowd {
                         let target = [2.0 * dir[0] + a.wander.cos(), 2.0 * dir[1] + a.wander.sin()];
                         let t = norm(target).max(1e-9);
                         let desired = [target[0] / t * a.max_speed, target[1] / t * a.max_speed];
-                        let steer = clamp_len([desired[0] - a.vel[0], desired[1] - a.vel[1]], MAX_FORCE);
+                        let steer =
+                            clamp_len([desired[0] - a.vel[0], desired[1] - a.vel[1]], MAX_FORCE);
                         f = [f[0] + steer[0], f[1] + steer[1]];
                     } else if n_goals > 0 {
                         match grid.descent(&self.fields[a.goal], a.pos) {
                             Some((dir, value)) if value >= 1.0 => {
                                 let desired = [dir[0] * a.max_speed, dir[1] * a.max_speed];
-                                let steer = clamp_len([desired[0] - a.vel[0], desired[1] - a.vel[1]], MAX_FORCE);
+                                let steer = clamp_len(
+                                    [desired[0] - a.vel[0], desired[1] - a.vel[1]],
+                                    MAX_FORCE,
+                                );
                                 f = [f[0] + steer[0], f[1] + steer[1]];
                             }
                             // Arrived, or the goal is unreachable from here: pick another one.
-                            _ => a.goal = (a.goal + 1 + rng.random_range(0..n_goals.max(2) - 1)) % n_goals,
+                            _ => {
+                                a.goal =
+                                    (a.goal + 1 + rng.random_range(0..n_goals.max(2) - 1)) % n_goals
+                            }
                         }
                     }
                     // AvoidActors: 0.4 F exp(-((d - 0.5)/0.75)^2) within 3 m.
@@ -174,7 +223,10 @@ impl Crowd {
                         f = [f[0] + m * n_obs[0], f[1] + m * n_obs[1]];
                     }
                     let f = clamp_len(f, MAX_FORCE);
-                    a.vel = clamp_len([a.vel[0] + f[0] / mass * dt, a.vel[1] + f[1] / mass * dt], a.max_speed);
+                    a.vel = clamp_len(
+                        [a.vel[0] + f[0] / mass * dt, a.vel[1] + f[1] / mass * dt],
+                        a.max_speed,
+                    );
                 }
             }
             a.pos = [a.pos[0] + a.vel[0] * dt, a.pos[1] + a.vel[1] * dt];

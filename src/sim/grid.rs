@@ -20,7 +20,9 @@ struct Node(f64, usize);
 impl Eq for Node {}
 impl Ord for Node {
     fn cmp(&self, o: &Self) -> Ordering {
-        o.0.partial_cmp(&self.0).unwrap_or(Ordering::Equal).then(self.1.cmp(&o.1))
+        o.0.partial_cmp(&self.0)
+            .unwrap_or(Ordering::Equal)
+            .then(self.1.cmp(&o.1))
     }
 }
 impl PartialOrd for Node {
@@ -47,11 +49,20 @@ impl Grid {
         let ny = ((bounds[3] - bounds[1] + 2.0) / res).ceil() as usize;
         let clear: Vec<f32> = (0..nx * ny)
             .map(|i| {
-                let p = [origin[0] + ((i % nx) as f64 + 0.5) * res, origin[1] + ((i / nx) as f64 + 0.5) * res];
+                let p = [
+                    origin[0] + ((i % nx) as f64 + 0.5) * res,
+                    origin[1] + ((i / nx) as f64 + 0.5) * res,
+                ];
                 layout.clearance(p).0 as f32
             })
             .collect();
-        Grid { origin, res, nx, ny, clear }
+        Grid {
+            origin,
+            res,
+            nx,
+            ny,
+            clear,
+        }
     }
 
     pub fn cell(&self, p: [f64; 2]) -> Option<usize> {
@@ -62,7 +73,10 @@ impl Grid {
     }
 
     pub fn center(&self, c: usize) -> [f64; 2] {
-        [self.origin[0] + ((c % self.nx) as f64 + 0.5) * self.res, self.origin[1] + ((c / self.nx) as f64 + 0.5) * self.res]
+        [
+            self.origin[0] + ((c % self.nx) as f64 + 0.5) * self.res,
+            self.origin[1] + ((c / self.nx) as f64 + 0.5) * self.res,
+        ]
     }
 
     fn neighbours(&self, c: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
@@ -125,7 +139,9 @@ impl Grid {
         // Distances are kept in f64 while searching: comparing an f64 key with its f32-rounded
         // copy would drop nodes from the search.
         let mut v = vec![f64::INFINITY; self.nx * self.ny];
-        let Some(g) = self.cell(goal) else { return vec![f32::INFINITY; v.len()] };
+        let Some(g) = self.cell(goal) else {
+            return vec![f32::INFINITY; v.len()];
+        };
         let mut open = BinaryHeap::new();
         v[g] = 0.0;
         open.push(Node(0.0, g));

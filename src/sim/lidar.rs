@@ -89,14 +89,21 @@ impl Scanner {
                 let e = if n == 1 {
                     spec.min_elevation_deg
                 } else {
-                    spec.min_elevation_deg + (spec.max_elevation_deg - spec.min_elevation_deg) * k as f64 / (n - 1) as f64
+                    spec.min_elevation_deg
+                        + (spec.max_elevation_deg - spec.min_elevation_deg) * k as f64
+                            / (n - 1) as f64
                 }
                 .to_radians();
                 (e.tan(), e.cos(), e.sin())
             })
             .collect();
-        let noise = Normal::new(0.0, spec.range_noise_m.max(0.0)).unwrap_or_else(|_| Normal::new(0.0, 0.0).expect("zero"));
-        Scanner { spec, slopes, noise }
+        let noise = Normal::new(0.0, spec.range_noise_m.max(0.0))
+            .unwrap_or_else(|_| Normal::new(0.0, 0.0).expect("zero"));
+        Scanner {
+            spec,
+            slopes,
+            noise,
+        }
     }
 
     pub fn spec(&self) -> &LidarSpec {
@@ -116,7 +123,13 @@ impl Scanner {
         let h = spec.mount_m[2];
         let mut scan = Scan::default();
         let cap = spec.columns * spec.beams / 2;
-        for v in [&mut scan.x, &mut scan.y, &mut scan.z, &mut scan.intensity, &mut scan.time] {
+        for v in [
+            &mut scan.x,
+            &mut scan.y,
+            &mut scan.z,
+            &mut scan.intensity,
+            &mut scan.time,
+        ] {
             v.reserve(cap);
         }
         let reach = spec.max_range_m;
@@ -138,12 +151,26 @@ impl Scanner {
                     continue;
                 }
                 if let Some((a, b)) = s.foot.ray(o, d) {
-                    ivs.push(Interval { s_in: a, s_out: b, z0: s.z0, z1: s.z1, class: s.class, id: s.id });
+                    ivs.push(Interval {
+                        s_in: a,
+                        s_out: b,
+                        z0: s.z0,
+                        z1: s.z1,
+                        class: s.class,
+                        id: s.id,
+                    });
                 }
             }
             for &(c, id) in &actors {
                 if let Some((a, b)) = ray_circle(o, d, c, ACTOR_RADIUS) {
-                    ivs.push(Interval { s_in: a, s_out: b, z0: 0.0, z1: ACTOR_HEIGHT, class: Class::Actor, id });
+                    ivs.push(Interval {
+                        s_in: a,
+                        s_out: b,
+                        z0: 0.0,
+                        z1: ACTOR_HEIGHT,
+                        class: Class::Actor,
+                        id,
+                    });
                 }
             }
             let t = (j as f64 / spec.columns as f64 / spec.rate_hz) as f32;
@@ -186,7 +213,8 @@ impl Scanner {
                     Class::Furniture | Class::MovableFurniture => 55.0,
                     Class::Actor => 35.0,
                 };
-                scan.intensity.push((base * (1.0 - r / 60.0) + rng.random_range(0.0..5.0)) as f32);
+                scan.intensity
+                    .push((base * (1.0 - r / 60.0) + rng.random_range(0.0..5.0)) as f32);
                 scan.ring.push(k as u16);
                 scan.time.push(t);
                 scan.class.push(class as u8);

@@ -35,9 +35,15 @@ pub enum SimError {
     #[error("bad simulation setting: {0}")]
     Setting(String),
     #[error("writing {path}")]
-    Write { path: String, source: std::io::Error },
+    Write {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("writing MCAP {path}")]
-    Mcap { path: String, source: mcap::McapError },
+    Mcap {
+        path: String,
+        source: mcap::McapError,
+    },
 }
 
 /// Crowd behaviour mix of a session.
@@ -78,7 +84,9 @@ impl Scenario {
                 Scenario::Flow => Behaviour::Flow,
                 Scenario::Bounce => Behaviour::Bouncer,
                 Scenario::Wander => Behaviour::Wanderer,
-                Scenario::Mixed => [Behaviour::Bouncer, Behaviour::Wanderer, Behaviour::Flow][i % 3],
+                Scenario::Mixed => {
+                    [Behaviour::Bouncer, Behaviour::Wanderer, Behaviour::Flow][i % 3]
+                }
             })
             .collect()
     }
@@ -181,10 +189,16 @@ fn lerp2(a: [f64; 2], b: [f64; 2], u: f64) -> [f64; 2] {
 /// Simulates one session (motion first, then the lidar sweeps in parallel).
 pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, SimError> {
     if !(cfg.duration_s > 0.0 && cfg.duration_s <= 3600.0) {
-        return Err(SimError::Setting(format!("duration {} s must be in (0, 3600]", cfg.duration_s)));
+        return Err(SimError::Setting(format!(
+            "duration {} s must be in (0, 3600]",
+            cfg.duration_s
+        )));
     }
     if !(cfg.step_s > 0.0 && cfg.step_s <= 0.05) {
-        return Err(SimError::Setting(format!("step {} s must be in (0, 0.05]", cfg.step_s)));
+        return Err(SimError::Setting(format!(
+            "step {} s must be in (0, 0.05]",
+            cfg.step_s
+        )));
     }
     let seed = session_seed(cfg.seed, k);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -193,12 +207,24 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
     let grid = Grid::new(&layout, world.bounds, 0.1);
     let mut robot = Robot::new(world.start, &world.tour, &grid, &world.source)?;
     let start = [world.start[0], world.start[1]];
-    let mut crowd = Crowd::spawn(&cfg.scenario.behaviours(cfg.actors), &layout, &grid, &world.goals, world.bounds, start, &mut rng)?;
+    let mut crowd = Crowd::spawn(
+        &cfg.scenario.behaviours(cfg.actors),
+        &layout,
+        &grid,
+        &world.goals,
+        world.bounds,
+        start,
+        &mut rng,
+    )?;
     let mut odo = Odometry::new(&mut rng);
     let steps = (cfg.duration_s / cfg.step_s).round() as usize;
     let frame_step = ((1.0 / cfg.lidar.rate_hz) / cfg.step_s).round().max(1.0) as usize;
-    let (mut truth, mut odom, mut twist, mut actors) =
-        (Vec::with_capacity(steps + 1), Vec::with_capacity(steps + 1), Vec::with_capacity(steps + 1), Vec::with_capacity(steps + 1));
+    let (mut truth, mut odom, mut twist, mut actors) = (
+        Vec::with_capacity(steps + 1),
+        Vec::with_capacity(steps + 1),
+        Vec::with_capacity(steps + 1),
+        Vec::with_capacity(steps + 1),
+    );
     let snapshot = |c: &Crowd| c.actors.iter().map(|a| (a.pos, a.vel)).collect::<Vec<_>>();
     truth.push(robot.pose);
     odom.push(odo.pose);
@@ -208,7 +234,13 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
         let people: Vec<[f64; 2]> = crowd.actors.iter().map(|a| a.pos).collect();
         robot.step(&people, cfg.step_s);
         twist.push(odo.step(robot.v, robot.w, cfg.step_s, &mut rng));
-        crowd.step(&layout, &grid, [robot.pose[0], robot.pose[1]], cfg.step_s, &mut rng);
+        crowd.step(
+            &layout,
+            &grid,
+            [robot.pose[0], robot.pose[1]],
+            cfg.step_s,
+            &mut rng,
+        );
         truth.push(robot.pose);
         odom.push(odo.pose);
         actors.push(snapshot(&crowd));
@@ -221,7 +253,9 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
     let frames: Vec<Scan> = (0..n_frames)
         .into_par_iter()
         .map(|f| {
-            let mut frng = ChaCha8Rng::seed_from_u64(seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(f as u64 + 1)));
+            let mut frng = ChaCha8Rng::seed_from_u64(
+                seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(f as u64 + 1)),
+            );
             let sweep_steps = frame_step as f64;
             scanner.sweep(
                 &layout,
@@ -234,8 +268,16 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
                     let yaw = a[2] + robot::wrap(b[2] - a[2]) * u;
                     let p = lerp2([a[0], a[1]], [b[0], b[1]], u);
                     let (sy, cy) = yaw.sin_cos();
-                    let origin = [p[0] + cy * mount[0] - sy * mount[1], p[1] + sy * mount[0] + cy * mount[1]];
-                    for (q, id) in actors[i0].iter().zip(&actors[i1]).zip(&actor_ids).map(|((a, b), id)| (lerp2(a.0, b.0, u), *id)) {
+                    let origin = [
+                        p[0] + cy * mount[0] - sy * mount[1],
+                        p[1] + sy * mount[0] + cy * mount[1],
+                    ];
+                    for (q, id) in actors[i0]
+                        .iter()
+                        .zip(&actors[i1])
+                        .zip(&actor_ids)
+                        .map(|((a, b), id)| (lerp2(a.0, b.0, u), *id))
+                    {
                         buf.push((q, id));
                     }
                     (origin, yaw)
@@ -246,7 +288,13 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
         .collect();
     let t0_ns = 1_700_000_000_000_000_000i64 + (seed % 1_000_000) as i64 * 1_000_000_000;
     Ok(Session {
-        name: format!("{}-{}-s{}-{:03}", world.name, cfg.scenario.name(), cfg.seed, k),
+        name: format!(
+            "{}-{}-s{}-{:03}",
+            world.name,
+            cfg.scenario.name(),
+            cfg.seed,
+            k
+        ),
         seed,
         t0_ns,
         world: world.clone(),
@@ -267,13 +315,20 @@ pub fn simulate(cfg: &SimConfig, world: &World, k: usize) -> Result<Session, Sim
 
 /// Simulates `cfg.sessions` sessions and writes one MCAP file each (plus a PNG) into `out`.
 /// Nothing is written when the world or a session is invalid.
-pub fn run(cfg: &SimConfig, out: &Path, progress: &dyn Fn(usize, usize)) -> Result<SimReport, SimError> {
+pub fn run(
+    cfg: &SimConfig,
+    out: &Path,
+    progress: &dyn Fn(usize, usize),
+) -> Result<SimReport, SimError> {
     let started = std::time::Instant::now();
     let world = World::load(&cfg.world)?;
     // Validate every session before writing any file.
     let mut files = Vec::new();
     let (mut frames, mut rays) = (0usize, 0u64);
-    std::fs::create_dir_all(out).map_err(|e| SimError::Write { path: out.display().to_string(), source: e })?;
+    std::fs::create_dir_all(out).map_err(|e| SimError::Write {
+        path: out.display().to_string(),
+        source: e,
+    })?;
     let mut sessions = Vec::new();
     for k in 0..cfg.sessions {
         sessions.push(k);
@@ -297,5 +352,10 @@ pub fn run(cfg: &SimConfig, out: &Path, progress: &dyn Fn(usize, usize)) -> Resu
         files.push(path.display().to_string());
         progress(i + 1, sessions.len());
     }
-    Ok(SimReport { files, frames, rays, seconds: started.elapsed().as_secs_f64() })
+    Ok(SimReport {
+        files,
+        frames,
+        rays,
+        seconds: started.elapsed().as_secs_f64(),
+    })
 }

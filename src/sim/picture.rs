@@ -1,7 +1,7 @@
 //! Top-down PNG of a session: floor plan, furniture, the robot's true path, actor tracks.
 
-use super::{Session, SimError};
 use super::world::Class;
+use super::{Session, SimError};
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
@@ -17,19 +17,28 @@ impl Canvas {
     pub fn new(bounds: [f64; 4]) -> Canvas {
         let w = ((bounds[2] - bounds[0] + 2.0) * PX_PER_M) as u32;
         let h = ((bounds[3] - bounds[1] + 2.0) * PX_PER_M) as u32;
-        Canvas { img: RgbImage::from_pixel(w.max(1), h.max(1), Rgb([250, 250, 250])), origin: [bounds[0] - 1.0, bounds[1] - 1.0], h }
+        Canvas {
+            img: RgbImage::from_pixel(w.max(1), h.max(1), Rgb([250, 250, 250])),
+            origin: [bounds[0] - 1.0, bounds[1] - 1.0],
+            h,
+        }
     }
     fn px(&self, p: [f64; 2]) -> Option<(u32, u32)> {
         let x = ((p[0] - self.origin[0]) * PX_PER_M).floor();
         let y = self.h as f64 - 1.0 - ((p[1] - self.origin[1]) * PX_PER_M).floor();
-        (x >= 0.0 && y >= 0.0 && (x as u32) < self.img.width() && (y as u32) < self.img.height()).then(|| (x as u32, y as u32))
+        (x >= 0.0 && y >= 0.0 && (x as u32) < self.img.width() && (y as u32) < self.img.height())
+            .then(|| (x as u32, y as u32))
     }
     pub fn dot(&mut self, p: [f64; 2], r: i32, c: [u8; 3]) {
         if let Some((x, y)) = self.px(p) {
             for dy in -r..=r {
                 for dx in -r..=r {
                     let (a, b) = (x as i64 + dx as i64, y as i64 + dy as i64);
-                    if a >= 0 && b >= 0 && (a as u32) < self.img.width() && (b as u32) < self.img.height() {
+                    if a >= 0
+                        && b >= 0
+                        && (a as u32) < self.img.width()
+                        && (b as u32) < self.img.height()
+                    {
                         self.img.put_pixel(a as u32, b as u32, Rgb(c));
                     }
                 }
@@ -37,10 +46,16 @@ impl Canvas {
         }
     }
     pub fn center_of(&self, x: u32, y: u32) -> [f64; 2] {
-        [self.origin[0] + (x as f64 + 0.5) / PX_PER_M, self.origin[1] + ((self.h - 1 - y) as f64 + 0.5) / PX_PER_M]
+        [
+            self.origin[0] + (x as f64 + 0.5) / PX_PER_M,
+            self.origin[1] + ((self.h - 1 - y) as f64 + 0.5) / PX_PER_M,
+        ]
     }
     pub fn save(&self, path: &Path) -> Result<(), SimError> {
-        self.img.save(path).map_err(|e| SimError::Write { path: path.display().to_string(), source: std::io::Error::other(e) })
+        self.img.save(path).map_err(|e| SimError::Write {
+            path: path.display().to_string(),
+            source: std::io::Error::other(e),
+        })
     }
 }
 
@@ -56,7 +71,11 @@ pub fn session_png(s: &Session, path: &Path) -> Result<(), SimError> {
                     continue;
                 }
                 if solid.foot.distance(p).0 <= 0.0 {
-                    let col = if solid.class == Class::Wall { [60, 60, 60] } else { [170, 120, 60] };
+                    let col = if solid.class == Class::Wall {
+                        [60, 60, 60]
+                    } else {
+                        [170, 120, 60]
+                    };
                     c.img.put_pixel(x, y, Rgb(col));
                     break;
                 }

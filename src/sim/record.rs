@@ -19,8 +19,14 @@ pub const LIDAR_FRAME: &str = "velodyne";
 
 pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimError> {
     let tmp = path.with_extension("mcap.partial");
-    let err = |e: mcap::McapError| SimError::Mcap { path: path.display().to_string(), source: e };
-    let file = std::fs::File::create(&tmp).map_err(|e| SimError::Write { path: tmp.display().to_string(), source: e })?;
+    let err = |e: mcap::McapError| SimError::Mcap {
+        path: path.display().to_string(),
+        source: e,
+    };
+    let file = std::fs::File::create(&tmp).map_err(|e| SimError::Write {
+        path: tmp.display().to_string(),
+        source: e,
+    })?;
     let opts = mcap::WriteOptions::new()
         .profile("ros2")
         .library(format!("sogm {}", env!("CARGO_PKG_VERSION")))
@@ -28,11 +34,20 @@ pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimEr
         .compression_level(1)
         .compression_threads(0)
         .chunk_size(Some(4 << 20));
-    let mut w = opts.create(BufWriter::with_capacity(1 << 20, file)).map_err(err)?;
-    let channel = |w: &mut mcap::Writer<BufWriter<std::fs::File>>, topic: &str, ty: &str| -> Result<u16, SimError> {
-        let text = builtin::ros2msg_schema(ty).ok_or_else(|| SimError::Setting(format!("no schema for {ty}")))?;
-        let sid = w.add_schema(&ty.replace('/', "/msg/"), "ros2msg", text.as_bytes()).map_err(err)?;
-        w.add_channel(sid, topic, "cdr", &BTreeMap::new()).map_err(err)
+    let mut w = opts
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .map_err(err)?;
+    let channel = |w: &mut mcap::Writer<BufWriter<std::fs::File>>,
+                   topic: &str,
+                   ty: &str|
+     -> Result<u16, SimError> {
+        let text = builtin::ros2msg_schema(ty)
+            .ok_or_else(|| SimError::Setting(format!("no schema for {ty}")))?;
+        let sid = w
+            .add_schema(&ty.replace('/', "/msg/"), "ros2msg", text.as_bytes())
+            .map_err(err)?;
+        w.add_channel(sid, topic, "cdr", &BTreeMap::new())
+            .map_err(err)
     };
     let ch_cloud = channel(&mut w, LIDAR_TOPIC, "sensor_msgs/PointCloud2")?;
     let ch_tf = channel(&mut w, "/tf", "tf2_msgs/TFMessage")?;
@@ -50,14 +65,26 @@ pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimEr
     meta.insert("session_seed".to_string(), s.seed.to_string());
     meta.insert("session".to_string(), s.name.clone());
     meta.insert("actors".to_string(), s.actor_ids.len().to_string());
-    meta.insert("sogm_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    w.write_metadata(&Metadata { name: "sogm_simulation".into(), metadata: meta }).map_err(err)?;
+    meta.insert(
+        "sogm_version".to_string(),
+        env!("CARGO_PKG_VERSION").to_string(),
+    );
+    w.write_metadata(&Metadata {
+        name: "sogm_simulation".into(),
+        metadata: meta,
+    })
+    .map_err(err)?;
 
     let mut seq: BTreeMap<u16, u32> = BTreeMap::new();
     let mut put = |w: &mut mcap::Writer<BufWriter<std::fs::File>>, ch: u16, t: i64, data: &[u8]| {
         let n = seq.entry(ch).or_insert(0);
         *n += 1;
-        let h = MessageHeader { channel_id: ch, sequence: *n, log_time: t as u64, publish_time: t as u64 };
+        let h = MessageHeader {
+            channel_id: ch,
+            sequence: *n,
+            log_time: t as u64,
+            publish_time: t as u64,
+        };
         w.write_to_known_channel(&h, data).map_err(err)
     };
     let dt_ns = (s.step_s * 1e9).round() as i64;
@@ -66,11 +93,23 @@ pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimEr
     for (i, (truth, odom)) in s.truth.iter().zip(&s.odom).enumerate() {
         let t = s.t0_ns + i as i64 * dt_ns;
         if i == 0 {
-            let tf = encode::Tf { stamp_ns: t, parent: "base_link", child: LIDAR_FRAME, t: m, q: [0.0, 0.0, 0.0, 1.0] };
+            let tf = encode::Tf {
+                stamp_ns: t,
+                parent: "base_link",
+                child: LIDAR_FRAME,
+                t: m,
+                q: [0.0, 0.0, 0.0, 1.0],
+            };
             put(&mut w, ch_tf_static, t, &encode::tf_message(&[tf]))?;
         }
         let q = encode::yaw_quat(odom[2]);
-        let tf = encode::Tf { stamp_ns: t, parent: "odom", child: "base_link", t: [odom[0], odom[1], 0.0], q };
+        let tf = encode::Tf {
+            stamp_ns: t,
+            parent: "odom",
+            child: "base_link",
+            t: [odom[0], odom[1], 0.0],
+            q,
+        };
         put(&mut w, ch_tf, t, &encode::tf_message(&[tf]))?;
         let (v, wz) = s.odom_twist[i];
         let o = encode::OdomRef {
@@ -106,7 +145,9 @@ pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimEr
             };
             put(&mut w, ch_gt, t, &encode::odometry(&g))?;
             let st = &s.actors[i];
-            let pick = |f: fn(&([f64; 2], [f64; 2])) -> f64| st.iter().map(|a| f(a) as f32).collect::<Vec<f32>>();
+            let pick = |f: fn(&([f64; 2], [f64; 2])) -> f64| {
+                st.iter().map(|a| f(a) as f32).collect::<Vec<f32>>()
+            };
             let behaviour: Vec<u8> = s.behaviours.iter().map(|b| *b as u8).collect();
             let a = encode::ActorsRef {
                 stamp_ns: t,
@@ -136,11 +177,19 @@ pub fn write_mcap(s: &Session, cfg: &SimConfig, path: &Path) -> Result<(), SimEr
                     time: &scan.time,
                 };
                 put(&mut w, ch_cloud, t, &encode::point_cloud2(&c))?;
-                put(&mut w, ch_truth, t, &encode::point_truth(stamp, LIDAR_FRAME, &scan.class, &scan.object))?;
+                put(
+                    &mut w,
+                    ch_truth,
+                    t,
+                    &encode::point_truth(stamp, LIDAR_FRAME, &scan.class, &scan.object),
+                )?;
             }
         }
     }
     w.finish().map_err(err)?;
     drop(w);
-    std::fs::rename(&tmp, path).map_err(|e| SimError::Write { path: path.display().to_string(), source: e })
+    std::fs::rename(&tmp, path).map_err(|e| SimError::Write {
+        path: path.display().to_string(),
+        source: e,
+    })
 }

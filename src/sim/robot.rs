@@ -31,14 +31,22 @@ pub fn wrap(a: f64) -> f64 {
 
 impl Robot {
     /// Plans every leg of the tour (start → w0 → w1 → … → w0) or says which cannot be reached.
-    pub fn new(start: Pose2, tour: &[[f64; 2]], grid: &Grid, world: &str) -> Result<Robot, SimError> {
+    pub fn new(
+        start: Pose2,
+        tour: &[[f64; 2]],
+        grid: &Grid,
+        world: &str,
+    ) -> Result<Robot, SimError> {
         let s = [start[0], start[1]];
         match grid.cell(s) {
             Some(c) if grid.clear[c] as f64 > ROBOT_RADIUS => {}
             _ => {
                 return Err(SimError::World {
                     path: world.to_string(),
-                    msg: format!("robot.start ({:.2}, {:.2}) is inside a wall or furniture, or off the floor", s[0], s[1]),
+                    msg: format!(
+                        "robot.start ({:.2}, {:.2}) is inside a wall or furniture, or off the floor",
+                        s[0], s[1]
+                    ),
                 });
             }
         }
@@ -61,7 +69,14 @@ impl Robot {
             legs.push(path);
             from = to;
         }
-        Ok(Robot { pose: start, v: 0.0, w: 0.0, legs, leg: 0, cursor: 0 })
+        Ok(Robot {
+            pose: start,
+            v: 0.0,
+            w: 0.0,
+            legs,
+            leg: 0,
+            cursor: 0,
+        })
     }
 
     /// One control step: pure pursuit, slowing for people just ahead.
@@ -84,7 +99,11 @@ impl Robot {
         };
         if self.cursor + 1 >= path.len() && dist_end < 0.3 {
             // Loop legs 1..: leg 0 is start -> first waypoint.
-            self.leg = if self.leg + 1 < self.legs.len() { self.leg + 1 } else { 1.min(self.legs.len() - 1) };
+            self.leg = if self.leg + 1 < self.legs.len() {
+                self.leg + 1
+            } else {
+                1.min(self.legs.len() - 1)
+            };
             self.cursor = 0;
         }
         let err = wrap((target[1] - y).atan2(target[0] - x) - yaw);
@@ -93,12 +112,20 @@ impl Robot {
             let d = (dx * dx + dy * dy).sqrt();
             d < 1.0 && wrap(dy.atan2(dx) - yaw).abs() < 1.0
         });
-        let v_cmd = if blocked { 0.0 } else { V_MAX * err.cos().max(0.0).powi(2) };
+        let v_cmd = if blocked {
+            0.0
+        } else {
+            V_MAX * err.cos().max(0.0).powi(2)
+        };
         let w_cmd = (2.0 * err).clamp(-W_MAX, W_MAX);
         self.v += (v_cmd - self.v).clamp(-A_MAX * dt, A_MAX * dt);
         self.w += (w_cmd - self.w).clamp(-ALPHA_MAX * dt, ALPHA_MAX * dt);
         let mid = yaw + 0.5 * self.w * dt;
-        self.pose = [x + self.v * dt * mid.cos(), y + self.v * dt * mid.sin(), wrap(yaw + self.w * dt)];
+        self.pose = [
+            x + self.v * dt * mid.cos(),
+            y + self.v * dt * mid.sin(),
+            wrap(yaw + self.w * dt),
+        ];
     }
 }
 
@@ -113,7 +140,9 @@ pub struct Odometry {
 
 impl Odometry {
     pub fn new(rng: &mut ChaCha8Rng) -> Odometry {
-        let n = |s: f64| Normal::new(0.0, s).unwrap_or_else(|_| Normal::new(0.0, 1.0).expect("unit normal"));
+        let n = |s: f64| {
+            Normal::new(0.0, s).unwrap_or_else(|_| Normal::new(0.0, 1.0).expect("unit normal"))
+        };
         Odometry {
             pose: [0.0, 0.0, 0.0],
             scale: 1.0 + n(0.02).sample(rng),
@@ -129,7 +158,11 @@ impl Odometry {
         let wm = w + self.bias + self.noise_w.sample(rng) * 0.5;
         let [x, y, yaw] = self.pose;
         let mid = yaw + 0.5 * wm * dt;
-        self.pose = [x + vm * dt * mid.cos(), y + vm * dt * mid.sin(), wrap(yaw + wm * dt)];
+        self.pose = [
+            x + vm * dt * mid.cos(),
+            y + vm * dt * mid.sin(),
+            wrap(yaw + wm * dt),
+        ];
         (vm, wm)
     }
 }

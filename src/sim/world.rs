@@ -27,8 +27,15 @@ pub enum Class {
 #[derive(Debug, Clone, Copy)]
 pub enum Footprint {
     /// Oriented box: centre, half extents, heading as (cos, sin).
-    Box { c: [f64; 2], half: [f64; 2], rot: [f64; 2] },
-    Circle { c: [f64; 2], r: f64 },
+    Box {
+        c: [f64; 2],
+        half: [f64; 2],
+        rot: [f64; 2],
+    },
+    Circle {
+        c: [f64; 2],
+        r: f64,
+    },
 }
 
 impl Footprint {
@@ -41,7 +48,10 @@ impl Footprint {
                 // Into the box frame.
                 let (px, py) = (o[0] - c[0], o[1] - c[1]);
                 let lo = [rot[0] * px + rot[1] * py, -rot[1] * px + rot[0] * py];
-                let ld = [rot[0] * d[0] + rot[1] * d[1], -rot[1] * d[0] + rot[0] * d[1]];
+                let ld = [
+                    rot[0] * d[0] + rot[1] * d[1],
+                    -rot[1] * d[0] + rot[0] * d[1],
+                ];
                 let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
                 for k in 0..2 {
                     if ld[k].abs() < 1e-12 {
@@ -67,7 +77,11 @@ impl Footprint {
             Footprint::Circle { c, r } => {
                 let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
                 let n = (dx * dx + dy * dy).sqrt();
-                if n < 1e-9 { (-r, [1.0, 0.0]) } else { (n - r, [dx / n, dy / n]) }
+                if n < 1e-9 {
+                    (-r, [1.0, 0.0])
+                } else {
+                    (n - r, [dx / n, dy / n])
+                }
             }
             Footprint::Box { c, half, rot } => {
                 let (px, py) = (p[0] - c[0], p[1] - c[1]);
@@ -82,7 +96,13 @@ impl Footprint {
                 } else {
                     (q[1], [0.0, l[1].signum()])
                 };
-                (d, [rot[0] * nl[0] - rot[1] * nl[1], rot[1] * nl[0] + rot[0] * nl[1]])
+                (
+                    d,
+                    [
+                        rot[0] * nl[0] - rot[1] * nl[1],
+                        rot[1] * nl[0] + rot[0] * nl[1],
+                    ],
+                )
             }
         }
     }
@@ -238,17 +258,25 @@ pub struct Layout {
 
 impl World {
     pub fn load(path: &Path) -> Result<World, SimError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SimError::World { path: path.display().to_string(), msg: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::World {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
         Self::parse(&text, &path.display().to_string())
     }
 
     pub fn parse(text: &str, source: &str) -> Result<World, SimError> {
-        let bad = |msg: String| SimError::World { path: source.to_string(), msg };
+        let bad = |msg: String| SimError::World {
+            path: source.to_string(),
+            msg,
+        };
         let f: WorldFile = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         let [x0, y0, x1, y1] = f.bounds;
         if !(x1 > x0 && y1 > y0) || f.bounds.iter().any(|v| !v.is_finite()) {
-            return Err(bad(format!("bounds {:?} must be [xmin, ymin, xmax, ymax] with xmax > xmin", f.bounds)));
+            return Err(bad(format!(
+                "bounds {:?} must be [xmin, ymin, xmax, ymax] with xmax > xmin",
+                f.bounds
+            )));
         }
         let mut structure = Vec::new();
         let mut next_id = 1u32;
@@ -281,14 +309,33 @@ impl World {
         }
         for p in &f.pillars {
             let foot = if p.square {
-                Footprint::Box { c: p.center, half: [p.radius_m; 2], rot: [1.0, 0.0] }
+                Footprint::Box {
+                    c: p.center,
+                    half: [p.radius_m; 2],
+                    rot: [1.0, 0.0],
+                }
             } else {
-                Footprint::Circle { c: p.center, r: p.radius_m }
+                Footprint::Circle {
+                    c: p.center,
+                    r: p.radius_m,
+                }
             };
-            structure.push(Solid { foot, z0: 0.0, z1: f.wall_height_m, class: Class::Wall, id: next_id });
+            structure.push(Solid {
+                foot,
+                z0: 0.0,
+                z1: f.wall_height_m,
+                class: Class::Wall,
+                id: next_id,
+            });
             next_id += 1;
         }
-        let furniture = f.furniture.iter().cloned().enumerate().map(|(i, s)| (s, 1000 + i as u32)).collect();
+        let furniture = f
+            .furniture
+            .iter()
+            .cloned()
+            .enumerate()
+            .map(|(i, s)| (s, 1000 + i as u32))
+            .collect();
         if f.robot.tour.is_empty() {
             return Err(bad("robot.tour needs at least one waypoint".into()));
         }
@@ -297,7 +344,11 @@ impl World {
             bounds: f.bounds,
             structure,
             furniture,
-            start: [f.robot.start[0], f.robot.start[1], f.robot.start_yaw_deg.to_radians()],
+            start: [
+                f.robot.start[0],
+                f.robot.start[1],
+                f.robot.start_yaw_deg.to_radians(),
+            ],
             tour: f.robot.tour,
             goals: f.goals,
             source: source.to_string(),
@@ -321,10 +372,18 @@ impl World {
                 ([spec.center[0] + j[0], spec.center[1] + j[1]], yaw)
             };
             solids.push(Solid {
-                foot: Footprint::Box { c, half: [l / 2.0, w / 2.0], rot: [yaw.cos(), yaw.sin()] },
+                foot: Footprint::Box {
+                    c,
+                    half: [l / 2.0, w / 2.0],
+                    rot: [yaw.cos(), yaw.sin()],
+                },
                 z0: 0.0,
                 z1: h,
-                class: if spec.fixed { Class::Furniture } else { Class::MovableFurniture },
+                class: if spec.fixed {
+                    Class::Furniture
+                } else {
+                    Class::MovableFurniture
+                },
                 id: *id,
             });
         }
@@ -333,7 +392,11 @@ impl World {
 
     /// Ids of furniture that is fixed (in the permanent map by construction).
     pub fn fixed_furniture_ids(&self) -> Vec<u32> {
-        self.furniture.iter().filter(|(s, _)| s.fixed).map(|(_, id)| *id).collect()
+        self.furniture
+            .iter()
+            .filter(|(s, _)| s.fixed)
+            .map(|(_, id)| *id)
+            .collect()
     }
 }
 
@@ -362,14 +425,22 @@ mod tests {
 
     #[test]
     fn box_ray_and_distance() {
-        let b = Footprint::Box { c: [2.0, 0.0], half: [0.5, 0.5], rot: [1.0, 0.0] };
+        let b = Footprint::Box {
+            c: [2.0, 0.0],
+            half: [0.5, 0.5],
+            rot: [1.0, 0.0],
+        };
         let (a, e) = b.ray([0.0, 0.0], [1.0, 0.0]).expect("hit");
         assert!((a - 1.5).abs() < 1e-12 && (e - 2.5).abs() < 1e-12);
         assert!(b.ray([0.0, 0.0], [-1.0, 0.0]).is_none());
         let (d, n) = b.distance([0.0, 0.0]);
         assert!((d - 1.5).abs() < 1e-12 && (n[0] + 1.0).abs() < 1e-12);
         // Rotated by 90 degrees: half extents swap.
-        let r = Footprint::Box { c: [0.0, 0.0], half: [1.0, 0.1], rot: [0.0, 1.0] };
+        let r = Footprint::Box {
+            c: [0.0, 0.0],
+            half: [1.0, 0.1],
+            rot: [0.0, 1.0],
+        };
         let (d, _) = r.distance([0.5, 0.0]);
         assert!((d - 0.4).abs() < 1e-12);
     }

@@ -17,7 +17,9 @@ pub(crate) struct IcpResult {
 /// Samples spread evenly over the frame, preferring planar points (the reference draws samples
 /// by ICP score): points with a score under 0.1 are skipped, then an even stride.
 fn samples(scores: &[f32], n: usize) -> Vec<u32> {
-    let good: Vec<u32> = (0..scores.len() as u32).filter(|&i| scores[i as usize] > 0.1).collect();
+    let good: Vec<u32> = (0..scores.len() as u32)
+        .filter(|&i| scores[i as usize] > 0.1)
+        .collect();
     if good.len() <= n {
         return good;
     }
@@ -27,7 +29,14 @@ fn samples(scores: &[f32], n: usize) -> Vec<u32> {
 
 /// Registers `pts` (lidar frame) to `map` starting from `init`. `widen` > 1 multiplies the
 /// pairing distance for the first iterations (used for the first frame of a session).
-pub(crate) fn register(cfg: &SlamConfig, map: &PointMap, pts: &[[f32; 3]], scores: &[f32], init: Isometry3<f64>, widen: usize) -> IcpResult {
+pub(crate) fn register(
+    cfg: &SlamConfig,
+    map: &PointMap,
+    pts: &[[f32; 3]],
+    scores: &[f32],
+    init: Isometry3<f64>,
+    widen: usize,
+) -> IcpResult {
     let idx = samples(scores, cfg.icp_samples);
     let mut pose = init;
     let mut last = (0usize, 0.0f64, 0usize);
@@ -35,8 +44,16 @@ pub(crate) fn register(cfg: &SlamConfig, map: &PointMap, pts: &[[f32; 3]], score
     let mut iterations = 0;
     for it in 0..cfg.max_iterations {
         iterations = it + 1;
-        let pairing = if it < 5 { (cfg.max_pairing_m * widen as f32).min(search) } else { cfg.max_pairing_m.min(search) };
-        let planar = if it >= cfg.planar_after { cfg.max_planar_m as f64 } else { f64::INFINITY };
+        let pairing = if it < 5 {
+            (cfg.max_pairing_m * widen as f32).min(search)
+        } else {
+            cfg.max_pairing_m.min(search)
+        };
+        let planar = if it >= cfg.planar_after {
+            cfg.max_planar_m as f64
+        } else {
+            f64::INFINITY
+        };
         let k2 = (cfg.kernel_m as f64).powi(2);
         let rot = pose.rotation.to_rotation_matrix();
         let tr = pose.translation.vector;
@@ -50,7 +67,9 @@ pub(crate) fn register(cfg: &SlamConfig, map: &PointMap, pts: &[[f32; 3]], score
                     let p = pts[i as usize];
                     let q = rot * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + tr;
                     let qf = [q.x as f32, q.y as f32, q.z as f32];
-                    let Some((j, _)) = map.nearest_target(qf, pairing) else { continue };
+                    let Some((j, _)) = map.nearest_target(qf, pairing) else {
+                        continue;
+                    };
                     let (m, nn) = (map.pts[j as usize], map.normals[j as usize]);
                     let nv = Vector3::new(nn[0] as f64, nn[1] as f64, nn[2] as f64);
                     let r = nv.dot(&(q - Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64)));
@@ -67,14 +86,22 @@ pub(crate) fn register(cfg: &SlamConfig, map: &PointMap, pts: &[[f32; 3]], score
                 }
                 (h, g, n, sse)
             })
-            .reduce(|| (Matrix6::zeros(), Vector6::zeros(), 0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2, a.3 + b.3));
+            .reduce(
+                || (Matrix6::zeros(), Vector6::zeros(), 0, 0.0),
+                |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2, a.3 + b.3),
+            );
         last = (n, sse, idx.len());
         if n < 6 {
             break;
         }
-        let Some(chol) = (h + Matrix6::identity() * 1e-9).cholesky() else { break };
+        let Some(chol) = (h + Matrix6::identity() * 1e-9).cholesky() else {
+            break;
+        };
         let dx = -chol.solve(&g);
-        let (w, v) = (Vector3::new(dx[0], dx[1], dx[2]), Vector3::new(dx[3], dx[4], dx[5]));
+        let (w, v) = (
+            Vector3::new(dx[0], dx[1], dx[2]),
+            Vector3::new(dx[3], dx[4], dx[5]),
+        );
         // Left-multiplied increment: rotation about the map origin, then translation.
         let inc = Isometry3::from_parts(Translation3::from(v), UnitQuaternion::from_scaled_axis(w));
         pose = inc * pose;
@@ -86,8 +113,16 @@ pub(crate) fn register(cfg: &SlamConfig, map: &PointMap, pts: &[[f32; 3]], score
     IcpResult {
         pose,
         iterations,
-        inlier_ratio: if total > 0 { n as f32 / total as f32 } else { 0.0 },
-        rmse_m: if n > 0 { (sse / n as f64).sqrt() as f32 } else { f32::INFINITY },
+        inlier_ratio: if total > 0 {
+            n as f32 / total as f32
+        } else {
+            0.0
+        },
+        rmse_m: if n > 0 {
+            (sse / n as f64).sqrt() as f32
+        } else {
+            f32::INFINITY
+        },
     }
 }
 
@@ -124,14 +159,25 @@ mod tests {
         for (p, n) in pts.iter().zip(&nrm) {
             map.insert(*p, *n, 0.9, 0, -1, 0.3);
         }
-        let truth = Isometry3::from_parts(Translation3::new(0.12, -0.08, 0.03), UnitQuaternion::from_euler_angles(0.01, -0.01, 0.05));
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.12, -0.08, 0.03),
+            UnitQuaternion::from_euler_angles(0.01, -0.01, 0.05),
+        );
         // The frame sees the map from `truth`: frame points are truth^-1 * map points.
         let inv = truth.inverse();
-        let frame: Vec<[f32; 3]> = pts.iter().step_by(7).map(|p| super::super::transform(&inv, *p)).collect();
+        let frame: Vec<[f32; 3]> = pts
+            .iter()
+            .step_by(7)
+            .map(|p| super::super::transform(&inv, *p))
+            .collect();
         let scores = vec![0.9; frame.len()];
         let r = register(&cfg, &map, &frame, &scores, Isometry3::identity(), 1);
         let err = truth.inverse() * r.pose;
-        assert!(err.translation.vector.norm() < 0.01, "{:?}", err.translation);
+        assert!(
+            err.translation.vector.norm() < 0.01,
+            "{:?}",
+            err.translation
+        );
         assert!(err.rotation.angle() < 0.002);
         assert!(r.inlier_ratio > 0.9);
     }

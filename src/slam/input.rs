@@ -4,7 +4,9 @@
 use super::frame::LidarFrame;
 use super::{SlamConfig, SlamError};
 use crate::warehouse::{Table, Warehouse, column};
-use arrow::array::{Array, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
+use arrow::array::{
+    Array, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, StringArray,
+};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 pub(crate) struct SessionInput {
@@ -38,7 +40,11 @@ pub(crate) fn interpolate(track: &[(i64, Isometry3<f64>)], t: i64) -> Option<Iso
         return (s == t).then_some(p);
     }
     let ((a, pa), (b, pb)) = (track[i - 1], track[i]);
-    let w = if b > a { (t - a) as f64 / (b - a) as f64 } else { 0.0 };
+    let w = if b > a {
+        (t - a) as f64 / (b - a) as f64
+    } else {
+        0.0
+    };
     let tr = pa.translation.vector.lerp(&pb.translation.vector, w);
     let rot = pa.rotation.slerp(&pb.rotation, w);
     Some(Isometry3::from_parts(Translation3::from(tr), rot))
@@ -58,20 +64,37 @@ impl SessionInput {
 
     /// Loads a session. `initial_base` is the base pose in the map frame at the start (the
     /// mapping session's odometry frame; robots start from the same dock).
-    pub fn load(wh: &Warehouse, session: &str, cfg: &SlamConfig, initial_base: Isometry3<f64>) -> Result<SessionInput, SlamError> {
+    pub fn load(
+        wh: &Warehouse,
+        session: &str,
+        cfg: &SlamConfig,
+        initial_base: Isometry3<f64>,
+    ) -> Result<SessionInput, SlamError> {
         let mut warnings = Vec::new();
         let mut frames: Vec<LidarFrame> = Vec::new();
         let mut lidar_frame_id = String::new();
         for b in wh.read_session(Table::LidarFrames, session, None)? {
             let t = Table::LidarFrames;
-            let (fr, st, id) = (column::<Int32Array>(t, &b, "frame")?, column::<Int64Array>(t, &b, "stamp_ns")?, column::<StringArray>(t, &b, "frame_id")?);
+            let (fr, st, id) = (
+                column::<Int32Array>(t, &b, "frame")?,
+                column::<Int64Array>(t, &b, "stamp_ns")?,
+                column::<StringArray>(t, &b, "frame_id")?,
+            );
             for i in 0..b.num_rows() {
-                frames.push(LidarFrame { index: fr.value(i), stamp_ns: st.value(i), pts: vec![], time: vec![] });
+                frames.push(LidarFrame {
+                    index: fr.value(i),
+                    stamp_ns: st.value(i),
+                    pts: vec![],
+                    time: vec![],
+                });
                 lidar_frame_id = id.value(i).to_string();
             }
         }
         if frames.is_empty() {
-            return Err(SlamError::Input { session: session.into(), msg: "no lidar frames (was a PointCloud2 topic ingested?)".into() });
+            return Err(SlamError::Input {
+                session: session.into(),
+                msg: "no lidar frames (was a PointCloud2 topic ingested?)".into(),
+            });
         }
         frames.sort_by_key(|f| f.index);
         let order: Vec<i32> = frames.iter().map(|f| f.index).collect();
@@ -80,7 +103,11 @@ impl SessionInput {
         for b in wh.read_session(Table::LidarPoints, session, None)? {
             let t = Table::LidarPoints;
             let fr = column::<Int32Array>(t, &b, "frame")?;
-            let (x, y, z) = (column::<Float32Array>(t, &b, "x")?, column::<Float32Array>(t, &b, "y")?, column::<Float32Array>(t, &b, "z")?);
+            let (x, y, z) = (
+                column::<Float32Array>(t, &b, "x")?,
+                column::<Float32Array>(t, &b, "y")?,
+                column::<Float32Array>(t, &b, "z")?,
+            );
             let tm = column::<Float32Array>(t, &b, "time_offset_s")?;
             for i in 0..b.num_rows() {
                 let Some(k) = pos(fr.value(i)) else { continue };
@@ -92,17 +119,34 @@ impl SessionInput {
             }
         }
         // Per-point times that are not offsets within a sweep (absolute stamps) cannot deskew.
-        let bad_time = frames.iter().flat_map(|f| f.time.iter()).any(|t| !(0.0..=0.5).contains(t) && t.is_finite());
+        let bad_time = frames
+            .iter()
+            .flat_map(|f| f.time.iter())
+            .any(|t| !(0.0..=0.5).contains(t) && t.is_finite());
         let timed = !(bad_time || !any_time);
         if !timed {
-            warnings.push(if bad_time { "per-point times are not offsets within the sweep: frames are not deskewed" } else { "no per-point times: frames are not deskewed" }.into());
+            warnings.push(
+                if bad_time {
+                    "per-point times are not offsets within the sweep: frames are not deskewed"
+                } else {
+                    "no per-point times: frames are not deskewed"
+                }
+                .into(),
+            );
             for f in &mut frames {
                 f.time.iter_mut().for_each(|t| *t = 0.0);
             }
         }
-        let mut stamps: Vec<i64> = frames.windows(2).map(|w| w[1].stamp_ns - w[0].stamp_ns).filter(|d| *d > 0).collect();
+        let mut stamps: Vec<i64> = frames
+            .windows(2)
+            .map(|w| w[1].stamp_ns - w[0].stamp_ns)
+            .filter(|d| *d > 0)
+            .collect();
         stamps.sort_unstable();
-        let period = stamps.get(stamps.len() / 2).map(|d| *d as f64 * 1e-9).unwrap_or(0.1);
+        let period = stamps
+            .get(stamps.len() / 2)
+            .map(|d| *d as f64 * 1e-9)
+            .unwrap_or(0.1);
 
         let mut odometry = Vec::new();
         let mut odom_child = String::new();
@@ -111,31 +155,55 @@ impl SessionInput {
             let topic = column::<StringArray>(t, &b, "topic")?;
             let st = column::<Int64Array>(t, &b, "stamp_ns")?;
             let child = column::<StringArray>(t, &b, "child_frame_id")?;
-            let c: Vec<&Float64Array> =
-                ["x", "y", "z", "qx", "qy", "qz", "qw"].iter().map(|n| column::<Float64Array>(t, &b, n)).collect::<Result<_, _>>()?;
+            let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+                .iter()
+                .map(|n| column::<Float64Array>(t, &b, n))
+                .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 if topic.value(i) != cfg.odometry_topic {
                     continue;
                 }
                 odom_child = child.value(i).to_string();
-                odometry.push((st.value(i), iso([c[0].value(i), c[1].value(i), c[2].value(i)], [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)])));
+                odometry.push((
+                    st.value(i),
+                    iso(
+                        [c[0].value(i), c[1].value(i), c[2].value(i)],
+                        [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                    ),
+                ));
             }
         }
         odometry.sort_by_key(|(s, _)| *s);
         odometry.dedup_by_key(|(s, _)| *s);
         if odometry.is_empty() {
-            warnings.push(format!("no odometry on {}: ICP starts from identity and a constant-velocity guess", cfg.odometry_topic));
+            warnings.push(format!(
+                "no odometry on {}: ICP starts from identity and a constant-velocity guess",
+                cfg.odometry_topic
+            ));
         }
         let mut base_to_lidar = None;
         for b in wh.read_session(Table::Transforms, session, None)? {
             let t = Table::Transforms;
-            let (parent, child, stat) = (column::<StringArray>(t, &b, "parent")?, column::<StringArray>(t, &b, "child")?, column::<BooleanArray>(t, &b, "is_static")?);
-            let c: Vec<&Float64Array> =
-                ["tx", "ty", "tz", "qx", "qy", "qz", "qw"].iter().map(|n| column::<Float64Array>(t, &b, n)).collect::<Result<_, _>>()?;
+            let (parent, child, stat) = (
+                column::<StringArray>(t, &b, "parent")?,
+                column::<StringArray>(t, &b, "child")?,
+                column::<BooleanArray>(t, &b, "is_static")?,
+            );
+            let c: Vec<&Float64Array> = ["tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+                .iter()
+                .map(|n| column::<Float64Array>(t, &b, n))
+                .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 let parent_ok = odom_child.is_empty() || parent.value(i) == odom_child;
-                if stat.value(i) && child.value(i) == lidar_frame_id && parent_ok && base_to_lidar.is_none() {
-                    base_to_lidar = Some(iso([c[0].value(i), c[1].value(i), c[2].value(i)], [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)]));
+                if stat.value(i)
+                    && child.value(i) == lidar_frame_id
+                    && parent_ok
+                    && base_to_lidar.is_none()
+                {
+                    base_to_lidar = Some(iso(
+                        [c[0].value(i), c[1].value(i), c[2].value(i)],
+                        [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                    ));
                 }
             }
         }
@@ -145,11 +213,20 @@ impl SessionInput {
         });
         // The map frame is the mapping session's odometry frame; every session's odometry starts
         // at the same dock, so its first pose maps through `initial_base`.
-        let first_odo = interpolate(&odometry, frames[0].stamp_ns).or_else(|| odometry.first().map(|o| o.1));
+        let first_odo =
+            interpolate(&odometry, frames[0].stamp_ns).or_else(|| odometry.first().map(|o| o.1));
         let initial = match first_odo {
             Some(o) => initial_base * o * base_to_lidar,
             None => initial_base * base_to_lidar,
         };
-        Ok(SessionInput { frames, odometry, base_to_lidar, period, timed, warnings, initial })
+        Ok(SessionInput {
+            frames,
+            odometry,
+            base_to_lidar,
+            period,
+            timed,
+            warnings,
+            initial,
+        })
     }
 }

@@ -75,14 +75,23 @@ pub(crate) struct Grid {
 
 impl Grid {
     pub fn new(cell_m: f32) -> Grid {
-        Grid { inv: 1.0 / cell_m, flat: KeyMap::default(), items: vec![], cells: KeyMap::default() }
+        Grid {
+            inv: 1.0 / cell_m,
+            flat: KeyMap::default(),
+            items: vec![],
+            cells: KeyMap::default(),
+        }
     }
     pub fn cell_m(&self) -> f32 {
         1.0 / self.inv
     }
     pub fn build(cell_m: f32, pts: &[[f32; 3]]) -> Grid {
         let inv = 1.0 / cell_m;
-        let mut keyed: Vec<(u64, u32)> = pts.iter().enumerate().map(|(i, p)| (pack(cell(*p, inv)), i as u32)).collect();
+        let mut keyed: Vec<(u64, u32)> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (pack(cell(*p, inv)), i as u32))
+            .collect();
         keyed.sort_unstable();
         let mut flat = KeyMap::default();
         flat.reserve(keyed.len() / 4);
@@ -95,10 +104,18 @@ impl Grid {
             flat.insert(keyed[lo].0, (lo as u32, (hi - lo) as u32));
             lo = hi;
         }
-        Grid { inv, flat, items: keyed.into_iter().map(|k| k.1).collect(), cells: KeyMap::default() }
+        Grid {
+            inv,
+            flat,
+            items: keyed.into_iter().map(|k| k.1).collect(),
+            cells: KeyMap::default(),
+        }
     }
     pub fn insert(&mut self, p: [f32; 3], i: u32) {
-        self.cells.entry(pack(cell(p, self.inv))).or_default().push(i);
+        self.cells
+            .entry(pack(cell(p, self.inv)))
+            .or_default()
+            .push(i);
     }
     #[inline]
     fn cell_items(&self, key: u64) -> &[u32] {
@@ -108,7 +125,13 @@ impl Grid {
         self.cells.get(&key).map(|v| v.as_slice()).unwrap_or(&[])
     }
     /// Calls `f` with every point index within `r` (at most one cell size) of `q`.
-    pub fn for_each_within(&self, pts: &[[f32; 3]], q: [f32; 3], r: f32, mut f: impl FnMut(u32, f32)) {
+    pub fn for_each_within(
+        &self,
+        pts: &[[f32; 3]],
+        q: [f32; 3],
+        r: f32,
+        mut f: impl FnMut(u32, f32),
+    ) {
         let c = cell(q, self.inv);
         let r2 = r * r;
         for dx in -1..=1 {
@@ -242,20 +265,35 @@ impl PointMap {
     #[cfg(test)]
     pub fn voxel(&self, c: [i32; 3]) -> Option<u32> {
         let (b, l) = block_of(c);
-        self.blocks.get(&pack(b)).map(|v| v[l]).filter(|&i| i != u32::MAX)
+        self.blocks
+            .get(&pack(b))
+            .map(|v| v[l])
+            .filter(|&i| i != u32::MAX)
     }
 
     /// Calls `f` with every map point in the 3x3x3 voxel neighbourhood of voxel `c`.
     #[inline]
     pub fn for_each_neighbour(&self, c: [i32; 3], mut f: impl FnMut(u32)) {
-        let lo = [(c[0] - 1).div_euclid(3), (c[1] - 1).div_euclid(3), (c[2] - 1).div_euclid(3)];
-        let hi = [(c[0] + 1).div_euclid(3), (c[1] + 1).div_euclid(3), (c[2] + 1).div_euclid(3)];
+        let lo = [
+            (c[0] - 1).div_euclid(3),
+            (c[1] - 1).div_euclid(3),
+            (c[2] - 1).div_euclid(3),
+        ];
+        let hi = [
+            (c[0] + 1).div_euclid(3),
+            (c[1] + 1).div_euclid(3),
+            (c[2] + 1).div_euclid(3),
+        ];
         for bx in lo[0]..=hi[0] {
             for by in lo[1]..=hi[1] {
                 for bz in lo[2]..=hi[2] {
-                    let Some(v) = self.blocks.get(&pack([bx, by, bz])) else { continue };
+                    let Some(v) = self.blocks.get(&pack([bx, by, bz])) else {
+                        continue;
+                    };
                     // Voxels of this block inside the neighbourhood.
-                    let r = |b: i32, k: usize| ((c[k] - 1).max(b * 3) - b * 3)..=((c[k] + 1).min(b * 3 + 2) - b * 3);
+                    let r = |b: i32, k: usize| {
+                        ((c[k] - 1).max(b * 3) - b * 3)..=((c[k] + 1).min(b * 3 + 2) - b * 3)
+                    };
                     for lx in r(bx, 0) {
                         for ly in r(by, 1) {
                             for lz in r(bz, 2) {
@@ -278,7 +316,15 @@ impl PointMap {
 
     /// Adds a point (world frame) with its normal and score. Returns true when a new voxel was
     /// created. Points with a score at most `min_reg_score` are mapped but never ICP targets.
-    pub fn insert(&mut self, p: [f32; 3], n: [f32; 3], score: f32, frame: i32, perm_id: i64, min_reg_score: f32) -> bool {
+    pub fn insert(
+        &mut self,
+        p: [f32; 3],
+        n: [f32; 3],
+        score: f32,
+        frame: i32,
+        perm_id: i64,
+        min_reg_score: f32,
+    ) -> bool {
         let (b, l) = block_of(self.cell_of(p));
         let slot = &mut self.blocks.entry(pack(b)).or_insert([u32::MAX; 27])[l];
         if *slot != u32::MAX {
@@ -311,7 +357,9 @@ impl PointMap {
     /// Nearest ICP target of `q` within `r`: (map point index, squared distance).
     #[inline]
     pub fn nearest_target(&self, q: [f32; 3], r: f32) -> Option<(u32, f32)> {
-        self.reg_grid.nearest(&self.reg_pts, q, r).map(|(j, d)| (self.reg_map[j as usize], d))
+        self.reg_grid
+            .nearest(&self.reg_pts, q, r)
+            .map(|(j, d)| (self.reg_map[j as usize], d))
     }
 }
 
@@ -323,14 +371,32 @@ mod tests {
     #[test]
     fn grid_nearest_matches_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let pts: Vec<[f32; 3]> = (0..3000).map(|_| [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(-1.0..1.0)]).collect();
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|_| {
+                [
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-1.0..1.0),
+                ]
+            })
+            .collect();
         let g = Grid::build(0.25, &pts);
         for _ in 0..500 {
-            let q = [rng.random_range(-2.5..2.5), rng.random_range(-2.5..2.5), rng.random_range(-1.2..1.2)];
-            let brute = pts.iter().enumerate().map(|(i, p)| (i as u32, d2(*p, q))).min_by(|a, b| a.1.total_cmp(&b.1));
+            let q = [
+                rng.random_range(-2.5..2.5),
+                rng.random_range(-2.5..2.5),
+                rng.random_range(-1.2..1.2),
+            ];
+            let brute = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (i as u32, d2(*p, q)))
+                .min_by(|a, b| a.1.total_cmp(&b.1));
             let (bi, bd) = brute.expect("points");
             match g.nearest(&pts, q, 0.25) {
-                Some((i, d)) => assert!((d - bd).abs() < 1e-9 && (i == bi || (d - bd).abs() < 1e-9)),
+                Some((i, d)) => {
+                    assert!((d - bd).abs() < 1e-9 && (i == bi || (d - bd).abs() < 1e-9))
+                }
                 None => assert!(bd > 0.25f32 * 0.25),
             }
             let (i, d) = g.nearest_far(&pts, q, 8).expect("far");
@@ -352,7 +418,10 @@ mod tests {
         assert_eq!(m.normals[0], [1.0, 0.0, 0.0]);
         // Both points are in the same 6 cm registration cell: one target.
         assert_eq!(m.reg_pts.len(), 1);
-        assert_eq!(m.nearest_target([0.05, 0.0, 0.0], 0.2).map(|x| x.0), Some(0));
+        assert_eq!(
+            m.nearest_target([0.05, 0.0, 0.0], 0.2).map(|x| x.0),
+            Some(0)
+        );
     }
 
     #[test]
@@ -362,7 +431,18 @@ mod tests {
         for x in -3..=3 {
             for y in -3..=3 {
                 for z in -3..=3 {
-                    m.insert([(x as f32 + 0.5) * 0.03, (y as f32 + 0.5) * 0.03, (z as f32 + 0.5) * 0.03], [0.0, 0.0, 1.0], 0.5, 0, -1, 0.1);
+                    m.insert(
+                        [
+                            (x as f32 + 0.5) * 0.03,
+                            (y as f32 + 0.5) * 0.03,
+                            (z as f32 + 0.5) * 0.03,
+                        ],
+                        [0.0, 0.0, 1.0],
+                        0.5,
+                        0,
+                        -1,
+                        0.1,
+                    );
                 }
             }
         }
@@ -382,7 +462,10 @@ mod tests {
             }
             want.sort();
             assert_eq!(got, want, "{c:?}");
-            assert!(got.iter().all(|&i| { let v = m.cell_of(m.pts[i as usize]); (0..3).all(|k| (v[k] - c[k]).abs() <= 1) }));
+            assert!(got.iter().all(|&i| {
+                let v = m.cell_of(m.pts[i as usize]);
+                (0..3).all(|k| (v[k] - c[k]).abs() <= 1)
+            }));
         }
     }
 }

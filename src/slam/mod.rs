@@ -161,10 +161,11 @@ pub(crate) fn run(
         // Untimed sweeps are instantaneous at their stamp: nothing to centre.
         let centre = if input.timed { 0.5 } else { 0.0 };
         let mut clock = std::time::Instant::now();
-        let mut lap = |name: &'static str, parts: &mut std::collections::BTreeMap<&'static str, f64>| {
-            *parts.entry(name).or_default() += clock.elapsed().as_secs_f64();
-            clock = std::time::Instant::now();
-        };
+        let mut lap =
+            |name: &'static str, parts: &mut std::collections::BTreeMap<&'static str, f64>| {
+                *parts.entry(name).or_default() += clock.elapsed().as_secs_f64();
+                clock = std::time::Instant::now();
+            };
         let desk = frame::deskew(f, &motion, period, centre);
         lap("deskew", &mut parts);
         let pts = frame::grid_subsample(&desk, cfg.frame_dl_m, cfg.min_range_m, cfg.max_range_m);
@@ -172,14 +173,33 @@ pub(crate) fn run(
         let (normals, scores) = frame::normals(&pts, cfg.normal_radius_m);
         lap("normals", &mut parts);
         let (mid, fit) = if map.len() == 0 {
-            (pred_mid, FrameFit { trusted: true, inlier_ratio: 1.0, ..Default::default() })
+            (
+                pred_mid,
+                FrameFit {
+                    trusted: true,
+                    inlier_ratio: 1.0,
+                    ..Default::default()
+                },
+            )
         } else {
-            let r = icp::register(cfg, &map, &pts, &scores, pred_mid, if k == 0 { 3 } else { 1 });
+            let r = icp::register(
+                cfg,
+                &map,
+                &pts,
+                &scores,
+                pred_mid,
+                if k == 0 { 3 } else { 1 },
+            );
             let jump = pred_mid.inverse() * r.pose;
             let jump_ok = jump.translation.vector.norm() <= cfg.max_jump_m
                 && jump.rotation.angle().to_degrees() <= cfg.max_jump_deg;
             let trusted = jump_ok && r.inlier_ratio >= cfg.min_inlier_ratio;
-            let fit = FrameFit { iterations: r.iterations as u16, inlier_ratio: r.inlier_ratio, rmse_m: r.rmse_m, trusted };
+            let fit = FrameFit {
+                iterations: r.iterations as u16,
+                inlier_ratio: r.inlier_ratio,
+                rmse_m: r.rmse_m,
+                trusted,
+            };
             (if trusted { r.pose } else { pred_mid }, fit)
         };
         // Back to the stamp with the motion the registered poses imply (no odometry) or the
@@ -203,7 +223,14 @@ pub(crate) fn run(
             }
         } else {
             for i in 0..pts.len() {
-                map.insert(transform(&mid, pts[i]), rotate(&mid, normals[i]), scores[i], f.index, -1, cfg.min_target_score);
+                map.insert(
+                    transform(&mid, pts[i]),
+                    rotate(&mid, normals[i]),
+                    scores[i],
+                    f.index,
+                    -1,
+                    cfg.min_target_score,
+                );
             }
         }
         lap("insert", &mut parts);
@@ -224,14 +251,28 @@ pub(crate) fn run(
             cfg.max_jump_deg
         ));
     } else if bad > 0 {
-        warnings.push(format!("{bad} of {n} frames were not registered and kept their predicted pose"));
+        warnings.push(format!(
+            "{bad} of {n} frames were not registered and kept their predicted pose"
+        ));
     }
-    SlamResult { poses, fits, map, warnings, failure, seconds: started.elapsed().as_secs_f64(), parts }
+    SlamResult {
+        poses,
+        fits,
+        map,
+        warnings,
+        failure,
+        seconds: started.elapsed().as_secs_f64(),
+        parts,
+    }
 }
 
 /// Predicted mid-sweep pose of frame `k` and the predicted sensor motion over its sweep, from the
 /// registered mid-sweep poses `poses` of the frames before it.
-fn predict(input: &input::SessionInput, poses: &[Isometry3<f64>], k: usize) -> (Isometry3<f64>, Isometry3<f64>) {
+fn predict(
+    input: &input::SessionInput,
+    poses: &[Isometry3<f64>],
+    k: usize,
+) -> (Isometry3<f64>, Isometry3<f64>) {
     let f = &input.frames[k];
     let period = input.period_s(k);
     let odo = |t: i64| input.odometry_lidar(t);
@@ -271,7 +312,13 @@ fn scale(d: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
 }
 
 /// The motion from pose `a` of frame `i` to pose `b` of frame `j`, rescaled to one sweep period.
-fn sweep_motion(input: &input::SessionInput, a: &Isometry3<f64>, b: &Isometry3<f64>, i: usize, j: usize) -> Isometry3<f64> {
+fn sweep_motion(
+    input: &input::SessionInput,
+    a: &Isometry3<f64>,
+    b: &Isometry3<f64>,
+    i: usize,
+    j: usize,
+) -> Isometry3<f64> {
     let dt = (input.frames[j].stamp_ns - input.frames[i].stamp_ns) as f64 * 1e-9;
     let period = input.period_s(j);
     scale(&(a.inverse() * b), if dt > 0.0 { period / dt } else { 1.0 })
@@ -279,7 +326,10 @@ fn sweep_motion(input: &input::SessionInput, a: &Isometry3<f64>, b: &Isometry3<f
 
 /// Frames deskewed with the SLAM trajectory itself (the motion from each pose to the next),
 /// which is what annotation ray-traces and back-projects.
-pub(crate) fn deskew_with_poses(input: &input::SessionInput, poses: &[Isometry3<f64>]) -> Vec<Vec<[f32; 3]>> {
+pub(crate) fn deskew_with_poses(
+    input: &input::SessionInput,
+    poses: &[Isometry3<f64>],
+) -> Vec<Vec<[f32; 3]>> {
     (0..input.frames.len().min(poses.len()))
         .into_par_iter()
         .map(|k| {

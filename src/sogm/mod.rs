@@ -9,11 +9,13 @@
 pub(crate) mod pyramid;
 pub mod sample;
 
-use crate::annotate::labels::{self, GROUND, MOVABLE, PERMANENT, DYNAMIC};
+use crate::annotate::labels::{self, DYNAMIC, GROUND, MOVABLE, PERMANENT};
 use crate::slam::input::{SessionInput, iso};
 use crate::slam::{self, SlamConfig};
 use crate::warehouse::{Table, Warehouse, WarehouseError, column};
-use arrow::array::{ArrayRef, Float32Array, Float64Array, Int8Array, Int32Array, Int64Array, RecordBatch};
+use arrow::array::{
+    ArrayRef, Float32Array, Float64Array, Int8Array, Int32Array, Int64Array, RecordBatch,
+};
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -120,20 +122,40 @@ pub struct Frame2d {
 }
 
 /// Loads a session's annotated frames.
-pub fn labelled_frames(wh: &Warehouse, session: &str, slam_cfg: &SlamConfig) -> Result<Vec<LabelledFrame>, SogmError> {
+pub fn labelled_frames(
+    wh: &Warehouse,
+    session: &str,
+    slam_cfg: &SlamConfig,
+) -> Result<Vec<LabelledFrame>, SogmError> {
     let input = SessionInput::load(wh, session, slam_cfg, Isometry3::identity())?;
     let mut poses: BTreeMap<i32, Isometry3<f64>> = BTreeMap::new();
     for b in wh.read_session(Table::Poses, session, None)? {
         let t = Table::Poses;
         let f = column::<Int32Array>(t, &b, "frame")?;
-        let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"].iter().map(|n| column::<Float64Array>(t, &b, n)).collect::<Result<_, _>>()?;
+        let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+            .iter()
+            .map(|n| column::<Float64Array>(t, &b, n))
+            .collect::<Result<_, _>>()?;
         for i in 0..b.num_rows() {
-            poses.insert(f.value(i), iso([c[0].value(i), c[1].value(i), c[2].value(i)], [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)]));
+            poses.insert(
+                f.value(i),
+                iso(
+                    [c[0].value(i), c[1].value(i), c[2].value(i)],
+                    [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                ),
+            );
         }
     }
-    let session_err = |msg: String| SogmError::Session { session: session.to_string(), msg };
+    let session_err = |msg: String| SogmError::Session {
+        session: session.to_string(),
+        msg,
+    };
     if poses.len() != input.frames.len() {
-        return Err(session_err(format!("{} poses for {} lidar frames: annotate the session first (sogm annotate)", poses.len(), input.frames.len())));
+        return Err(session_err(format!(
+            "{} poses for {} lidar frames: annotate the session first (sogm annotate)",
+            poses.len(),
+            input.frames.len()
+        )));
     }
     let pose_list: Vec<Isometry3<f64>> = input.frames.iter().map(|f| poses[&f.index]).collect();
     let desk = slam::deskew_with_poses(&input, &pose_list);
@@ -145,7 +167,11 @@ pub fn labelled_frames(wh: &Warehouse, session: &str, slam_cfg: &SlamConfig) -> 
         .concat();
     let total: usize = desk.iter().map(Vec::len).sum();
     if labels.len() != total {
-        return Err(session_err(format!("{} labels for {} lidar points: the labels table does not match lidar_points; re-run sogm annotate", labels.len(), total)));
+        return Err(session_err(format!(
+            "{} labels for {} lidar points: the labels table does not match lidar_points; re-run sogm annotate",
+            labels.len(),
+            total
+        )));
     }
     let mut out = Vec::with_capacity(desk.len());
     let mut at = 0;
@@ -153,18 +179,33 @@ pub fn labelled_frames(wh: &Warehouse, session: &str, slam_cfg: &SlamConfig) -> 
         let pose = pose_list[k];
         let n = pts.len();
         let world = pts.iter().map(|p| slam::transform(&pose, *p)).collect();
-        out.push(LabelledFrame { frame: input.frames[k].index, stamp_ns: input.frames[k].stamp_ns, pose, pts: world, labels: labels[at..at + n].to_vec() });
+        out.push(LabelledFrame {
+            frame: input.frames[k].index,
+            stamp_ns: input.frames[k].stamp_ns,
+            pose,
+            pts: world,
+            labels: labels[at..at + n].to_vec(),
+        });
         at += n;
     }
     Ok(out)
 }
 
 /// The session's ground plane: RANSAC over its day map's ground points.
-fn ground_plane(wh: &Warehouse, session: &str, cfg: &SogmConfig) -> Result<Option<[f32; 4]>, SogmError> {
+fn ground_plane(
+    wh: &Warehouse,
+    session: &str,
+    cfg: &SogmConfig,
+) -> Result<Option<[f32; 4]>, SogmError> {
     let t = Table::MapPoints;
     let mut pts = Vec::new();
     for b in wh.read_session(t, session, None)? {
-        let (x, y, z, l) = (column::<Float32Array>(t, &b, "x")?, column::<Float32Array>(t, &b, "y")?, column::<Float32Array>(t, &b, "z")?, column::<Int8Array>(t, &b, "label")?);
+        let (x, y, z, l) = (
+            column::<Float32Array>(t, &b, "x")?,
+            column::<Float32Array>(t, &b, "y")?,
+            column::<Float32Array>(t, &b, "z")?,
+            column::<Int8Array>(t, &b, "label")?,
+        );
         for i in 0..b.num_rows() {
             if l.value(i) == GROUND {
                 pts.push([x.value(i), y.value(i), z.value(i)]);
@@ -172,7 +213,13 @@ fn ground_plane(wh: &Warehouse, session: &str, cfg: &SogmConfig) -> Result<Optio
         }
     }
     let cand: Vec<u32> = (0..pts.len() as u32).collect();
-    Ok(labels::ransac_plane(&pts, &cand, 100, cfg.ground_ransac_m, cfg.seed))
+    Ok(labels::ransac_plane(
+        &pts,
+        &cand,
+        100,
+        cfg.ground_ransac_m,
+        cfg.seed,
+    ))
 }
 
 /// One frame of the 2D cache (reference collision_annotation steps 1 to 4).
@@ -190,7 +237,11 @@ pub(crate) fn flatten(f: &LabelledFrame, plane: Option<[f32; 4]>, cfg: &SogmConf
                 continue;
             }
         }
-        let key = crate::slam::map::pack([crate::slam::map::ffloor(p[0] * inv), crate::slam::map::ffloor(p[1] * inv), 0]);
+        let key = crate::slam::map::pack([
+            crate::slam::map::ffloor(p[0] * inv),
+            crate::slam::map::ffloor(p[1] * inv),
+            0,
+        ]);
         let i = *cells.entry(key).or_insert_with(|| {
             acc.push(([0.0; 2], 0, [0; 3]));
             acc.len() - 1
@@ -201,9 +252,15 @@ pub(crate) fn flatten(f: &LabelledFrame, plane: Option<[f32; 4]>, cfg: &SogmConf
         a.1 += 1;
         a.2[(l - PERMANENT) as usize] += 1;
     }
-    let mut out = Frame2d { frame: f.frame, stamp_ns: f.stamp_ns, digest: labels_digest(&f.labels), ..Default::default() };
+    let mut out = Frame2d {
+        frame: f.frame,
+        stamp_ns: f.stamp_ns,
+        digest: labels_digest(&f.labels),
+        ..Default::default()
+    };
     for (s, n, v) in acc {
-        out.xy.push([(s[0] / n as f64) as f32, (s[1] / n as f64) as f32]);
+        out.xy
+            .push([(s[0] / n as f64) as f32, (s[1] / n as f64) as f32]);
         // Majority vote; ties go to the more dynamic class (the one the network must not miss).
         let k = (0..3).rev().max_by_key(|&k| v[k]).unwrap_or(0);
         out.label.push(PERMANENT + k as i8);
@@ -254,7 +311,12 @@ pub fn read_frames_2d(wh: &Warehouse, session: &str) -> Result<Vec<Frame2d>, Sog
         );
         for i in 0..b.num_rows() {
             if out.last().is_none_or(|fr| fr.frame != f.value(i)) {
-                out.push(Frame2d { frame: f.value(i), stamp_ns: st.value(i), digest: d.value(i), ..Default::default() });
+                out.push(Frame2d {
+                    frame: f.value(i),
+                    stamp_ns: st.value(i),
+                    digest: d.value(i),
+                    ..Default::default()
+                });
             }
             if let Some(fr) = out.last_mut() {
                 // A frame with no point is stored as one row at NaN so its digest survives.
@@ -284,18 +346,33 @@ pub struct CacheReport {
 }
 
 /// Builds or updates the 2D cache of every annotated session.
-pub fn build_cache(wh: &Warehouse, slam_cfg: &SlamConfig, cfg: &SogmConfig, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<CacheReport, SogmError> {
+pub fn build_cache(
+    wh: &Warehouse,
+    slam_cfg: &SlamConfig,
+    cfg: &SogmConfig,
+    progress: &(dyn Fn(&str, u64, u64) + Sync),
+) -> Result<CacheReport, SogmError> {
     let started = std::time::Instant::now();
     let sessions = crate::annotate::annotated_sessions(wh)?;
     let run = crate::annotate::last_run_number(wh)?;
-    let mut rep = CacheReport { sessions: sessions.len(), ..Default::default() };
+    let mut rep = CacheReport {
+        sessions: sessions.len(),
+        ..Default::default()
+    };
     let (mut adds, mut removes) = (Vec::new(), Vec::new());
     for (k, s) in sessions.iter().enumerate() {
         progress("cache", k as u64, sessions.len() as u64);
-        let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?.into_iter().map(|f| (f.frame, f)).collect();
+        let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?
+            .into_iter()
+            .map(|f| (f.frame, f))
+            .collect();
         // The labels alone say whether anything changed: only then are the points loaded.
         let digests = frame_digests(wh, s)?;
-        if digests.len() == old.len() && digests.iter().all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d)) {
+        if digests.len() == old.len()
+            && digests
+                .iter()
+                .all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d))
+        {
             rep.frames += old.len();
             rep.points_2d += old.values().map(|f| f.xy.len() as u64).sum::<u64>();
             continue;
@@ -324,7 +401,10 @@ pub fn build_cache(wh: &Warehouse, slam_cfg: &SlamConfig, cfg: &SogmConfig, prog
         }
         let batches = frames_2d_batches(&built, run);
         let dir = wh.table_dir(Table::Frames2d).join("data").join(s);
-        let attempt = format!("c{}", std::fs::read_dir(&dir).map(|r| r.count()).unwrap_or(0));
+        let attempt = format!(
+            "c{}",
+            std::fs::read_dir(&dir).map(|r| r.count()).unwrap_or(0)
+        );
         adds.push(wh.stage(Table::Frames2d, s, &attempt, 0, &mut batches.into_iter())?);
         removes.extend(wh.session_files(Table::Frames2d, s, None)?);
         rep.sessions_rewritten += 1;
@@ -333,7 +413,16 @@ pub fn build_cache(wh: &Warehouse, slam_cfg: &SlamConfig, cfg: &SogmConfig, prog
         wh.commit(Table::Frames2d, &adds, &removes)?;
     }
     let size = |t: Table| -> Result<u64, SogmError> {
-        Ok(wh.files(t, None)?.iter().filter(|p| sessions.iter().any(|s| p.contains(s.as_str()))).map(|p| std::fs::metadata(wh.table_dir(t).join(p)).map(|m| m.len()).unwrap_or(0)).sum())
+        Ok(wh
+            .files(t, None)?
+            .iter()
+            .filter(|p| sessions.iter().any(|s| p.contains(s.as_str())))
+            .map(|p| {
+                std::fs::metadata(wh.table_dir(t).join(p))
+                    .map(|m| m.len())
+                    .unwrap_or(0)
+            })
+            .sum())
     };
     rep.cache_bytes = size(Table::Frames2d)?;
     rep.raw_points_bytes = size(Table::LidarPoints)?;
@@ -347,7 +436,8 @@ pub fn build_cache(wh: &Warehouse, slam_cfg: &SlamConfig, cfg: &SogmConfig, prog
 fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {
     let mut out = Vec::new();
     for chunk in frames.chunks(10) {
-        let (mut f, mut st, mut x, mut y, mut l, mut d) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut f, mut st, mut x, mut y, mut l, mut d) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
         for fr in chunk {
             let n = fr.xy.len().max(1);
             f.extend(std::iter::repeat_n(fr.frame, n));
@@ -382,10 +472,22 @@ fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {
 /// Neighbour limits for a warehouse's annotated sessions: calibrated once (the configured
 /// quantile over up to 50 samples of the first session) and cached in
 /// `<warehouse>/calibration/` under a hash of the sessions and settings.
-pub fn neighbour_limits(wh: &Warehouse, source: &sample::SampleSource, cfg: &SogmConfig) -> Result<pyramid::Limits, SogmError> {
+pub fn neighbour_limits(
+    wh: &Warehouse,
+    source: &sample::SampleSource,
+    cfg: &SogmConfig,
+) -> Result<pyramid::Limits, SogmError> {
     let key = {
         let mut h = blake3::Hasher::new();
-        let text = format!("{}|{}|{}|{}|{}|{}", source.session, cfg.first_dl_m, cfg.conv_radius, cfg.levels, cfg.neighbour_quantile, cfg.in_radius_m);
+        let text = format!(
+            "{}|{}|{}|{}|{}|{}",
+            source.session,
+            cfg.first_dl_m,
+            cfg.conv_radius,
+            cfg.levels,
+            cfg.neighbour_quantile,
+            cfg.in_radius_m
+        );
         h.update(text.as_bytes());
         h.finalize().to_hex()[..16].to_string()
     };
@@ -412,13 +514,19 @@ pub fn neighbour_limits(wh: &Warehouse, source: &sample::SampleSource, cfg: &Sog
 pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), SogmError> {
     let g = s.grid;
     let px = 6u32;
-    let mut img = image::RgbImage::from_pixel(g as u32 * px, g as u32 * px, image::Rgb([255, 255, 255]));
+    let mut img =
+        image::RgbImage::from_pixel(g as u32 * px, g as u32 * px, image::Rgb([255, 255, 255]));
     let now = s.stamps.iter().position(|t| t.abs() < 1e-6).unwrap_or(0);
     let n_future = s.stamps.len() - now;
     for i in 0..g {
         for j in 0..g {
             let stat = s.at(now, i, j, 0).max(s.at(now, i, j, 1));
-            let mut col = if stat > 0.0 { let v = (200.0 - 150.0 * stat) as u8; [v, v, v] } else { [255, 255, 255] };
+            let mut col = if stat > 0.0 {
+                let v = (200.0 - 150.0 * stat) as u8;
+                [v, v, v]
+            } else {
+                [255, 255, 255]
+            };
             // Latest future stamp wins, so the picture shows where people are going.
             for k in (now..s.stamps.len()).rev() {
                 let v = s.at(k, i, j, 2);
@@ -431,7 +539,11 @@ pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), S
             // Grid i is x (right), j is y (up).
             for dx in 0..px {
                 for dy in 0..px {
-                    img.put_pixel(i as u32 * px + dx, (g - 1 - j) as u32 * px + dy, image::Rgb(col));
+                    img.put_pixel(
+                        i as u32 * px + dx,
+                        (g - 1 - j) as u32 * px + dy,
+                        image::Rgb(col),
+                    );
                 }
             }
         }
@@ -446,7 +558,8 @@ pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), S
     if let Some(dir) = out.parent() {
         let _ = std::fs::create_dir_all(dir);
     }
-    img.save(out).map_err(|e| SogmError::Usage(format!("writing {}: {e}", out.display())))
+    img.save(out)
+        .map_err(|e| SogmError::Usage(format!("writing {}: {e}", out.display())))
 }
 
 #[cfg(test)]
@@ -461,7 +574,14 @@ mod tests {
             pose: Isometry3::identity(),
             // Two dynamic and one movable point in one 3 cm cell at z = 1, a permanent one in
             // another; a low point and an uncertain one that must go.
-            pts: vec![[0.01, 0.01, 1.0], [0.02, 0.02, 1.5], [0.015, 0.01, 1.2], [1.0, 1.0, 1.0], [2.0, 2.0, 0.1], [3.0, 3.0, 1.0]],
+            pts: vec![
+                [0.01, 0.01, 1.0],
+                [0.02, 0.02, 1.5],
+                [0.015, 0.01, 1.2],
+                [1.0, 1.0, 1.0],
+                [2.0, 2.0, 0.1],
+                [3.0, 3.0, 1.0],
+            ],
             labels: vec![DYNAMIC, DYNAMIC, MOVABLE, PERMANENT, PERMANENT, 0],
         };
         let c = flatten(&f, Some([0.0, 0.0, 1.0, 0.0]), &SogmConfig::default());

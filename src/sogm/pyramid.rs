@@ -69,11 +69,27 @@ impl DenseGrid {
         for a in 0..3 {
             dims[a] = ((hi[a] - lo[a]) * inv) as usize + 3;
         }
-        assert!(dims.iter().product::<usize>() <= MAX_CELLS, "a sample cloud spans {dims:?} cells of {cell_m} m: its points are not cropped");
-        let mut g = DenseGrid { inv, lo, dims, start: vec![], items: vec![], packed: vec![] };
+        assert!(
+            dims.iter().product::<usize>() <= MAX_CELLS,
+            "a sample cloud spans {dims:?} cells of {cell_m} m: its points are not cropped"
+        );
+        let mut g = DenseGrid {
+            inv,
+            lo,
+            dims,
+            start: vec![],
+            items: vec![],
+            packed: vec![],
+        };
         let cells: Vec<u32> = pts.iter().map(|p| g.cell(*p)).collect();
         (g.start, g.items) = bucket(&cells, g.dims.iter().product());
-        g.packed = g.items.iter().map(|&i| pts[i as usize]).zip(&g.items).map(|(p, &i)| [p[0], p[1], p[2], f32::from_bits(i)]).collect();
+        g.packed = g
+            .items
+            .iter()
+            .map(|&i| pts[i as usize])
+            .zip(&g.items)
+            .map(|(p, &i)| [p[0], p[1], p[2], f32::from_bits(i)])
+            .collect();
         g
     }
     #[inline]
@@ -93,7 +109,12 @@ impl DenseGrid {
     /// Visits `queries` grouped by cell: `f(the queries of one cell, the candidates of its
     /// 27-cell stencil)`. Candidates are gathered once per cell into one contiguous array, so
     /// each query's distance loop runs over contiguous memory.
-    fn groups(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], mut f: impl FnMut(&[u32], &Candidates)) {
+    fn groups(
+        &self,
+        pts: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        mut f: impl FnMut(&[u32], &Candidates),
+    ) {
         // Queries that are the points themselves are already bucketed.
         let owned;
         let (qstart, qitems) = if std::ptr::eq(pts, queries) {
@@ -162,7 +183,13 @@ impl DenseGrid {
     /// most a cell); beyond `limit`, the closest `limit` (ties by index). Order does not matter
     /// to a KPConv sum, so lists under the limit stay unsorted. Row-major [queries x limit],
     /// padded with `pts.len()`.
-    fn radius_lists(&self, pts: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: usize) -> Vec<u32> {
+    fn radius_lists(
+        &self,
+        pts: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        r: f32,
+        limit: usize,
+    ) -> Vec<u32> {
         let shadow = pts.len() as u32;
         let mut out = vec![shadow; queries.len() * limit];
         let r2 = r * r;
@@ -183,7 +210,9 @@ impl DenseGrid {
                 }
                 buf.truncate(n);
                 if buf.len() > limit && limit > 0 {
-                    buf.select_nth_unstable_by(limit - 1, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                    buf.select_nth_unstable_by(limit - 1, |a, b| {
+                        a.1.total_cmp(&b.1).then(a.0.cmp(&b.0))
+                    });
                     buf.truncate(limit);
                 }
                 for (k, (j, _)) in buf.iter().enumerate() {
@@ -221,7 +250,14 @@ impl DenseGrid {
             cand.distances(q, d);
             // Two passes that vectorise instead of one with a data-dependent branch.
             let m = d.iter().fold(f32::INFINITY, |a, &b| a.min(b));
-            let j = cand.0.iter().zip(d.iter()).filter(|x| *x.1 == m).map(|x| x.0[3].to_bits()).min().unwrap_or(u32::MAX);
+            let j = cand
+                .0
+                .iter()
+                .zip(d.iter())
+                .filter(|x| *x.1 == m)
+                .map(|x| x.0[3].to_bits())
+                .min()
+                .unwrap_or(u32::MAX);
             (j, m)
         };
         let mut d = Vec::new();
@@ -246,7 +282,12 @@ impl DenseGrid {
 /// Builds the pyramid over `points` (already subsampled at `first_dl`). One grid per level, at
 /// the level's radius, serves its neighbours and its pooling lists into the next level; the
 /// upsampling into the next level searches a grid at the coarse spacing.
-pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Limits) -> Vec<Level> {
+pub fn build(
+    points: Vec<[f32; 3]>,
+    first_dl: f32,
+    conv_radius: f32,
+    limits: &Limits,
+) -> Vec<Level> {
     let n_levels = limits.neighbors.len();
     let mut levels: Vec<Level> = Vec::with_capacity(n_levels);
     let mut pts = points;
@@ -256,7 +297,13 @@ pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Li
         let r = conv_radius * dl;
         let limit = limits.neighbors[l];
         let neighbors = grid.radius_lists(&pts, &pts, r, limit);
-        let mut level = Level { dl, radius: r, neighbors, limit, ..Default::default() };
+        let mut level = Level {
+            dl,
+            radius: r,
+            neighbors,
+            limit,
+            ..Default::default()
+        };
         if l + 1 < n_levels {
             let next = grid_subsample(&pts, 2.0 * dl, 0.0, f32::INFINITY);
             let pool_limit = limits.pools[l];
@@ -276,7 +323,12 @@ pub fn build(points: Vec<[f32; 3]>, first_dl: f32, conv_radius: f32, limits: &Li
 }
 
 /// Neighbourhood sizes of every level without limits (for calibration).
-pub fn sizes(points: &[[f32; 3]], first_dl: f32, conv_radius: f32, n_levels: usize) -> (Vec<Vec<usize>>, Vec<Vec<usize>>) {
+pub fn sizes(
+    points: &[[f32; 3]],
+    first_dl: f32,
+    conv_radius: f32,
+    n_levels: usize,
+) -> (Vec<Vec<usize>>, Vec<Vec<usize>>) {
     let mut pts = points.to_vec();
     let (mut nb, mut pl) = (Vec::new(), Vec::new());
     for l in 0..n_levels {
@@ -305,7 +357,12 @@ pub fn quantile(mut v: Vec<usize>, q: f32) -> usize {
 /// Brute-force radius neighbours, for tests.
 #[cfg(test)]
 fn brute(pts: &[[f32; 3]], q: [f32; 3], r: f32) -> Vec<u32> {
-    let mut v: Vec<(u32, f32)> = pts.iter().enumerate().map(|(i, p)| (i as u32, d2(*p, q))).filter(|x| x.1 <= r * r).collect();
+    let mut v: Vec<(u32, f32)> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as u32, d2(*p, q)))
+        .filter(|x| x.1 <= r * r)
+        .collect();
     v.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
     v.into_iter().map(|x| x.0).collect()
 }
@@ -318,27 +375,49 @@ mod tests {
     #[test]
     fn neighbour_lists_match_brute_force_and_are_padded() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        let raw: Vec<[f32; 3]> = (0..4000).map(|_| [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(0.0..1.0)]).collect();
+        let raw: Vec<[f32; 3]> = (0..4000)
+            .map(|_| {
+                [
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(0.0..1.0),
+                ]
+            })
+            .collect();
         let pts = grid_subsample(&raw, 0.06, 0.0, f32::INFINITY);
-        let limits = Limits { neighbors: vec![12, 30, 30], pools: vec![15, 30] };
+        let limits = Limits {
+            neighbors: vec![12, 30, 30],
+            pools: vec![15, 30],
+        };
         let lv = build(pts.clone(), 0.06, 2.5, &limits);
         assert_eq!(lv.len(), 3);
         for l in 0..3 {
             let p = &lv[l].points;
             for i in (0..p.len()).step_by(37) {
-                let mut want: Vec<u32> = brute(p, p[i], lv[l].radius).into_iter().take(lv[l].limit).collect();
+                let mut want: Vec<u32> = brute(p, p[i], lv[l].radius)
+                    .into_iter()
+                    .take(lv[l].limit)
+                    .collect();
                 let row = &lv[l].neighbors[i * lv[l].limit..(i + 1) * lv[l].limit];
                 let mut got = row[..want.len()].to_vec();
                 got.sort_unstable();
                 want.sort_unstable();
-                assert_eq!(got, want, "level {l} point {i}: the closest neighbours, as a set");
-                assert!(row[want.len()..].iter().all(|&j| j == p.len() as u32), "padding is the shadow index");
+                assert_eq!(
+                    got, want,
+                    "level {l} point {i}: the closest neighbours, as a set"
+                );
+                assert!(
+                    row[want.len()..].iter().all(|&j| j == p.len() as u32),
+                    "padding is the shadow index"
+                );
             }
             if l < 2 {
                 let next = &lv[l + 1].points;
                 assert_eq!(lv[l].pools.len(), next.len() * lv[l].pool_limit);
                 for (i, &u) in lv[l].upsamples.iter().enumerate().step_by(53) {
-                    let best = (0..next.len()).min_by(|a, b| d2(next[*a], p[i]).total_cmp(&d2(next[*b], p[i]))).unwrap_or(0);
+                    let best = (0..next.len())
+                        .min_by(|a, b| d2(next[*a], p[i]).total_cmp(&d2(next[*b], p[i])))
+                        .unwrap_or(0);
                     assert!((d2(next[u as usize], p[i]) - d2(next[best], p[i])).abs() < 1e-9);
                 }
             }

@@ -74,7 +74,9 @@ pub fn ticks(cfg: &SogmConfig) -> Vec<f32> {
 pub fn stamps(cfg: &SogmConfig) -> Vec<f32> {
     let dt = cfg.horizon_s / cfg.n_2d_layers as f32;
     let n_past = cfg.n_frames.saturating_sub(1);
-    (0..n_past + 1 + cfg.n_2d_layers).map(|k| (k as f32 - n_past as f32) * dt).collect()
+    (0..n_past + 1 + cfg.n_2d_layers)
+        .map(|k| (k as f32 - n_past as f32) * dt)
+        .collect()
 }
 
 /// The SOGM grid laid on the map for one sample (its origin, rotation and scale), and the cells
@@ -112,7 +114,10 @@ impl GridFrame {
     #[inline]
     pub fn for_cells(&self, p: [f32; 2], mut f: impl FnMut(usize)) {
         let g = self.ticks.len() as i64;
-        let (dx, dy) = ((p[0] - self.origin[0]) * self.scale, (p[1] - self.origin[1]) * self.scale);
+        let (dx, dy) = (
+            (p[0] - self.origin[0]) * self.scale,
+            (p[1] - self.origin[1]) * self.scale,
+        );
         let (x, y) = (self.cos * dx - self.sin * dy, self.sin * dx + self.cos * dy);
         // Centres within dl/√2 are at most 0.71 cells away per axis: one or two per axis.
         let (u, v) = ((x - self.ticks[0]) / self.dl, (y - self.ticks[0]) / self.dl);
@@ -132,7 +137,10 @@ impl GridFrame {
 /// disk) of fractional cell coordinate `u`: one or two, or none (first > last) off the grid.
 fn reach(u: f32, g: usize) -> (i32, i32) {
     const REACH: f32 = std::f32::consts::FRAC_1_SQRT_2;
-    ((-ffloor(-(u - REACH))).max(0), ffloor(u + REACH).min(g as i32 - 1))
+    (
+        (-ffloor(-(u - REACH))).max(0),
+        ffloor(u + REACH).min(g as i32 - 1),
+    )
 }
 
 /// SOGM channel of a label: permanent, movable, dynamic.
@@ -189,7 +197,12 @@ impl FrameCells {
 
 fn rng_for(cfg: &SogmConfig, epoch: u64, session: &str, frame: i32) -> rand_chacha::ChaCha8Rng {
     let mut h = blake3::Hasher::new();
-    for part in [&cfg.seed.to_le_bytes()[..], &epoch.to_le_bytes()[..], session.as_bytes(), &frame.to_le_bytes()[..]] {
+    for part in [
+        &cfg.seed.to_le_bytes()[..],
+        &epoch.to_le_bytes()[..],
+        session.as_bytes(),
+        &frame.to_le_bytes()[..],
+    ] {
         h.update(&(part.len() as u64).to_le_bytes());
         h.update(part);
     }
@@ -197,26 +210,52 @@ fn rng_for(cfg: &SogmConfig, epoch: u64, session: &str, frame: i32) -> rand_chac
 }
 
 impl SampleSource {
-    pub fn load(wh: &Warehouse, session: &str, slam_cfg: &SlamConfig) -> Result<SampleSource, SogmError> {
+    pub fn load(
+        wh: &Warehouse,
+        session: &str,
+        slam_cfg: &SlamConfig,
+    ) -> Result<SampleSource, SogmError> {
         let frames = super::labelled_frames(wh, session, slam_cfg)?;
         let frames_2d = super::read_frames_2d(wh, session)?;
         if frames_2d.len() != frames.len() {
-            return Err(SogmError::Session { session: session.into(), msg: format!("2D cache has {} frames for {} annotated frames: run `sogm cache`", frames_2d.len(), frames.len()) });
+            return Err(SogmError::Session {
+                session: session.into(),
+                msg: format!(
+                    "2D cache has {} frames for {} annotated frames: run `sogm cache`",
+                    frames_2d.len(),
+                    frames.len()
+                ),
+            });
         }
         Ok(SampleSource::new(session.into(), frames, frames_2d))
     }
 
-    pub fn new(session: String, frames: Vec<LabelledFrame>, frames_2d: Vec<Frame2d>) -> SampleSource {
+    pub fn new(
+        session: String,
+        frames: Vec<LabelledFrame>,
+        frames_2d: Vec<Frame2d>,
+    ) -> SampleSource {
         let cells = frames.iter().map(|_| std::sync::OnceLock::new()).collect();
-        SampleSource { session, frames, frames_2d, cells }
+        SampleSource {
+            session,
+            frames,
+            frames_2d,
+            cells,
+        }
     }
 
     /// Frames with the past frames and the whole horizon available (the reference's samples
     /// skip the first and last seconds of a session the same way).
     pub fn valid(&self, cfg: &SogmConfig) -> Vec<usize> {
         let past = cfg.n_frames.saturating_sub(1);
-        let Some(last) = self.frames_2d.last().map(|f| f.stamp_ns) else { return vec![] };
-        (past..self.frames.len()).filter(|&k| self.frames[k].stamp_ns + (cfg.horizon_s as f64 * 1e9) as i64 <= last + 10_000_000).collect()
+        let Some(last) = self.frames_2d.last().map(|f| f.stamp_ns) else {
+            return vec![];
+        };
+        (past..self.frames.len())
+            .filter(|&k| {
+                self.frames[k].stamp_ns + (cfg.horizon_s as f64 * 1e9) as i64 <= last + 10_000_000
+            })
+            .collect()
     }
 
     /// The input cloud of frame `k` before augmentation, centred on the current lidar
@@ -231,7 +270,8 @@ impl SampleSource {
         let mut scratch;
         for age in 0..cfg.n_frames.min(k + 1) {
             let j = k - age;
-            let mut fc = self.cells[j].get_or_init(|| FrameCells::new(&self.frames[j], cfg.first_dl_m));
+            let mut fc =
+                self.cells[j].get_or_init(|| FrameCells::new(&self.frames[j], cfg.first_dl_m));
             if fc.dl != cfg.first_dl_m {
                 scratch = FrameCells::new(&self.frames[j], cfg.first_dl_m);
                 fc = &scratch;
@@ -262,9 +302,21 @@ impl SampleSource {
         let mut labels = Vec::with_capacity(acc.len());
         for (s, n, f, v) in acc {
             let n = n as f64;
-            pts.push([(s[0] / n - o.x) as f32, (s[1] / n - o.y) as f32, (s[2] / n - o.z) as f32]);
-            feats.push([(f[0] as f64 / n) as f32, (f[1] as f64 / n) as f32, (f[2] as f64 / n) as f32]);
-            labels.push((0..5).max_by_key(|&c| (v[c], std::cmp::Reverse(c))).unwrap_or(0) as i8);
+            pts.push([
+                (s[0] / n - o.x) as f32,
+                (s[1] / n - o.y) as f32,
+                (s[2] / n - o.z) as f32,
+            ]);
+            feats.push([
+                (f[0] as f64 / n) as f32,
+                (f[1] as f64 / n) as f32,
+                (f[2] as f64 / n) as f32,
+            ]);
+            labels.push(
+                (0..5)
+                    .max_by_key(|&c| (v[c], std::cmp::Reverse(c)))
+                    .unwrap_or(0) as i8,
+            );
         }
         (pts, feats, labels)
     }
@@ -286,7 +338,11 @@ impl SampleSource {
             let mut chosen: Vec<&Frame2d> = Vec::new();
             for e in 0..=cfg.window_extensions {
                 let hw = (cfg.stamp_half_window_s as f64 * (1 + e) as f64 * 1e9) as i64;
-                chosen = self.frames_2d.iter().filter(|f| (f.stamp_ns - target).abs() < hw).collect();
+                chosen = self
+                    .frames_2d
+                    .iter()
+                    .filter(|f| (f.stamp_ns - target).abs() < hw)
+                    .collect();
                 if !chosen.is_empty() {
                     break;
                 }
@@ -311,7 +367,9 @@ impl SampleSource {
             if v > 0.01 { 0.5 * (v + 1.0) } else { 0.0 }
         };
         for ch in 0..2 {
-            let max = (0..cells).map(|c| stat[c * 2 + ch] / ns as f32).fold(0.0f32, f32::max);
+            let max = (0..cells)
+                .map(|c| stat[c * 2 + ch] / ns as f32)
+                .fold(0.0f32, f32::max);
             for c in 0..cells {
                 let v = soft(stat[c * 2 + ch] / ns as f32, max);
                 for s in 0..ns {
@@ -338,7 +396,9 @@ impl SampleSource {
         let mut out = vec![0f32; n * 3 * cells];
         for slot in 0..n {
             let age = n - 1 - slot;
-            let Some(f) = k.checked_sub(age).and_then(|i| self.frames_2d.get(i)) else { continue };
+            let Some(f) = k.checked_sub(age).and_then(|i| self.frames_2d.get(i)) else {
+                continue;
+            };
             for (p, &l) in f.xy.iter().zip(&f.label) {
                 let Some(ch) = channel(l) else { continue };
                 grid.for_cells(*p, |c| out[(slot * 3 + ch) * cells + c] += 1.0);
@@ -351,11 +411,26 @@ impl SampleSource {
     }
 
     /// Builds the sample of frame `k` for `epoch`.
-    pub fn sample(&self, k: usize, cfg: &SogmConfig, epoch: u64, limits: &Limits, augment: bool) -> SogmSample {
+    pub fn sample(
+        &self,
+        k: usize,
+        cfg: &SogmConfig,
+        epoch: u64,
+        limits: &Limits,
+        augment: bool,
+    ) -> SogmSample {
         let f = &self.frames[k];
         let mut rng = rng_for(cfg, epoch, &self.session, f.frame);
-        let theta = if augment && cfg.augment_rotation { rng.random_range(0.0..std::f32::consts::TAU) } else { 0.0 };
-        let scale = if augment && cfg.augment_scale[1] > cfg.augment_scale[0] { rng.random_range(cfg.augment_scale[0]..cfg.augment_scale[1]) } else { 1.0 };
+        let theta = if augment && cfg.augment_rotation {
+            rng.random_range(0.0..std::f32::consts::TAU)
+        } else {
+            0.0
+        };
+        let scale = if augment && cfg.augment_scale[1] > cfg.augment_scale[0] {
+            rng.random_range(cfg.augment_scale[0]..cfg.augment_scale[1])
+        } else {
+            1.0
+        };
         let noise = Normal::new(0.0f32, cfg.augment_noise_m.max(0.0)).ok();
         let (c, s) = (theta.cos(), theta.sin());
         let clock = std::time::Instant::now();
@@ -372,7 +447,8 @@ impl SampleSource {
             }
         }
         // Points in cell order: every later neighbour search then visits memory in order.
-        let (pts, features, labels) = cell_order(pts, features, labels, cfg.conv_radius * cfg.first_dl_m);
+        let (pts, features, labels) =
+            cell_order(pts, features, labels, cfg.conv_radius * cfg.first_dl_m);
         let t_cloud = clock.elapsed().as_secs_f64();
         let o = f.pose.translation.vector;
         let frame_grid = GridFrame::new(cfg, [o.x as f32, o.y as f32], theta, scale);
@@ -425,17 +501,36 @@ impl SampleSource {
             }
         }
         Limits {
-            neighbors: nb.into_iter().map(|v| pyramid::quantile(v, cfg.neighbour_quantile)).collect(),
-            pools: pl.into_iter().map(|v| pyramid::quantile(v, cfg.neighbour_quantile)).collect(),
+            neighbors: nb
+                .into_iter()
+                .map(|v| pyramid::quantile(v, cfg.neighbour_quantile))
+                .collect(),
+            pools: pl
+                .into_iter()
+                .map(|v| pyramid::quantile(v, cfg.neighbour_quantile))
+                .collect(),
         }
     }
 }
 
-fn cell_order(pts: Vec<[f32; 3]>, f: Vec<[f32; 3]>, l: Vec<i8>, cell_m: f32) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<i8>) {
+fn cell_order(
+    pts: Vec<[f32; 3]>,
+    f: Vec<[f32; 3]>,
+    l: Vec<i8>,
+    cell_m: f32,
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<i8>) {
     let inv = 1.0 / cell_m;
-    let mut idx: Vec<(u64, u32)> = pts.iter().enumerate().map(|(i, p)| (pack(cell(*p, inv)), i as u32)).collect();
+    let mut idx: Vec<(u64, u32)> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (pack(cell(*p, inv)), i as u32))
+        .collect();
     idx.sort_unstable();
-    (idx.iter().map(|x| pts[x.1 as usize]).collect(), idx.iter().map(|x| f[x.1 as usize]).collect(), idx.iter().map(|x| l[x.1 as usize]).collect())
+    (
+        idx.iter().map(|x| pts[x.1 as usize]).collect(),
+        idx.iter().map(|x| f[x.1 as usize]).collect(),
+        idx.iter().map(|x| l[x.1 as usize]).collect(),
+    )
 }
 
 /// How consecutive samples are grouped into training steps.
@@ -456,7 +551,9 @@ impl BatchRule {
     /// Whether a batch holding `n` samples and `points` points must close before a sample of
     /// `next` points joins it.
     pub fn closes_before(&self, n: usize, points: usize, next: usize) -> bool {
-        n > 0 && (n >= self.max_samples.max(1) || (self.point_budget > 0 && points + next > self.point_budget))
+        n > 0
+            && (n >= self.max_samples.max(1)
+                || (self.point_budget > 0 && points + next > self.point_budget))
     }
 }
 
@@ -488,12 +585,23 @@ pub struct Loader {
 
 impl Loader {
     /// `order`: (source index, frame index within that source) in the order to serve.
-    pub fn new(sources: std::sync::Arc<Vec<SampleSource>>, order: Vec<(usize, usize)>, cfg: SogmConfig, limits: Limits, epoch: u64, augment: bool, ahead: usize) -> Loader {
+    pub fn new(
+        sources: std::sync::Arc<Vec<SampleSource>>,
+        order: Vec<(usize, usize)>,
+        cfg: SogmConfig,
+        limits: Limits,
+        epoch: u64,
+        augment: bool,
+        ahead: usize,
+    ) -> Loader {
         let ahead = ahead.max(1);
         let (tx, rx) = std::sync::mpsc::sync_channel(ahead);
         let worker = std::thread::spawn(move || {
             for chunk in order.chunks(ahead) {
-                let built: Vec<SogmSample> = chunk.par_iter().map(|&(s, k)| sources[s].sample(k, &cfg, epoch, &limits, augment)).collect();
+                let built: Vec<SogmSample> = chunk
+                    .par_iter()
+                    .map(|&(s, k)| sources[s].sample(k, &cfg, epoch, &limits, augment))
+                    .collect();
                 for b in built {
                     if tx.send(b).is_err() {
                         return;
@@ -501,7 +609,10 @@ impl Loader {
                 }
             }
         });
-        Loader { rx, _worker: worker }
+        Loader {
+            rx,
+            _worker: worker,
+        }
     }
 }
 
@@ -522,7 +633,9 @@ pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
     let g = ticks.len();
     let m = cfg.max_2d_pools;
     let mut out = vec![pts.len() as u32; g * g * m];
-    let (Some(&t0), dl) = (ticks.first(), cfg.dl_2d_m) else { return out };
+    let (Some(&t0), dl) = (ticks.first(), cfg.dl_2d_m) else {
+        return out;
+    };
     let r2 = dl * dl / 2.0;
     let mut entries: Vec<(u32, f32, u32)> = Vec::with_capacity(pts.len() * 2);
     for (k, p) in pts.iter().enumerate() {
@@ -562,19 +675,45 @@ mod tests {
     #[test]
     fn pools_2d_match_a_search_around_every_cell_centre() {
         use rand::{Rng, SeedableRng};
-        let cfg = SogmConfig { max_2d_pools: 6, ..SogmConfig::default() };
+        let cfg = SogmConfig {
+            max_2d_pools: 6,
+            ..SogmConfig::default()
+        };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         // Dense enough that many cells overflow the limit; a few points sit outside the grid.
-        let pts: Vec<[f32; 3]> = (0..30_000).map(|_| [rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0), rng.random_range(0.0..2.0)]).collect();
+        let pts: Vec<[f32; 3]> = (0..30_000)
+            .map(|_| {
+                [
+                    rng.random_range(-6.0..6.0),
+                    rng.random_range(-6.0..6.0),
+                    rng.random_range(0.0..2.0),
+                ]
+            })
+            .collect();
         let got = pools_2d(&pts, &cfg);
         let t = ticks(&cfg);
         let (g, m, r2) = (t.len(), cfg.max_2d_pools, cfg.dl_2d_m * cfg.dl_2d_m / 2.0);
         for i in (0..g).step_by(7) {
             for j in (0..g).step_by(5) {
-                let mut want: Vec<(f32, u32)> = pts.iter().enumerate().map(|(k, p)| ((p[0] - t[i]).powi(2) + (p[1] - t[j]).powi(2), k as u32)).filter(|x| x.0 <= r2).collect();
+                let mut want: Vec<(f32, u32)> = pts
+                    .iter()
+                    .enumerate()
+                    .map(|(k, p)| ((p[0] - t[i]).powi(2) + (p[1] - t[j]).powi(2), k as u32))
+                    .filter(|x| x.0 <= r2)
+                    .collect();
                 want.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                let want: Vec<u32> = want.into_iter().map(|x| x.1).take(m).chain(std::iter::repeat(pts.len() as u32)).take(m).collect();
-                assert_eq!(&got[(i * g + j) * m..(i * g + j + 1) * m], &want[..], "cell ({i}, {j})");
+                let want: Vec<u32> = want
+                    .into_iter()
+                    .map(|x| x.1)
+                    .take(m)
+                    .chain(std::iter::repeat(pts.len() as u32))
+                    .take(m)
+                    .collect();
+                assert_eq!(
+                    &got[(i * g + j) * m..(i * g + j + 1) * m],
+                    &want[..],
+                    "cell ({i}, {j})"
+                );
             }
         }
     }
@@ -583,7 +722,11 @@ mod tests {
     fn grid_and_stamps_follow_the_reference_code() {
         let cfg = SogmConfig::default();
         let t = ticks(&cfg);
-        assert_eq!(t.len(), 95, "arange(-5.657, 5.657, 0.12) has 95 ticks; the paper's 94 does not match the code");
+        assert_eq!(
+            t.len(),
+            95,
+            "arange(-5.657, 5.657, 0.12) has 95 ticks; the paper's 94 does not match the code"
+        );
         assert!((t[0] + 5.657).abs() < 1e-3 && (t[94] - 5.623).abs() < 1e-3);
         let s = stamps(&cfg);
         assert_eq!(s.len(), 33);
@@ -599,8 +742,20 @@ mod tests {
             // A wall point 2 m away and a moving dynamic point.
             let pts = vec![[2.0, 0.0, 1.0], [d[0], d[1], 1.0], [0.5, 0.5, 0.5]];
             let labels = vec![PERMANENT, DYNAMIC, MOVABLE];
-            f2.push(Frame2d { frame: k as i32, stamp_ns: stamp, xy: vec![[2.0, 0.0], d, [0.5, 0.5]], label: labels.clone(), digest: 0 });
-            lf.push(LabelledFrame { frame: k as i32, stamp_ns: stamp, pose: Isometry3::identity(), pts, labels });
+            f2.push(Frame2d {
+                frame: k as i32,
+                stamp_ns: stamp,
+                xy: vec![[2.0, 0.0], d, [0.5, 0.5]],
+                label: labels.clone(),
+                digest: 0,
+            });
+            lf.push(LabelledFrame {
+                frame: k as i32,
+                stamp_ns: stamp,
+                pose: Isometry3::identity(),
+                pts,
+                labels,
+            });
         }
         SampleSource::new("s".into(), lf, f2)
     }
@@ -610,16 +765,28 @@ mod tests {
         let cfg = SogmConfig::default();
         // Moves +0.12 m (one cell) in x per frame from x = -1.
         let src = source(40, |k| [-1.0 + 0.12 * k as f32, 0.0]);
-        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let limits = Limits {
+            neighbors: vec![8; 5],
+            pools: vec![8; 4],
+        };
         let s = src.sample(2, &cfg, 0, &limits, false);
         let t = ticks(&cfg);
-        let cell_of = |v: f32| t.iter().enumerate().min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs())).map(|x| x.0).unwrap_or(0);
+        let cell_of = |v: f32| {
+            t.iter()
+                .enumerate()
+                .min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs()))
+                .map(|x| x.0)
+                .unwrap_or(0)
+        };
         let j0 = cell_of(0.0);
         for (si, &ts) in s.stamps.iter().enumerate() {
             let frame = (2.0 + ts / 0.1).round() as usize;
             let x = -1.0 + 0.12 * frame as f32;
             let i = cell_of(x);
-            assert!(s.at(si, i, j0, 2) >= 0.5, "stamp {ts}: dynamic occupancy at x = {x}");
+            assert!(
+                s.at(si, i, j0, 2) >= 0.5,
+                "stamp {ts}: dynamic occupancy at x = {x}"
+            );
             // Two cells away from the track at that stamp: empty.
             if i >= 3 {
                 assert_eq!(s.at(si, i - 3, j0, 2), 0.0);
@@ -633,18 +800,38 @@ mod tests {
 
     #[test]
     fn rotation_is_consistent_between_cloud_and_grid() {
-        let cfg = SogmConfig { augment_noise_m: 0.0, augment_scale: [1.0, 1.0], ..SogmConfig::default() };
+        let cfg = SogmConfig {
+            augment_noise_m: 0.0,
+            augment_scale: [1.0, 1.0],
+            ..SogmConfig::default()
+        };
         let src = source(40, |_| [3.0, 0.0]);
-        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let limits = Limits {
+            neighbors: vec![8; 5],
+            pools: vec![8; 4],
+        };
         let s = src.sample(5, &cfg, 7, &limits, true);
         assert!(s.rotation != 0.0);
         // The dynamic point's cloud position, rotated, must fall in an occupied dynamic cell.
-        let k = s.labels.iter().position(|l| *l == DYNAMIC).expect("dynamic point in the cloud");
+        let k = s
+            .labels
+            .iter()
+            .position(|l| *l == DYNAMIC)
+            .expect("dynamic point in the cloud");
         let p = s.points[k];
         assert!((p[0].hypot(p[1]) - 3.0).abs() < 1e-4);
         let t = ticks(&cfg);
-        let near = |v: f32| t.iter().enumerate().min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs())).map(|x| x.0).unwrap_or(0);
-        assert!(s.at(2, near(p[0]), near(p[1]), 2) >= 0.5, "grid and cloud rotated alike");
+        let near = |v: f32| {
+            t.iter()
+                .enumerate()
+                .min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs()))
+                .map(|x| x.0)
+                .unwrap_or(0)
+        };
+        assert!(
+            s.at(2, near(p[0]), near(p[1]), 2) >= 0.5,
+            "grid and cloud rotated alike"
+        );
         // Same (seed, epoch, frame): same sample; another epoch: another rotation.
         let again = src.sample(5, &cfg, 7, &limits, true);
         assert_eq!(again.rotation, s.rotation);
@@ -654,7 +841,10 @@ mod tests {
 
     #[test]
     fn batches_respect_the_point_budget() {
-        let rule = BatchRule { max_samples: 8, point_budget: 60 };
+        let rule = BatchRule {
+            max_samples: 8,
+            point_budget: 60,
+        };
         let b = batches(&[10, 20, 30, 50, 5, 5, 200, 1], rule);
         assert_eq!(b, vec![0..3, 3..6, 6..7, 7..8]);
         for r in &b {
@@ -663,17 +853,47 @@ mod tests {
         }
         assert!(batches(&[], rule).is_empty());
         // The sample cap holds under the budget; no budget means fixed-size batches.
-        assert_eq!(batches(&[1; 5], BatchRule { max_samples: 2, point_budget: 60 }), vec![0..2, 2..4, 4..5]);
-        assert_eq!(batches(&[100; 3], BatchRule { max_samples: 2, point_budget: 0 }), vec![0..2, 2..3]);
+        assert_eq!(
+            batches(
+                &[1; 5],
+                BatchRule {
+                    max_samples: 2,
+                    point_budget: 60
+                }
+            ),
+            vec![0..2, 2..4, 4..5]
+        );
+        assert_eq!(
+            batches(
+                &[100; 3],
+                BatchRule {
+                    max_samples: 2,
+                    point_budget: 0
+                }
+            ),
+            vec![0..2, 2..3]
+        );
     }
 
     #[test]
     fn the_loader_serves_the_same_samples_in_order() {
         let cfg = SogmConfig::default();
-        let limits = Limits { neighbors: vec![8; 5], pools: vec![8; 4] };
+        let limits = Limits {
+            neighbors: vec![8; 5],
+            pools: vec![8; 4],
+        };
         let src = std::sync::Arc::new(vec![source(40, |k| [-1.0 + 0.12 * k as f32, 0.0])]);
         let order: Vec<(usize, usize)> = vec![(0, 9), (0, 2), (0, 5), (0, 7), (0, 3)];
-        let got: Vec<SogmSample> = Loader::new(src.clone(), order.clone(), cfg.clone(), limits.clone(), 3, true, 2).collect();
+        let got: Vec<SogmSample> = Loader::new(
+            src.clone(),
+            order.clone(),
+            cfg.clone(),
+            limits.clone(),
+            3,
+            true,
+            2,
+        )
+        .collect();
         assert_eq!(got.len(), order.len());
         for (s, &(_, k)) in got.iter().zip(&order) {
             let direct = src[0].sample(k, &cfg, 3, &limits, true);
@@ -690,10 +910,18 @@ mod tests {
         src.frames[4].pts.push([20.0, 0.0, 0.0]);
         src.frames[4].labels.push(PERMANENT);
         let (pts, feats, _) = src.cloud(4, &cfg);
-        assert!(pts.iter().all(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 8.0));
+        assert!(
+            pts.iter()
+                .all(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 8.0)
+        );
         // Every point is seen in frames 4, 3, 2: features average to one third each.
         for f in &feats {
-            assert!((f[0] - 1.0 / 3.0).abs() < 1e-6 && (f[1] - 1.0 / 3.0).abs() < 1e-6 && (f[2] - 1.0 / 3.0).abs() < 1e-6, "{f:?}");
+            assert!(
+                (f[0] - 1.0 / 3.0).abs() < 1e-6
+                    && (f[1] - 1.0 / 3.0).abs() < 1e-6
+                    && (f[2] - 1.0 / 3.0).abs() < 1e-6,
+                "{f:?}"
+            );
         }
     }
 }

@@ -140,9 +140,16 @@ pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
     let g = samples[0].grid;
     let cells = g * g;
     let n_st = samples[0].stamps.len();
-    let now = samples[0].stamps.iter().position(|t| t.abs() < 1e-6).unwrap_or(0);
+    let now = samples[0]
+        .stamps
+        .iter()
+        .position(|t| t.abs() < 1e-6)
+        .unwrap_or(0);
     let cin = samples[0].input_2d.len() / cells;
-    let input: Vec<f32> = samples.iter().flat_map(|s| s.input_2d.iter().copied()).collect();
+    let input: Vec<f32> = samples
+        .iter()
+        .flat_map(|s| s.input_2d.iter().copied())
+        .collect();
     // [stamp][cell][ch] -> [ch][cell] for one stamp.
     let grid_at = |s: &SogmSample, st: usize| -> Vec<f32> {
         let mut v = vec![0f32; 3 * cells];
@@ -159,18 +166,34 @@ pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
         let g0 = grid_at(s, now);
         let mut m = g0.clone();
         for c in 0..cells {
-            m[2 * cells + c] = (0..n_st).map(|st| s.sogm[(st * cells + c) * 3 + 2]).fold(0.0, f32::max);
+            m[2 * cells + c] = (0..n_st)
+                .map(|st| s.sogm[(st * cells + c) * 3 + 2])
+                .fold(0.0, f32::max);
         }
         gt0.extend(g0);
         merged.extend(m);
     }
-    let t = |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, g, g]), device);
-    let future = (now + 1..n_st).map(|st| t(samples.iter().flat_map(|s| grid_at(s, st)).collect(), 3)).collect();
-    Batch { input: t(input, cin), gt0: t(gt0, 3), merged: t(merged, 3), future }
+    let t =
+        |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, g, g]), device);
+    let future = (now + 1..n_st)
+        .map(|st| t(samples.iter().flat_map(|s| grid_at(s, st)).collect(), 3))
+        .collect();
+    Batch {
+        input: t(input, cin),
+        gt0: t(gt0, 3),
+        merged: t(merged, 3),
+        future,
+    }
 }
 
 /// Loss of a forward pass: (total, init part, propagation part, 3D part).
-pub fn loss(net: &SogmNet, b: &Batch, clouds: &[CloudTensors], cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> (Tensor<1>, Tensor<1>, Tensor<1>, Tensor<1>) {
+pub fn loss(
+    net: &SogmNet,
+    b: &Batch,
+    clouds: &[CloudTensors],
+    cfg: &TrainConfig,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> (Tensor<1>, Tensor<1>, Tensor<1>, Tensor<1>) {
     let o = net.forward(b.input.clone(), clouds, b.future.len());
     let out = o.out;
     let mut ce: Option<Tensor<1>> = None;
@@ -191,8 +214,12 @@ pub fn loss(net: &SogmNet, b: &Batch, clouds: &[CloudTensors], cfg: &TrainConfig
         });
     }
     let steps = b.future.len().max(1) as f64;
-    let prop = prop.map(|p| p.div_scalar(steps)).unwrap_or_else(|| init.clone().mul_scalar(0.0));
-    let ce = ce.map(|c| c.div_scalar(clouds.len().max(1) as f64)).unwrap_or_else(|| init.clone().mul_scalar(0.0));
+    let prop = prop
+        .map(|p| p.div_scalar(steps))
+        .unwrap_or_else(|| init.clone().mul_scalar(0.0));
+    let ce = ce
+        .map(|c| c.div_scalar(clouds.len().max(1) as f64))
+        .unwrap_or_else(|| init.clone().mul_scalar(0.0));
     let mut total = init.clone() + prop.clone().mul_scalar(cfg.prop_weight);
     if cfg.loss_3d && net.has_back_end() {
         total = total + ce.clone();
@@ -204,7 +231,12 @@ pub fn loss(net: &SogmNet, b: &Batch, clouds: &[CloudTensors], cfg: &TrainConfig
 /// truth or a predicted probability over 0.03 (Active), plus random negatives about
 /// `neg_pos_ratio` times the positives (reference section 3.5; the GT-Mask's 1-pixel dilation is
 /// not applied).
-fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chacha::ChaCha8Rng) -> Tensor<1> {
+fn masked_bce(
+    x: Tensor<4>,
+    y: Tensor<4>,
+    cfg: &TrainConfig,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Tensor<1> {
     if cfg.mask == Mask::None {
         return bce_logits(x, y);
     }
@@ -213,25 +245,42 @@ fn masked_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig, rng: &mut rand_chac
     let gt_any = y.clone().sum_dim(1).greater_elem(0.01);
     let pos = match cfg.mask {
         Mask::Active => {
-            let p = burn::tensor::activation::sigmoid(x.clone().detach()).sum_dim(1).greater_elem(0.03);
+            let p = burn::tensor::activation::sigmoid(x.clone().detach())
+                .sum_dim(1)
+                .greater_elem(0.03);
             gt_any.bool_or(p)
         }
         _ => gt_any,
     };
     let n = (b * h * w) as f32;
     let ratio_pos: f32 = pos.clone().float().sum().into_scalar::<f32>() / n;
-    let thresh: f32 = if ratio_pos >= 0.99 { 0.0 } else { (1.0 - ratio_pos * cfg.neg_pos_ratio / (1.0 - ratio_pos)).min(0.99) };
+    let thresh: f32 = if ratio_pos >= 0.99 {
+        0.0
+    } else {
+        (1.0 - ratio_pos * cfg.neg_pos_ratio / (1.0 - ratio_pos)).min(0.99)
+    };
     // Random negatives drawn on the host from the seeded run generator (reproducible).
-    let draws: Vec<f32> = (0..b * h * w).map(|_| rand::Rng::random::<f32>(rng)).collect();
+    let draws: Vec<f32> = (0..b * h * w)
+        .map(|_| rand::Rng::random::<f32>(rng))
+        .collect();
     let noise = Tensor::<4>::from_data(TensorData::new(draws, [b, 1, h, w]), &device);
-    let mask = pos.bool_or(noise.greater_elem(thresh)).float().repeat_dim(1, c);
-    (crate::model::bce_logits_map(x, y) * mask.clone()).sum().div(mask.sum().add_scalar(1e-6))
+    let mask = pos
+        .bool_or(noise.greater_elem(thresh))
+        .float()
+        .repeat_dim(1, c);
+    (crate::model::bce_logits_map(x, y) * mask.clone())
+        .sum()
+        .div(mask.sum().add_scalar(1e-6))
 }
 
 /// Splits off the last `n` sessions for validation when more than `n` exist (otherwise none:
 /// every session trains). Returns the held-out ones; `sessions` keeps the training ones.
 pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
-    if sessions.len() > n { sessions.split_off(sessions.len() - n) } else { vec![] }
+    if sessions.len() > n {
+        sessions.split_off(sessions.len() - n)
+    } else {
+        vec![]
+    }
 }
 
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
@@ -245,24 +294,35 @@ pub fn train(
 ) -> Result<TrainReport, TrainError> {
     let mut sessions = crate::annotate::annotated_sessions(wh)?;
     if sessions.is_empty() {
-        return Err(TrainError::Usage("no annotated session: run `sogm annotate` and `sogm cache` first".into()));
+        return Err(TrainError::Usage(
+            "no annotated session: run `sogm annotate` and `sogm cache` first".into(),
+        ));
     }
     let val = held_out(&mut sessions, cfg.val_sessions);
-    let sources: Vec<SampleSource> = sessions.iter().map(|s| SampleSource::load(wh, s, slam_cfg)).collect::<Result<_, _>>()?;
+    let sources: Vec<SampleSource> = sessions
+        .iter()
+        .map(|s| SampleSource::load(wh, s, slam_cfg))
+        .collect::<Result<_, _>>()?;
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let mut all: Vec<(usize, usize)> = Vec::new();
     for (i, s) in sources.iter().enumerate() {
         all.extend(s.valid(sc).into_iter().map(|k| (i, k)));
     }
     if all.is_empty() {
-        return Err(TrainError::Usage(format!("no frame has {} s of future in the annotated sessions", sc.horizon_s)));
+        return Err(TrainError::Usage(format!(
+            "no frame has {} s of future in the annotated sessions",
+            sc.horizon_s
+        )));
     }
     let sources = Arc::new(sources);
     let device = Device::default().autodiff();
     // Parameter initialisation draws from the backend's generator: seed it.
     device.seed(cfg.seed);
     let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
-    let werr = |path: &std::path::Path, msg: String| TrainError::Checkpoint { path: path.display().to_string(), msg };
+    let werr = |path: &std::path::Path, msg: String| TrainError::Checkpoint {
+        path: path.display().to_string(),
+        msg,
+    };
     std::fs::create_dir_all(dir).map_err(|e| werr(dir, e.to_string()))?;
     let ckpt = dir.join("checkpoint.safetensors");
     let state = dir.join("checkpoint.json");
@@ -271,41 +331,74 @@ pub fn train(
     if ckpt.exists() && state.exists() {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let mut store = SafetensorsStore::from_file(&ckpt);
-        net.load_from(&mut store).map_err(|e| werr(&ckpt, format!("{e:?}: delete it to start over")))?;
+        net.load_from(&mut store)
+            .map_err(|e| werr(&ckpt, format!("{e:?}: delete it to start over")))?;
         let text = std::fs::read_to_string(&state).map_err(|e| werr(&state, e.to_string()))?;
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
         start = v["epochs_done"].as_u64().unwrap_or(0) as usize;
         resumed = Some(start);
     } else if let Some(parent) = &cfg.init_from {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let from = parent.join("checkpoint.safetensors");
         if !from.exists() {
-            return Err(werr(&from, "no checkpoint to fine-tune from: train that model first, or drop init_from".into()));
+            return Err(werr(
+                &from,
+                "no checkpoint to fine-tune from: train that model first, or drop init_from".into(),
+            ));
         }
         let mut store = SafetensorsStore::from_file(&from);
-        net.load_from(&mut store).map_err(|e| werr(&from, format!("{e:?}: was it trained with the same [train.model] settings?")))?;
+        net.load_from(&mut store).map_err(|e| {
+            werr(
+                &from,
+                format!("{e:?}: was it trained with the same [train.model] settings?"),
+            )
+        })?;
     }
     let mut optim = SgdConfig::new()
         .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
         .with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay as f32)))
-        .with_gradient_clipping(Some(burn::grad_clipping::GradientClippingConfig::Value(cfg.grad_clip_value)))
+        .with_gradient_clipping(Some(burn::grad_clipping::GradientClippingConfig::Value(
+            cfg.grad_clip_value,
+        )))
         .init();
     let mut reports = Vec::new();
     for epoch in start..cfg.epochs {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9),
+        );
         let mut order = all.clone();
         order.shuffle(&mut rng);
         let n = (cfg.steps_per_epoch * cfg.batch).min(order.len().max(cfg.batch));
         let order: Vec<(usize, usize)> = order.into_iter().cycle().take(n).collect();
-        let loader = Loader::new(sources.clone(), order, sc.clone(), limits.clone(), epoch as u64, true, cfg.batch * 2);
+        let loader = Loader::new(
+            sources.clone(),
+            order,
+            sc.clone(),
+            limits.clone(),
+            epoch as u64,
+            true,
+            cfg.batch * 2,
+        );
         let lr = cfg.lr * cfg.lr_decay_per_epoch.powi(epoch as i32);
         let t0 = std::time::Instant::now();
-        let (mut sum, mut sum_i, mut sum_p, mut sum_3, mut steps, mut served) = (0.0, 0.0, 0.0, 0.0, 0usize, 0usize);
-        let rule = BatchRule { max_samples: cfg.batch, point_budget: cfg.batch_points };
+        let (mut sum, mut sum_i, mut sum_p, mut sum_3, mut steps, mut served) =
+            (0.0, 0.0, 0.0, 0.0, 0usize, 0usize);
+        let rule = BatchRule {
+            max_samples: cfg.batch,
+            point_budget: cfg.batch_points,
+        };
         let mut pending: Vec<SogmSample> = Vec::new();
         let mut step = |pending: &mut Vec<SogmSample>, net: SogmNet| -> SogmNet {
             let b = batch(pending, &device);
-            let clouds: Vec<CloudTensors> = if cfg.model.kpconv { pending.iter().map(|s| CloudTensors::new(s, &device)).collect() } else { vec![] };
+            let clouds: Vec<CloudTensors> = if cfg.model.kpconv {
+                pending
+                    .iter()
+                    .map(|s| CloudTensors::new(s, &device))
+                    .collect()
+            } else {
+                vec![]
+            };
             served += pending.len();
             pending.clear();
             let (l, li, lp, l3) = loss(&net, &b, &clouds, cfg, &mut rng);
@@ -344,7 +437,8 @@ pub fn train(
             use burn::store::{ModuleSnapshot, SafetensorsStore};
             let tmp = dir.join("checkpoint.safetensors.partial");
             let mut store = SafetensorsStore::from_file(&tmp);
-            net.save_into(&mut store).map_err(|e| werr(&tmp, format!("{e:?}")))?;
+            net.save_into(&mut store)
+                .map_err(|e| werr(&tmp, format!("{e:?}")))?;
             std::fs::rename(&tmp, &ckpt).map_err(|e| werr(&ckpt, e.to_string()))?;
             let tmp = dir.join("checkpoint.json.partial");
             let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
@@ -354,12 +448,24 @@ pub fn train(
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
         let mut r = r;
         if !val.is_empty() {
-            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), &val).map_err(|e| TrainError::Validation(e.to_string()))?;
+            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), &val)
+                .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
+            // The state file now carries the validation result too (same atomic rename).
+            let tmp = dir.join("checkpoint.json.partial");
+            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
+            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
+            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
         }
         reports.push(r);
     }
-    Ok(TrainReport { epochs: reports, checkpoint: ckpt.display().to_string(), resumed_from_epoch: resumed, samples: all.len(), val_sessions: val })
+    Ok(TrainReport {
+        epochs: reports,
+        checkpoint: ckpt.display().to_string(),
+        resumed_from_epoch: resumed,
+        samples: all.len(),
+        val_sessions: val,
+    })
 }
 
 #[cfg(test)]
@@ -372,10 +478,23 @@ mod tests {
     fn masked_bce_gradients_match_finite_differences() {
         let device = Device::default().autodiff();
         let shape = [1, 1, 3, 4];
-        let x0: Vec<f32> = vec![-2.0, -0.3, 0.4, 1.5, -4.0, -1.2, 0.9, -3.0, 2.2, -0.8, -5.0, 0.1];
-        let y = Tensor::<4>::from_data(TensorData::new(vec![0.0f32, 0.0, 0.75, 1.0, 0.0, 0.0, 0.6, 0.0, 0.9, 0.0, 0.0, 0.0], shape), &device);
+        let x0: Vec<f32> = vec![
+            -2.0, -0.3, 0.4, 1.5, -4.0, -1.2, 0.9, -3.0, 2.2, -0.8, -5.0, 0.1,
+        ];
+        let y = Tensor::<4>::from_data(
+            TensorData::new(
+                vec![
+                    0.0f32, 0.0, 0.75, 1.0, 0.0, 0.0, 0.6, 0.0, 0.9, 0.0, 0.0, 0.0,
+                ],
+                shape,
+            ),
+            &device,
+        );
         for mask in [Mask::None, Mask::Gt, Mask::Active] {
-            let cfg = TrainConfig { mask, ..TrainConfig::default() };
+            let cfg = TrainConfig {
+                mask,
+                ..TrainConfig::default()
+            };
             let f = |x: &[f32], grad: bool| {
                 let mut t = Tensor::<4>::from_data(TensorData::new(x.to_vec(), shape), &device);
                 if grad {
@@ -386,19 +505,31 @@ mod tests {
             };
             let (l, t) = f(&x0, true);
             let grads = l.backward();
-            let g = t.grad(&grads).map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default();
+            let g = t
+                .grad(&grads)
+                .map(|t| t.into_data().try_to_vec::<f32>().unwrap_or_default())
+                .unwrap_or_default();
             assert_eq!(g.len(), x0.len());
             let eps = 1e-3f32;
             for i in 0..x0.len() {
                 let (mut a, mut b) = (x0.clone(), x0.clone());
                 a[i] += eps;
                 b[i] -= eps;
-                let fd = (f(&a, false).0.into_scalar::<f32>() - f(&b, false).0.into_scalar::<f32>()) / (2.0 * eps);
-                assert!((fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()), "{mask:?} pixel {i}: autodiff {} vs finite difference {fd}", g[i]);
+                let fd = (f(&a, false).0.into_scalar::<f32>()
+                    - f(&b, false).0.into_scalar::<f32>())
+                    / (2.0 * eps);
+                assert!(
+                    (fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()),
+                    "{mask:?} pixel {i}: autodiff {} vs finite difference {fd}",
+                    g[i]
+                );
             }
             // Under the GT mask, pixels outside it (and not drawn as negatives) carry no gradient.
             if mask == Mask::Gt {
-                assert!(g.iter().filter(|v| v.abs() < 1e-12).count() > 0, "some pixels are masked out");
+                assert!(
+                    g.iter().filter(|v| v.abs() < 1e-12).count() > 0,
+                    "some pixels are masked out"
+                );
             }
         }
     }

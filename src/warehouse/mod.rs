@@ -30,19 +30,37 @@ use std::sync::{Arc, OnceLock};
 #[derive(Debug, thiserror::Error)]
 pub enum WarehouseError {
     #[error("table {table}")]
-    Delta { table: String, source: deltalake::DeltaTableError },
+    Delta {
+        table: String,
+        source: deltalake::DeltaTableError,
+    },
     #[error("table {table}: batch schema {found} does not match schemas/{table}.json ({expected})")]
-    SchemaMismatch { table: String, expected: String, found: String },
+    SchemaMismatch {
+        table: String,
+        expected: String,
+        found: String,
+    },
     #[error("writing {path}: {msg}")]
     Write { path: String, msg: String },
     #[error("reading {path}: {msg}")]
     Read { path: String, msg: String },
-    #[error("table {0} does not exist yet in this warehouse; ingest a log first (sogm ingest FILE)")]
+    #[error(
+        "table {0} does not exist yet in this warehouse; ingest a log first (sogm ingest FILE)"
+    )]
     NoTable(String),
-    #[error("table {table}: column {column} is missing or not {expected}; the warehouse was written by another schema version")]
-    Column { table: String, column: String, expected: &'static str },
+    #[error(
+        "table {table}: column {column} is missing or not {expected}; the warehouse was written by another schema version"
+    )]
+    Column {
+        table: String,
+        column: String,
+        expected: &'static str,
+    },
     #[error("io on {path}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, WarehouseError>;
@@ -64,6 +82,7 @@ pub enum Table {
     AnnotationRuns,
     Frames2d,
     Runs,
+    RiskMaps,
 }
 
 #[derive(Debug, Deserialize)]
@@ -84,7 +103,7 @@ struct FieldSpec {
 }
 
 impl Table {
-    pub const ALL: [Table; 14] = [
+    pub const ALL: [Table; 15] = [
         Table::Sessions,
         Table::Topics,
         Table::LidarFrames,
@@ -99,10 +118,18 @@ impl Table {
         Table::AnnotationRuns,
         Table::Frames2d,
         Table::Runs,
+        Table::RiskMaps,
     ];
     /// Tables written by `ingest`, one session per commit.
-    pub const INGEST: [Table; 7] =
-        [Table::Sessions, Table::Topics, Table::LidarFrames, Table::LidarPoints, Table::Odometry, Table::Transforms, Table::Actors];
+    pub const INGEST: [Table; 7] = [
+        Table::Sessions,
+        Table::Topics,
+        Table::LidarFrames,
+        Table::LidarPoints,
+        Table::Odometry,
+        Table::Transforms,
+        Table::Actors,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -120,6 +147,7 @@ impl Table {
             Table::AnnotationRuns => "annotation_runs",
             Table::Frames2d => "frames_2d",
             Table::Runs => "runs",
+            Table::RiskMaps => "risk_maps",
         }
     }
 
@@ -144,13 +172,19 @@ impl Table {
             Table::AnnotationRuns => include_str!("../../schemas/annotation_runs.json"),
             Table::Frames2d => include_str!("../../schemas/frames_2d.json"),
             Table::Runs => include_str!("../../schemas/runs.json"),
+            Table::RiskMaps => include_str!("../../schemas/risk_maps.json"),
         }
     }
 
     /// The table's declaration in `schemas/`, parsed once per process.
     fn declared(self) -> &'static Declared {
         static CACHE: OnceLock<Vec<Declared>> = OnceLock::new();
-        let all = CACHE.get_or_init(|| Table::ALL.iter().map(|t| parse_declaration(t.declaration())).collect());
+        let all = CACHE.get_or_init(|| {
+            Table::ALL
+                .iter()
+                .map(|t| parse_declaration(t.declaration()))
+                .collect()
+        });
         let i = Table::ALL.iter().position(|t| *t == self).unwrap_or(0);
         &all[i]
     }
@@ -178,7 +212,12 @@ impl Table {
     /// tables by a row count that keeps one session in a handful of groups.
     fn row_group_rows(self) -> usize {
         match self {
-            Table::LidarPoints | Table::Labels | Table::MapPoints | Table::PermanentMap | Table::Frames2d => 1 << 20,
+            Table::LidarPoints
+            | Table::Labels
+            | Table::MapPoints
+            | Table::PermanentMap
+            | Table::Frames2d
+            | Table::RiskMaps => 1 << 20,
             _ => 64 * 1024,
         }
     }
@@ -194,7 +233,12 @@ struct Declared {
 
 fn parse_declaration(text: &str) -> Declared {
     // The declarations are compiled in and covered by a test; a broken one is a build defect.
-    let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile { table: String::new(), schema_version: 0, fields: vec![], partition_by: vec![] });
+    let f: SchemaFile = serde_json::from_str(text).unwrap_or(SchemaFile {
+        table: String::new(),
+        schema_version: 0,
+        fields: vec![],
+        partition_by: vec![],
+    });
     let fields: Vec<Field> = f
         .fields
         .iter()
@@ -215,8 +259,15 @@ fn parse_declaration(text: &str) -> Declared {
         .collect();
     let mut meta = HashMap::new();
     meta.insert("sogm.table".to_string(), f.table.clone());
-    meta.insert("sogm.schema_version".to_string(), f.schema_version.to_string());
-    let file_fields: Vec<Field> = fields.iter().filter(|x| !f.partition_by.contains(x.name())).cloned().collect();
+    meta.insert(
+        "sogm.schema_version".to_string(),
+        f.schema_version.to_string(),
+    );
+    let file_fields: Vec<Field> = fields
+        .iter()
+        .filter(|x| !f.partition_by.contains(x.name()))
+        .cloned()
+        .collect();
     Declared {
         file_schema: Arc::new(Schema::new(file_fields).with_metadata(meta.clone())),
         schema: Arc::new(Schema::new(fields).with_metadata(meta)),
@@ -253,7 +304,9 @@ fn writer_props(table: Table) -> WriterProperties {
     for f in table.file_schema().fields() {
         if matches!(f.data_type(), DataType::Float32 | DataType::Float64) {
             let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
-            b = b.set_column_dictionary_enabled(col.clone(), false).set_column_encoding(col, Encoding::BYTE_STREAM_SPLIT);
+            b = b
+                .set_column_dictionary_enabled(col.clone(), false)
+                .set_column_encoding(col, Encoding::BYTE_STREAM_SPLIT);
         }
     }
     b.build()
@@ -261,13 +314,22 @@ fn writer_props(table: Table) -> WriterProperties {
 
 impl Warehouse {
     pub fn open(root: &Path) -> Result<Warehouse> {
-        std::fs::create_dir_all(root).map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
-        let root = root.canonicalize().map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
+        std::fs::create_dir_all(root).map_err(|e| WarehouseError::Io {
+            path: root.display().to_string(),
+            source: e,
+        })?;
+        let root = root.canonicalize().map_err(|e| WarehouseError::Io {
+            path: root.display().to_string(),
+            source: e,
+        })?;
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
             .build()
-            .map_err(|e| WarehouseError::Io { path: root.display().to_string(), source: e })?;
+            .map_err(|e| WarehouseError::Io {
+                path: root.display().to_string(),
+                source: e,
+            })?;
         let wh = Warehouse { root, rt };
         // Creating tables up front keeps parallel ingests from racing to create version 0.
         for t in Table::ALL {
@@ -285,7 +347,10 @@ impl Warehouse {
     }
 
     fn delta_err(table: Table) -> impl Fn(deltalake::DeltaTableError) -> WarehouseError {
-        move |e| WarehouseError::Delta { table: table.name().to_string(), source: e }
+        move |e| WarehouseError::Delta {
+            table: table.name().to_string(),
+            source: e,
+        }
     }
 
     fn exists(&self, table: Table) -> bool {
@@ -295,7 +360,10 @@ impl Warehouse {
     /// Opens the table, creating it when missing.
     fn table(&self, table: Table) -> Result<DeltaTable> {
         let dir = self.table_dir(table);
-        std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io { path: dir.display().to_string(), source: e })?;
+        std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io {
+            path: dir.display().to_string(),
+            source: e,
+        })?;
         let schema: StructType = table
             .schema()
             .as_ref()
@@ -308,14 +376,19 @@ impl Warehouse {
                     .with_location(loc)
                     .with_columns(schema.fields().cloned())
                     .with_partition_columns(table.partition_columns())
-                    .with_configuration_property(TableProperty::EnableExpiredLogCleanup, Some("false"))
+                    .with_configuration_property(
+                        TableProperty::EnableExpiredLogCleanup,
+                        Some("false"),
+                    )
                     .with_save_mode(SaveMode::Ignore)
                     .await
             })
         };
         // Another process may create the table between our check and our commit: the loser of
         // that race finds it created on the second try.
-        create().or_else(|_| create()).map_err(Self::delta_err(table))
+        create()
+            .or_else(|_| create())
+            .map_err(Self::delta_err(table))
     }
 
     fn open_version(&self, table: Table, version: Option<u64>) -> Result<DeltaTable> {
@@ -346,13 +419,20 @@ impl Warehouse {
         let schema = table.file_schema();
         let rel = format!("data/{session}/{attempt}/part-{part:05}.parquet");
         let path = self.table_dir(table).join(&rel);
-        let werr = |msg: String| WarehouseError::Write { path: path.display().to_string(), msg };
+        let werr = |msg: String| WarehouseError::Write {
+            path: path.display().to_string(),
+            msg,
+        };
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(|e| werr(e.to_string()))?;
         }
         let file = std::fs::File::create(&path).map_err(|e| werr(e.to_string()))?;
-        let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(writer_props(table)))
-            .map_err(|e| werr(e.to_string()))?;
+        let mut w = ArrowWriter::try_new(
+            std::io::BufWriter::new(file),
+            schema.clone(),
+            Some(writer_props(table)),
+        )
+        .map_err(|e| werr(e.to_string()))?;
         let mut rows = 0i64;
         for b in batches {
             if b.schema().fields() != schema.fields() {
@@ -368,9 +448,21 @@ impl Warehouse {
             rows += b.num_rows() as i64;
         }
         w.close().map_err(|e| werr(e.to_string()))?;
-        let size = std::fs::metadata(&path).map_err(|e| werr(e.to_string()))?.len() as i64;
-        let partition = table.partition_columns().into_iter().map(|c| (c, session.to_string())).collect();
-        Ok(Staged { table, rel_path: rel, size, rows, partition })
+        let size = std::fs::metadata(&path)
+            .map_err(|e| werr(e.to_string()))?
+            .len() as i64;
+        let partition = table
+            .partition_columns()
+            .into_iter()
+            .map(|c| (c, session.to_string()))
+            .collect();
+        Ok(Staged {
+            table,
+            rel_path: rel,
+            size,
+            rows,
+            partition,
+        })
     }
 
     /// Commits added files and removed paths of one table as one Delta version.
@@ -381,7 +473,11 @@ impl Warehouse {
             .map(|s| {
                 Action::Add(Add {
                     path: s.rel_path.clone(),
-                    partition_values: s.partition.iter().map(|(k, v)| (k.clone(), Some(v.clone()))).collect(),
+                    partition_values: s
+                        .partition
+                        .iter()
+                        .map(|(k, v)| (k.clone(), Some(v.clone())))
+                        .collect(),
                     size: s.size,
                     modification_time: 0,
                     data_change: true,
@@ -390,17 +486,29 @@ impl Warehouse {
                 })
             })
             .chain(removes.iter().map(|p| {
-                Action::Remove(Remove { path: p.clone(), data_change: true, deletion_timestamp: Some(0), ..Default::default() })
+                Action::Remove(Remove {
+                    path: p.clone(),
+                    data_change: true,
+                    deletion_timestamp: Some(0),
+                    ..Default::default()
+                })
             }))
             .collect();
         let snapshot = t.snapshot().map_err(Self::delta_err(table))?;
         let parts = table.partition_columns();
-        let op = DeltaOperation::Write { mode: SaveMode::Append, partition_by: (!parts.is_empty()).then_some(parts), predicate: None };
+        let op = DeltaOperation::Write {
+            mode: SaveMode::Append,
+            partition_by: (!parts.is_empty()).then_some(parts),
+            predicate: None,
+        };
         let log_store = t.log_store();
         let fin = self
             .rt
             .block_on(async {
-                CommitBuilder::from(CommitProperties::default()).with_actions(actions).build(Some(snapshot), log_store, op).await
+                CommitBuilder::from(CommitProperties::default())
+                    .with_actions(actions)
+                    .build(Some(snapshot), log_store, op)
+                    .await
             })
             .map_err(Self::delta_err(table))?;
         let v = fin.version();
@@ -412,7 +520,11 @@ impl Warehouse {
     pub fn files(&self, table: Table, version: Option<u64>) -> Result<Vec<String>> {
         let t = self.open_version(table, version)?;
         let snap = t.snapshot().map_err(Self::delta_err(table))?;
-        let mut v: Vec<String> = snap.log_data().iter().map(|f| f.path().into_owned()).collect();
+        let mut v: Vec<String> = snap
+            .log_data()
+            .iter()
+            .map(|f| f.path().into_owned())
+            .collect();
         v.sort();
         Ok(v)
     }
@@ -435,14 +547,28 @@ impl Warehouse {
     }
 
     /// Data files of one session (partitioned tables: its partition folder).
-    pub fn session_files(&self, table: Table, session: &str, version: Option<u64>) -> Result<Vec<String>> {
+    pub fn session_files(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+    ) -> Result<Vec<String>> {
         let prefix = format!("data/{session}/");
-        Ok(self.files(table, version)?.into_iter().filter(|p| p.starts_with(&prefix)).collect())
+        Ok(self
+            .files(table, version)?
+            .into_iter()
+            .filter(|p| p.starts_with(&prefix))
+            .collect())
     }
 
     /// Reads the rows of one session. Every table keeps a session's rows in files under
     /// `data/<session>/`, so this never scans other sessions.
-    pub fn read_session(&self, table: Table, session: &str, version: Option<u64>) -> Result<Vec<RecordBatch>> {
+    pub fn read_session(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+    ) -> Result<Vec<RecordBatch>> {
         let mut out = Vec::new();
         for rel in self.session_files(table, session, version)? {
             out.extend(self.read_file(table, &rel)?);
@@ -452,14 +578,19 @@ impl Warehouse {
 
     pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
         let path = self.table_dir(table).join(rel);
-        let rerr = |msg: String| WarehouseError::Read { path: path.display().to_string(), msg };
+        let rerr = |msg: String| WarehouseError::Read {
+            path: path.display().to_string(),
+            msg,
+        };
         let file = std::fs::File::open(&path).map_err(|e| rerr(e.to_string()))?;
         let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| rerr(e.to_string()))?
             .with_batch_size(64 * 1024)
             .build()
             .map_err(|e| rerr(e.to_string()))?;
-        let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| rerr(e.to_string()))?;
+        let batches = reader
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| rerr(e.to_string()))?;
         if table.partition_columns().is_empty() {
             return Ok(batches);
         }
@@ -469,7 +600,9 @@ impl Warehouse {
             .into_iter()
             .map(|b| {
                 let mut cols: Vec<arrow::array::ArrayRef> =
-                    vec![Arc::new(arrow::array::StringArray::from_iter_values(std::iter::repeat_n(session.as_str(), b.num_rows())))];
+                    vec![Arc::new(arrow::array::StringArray::from_iter_values(
+                        std::iter::repeat_n(session.as_str(), b.num_rows()),
+                    ))];
                 cols.extend(b.columns().iter().cloned());
                 RecordBatch::try_new(table.schema(), cols).map_err(|e| rerr(e.to_string()))
             })
@@ -478,12 +611,21 @@ impl Warehouse {
 }
 
 /// A typed column of a batch read from `table`.
-pub fn column<'a, T: arrow::array::Array + 'static>(table: Table, b: &'a RecordBatch, name: &str) -> Result<&'a T> {
-    b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| WarehouseError::Column {
-        table: table.name().to_string(),
-        column: name.to_string(),
-        expected: std::any::type_name::<T>().rsplit("::").next().unwrap_or("?"),
-    })
+pub fn column<'a, T: arrow::array::Array + 'static>(
+    table: Table,
+    b: &'a RecordBatch,
+    name: &str,
+) -> Result<&'a T> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| WarehouseError::Column {
+            table: table.name().to_string(),
+            column: name.to_string(),
+            expected: std::any::type_name::<T>()
+                .rsplit("::")
+                .next()
+                .unwrap_or("?"),
+        })
 }
 
 #[cfg(test)]
@@ -495,8 +637,15 @@ mod tests {
         for t in Table::ALL {
             let s = t.schema();
             assert!(!s.fields().is_empty(), "{}", t.name());
-            assert!(s.fields().iter().all(|f| f.data_type() != &DataType::Null), "{}: unknown type", t.name());
-            assert_eq!(s.metadata().get("sogm.table").map(String::as_str), Some(t.name()));
+            assert!(
+                s.fields().iter().all(|f| f.data_type() != &DataType::Null),
+                "{}: unknown type",
+                t.name()
+            );
+            assert_eq!(
+                s.metadata().get("sogm.table").map(String::as_str),
+                Some(t.name())
+            );
             // Every table is per session but the stage runs, which span sessions.
             if t != Table::Runs {
                 assert_eq!(s.field(0).name(), "session_id");

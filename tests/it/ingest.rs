@@ -24,10 +24,19 @@ fn simulated_session_round_trips_and_a_second_ingest_adds_nothing() {
     let batches = wh.read(Table::LidarPoints, None).expect("read");
     let (mut xs, mut classes, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     for b in &batches {
-        let x = b.column_by_name("x").and_then(|c| c.as_any().downcast_ref::<Float32Array>()).expect("x");
-        let f = b.column_by_name("frame").and_then(|c| c.as_any().downcast_ref::<Int32Array>()).expect("frame");
+        let x = b
+            .column_by_name("x")
+            .and_then(|c| c.as_any().downcast_ref::<Float32Array>())
+            .expect("x");
+        let f = b
+            .column_by_name("frame")
+            .and_then(|c| c.as_any().downcast_ref::<Int32Array>())
+            .expect("frame");
         let c = b.column_by_name("truth_class").expect("class");
-        let c = c.as_any().downcast_ref::<arrow::array::Int8Array>().expect("i8");
+        let c = c
+            .as_any()
+            .downcast_ref::<arrow::array::Int8Array>()
+            .expect("i8");
         for i in 0..b.num_rows() {
             xs.push(x.value(i));
             frames.push(f.value(i));
@@ -36,18 +45,36 @@ fn simulated_session_round_trips_and_a_second_ingest_adds_nothing() {
         }
     }
     let want_x: Vec<f32> = s.frames.iter().flat_map(|f| f.x.iter().copied()).collect();
-    let want_c: Vec<u8> = s.frames.iter().flat_map(|f| f.class.iter().copied()).collect();
+    let want_c: Vec<u8> = s
+        .frames
+        .iter()
+        .flat_map(|f| f.class.iter().copied())
+        .collect();
     assert_eq!(xs, want_x);
     assert_eq!(classes, want_c);
     assert!(frames.windows(2).all(|w| w[0] <= w[1]));
     let v_before = wh.version(Table::Sessions).expect("v");
     let again = ingest_files(&wh, std::slice::from_ref(&path));
     assert_eq!(again[0].status, "skipped");
-    assert_eq!(wh.version(Table::Sessions).expect("v"), v_before, "nothing new is committed");
+    assert_eq!(
+        wh.version(Table::Sessions).expect("v"),
+        v_before,
+        "nothing new is committed"
+    );
     // Odometry and ground truth are both in the odometry table, and the actors table has truth.
-    let odo: usize = wh.read(Table::Odometry, None).expect("odo").iter().map(|b| b.num_rows()).sum();
+    let odo: usize = wh
+        .read(Table::Odometry, None)
+        .expect("odo")
+        .iter()
+        .map(|b| b.num_rows())
+        .sum();
     assert_eq!(odo, s.truth.len() + s.frames.len());
-    let act: usize = wh.read(Table::Actors, None).expect("act").iter().map(|b| b.num_rows()).sum();
+    let act: usize = wh
+        .read(Table::Actors, None)
+        .expect("act")
+        .iter()
+        .map(|b| b.num_rows())
+        .sum();
     assert_eq!(act, s.frames.len() * s.actor_ids.len());
 }
 
@@ -65,7 +92,10 @@ fn external_engines_read_the_delta_tables_at_pinned_versions() {
     let now = python("delta_read.py", &[&table]);
     assert_eq!(now["rows"].as_u64(), Some(n(&a) + n(&b)));
     assert_eq!(now["sessions"].as_u64(), Some(2));
-    assert_eq!(now["frames"].as_u64(), Some((a.frames.len() + b.frames.len()) as u64));
+    assert_eq!(
+        now["frames"].as_u64(),
+        Some((a.frames.len() + b.frames.len()) as u64)
+    );
     // Time travel: the version after the first ingest holds only the first session.
     let then = python("delta_read.py", &[&table, &v1.to_string()]);
     assert_eq!(then["rows"].as_u64(), Some(n(&a)));
@@ -79,10 +109,20 @@ fn every_real_log_ingests_with_the_counts_of_the_python_readers_or_fails_clearly
     // The conformance suite is checked record by record against its own expected output below.
     let mut files = ingest::collect_inputs(std::slice::from_ref(&root));
     files.retain(|f| !f.starts_with(root.join("mcap-conformance")));
-    assert!(files.len() >= 10, "expected the real data folder at {}", root.display());
+    assert!(
+        files.len() >= 10,
+        "expected the real data folder at {}",
+        root.display()
+    );
     let dir = tempfile::tempdir().expect("tmp");
     let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
-    let reference = python("count_messages.py", &files.iter().map(|f| f.to_str().expect("utf8")).collect::<Vec<_>>());
+    let reference = python(
+        "count_messages.py",
+        &files
+            .iter()
+            .map(|f| f.to_str().expect("utf8"))
+            .collect::<Vec<_>>(),
+    );
     let mut checked = 0;
     for f in &files {
         let key = f.display().to_string();
@@ -90,7 +130,12 @@ fn every_real_log_ingests_with_the_counts_of_the_python_readers_or_fails_clearly
         let got = ingest::inspect(f, false);
         match (want.get("count"), got) {
             (Some(n), Ok(i)) => {
-                assert_eq!(Some(i.messages), n.as_i64(), "{key}: sogm {} vs python {n}", i.messages);
+                assert_eq!(
+                    Some(i.messages),
+                    n.as_i64(),
+                    "{key}: sogm {} vs python {n}",
+                    i.messages
+                );
                 checked += 1;
             }
             (None, Err(e)) => {
@@ -98,7 +143,11 @@ fn every_real_log_ingests_with_the_counts_of_the_python_readers_or_fails_clearly
                 assert!(e.to_string().contains(&key), "{e}");
             }
             (None, Ok(i)) => {
-                assert!(i.status != "clean" || i.messages == 0, "{key}: python failed ({want}) but sogm says clean with {} messages", i.messages);
+                assert!(
+                    i.status != "clean" || i.messages == 0,
+                    "{key}: python failed ({want}) but sogm says clean with {} messages",
+                    i.messages
+                );
             }
             (Some(n), Err(e)) => panic!("{key}: python reads {n} messages, sogm fails: {e}"),
         }
@@ -156,10 +205,16 @@ fn truncated_and_bit_flipped_logs_never_panic_nor_leave_partial_sessions() {
                 b[i] ^= 1 << (next() % 8);
             }
         }
-        let p = dir.path().join(format!("broken-{k}-{}.{ext}", src.file_stem().and_then(|s| s.to_str()).unwrap_or("x")));
+        let p = dir.path().join(format!(
+            "broken-{k}-{}.{ext}",
+            src.file_stem().and_then(|s| s.to_str()).unwrap_or("x")
+        ));
         std::fs::write(&p, &b).expect("write");
         let r = &ingest_files(&wh, &[p])[0];
-        assert!(["clean", "lossy", "failed"].contains(&r.status.as_str()), "{r:?}");
+        assert!(
+            ["clean", "lossy", "failed"].contains(&r.status.as_str()),
+            "{r:?}"
+        );
         if r.status == "failed" {
             assert!(r.error.is_some());
         }
@@ -168,15 +223,24 @@ fn truncated_and_bit_flipped_logs_never_panic_nor_leave_partial_sessions() {
     let sessions = wh.read(Table::Sessions, None).expect("sessions");
     let mut want = std::collections::BTreeMap::new();
     for b in &sessions {
-        let id = b.column_by_name("session_id").and_then(|c| c.as_any().downcast_ref::<StringArray>()).expect("id");
-        let n = b.column_by_name("lidar_points").and_then(|c| c.as_any().downcast_ref::<arrow::array::Int64Array>()).expect("n");
+        let id = b
+            .column_by_name("session_id")
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .expect("id");
+        let n = b
+            .column_by_name("lidar_points")
+            .and_then(|c| c.as_any().downcast_ref::<arrow::array::Int64Array>())
+            .expect("n");
         for i in 0..b.num_rows() {
             want.insert(id.value(i).to_string(), n.value(i));
         }
     }
     let mut got = std::collections::BTreeMap::new();
     for b in wh.read(Table::LidarPoints, None).unwrap_or_default() {
-        let id = b.column_by_name("session_id").and_then(|c| c.as_any().downcast_ref::<StringArray>()).expect("id");
+        let id = b
+            .column_by_name("session_id")
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .expect("id");
         for i in 0..b.num_rows() {
             *got.entry(id.value(i).to_string()).or_insert(0i64) += 1;
         }
@@ -184,7 +248,10 @@ fn truncated_and_bit_flipped_logs_never_panic_nor_leave_partial_sessions() {
     for (id, n) in &want {
         assert_eq!(got.get(id).copied().unwrap_or(0), *n, "session {id}");
     }
-    assert!(got.keys().all(|k| want.contains_key(k)), "points of an uncommitted session are visible");
+    assert!(
+        got.keys().all(|k| want.contains_key(k)),
+        "points of an uncommitted session are visible"
+    );
 }
 
 #[test]
@@ -195,16 +262,29 @@ fn mcap_conformance_messages_match_the_expected_json() {
     assert!(files.len() >= 400, "{} conformance files", files.len());
     for f in &files {
         let expect: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(f.with_extension("json")).expect("json")).expect("parse");
+            serde_json::from_str(&std::fs::read_to_string(f.with_extension("json")).expect("json"))
+                .expect("parse");
         let want: Vec<(u64, u64, u64, u64, usize)> = expect["records"]
             .as_array()
             .expect("records")
             .iter()
             .filter(|r| r["type"] == "Message")
             .map(|r| {
-                let field = |n: &str| r["fields"].as_array().and_then(|fs| fs.iter().find(|x| x[0] == n)).map(|x| x[1].clone()).expect(n);
+                let field = |n: &str| {
+                    r["fields"]
+                        .as_array()
+                        .and_then(|fs| fs.iter().find(|x| x[0] == n))
+                        .map(|x| x[1].clone())
+                        .expect(n)
+                };
                 let num = |n: &str| field(n).as_str().and_then(|s| s.parse().ok()).expect(n);
-                (num("channel_id"), num("sequence"), num("log_time"), num("publish_time"), field("data").as_array().map(|a| a.len()).unwrap_or(0))
+                (
+                    num("channel_id"),
+                    num("sequence"),
+                    num("log_time"),
+                    num("publish_time"),
+                    field("data").as_array().map(|a| a.len()).unwrap_or(0),
+                )
             })
             .collect();
         let i = ingest::inspect(f, true).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
@@ -212,7 +292,15 @@ fn mcap_conformance_messages_match_the_expected_json() {
         let got: Vec<(u64, u64, u64, u64, usize)> = i
             .message_list
             .iter()
-            .map(|m| (m.channel_id as u64, m.sequence as u64, m.log_time as u64, m.publish_time as u64, m.data_len))
+            .map(|m| {
+                (
+                    m.channel_id as u64,
+                    m.sequence as u64,
+                    m.log_time as u64,
+                    m.publish_time as u64,
+                    m.data_len,
+                )
+            })
             .collect();
         assert_eq!(got, want, "{}", f.display());
     }
@@ -224,7 +312,14 @@ fn embag_lidar_log_converted_to_ros2_mcap_gives_identical_points() {
     let src = real_data().join("embag-test/test.bag");
     let dst = dir.path().join("conv");
     let st = std::process::Command::new("rosbags-convert")
-        .args(["--src", src.to_str().expect("utf8"), "--dst", dst.to_str().expect("utf8"), "--dst-storage", "mcap"])
+        .args([
+            "--src",
+            src.to_str().expect("utf8"),
+            "--dst",
+            dst.to_str().expect("utf8"),
+            "--dst-storage",
+            "mcap",
+        ])
         .status()
         .expect("rosbags-convert (pip rosbags) must be installed");
     assert!(st.success());
@@ -235,17 +330,36 @@ fn embag_lidar_log_converted_to_ros2_mcap_gives_identical_points() {
         assert_eq!(r[0].lidar_points, 180_822);
         let mut pts = Vec::new();
         for b in wh.read(Table::LidarPoints, None).expect("read") {
-            let col = |n: &str| b.column_by_name(n).and_then(|c| c.as_any().downcast_ref::<Float32Array>().cloned()).expect(n);
+            let col = |n: &str| {
+                b.column_by_name(n)
+                    .and_then(|c| c.as_any().downcast_ref::<Float32Array>().cloned())
+                    .expect(n)
+            };
             let (x, y, z, i) = (col("x"), col("y"), col("z"), col("intensity"));
-            let f = b.column_by_name("frame").and_then(|c| c.as_any().downcast_ref::<Int32Array>().cloned()).expect("f");
+            let f = b
+                .column_by_name("frame")
+                .and_then(|c| c.as_any().downcast_ref::<Int32Array>().cloned())
+                .expect("f");
             for k in 0..b.num_rows() {
-                pts.push((f.value(k), x.value(k).to_bits(), y.value(k).to_bits(), z.value(k).to_bits(), i.value(k).to_bits()));
+                pts.push((
+                    f.value(k),
+                    x.value(k).to_bits(),
+                    y.value(k).to_bits(),
+                    z.value(k).to_bits(),
+                    i.value(k).to_bits(),
+                ));
             }
         }
         pts
     };
     let ros1 = read(src, &Warehouse::open(&dir.path().join("wh1")).expect("wh"));
-    let ros2 = read(mcap_file, &Warehouse::open(&dir.path().join("wh2")).expect("wh"));
+    let ros2 = read(
+        mcap_file,
+        &Warehouse::open(&dir.path().join("wh2")).expect("wh"),
+    );
     assert_eq!(ros1.len(), 180_822);
-    assert!(ros1 == ros2, "ROS 1 bag and its ROS 2 MCAP conversion must give identical points");
+    assert!(
+        ros1 == ros2,
+        "ROS 1 bag and its ROS 2 MCAP conversion must give identical points"
+    );
 }

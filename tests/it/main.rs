@@ -3,6 +3,7 @@
 mod annotate;
 mod ingest;
 mod pipeline;
+mod risk;
 mod sim;
 mod sogm;
 mod train;

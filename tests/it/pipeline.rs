@@ -5,13 +5,33 @@ use serde_json::Value;
 use std::path::Path;
 
 fn sogm(wh: &Path, args: &[&str]) -> Value {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm")).arg("--json").arg("--warehouse").arg(wh).args(args).output().expect("run sogm");
-    assert!(out.status.success(), "sogm {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
+        .arg("--json")
+        .arg("--warehouse")
+        .arg(wh)
+        .args(args)
+        .output()
+        .expect("run sogm");
+    assert!(
+        out.status.success(),
+        "sogm {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).expect("one JSON value on stdout")
 }
 
 fn statuses(run: &Value) -> Vec<(String, String)> {
-    run["stages"].as_array().expect("stages").iter().map(|s| (s["stage"].as_str().unwrap_or("").to_string(), s["status"].as_str().unwrap_or("").to_string())).collect()
+    run["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .map(|s| {
+            (
+                s["stage"].as_str().unwrap_or("").to_string(),
+                s["status"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect()
 }
 
 #[test]
@@ -30,16 +50,31 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     let p = pipeline.to_str().expect("utf8 path");
 
     let first = sogm(&wh, &["run", p]);
-    let all_ran: Vec<(String, String)> = ["simulate", "ingest", "annotate", "cache", "train", "eval"].iter().map(|s| (s.to_string(), "ran".to_string())).collect();
-    assert_eq!(statuses(&first), all_ran, "a fresh warehouse runs every stage");
+    let all_ran: Vec<(String, String)> =
+        ["simulate", "ingest", "annotate", "cache", "train", "eval"]
+            .iter()
+            .map(|s| (s.to_string(), "ran".to_string()))
+            .collect();
+    assert_eq!(
+        statuses(&first),
+        all_ran,
+        "a fresh warehouse runs every stage"
+    );
 
     let again = sogm(&wh, &["run", p]);
-    assert!(statuses(&again).iter().all(|(_, st)| st == "skipped"), "nothing changed, nothing reruns: {:?}", statuses(&again));
+    assert!(
+        statuses(&again).iter().all(|(_, st)| st == "skipped"),
+        "nothing changed, nothing reruns: {:?}",
+        statuses(&again)
+    );
     // A skipped stage names the run it reuses, which has the same key.
     let runs = sogm(&wh, &["runs"]);
     let runs = runs.as_array().expect("runs");
     for s in again["stages"].as_array().expect("stages") {
-        let same = runs.iter().find(|r| r["run_id"] == s["same_as"]).expect("the reused run is recorded");
+        let same = runs
+            .iter()
+            .find(|r| r["run_id"] == s["same_as"])
+            .expect("the reused run is recorded");
         assert_eq!(same["key"], s["key"]);
     }
 
@@ -48,25 +83,80 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     std::fs::create_dir_all(&inbox).expect("inbox");
     util::write_session(&util::short_config(11, 7.0), &inbox);
     let third = sogm(&wh, &["run", p, "--inbox", inbox.to_str().expect("utf8")]);
-    let ran: Vec<String> = statuses(&third).into_iter().filter(|(_, st)| st == "ran").map(|(s, _)| s).collect();
+    let ran: Vec<String> = statuses(&third)
+        .into_iter()
+        .filter(|(_, st)| st == "ran")
+        .map(|(s, _)| s)
+        .collect();
     assert_eq!(ran, ["ingest", "annotate", "cache", "train", "eval"]);
     let sessions = sogm(&wh, &["sessions"]);
     assert_eq!(sessions.as_array().map(Vec::len), Some(3));
 
     // The new model's lineage reaches back through the stages that made its data.
-    let train = third["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "train").expect("train").clone();
-    let model = train["result"]["model"].as_str().expect("model folder").to_string();
-    let eval = third["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "eval").expect("eval").clone();
-    assert_eq!(train["result"]["train"]["epochs"][0]["val_ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"], "validation after the epoch scores the model as eval does: {eval}");
-    assert!(wh.join("models").join(&model).join("lineage.json").exists(), "the model folder says where it came from");
+    let train = third["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .find(|s| s["stage"] == "train")
+        .expect("train")
+        .clone();
+    let model = train["result"]["model"]
+        .as_str()
+        .expect("model folder")
+        .to_string();
+    let eval = third["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .find(|s| s["stage"] == "eval")
+        .expect("eval")
+        .clone();
+    assert_eq!(
+        train["result"]["train"]["epochs"][0]["val_ap_tot"],
+        eval["result"]["predictors"]["model"]["ap_tot"],
+        "validation after the epoch scores the model as eval does: {eval}"
+    );
+    assert!(
+        wh.join("models").join(&model).join("lineage.json").exists(),
+        "the model folder says where it came from"
+    );
     let dot = dir.path().join("l.dot");
-    let g = sogm(&wh, &["lineage", &model, "--dot", dot.to_str().expect("utf8")]);
-    let stages: Vec<&str> = g["runs"].as_array().expect("runs").iter().filter_map(|r| r["stage"].as_str()).collect();
+    let g = sogm(
+        &wh,
+        &["lineage", &model, "--dot", dot.to_str().expect("utf8")],
+    );
+    let stages: Vec<&str> = g["runs"]
+        .as_array()
+        .expect("runs")
+        .iter()
+        .filter_map(|r| r["stage"].as_str())
+        .collect();
     for s in ["train", "cache", "annotate", "ingest"] {
-        assert!(stages.contains(&s), "lineage of the model includes {s}: {stages:?}");
+        assert!(
+            stages.contains(&s),
+            "lineage of the model includes {s}: {stages:?}"
+        );
     }
-    let labels_read = g["runs"].as_array().expect("runs").iter().find(|r| r["stage"] == "train").expect("train")["inputs"]["labels"].clone();
-    let annotate = g["runs"].as_array().expect("runs").iter().find(|r| r["stage"] == "annotate").expect("annotate");
-    assert_eq!(annotate["outputs"]["labels"], labels_read, "the annotate run in the lineage wrote the labels version training read");
-    assert!(std::fs::read_to_string(&dot).expect("dot").starts_with("digraph lineage"));
+    let labels_read = g["runs"]
+        .as_array()
+        .expect("runs")
+        .iter()
+        .find(|r| r["stage"] == "train")
+        .expect("train")["inputs"]["labels"]
+        .clone();
+    let annotate = g["runs"]
+        .as_array()
+        .expect("runs")
+        .iter()
+        .find(|r| r["stage"] == "annotate")
+        .expect("annotate");
+    assert_eq!(
+        annotate["outputs"]["labels"], labels_read,
+        "the annotate run in the lineage wrote the labels version training read"
+    );
+    assert!(
+        std::fs::read_to_string(&dot)
+            .expect("dot")
+            .starts_with("digraph lineage")
+    );
 }

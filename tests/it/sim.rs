@@ -22,15 +22,34 @@ fn python_readers_decode_every_message_and_agree_with_what_was_written() {
     for (f, (c, scan)) in clouds.iter().zip(&s.frames).enumerate() {
         assert_eq!(c["width"], scan.len() as u64);
         assert_eq!(c["height"], 1);
-        assert_eq!(c["stamp_ns"].as_i64(), Some(s.t0_ns + (f * s.frame_step) as i64 * dt));
-        let names: Vec<&str> = c["fields"].as_array().expect("f").iter().map(|x| x[0].as_str().expect("n")).collect();
+        assert_eq!(
+            c["stamp_ns"].as_i64(),
+            Some(s.t0_ns + (f * s.frame_step) as i64 * dt)
+        );
+        let names: Vec<&str> = c["fields"]
+            .as_array()
+            .expect("f")
+            .iter()
+            .map(|x| x[0].as_str().expect("n"))
+            .collect();
         assert_eq!(names, ["x", "y", "z", "intensity", "ring", "time"]);
         let sum: f64 = scan.x.iter().map(|v| *v as f64).sum();
         let py = c["sum"][0].as_f64().expect("sum");
-        assert!((sum - py).abs() <= 1e-6 * sum.abs().max(1.0), "frame {f}: {sum} vs {py}");
+        assert!(
+            (sum - py).abs() <= 1e-6 * sum.abs().max(1.0),
+            "frame {f}: {sum} vs {py}"
+        );
     }
-    let truth: Vec<u64> = v["truth"].as_array().expect("t").iter().map(|x| x.as_u64().expect("n")).collect();
-    assert_eq!(truth, s.frames.iter().map(|f| f.len() as u64).collect::<Vec<_>>());
+    let truth: Vec<u64> = v["truth"]
+        .as_array()
+        .expect("t")
+        .iter()
+        .map(|x| x.as_u64().expect("n"))
+        .collect();
+    assert_eq!(
+        truth,
+        s.frames.iter().map(|f| f.len() as u64).collect::<Vec<_>>()
+    );
 }
 
 /// Pose of the lidar in the world at physics-step position `u` (fractional).
@@ -42,7 +61,13 @@ fn lidar_at(s: &sim::Session, u: f64) -> ([f64; 2], f64) {
     let yaw = a[2] + sim::robot::wrap(b[2] - a[2]) * w;
     let p = [a[0] + (b[0] - a[0]) * w, a[1] + (b[1] - a[1]) * w];
     let m = s.lidar.mount_m;
-    ([p[0] + yaw.cos() * m[0] - yaw.sin() * m[1], p[1] + yaw.sin() * m[0] + yaw.cos() * m[1]], yaw)
+    (
+        [
+            p[0] + yaw.cos() * m[0] - yaw.sin() * m[1],
+            p[1] + yaw.sin() * m[0] + yaw.cos() * m[1],
+        ],
+        yaw,
+    )
 }
 
 #[test]
@@ -54,10 +79,14 @@ fn truth_actor_points_lie_in_their_cylinder_and_ground_points_on_the_ground() {
     let h = s.lidar.mount_m[2];
     for (f, scan) in s.frames.iter().enumerate() {
         for i in 0..scan.len() {
-            let u = (f * s.frame_step) as f64 + scan.time[i] as f64 * s.lidar.rate_hz * s.frame_step as f64;
+            let u = (f * s.frame_step) as f64
+                + scan.time[i] as f64 * s.lidar.rate_hz * s.frame_step as f64;
             let (o, yaw) = lidar_at(&s, u);
             let (x, y) = (scan.x[i] as f64, scan.y[i] as f64);
-            let w = [o[0] + yaw.cos() * x - yaw.sin() * y, o[1] + yaw.sin() * x + yaw.cos() * y];
+            let w = [
+                o[0] + yaw.cos() * x - yaw.sin() * y,
+                o[1] + yaw.sin() * x + yaw.cos() * y,
+            ];
             let z = scan.z[i] as f64 + h;
             match scan.class[i] {
                 0 => {
@@ -66,19 +95,32 @@ fn truth_actor_points_lie_in_their_cylinder_and_ground_points_on_the_ground() {
                 }
                 3 => {
                     actor_pts += 1;
-                    let k = s.actor_ids.iter().position(|id| *id == scan.object[i]).expect("actor id");
+                    let k = s
+                        .actor_ids
+                        .iter()
+                        .position(|id| *id == scan.object[i])
+                        .expect("actor id");
                     let (i0, w1) = (u.floor() as usize, u - u.floor());
-                    let (a, b) = (s.actors[i0][k].0, s.actors[(i0 + 1).min(s.actors.len() - 1)][k].0);
+                    let (a, b) = (
+                        s.actors[i0][k].0,
+                        s.actors[(i0 + 1).min(s.actors.len() - 1)][k].0,
+                    );
                     let c = [a[0] + (b[0] - a[0]) * w1, a[1] + (b[1] - a[1]) * w1];
                     let d = ((w[0] - c[0]).powi(2) + (w[1] - c[1]).powi(2)).sqrt();
-                    assert!(d < sim::crowd::ACTOR_RADIUS + 0.04, "actor point {d} m from the centre");
+                    assert!(
+                        d < sim::crowd::ACTOR_RADIUS + 0.04,
+                        "actor point {d} m from the centre"
+                    );
                     assert!(z > -0.05 && z < sim::crowd::ACTOR_HEIGHT + 0.05);
                 }
                 _ => {}
             }
         }
     }
-    assert!(actor_pts > 100, "the crowd must be seen ({actor_pts} points)");
+    assert!(
+        actor_pts > 100,
+        "the crowd must be seen ({actor_pts} points)"
+    );
     assert!(ground_pts > 10_000);
 }
 
@@ -90,32 +132,76 @@ fn same_seed_same_bytes_and_different_seeds_differ() {
     }
     let (a, pa) = write_session(&short_config(11, 1.0), &dir.path().join("a"));
     let (_, pb) = write_session(&short_config(11, 1.0), &dir.path().join("b"));
-    assert_eq!(std::fs::read(&pa).expect("a"), std::fs::read(&pb).expect("b"), "same seed must give the same bytes");
+    assert_eq!(
+        std::fs::read(&pa).expect("a"),
+        std::fs::read(&pb).expect("b"),
+        "same seed must give the same bytes"
+    );
     let cfg = short_config(12, 1.0);
     let world = World::load(&cfg.world).expect("world");
     let c = sim::simulate(&cfg, &world, 0).expect("sim");
-    let ids = |s: &sim::Session| s.layout.solids.iter().filter(|x| x.id >= 1000).map(|x| (x.id, x.foot.bound().0[0].to_bits())).collect::<Vec<_>>();
+    let ids = |s: &sim::Session| {
+        s.layout
+            .solids
+            .iter()
+            .filter(|x| x.id >= 1000)
+            .map(|x| (x.id, x.foot.bound().0[0].to_bits()))
+            .collect::<Vec<_>>()
+    };
     assert_ne!(ids(&a), ids(&c), "furniture must differ between seeds");
-    assert_ne!(a.actors[0][0].0, c.actors[0][0].0, "crowds must differ between seeds");
+    assert_ne!(
+        a.actors[0][0].0, c.actors[0][0].0,
+        "crowds must differ between seeds"
+    );
 }
 
 #[test]
 fn bad_input_is_a_clear_error_and_writes_nothing() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("out");
-    assert!("walkers".parse::<sim::Scenario>().expect_err("unknown").to_string().contains("walkers"));
-    let base = std::fs::read_to_string(crate::util::repo().join("pipelines/worlds/office.toml")).expect("world");
+    assert!(
+        "walkers"
+            .parse::<sim::Scenario>()
+            .expect_err("unknown")
+            .to_string()
+            .contains("walkers")
+    );
+    let base = std::fs::read_to_string(crate::util::repo().join("pipelines/worlds/office.toml"))
+        .expect("world");
     let cases = [
-        (base.replace("start = [-17.0, 0.0]", "start = [-20.0, 0.0]"), "robot.start"),
-        (base.replace("[-14.0, 8.0], [-1.0, 11.0]", "[-14.0, 8.0], [30.5, 11.0]"), "cannot be reached"),
-        (base.replace("bounds = [-20.0, -20.0, 20.0, 20.0]", "bounds = [-20.0, -20.0, 20.0]"), "line"),
+        (
+            base.replace("start = [-17.0, 0.0]", "start = [-20.0, 0.0]"),
+            "robot.start",
+        ),
+        (
+            base.replace("[-14.0, 8.0], [-1.0, 11.0]", "[-14.0, 8.0], [30.5, 11.0]"),
+            "cannot be reached",
+        ),
+        (
+            base.replace(
+                "bounds = [-20.0, -20.0, 20.0, 20.0]",
+                "bounds = [-20.0, -20.0, 20.0]",
+            ),
+            "line",
+        ),
     ];
     for (text, expect) in cases {
         let w = dir.path().join("w.toml");
         std::fs::write(&w, text).expect("write");
-        let cfg = sim::SimConfig { world: w.clone(), duration_s: 1.0, ..Default::default() };
-        let err = sim::run(&cfg, &out, &|_, _| {}).err().expect("must fail").to_string();
+        let cfg = sim::SimConfig {
+            world: w.clone(),
+            duration_s: 1.0,
+            ..Default::default()
+        };
+        let err = sim::run(&cfg, &out, &|_, _| {})
+            .err()
+            .expect("must fail")
+            .to_string();
         assert!(err.contains(expect) && err.contains("w.toml"), "{err}");
-        assert_eq!(std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0), 0, "nothing may be written");
+        assert_eq!(
+            std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0),
+            0,
+            "nothing may be written"
+        );
     }
 }

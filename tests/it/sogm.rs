@@ -10,16 +10,26 @@ use sogm::sogm::{self as cache, SogmConfig};
 #[test]
 fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() {
     let dir = tempfile::tempdir().expect("tmp");
-    let cfg = sogm::sim::SimConfig { actors: 25, ..short_config(21, 10.0) };
+    let cfg = sogm::sim::SimConfig {
+        actors: 25,
+        ..short_config(21, 10.0)
+    };
     let (s, wh) = annotated_warehouse(&cfg, dir.path());
     let slam = SlamConfig::default();
     let sc = SogmConfig::default();
     let first = cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
     assert_eq!(first.frames, 100);
     assert_eq!(first.frames_rebuilt, 100);
-    assert!(first.bytes_per_frame_2d < first.bytes_per_frame_raw / 10.0, "{first:?}");
+    assert!(
+        first.bytes_per_frame_2d < first.bytes_per_frame_raw / 10.0,
+        "{first:?}"
+    );
     let again = cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
-    assert_eq!((again.frames_rebuilt, again.sessions_rewritten), (0, 0), "unchanged labels rebuild nothing");
+    assert_eq!(
+        (again.frames_rebuilt, again.sessions_rewritten),
+        (0, 0),
+        "unchanged labels rebuild nothing"
+    );
 
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
     let src = SampleSource::load(&wh, &session, &slam).expect("source");
@@ -30,7 +40,10 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
     let (x0, y0, yaw0) = (s.truth[0][0], s.truth[0][1], s.truth[0][2]);
     let to_map = |p: [f64; 2]| {
         let (dx, dy) = (p[0] - x0, p[1] - y0);
-        [yaw0.cos() * dx + yaw0.sin() * dy, -yaw0.sin() * dx + yaw0.cos() * dy]
+        [
+            yaw0.cos() * dx + yaw0.sin() * dy,
+            -yaw0.sin() * dx + yaw0.cos() * dy,
+        ]
     };
     let t = ticks(&sc);
     let (mut occupied, mut near) = (0usize, 0usize);
@@ -38,15 +51,24 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
         let sample = src.sample(k, &sc, 0, &limits, false);
         for (si, &ts) in sample.stamps.iter().enumerate().step_by(5) {
             let step = ((k as f64 + ts as f64 / 0.1).round() as usize) * s.frame_step;
-            let actors: Vec<[f64; 2]> = s.actors[step.min(s.actors.len() - 1)].iter().map(|a| to_map(a.0)).collect();
+            let actors: Vec<[f64; 2]> = s.actors[step.min(s.actors.len() - 1)]
+                .iter()
+                .map(|a| to_map(a.0))
+                .collect();
             for i in 0..sample.grid {
                 for j in 0..sample.grid {
                     if sample.at(si, i, j, 2) < 0.5 {
                         continue;
                     }
                     occupied += 1;
-                    let c = [t[i] as f64 + sample.origin[0], t[j] as f64 + sample.origin[1]];
-                    let d = actors.iter().map(|a| (a[0] - c[0]).hypot(a[1] - c[1])).fold(f64::INFINITY, f64::min);
+                    let c = [
+                        t[i] as f64 + sample.origin[0],
+                        t[j] as f64 + sample.origin[1],
+                    ];
+                    let d = actors
+                        .iter()
+                        .map(|a| (a[0] - c[0]).hypot(a[1] - c[1]))
+                        .fold(f64::INFINITY, f64::min);
                     if d < 0.6 {
                         near += 1;
                     }
@@ -55,7 +77,13 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
         }
     }
     eprintln!("dynamic cells near a true actor: {near} of {occupied}");
-    assert!(occupied > 50, "some people are seen ({occupied} dynamic cells)");
+    assert!(
+        occupied > 50,
+        "some people are seen ({occupied} dynamic cells)"
+    );
     let frac = near as f64 / occupied as f64;
-    assert!(frac > 0.9, "dynamic cells within 0.6 m of a true actor position at their stamp: {frac:.3} of {occupied}");
+    assert!(
+        frac > 0.9,
+        "dynamic cells within 0.6 m of a true actor position at their stamp: {frac:.3} of {occupied}"
+    );
 }

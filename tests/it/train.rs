@@ -14,15 +14,28 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     let slam = SlamConfig::default();
     let sc = SogmConfig::default();
     cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
-    let cfg = TrainConfig { epochs: 3, steps_per_epoch: 3, batch: 2, seed: 5, ..TrainConfig::default() };
+    let cfg = TrainConfig {
+        epochs: 3,
+        steps_per_epoch: 3,
+        batch: 2,
+        seed: 5,
+        ..TrainConfig::default()
+    };
     let out = dir.path().join("model");
     let r = train::train(&wh, &slam, &sc, &cfg, &out, &|_, _, _| {}).expect("train");
     assert_eq!(r.epochs.len(), 3);
     assert!(r.epochs.iter().all(|e| e.loss.is_finite()));
-    assert!(r.epochs[2].loss < r.epochs[0].loss, "loss goes down: {:?}", r.epochs.iter().map(|e| e.loss).collect::<Vec<_>>());
+    assert!(
+        r.epochs[2].loss < r.epochs[0].loss,
+        "loss goes down: {:?}",
+        r.epochs.iter().map(|e| e.loss).collect::<Vec<_>>()
+    );
     assert!(out.join("checkpoint.safetensors").exists() && out.join("checkpoint.json").exists());
     // Resume: a longer run starts after the third epoch.
-    let more = TrainConfig { epochs: 4, ..cfg.clone() };
+    let more = TrainConfig {
+        epochs: 4,
+        ..cfg.clone()
+    };
     let r2 = train::train(&wh, &slam, &sc, &more, &out, &|_, _, _| {}).expect("resume");
     assert_eq!(r2.resumed_from_epoch, Some(3));
     assert_eq!(r2.epochs.len(), 1);
@@ -31,22 +44,76 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     let ev = sogm::eval::sogm::evaluate(&wh, &slam, &sc, Some(&out), &sessions).expect("eval");
     assert!(ev.frames > 0);
     assert!((ev.predictors["true_future"].ap_tot - 100.0).abs() < 1e-9);
-    assert!(ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite());
+    assert!(
+        ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite()
+    );
     // Same seed, fresh folder: the same first-epoch loss.
-    let again = train::train(&wh, &slam, &sc, &TrainConfig { epochs: 1, ..cfg.clone() }, &dir.path().join("again"), &|_, _, _| {}).expect("train");
-    assert!((again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0), "{} vs {}", again.epochs[0].loss, r.epochs[0].loss);
+    let again = train::train(
+        &wh,
+        &slam,
+        &sc,
+        &TrainConfig {
+            epochs: 1,
+            ..cfg.clone()
+        },
+        &dir.path().join("again"),
+        &|_, _, _| {},
+    )
+    .expect("train");
+    assert!(
+        (again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0),
+        "{} vs {}",
+        again.epochs[0].loss,
+        r.epochs[0].loss
+    );
     // Fine-tuning starts from the trained weights: its first epoch is below a fresh start's.
-    let tune = TrainConfig { epochs: 1, init_from: Some(out.clone()), ..cfg.clone() };
-    let ft = train::train(&wh, &slam, &sc, &tune, &dir.path().join("tuned"), &|_, _, _| {}).expect("fine-tune");
-    assert!(ft.epochs[0].loss < again.epochs[0].loss, "fine-tuned {} vs fresh {}", ft.epochs[0].loss, again.epochs[0].loss);
-    let missing = TrainConfig { epochs: 1, init_from: Some(dir.path().join("nothing")), ..cfg };
-    let err = train::train(&wh, &slam, &sc, &missing, &dir.path().join("x"), &|_, _, _| {}).expect_err("no parent model");
+    let tune = TrainConfig {
+        epochs: 1,
+        init_from: Some(out.clone()),
+        ..cfg.clone()
+    };
+    let ft = train::train(
+        &wh,
+        &slam,
+        &sc,
+        &tune,
+        &dir.path().join("tuned"),
+        &|_, _, _| {},
+    )
+    .expect("fine-tune");
+    assert!(
+        ft.epochs[0].loss < again.epochs[0].loss,
+        "fine-tuned {} vs fresh {}",
+        ft.epochs[0].loss,
+        again.epochs[0].loss
+    );
+    let missing = TrainConfig {
+        epochs: 1,
+        init_from: Some(dir.path().join("nothing")),
+        ..cfg
+    };
+    let err = train::train(
+        &wh,
+        &slam,
+        &sc,
+        &missing,
+        &dir.path().join("x"),
+        &|_, _, _| {},
+    )
+    .expect_err("no parent model");
     assert!(err.to_string().contains("fine-tune"), "{err}");
 }
 
 /// A simulated 6 s session annotated and cached under `sc`, as a sample source (the folder
 /// lives as long as the returned guard).
-fn sample_source(seed: u64, sc: &SogmConfig) -> (tempfile::TempDir, sogm::warehouse::Warehouse, sogm::sogm::sample::SampleSource) {
+fn sample_source(
+    seed: u64,
+    sc: &SogmConfig,
+) -> (
+    tempfile::TempDir,
+    sogm::warehouse::Warehouse,
+    sogm::sogm::sample::SampleSource,
+) {
     let dir = tempfile::tempdir().expect("tmp");
     let (_, wh) = annotated_warehouse(&short_config(seed, 6.0), dir.path());
     let slam = SlamConfig::default();
@@ -73,7 +140,10 @@ fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     let (feats, logits) = net.forward(&c);
     assert_eq!(feats.dims(), [sample.points.len(), width]);
     assert_eq!(logits.dims(), [sample.points.len(), 4]);
-    assert_eq!(Kpfcnn::project(feats, &c).dims(), [1, width, sample.grid, sample.grid]);
+    assert_eq!(
+        Kpfcnn::project(feats, &c).dims(),
+        [1, width, sample.grid, sample.grid]
+    );
     let mut optim = SgdConfig::new().init();
     let first = cross_entropy_3d(logits, &c);
     let first_v = first.clone().into_scalar::<f32>();
@@ -88,13 +158,26 @@ fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
         let grads = GradientsParams::from_grads(l.backward(), &net);
         net = optim.step(0.05, net, grads);
     }
-    assert!(last_v < first_v, "3D cross-entropy goes down on the sample: {first_v} -> {last_v}");
+    assert!(
+        last_v < first_v,
+        "3D cross-entropy goes down on the sample: {first_v} -> {last_v}"
+    );
 }
 
 /// Binary entropy averaged over a tensor: the floor BCE cannot go under with soft targets.
 fn entropy(t: &burn::tensor::Tensor<4>) -> f64 {
-    let v = t.clone().into_data().try_to_vec::<f32>().unwrap_or_default();
-    let h = |y: f64| if y <= 0.0 || y >= 1.0 { 0.0 } else { -(y * y.ln() + (1.0 - y) * (1.0 - y).ln()) };
+    let v = t
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap_or_default();
+    let h = |y: f64| {
+        if y <= 0.0 || y >= 1.0 {
+            0.0
+        } else {
+            -(y * y.ln() + (1.0 - y) * (1.0 - y).ln())
+        }
+    };
     v.iter().map(|&y| h(y as f64)).sum::<f64>() / v.len().max(1) as f64
 }
 
@@ -108,19 +191,36 @@ fn the_3d_2d_network_overfits_two_samples() {
     use sogm::model::SogmNet;
     use sogm::model::kpfcnn::CloudTensors;
     // A 3 m crop keeps each step short; the network and losses are the full ones.
-    let sc = SogmConfig { in_radius_m: 3.0, ..SogmConfig::default() };
+    let sc = SogmConfig {
+        in_radius_m: 3.0,
+        ..SogmConfig::default()
+    };
     let (_dir, wh, src) = sample_source(51, &sc);
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
     let valid = src.valid(&sc);
-    let samples: Vec<_> = [valid[0], valid[valid.len() / 2]].iter().map(|&k| src.sample(k, &sc, 0, &limits, false)).collect();
-    let cfg = TrainConfig { mask: train::Mask::None, ..TrainConfig::default() };
-    assert_eq!(cfg.model, sogm::model::ModelConfig::preset("2-2-1", "cpu").expect("preset"));
+    let samples: Vec<_> = [valid[0], valid[valid.len() / 2]]
+        .iter()
+        .map(|&k| src.sample(k, &sc, 0, &limits, false))
+        .collect();
+    let cfg = TrainConfig {
+        mask: train::Mask::None,
+        ..TrainConfig::default()
+    };
+    assert_eq!(
+        cfg.model,
+        sogm::model::ModelConfig::preset("2-2-1", "cpu").expect("preset")
+    );
     let device = burn::tensor::Device::default().autodiff();
     device.seed(7);
     let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
     let b = train::batch(&samples, &device);
-    let clouds: Vec<CloudTensors> = samples.iter().map(|s| CloudTensors::new(s, &device)).collect();
-    let floor = entropy(&b.gt0) + entropy(&b.merged) + cfg.prop_weight * b.future.iter().map(entropy).sum::<f64>() / b.future.len() as f64;
+    let clouds: Vec<CloudTensors> = samples
+        .iter()
+        .map(|s| CloudTensors::new(s, &device))
+        .collect();
+    let floor = entropy(&b.gt0)
+        + entropy(&b.merged)
+        + cfg.prop_weight * b.future.iter().map(entropy).sum::<f64>() / b.future.len() as f64;
     let mut optim = AdamConfig::new().init();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
     let mut excess = Vec::new();
@@ -134,6 +234,13 @@ fn the_3d_2d_network_overfits_two_samples() {
         net = optim.step(2e-3, net, grads);
     }
     let (first, last) = (excess[0], excess[excess.len() - 1]);
-    eprintln!("overfit: loss above its floor {floor:.4}: {first:.4} -> {last:.4} in {} steps", excess.len());
-    assert!(first > 0.0 && last <= 0.1 * first, "loss above its floor {floor:.3}: {first:.3} -> {last:.3} in {} steps", excess.len());
+    eprintln!(
+        "overfit: loss above its floor {floor:.4}: {first:.4} -> {last:.4} in {} steps",
+        excess.len()
+    );
+    assert!(
+        first > 0.0 && last <= 0.1 * first,
+        "loss above its floor {floor:.3}: {first:.3} -> {last:.3} in {} steps",
+        excess.len()
+    );
 }

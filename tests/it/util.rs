@@ -36,7 +36,11 @@ pub fn python(script: &str, args: &[&str]) -> serde_json::Value {
         .args(args)
         .output()
         .expect("python3 must be installed (.ci/run installs tests/python/requirements.txt)");
-    assert!(out.status.success(), "{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{script} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).expect("json from python")
 }
 
@@ -46,11 +50,20 @@ pub fn real_data() -> PathBuf {
 
 /// Simulates one session, ingests it (checking it is clean) and annotates it into a warehouse
 /// under `dir`.
-pub fn annotated_warehouse(cfg: &SimConfig, dir: &Path) -> (sim::Session, sogm::warehouse::Warehouse) {
+pub fn annotated_warehouse(
+    cfg: &SimConfig,
+    dir: &Path,
+) -> (sim::Session, sogm::warehouse::Warehouse) {
     let (s, log) = write_session(cfg, dir);
     let wh = sogm::warehouse::Warehouse::open(&dir.join("wh")).expect("warehouse");
     let r = sogm::ingest::ingest(&wh, &[log], &sogm::ingest::IngestOptions::default(), &|| {});
     assert_eq!(r[0].status, "clean", "{r:?}");
-    sogm::annotate::annotate(&wh, &sogm::slam::SlamConfig::default(), &sogm::annotate::AnnotateConfig::default(), &|_, _, _| {}).expect("annotate");
+    sogm::annotate::annotate(
+        &wh,
+        &sogm::slam::SlamConfig::default(),
+        &sogm::annotate::AnnotateConfig::default(),
+        &|_, _, _| {},
+    )
+    .expect("annotate");
     (s, wh)
 }

@@ -1,0 +1,433 @@
+//! `sogm risk` and `sogm bench srm`.
+
+use super::{Ctx, Outcome, emit};
+use crate::pipeline::Pipeline;
+use crate::risk::{RiskBuilder, Sogm};
+use crate::sogm;
+use crate::warehouse::Warehouse;
+use std::path::PathBuf;
+
+/// Example: `sogm risk --model warehouse/models/<id> --frame 120 --out risk.png --store`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Checkpoint folder of `sogm train --out`; without it, the risk of the true future.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Session id or prefix (the last annotated session by default).
+    #[arg(long)]
+    session: Option<String>,
+    /// Lidar frame index (the middle frame with a full horizon by default).
+    #[arg(long)]
+    frame: Option<i32>,
+    /// PNG of layers 0, 10, 20 and 30 (t0, +1 s, +2 s, +3 s) side by side.
+    #[arg(long, default_value = "risk.png")]
+    out: PathBuf,
+    /// Also store the map in the `risk_maps` table.
+    #[arg(long)]
+    store: bool,
+}
+
+pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
+    let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let (slam, sc) = (p.slam, p.sogm);
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let sessions = crate::annotate::annotated_sessions(&wh)?;
+    let session = match &a.session {
+        Some(pre) => sessions
+            .iter()
+            .find(|s| s.starts_with(pre.as_str()))
+            .cloned()
+            .ok_or_else(|| {
+                anyhow::anyhow!("no annotated session starts with {pre:?} (see `sogm sessions`)")
+            })?,
+        None => sessions.last().cloned().ok_or_else(|| {
+            anyhow::anyhow!(
+                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
+                ctx.warehouse.display()
+            )
+        })?,
+    };
+    let src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
+    let valid = src.valid(&sc);
+    let k = match a.frame {
+        Some(f) => *valid
+            .iter()
+            .find(|&&k| src.frames[k].frame == f)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "frame {f} has no full {} s horizon in session {session}",
+                    sc.horizon_s
+                )
+            })?,
+        None => *valid
+            .get(valid.len() / 2)
+            .ok_or_else(|| anyhow::anyhow!("session {session} has no frame with a full horizon"))?,
+    };
+    let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
+    let sample = src.sample(k, &sc, 0, &limits, false);
+    let stamp = src.frames[k].stamp_ns;
+    let (sogm, source) = match &a.model {
+        Some(dir) => {
+            let net = crate::eval::sogm::Predictor::load(dir, &sc)?;
+            let id = blake3::hash(&std::fs::read(dir.join("checkpoint.safetensors"))?).to_hex()
+                [..16]
+                .to_string();
+            (
+                Sogm::predicted(&sample, &sc, stamp, net.predict(&sample, sc.n_2d_layers)),
+                id,
+            )
+        }
+        None => (Sogm::truth(&sample, &sc, stamp), "true_future".to_string()),
+    };
+    let builder = RiskBuilder::new(&p.risk, sc.dl_2d_m)?;
+    let t = std::time::Instant::now();
+    let m = builder.compute(&sogm)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let shown: Vec<usize> = [0, 10, 20, 30]
+        .into_iter()
+        .filter(|&l| l < m.layers)
+        .collect();
+    m.write_png(&a.out, &shown)?;
+    let stored = if a.store {
+        Some(crate::risk::store(
+            &wh,
+            &session,
+            sample.frame,
+            stamp,
+            &source,
+            &m,
+        )?)
+    } else {
+        None
+    };
+    let occupied = |l: usize| {
+        m.dynamic_risk[l * m.grid * m.grid..(l + 1) * m.grid * m.grid]
+            .iter()
+            .filter(|&&v| v > 0.5)
+            .count()
+    };
+    let v = serde_json::json!({
+        "session": session, "frame": sample.frame, "source": source, "layers": m.layers, "grid": m.grid,
+        "ms_per_srm": ms, "png": a.out, "png_layers": shown,
+        "dynamic_cells_above_half": (0..m.layers).map(occupied).collect::<Vec<_>>(),
+        "rows_stored": stored.map(|s| s.0), "risk_maps_version": stored.map(|s| s.1),
+    });
+    emit(ctx, &v, || {
+        let st = stored.map_or(String::new(), |(n, ver)| {
+            format!("; {n} rows in risk_maps version {ver}")
+        });
+        format!(
+            "risk of {source} at frame {} of {}: {} layers in {ms:.2} ms, {} (layers {shown:?}){st}",
+            sample.frame,
+            &session[..8.min(session.len())],
+            m.layers,
+            a.out.display()
+        )
+    });
+    Ok(Outcome::Ok)
+}
+
+/// Example: `sogm bench srm --frames 20`
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Ground-truth SOGMs of this many frames of the first annotated session (when the
+    /// warehouse has one), besides the synthetic ones.
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Repetitions per input (the median is reported).
+    #[arg(long, default_value_t = 20)]
+    reps: usize,
+}
+
+/// Milliseconds per SRM of a 31 x 95 x 95 x 3 SOGM on one thread, for inputs of three
+/// densities: the ground truth of real frames, a synthetic crowd of 20 people with a spread
+/// like a prediction's, and the dense worst case where every cell is above the hysteresis.
+pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
+    use rand::{Rng, SeedableRng};
+    let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let sc = p.sogm;
+    let builder = RiskBuilder::new(&p.risk, sc.dl_2d_m)?;
+    let g = sogm::sample::ticks(&sc).len();
+    let layers = sc.n_2d_layers + 1;
+    let cells = g * g;
+    let mk = |data: Vec<f32>| Sogm {
+        layers,
+        grid: g,
+        dl_m: sc.dl_2d_m,
+        dt_s: sc.horizon_s / sc.n_2d_layers as f32,
+        corner: [0.0, 0.0],
+        t0: 0.0,
+        data,
+    };
+    let mut inputs: Vec<(String, Vec<Sogm>)> = Vec::new();
+    // Ground truth of a real warehouse, when there is one.
+    if let Ok(wh) = Warehouse::open(&ctx.warehouse) {
+        if let Some(s) = crate::annotate::annotated_sessions(&wh)
+            .ok()
+            .and_then(|v| v.into_iter().next())
+        {
+            let src = crate::sogm::sample::SampleSource::load(&wh, &s, &p.slam)?;
+            let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
+            let valid = src.valid(&sc);
+            let step = (valid.len() / a.frames.max(1)).max(1);
+            let v: Vec<Sogm> = valid
+                .iter()
+                .step_by(step)
+                .take(a.frames)
+                .map(|&k| Sogm::truth(&src.sample(k, &sc, 0, &limits, false), &sc, 0))
+                .collect();
+            if !v.is_empty() {
+                inputs.push((
+                    format!("ground truth, {} frames of session {}", v.len(), &s[..8]),
+                    v,
+                ));
+            }
+        }
+    }
+    // A synthetic prediction: walls on the border, 20 people whose probability spreads over
+    // a disk growing from 0.3 m to 1.5 m across the horizon (a banana-free stand-in for the
+    // network's blur).
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut crowd = vec![0f32; layers * 3 * cells];
+    let people: Vec<[f32; 4]> = (0..20)
+        .map(|_| {
+            [
+                rng.random_range(0.0..g as f32),
+                rng.random_range(0.0..g as f32),
+                rng.random_range(-8.0..8.0),
+                rng.random_range(-8.0..8.0),
+            ]
+        })
+        .collect();
+    for i in 0..g {
+        for j in [0, 1, g - 2, g - 1] {
+            crowd[i * g + j] = 0.9;
+            crowd[j * g + i] = 0.9;
+        }
+    }
+    for l in 0..layers {
+        let tt = l as f32 / (layers - 1) as f32;
+        let r = (0.3 + 1.2 * tt) / sc.dl_2d_m;
+        for pp in &people {
+            let (cx, cy) = (pp[0] + pp[2] * tt, pp[1] + pp[3] * tt);
+            for i in (cx - r).floor().max(0.0) as usize..((cx + r).ceil() as usize).min(g) {
+                for j in (cy - r).floor().max(0.0) as usize..((cy + r).ceil() as usize).min(g) {
+                    let d = ((i as f32 - cx).powi(2) + (j as f32 - cy).powi(2)).sqrt() / r;
+                    if d < 1.0 {
+                        let c = &mut crowd[(l * 3 + 2) * cells + i * g + j];
+                        *c = c.max(0.8 * (1.0 - d) / (1.0 + 2.0 * tt));
+                    }
+                }
+            }
+        }
+    }
+    inputs.push((
+        "synthetic prediction, 20 people spreading to 1.5 m".into(),
+        vec![mk(crowd)],
+    ));
+    inputs.push((
+        "dense worst case (every cell at 0.5)".into(),
+        vec![mk(vec![0.5; layers * 3 * cells])],
+    ));
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let mut rows = Vec::new();
+    for (name, sogms) in &inputs {
+        let (ms, nonzero) = pool.install(|| -> anyhow::Result<(f64, f64)> {
+            let mut per = Vec::new();
+            for _ in 0..a.reps.max(1) {
+                let t = std::time::Instant::now();
+                for s in sogms {
+                    std::hint::black_box(builder.compute(s)?);
+                }
+                per.push(t.elapsed().as_secs_f64() * 1e3 / sogms.len() as f64);
+            }
+            per.sort_by(f64::total_cmp);
+            let values: usize = sogms.iter().map(|s| s.data.len()).sum();
+            let active: usize = sogms
+                .iter()
+                .map(|s| s.data.iter().filter(|&&v| v > p.risk.hysteresis[0]).count())
+                .sum();
+            Ok((per[per.len() / 2], active as f64 / values.max(1) as f64))
+        })?;
+        rows.push(
+            serde_json::json!({ "input": name, "ms_per_srm": ms, "active_fraction": nonzero }),
+        );
+    }
+    let first = rows.first().and_then(|r| r["ms_per_srm"].as_f64());
+    let v = serde_json::json!({ "ms_per_srm": first, "grid": [layers, g, g, 3], "radius_m": p.risk.radius_m, "p": p.risk.p, "threads": 1, "rows": rows });
+    emit(ctx, &v, || {
+        let mut s = format!(
+            "SRM of a {layers} x {g} x {g} x 3 SOGM, one thread, d0 {} m, p {} (median of {} reps; goal at most 3 ms)\n| input | cells above the hysteresis | ms per SRM |\n|---|---|---|\n",
+            p.risk.radius_m, p.risk.p, a.reps
+        );
+        for r in &rows {
+            s.push_str(&format!(
+                "| {} | {:.1}% | {:.2} |\n",
+                r["input"].as_str().unwrap_or(""),
+                100.0 * r["active_fraction"].as_f64().unwrap_or(0.0),
+                r["ms_per_srm"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+        s
+    });
+    Ok(Outcome::Ok)
+}
+
+/// Example: `sogm navigate --model warehouse/models/<id> --episodes 2 --delay-ms 100`
+#[derive(clap::Args, Debug)]
+pub struct NavigateArgs {
+    /// Pipeline file: [sogm] and [risk] describe the maps, [navigate] the episodes.
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Checkpoint folder for the SOGM planner (without it that planner is left out).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Episodes per behaviour (overrides [navigate] episodes).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Behaviours to run: bouncer, wanderer, flow (all by default).
+    #[arg(long, value_delimiter = ',')]
+    behaviours: Vec<String>,
+    /// Planners to compare: static, constant_velocity, sogm, oracle (all by default).
+    #[arg(long, value_delimiter = ',')]
+    planners: Vec<String>,
+    /// Fixed prediction delay in milliseconds (default: each prediction's measured time).
+    #[arg(long)]
+    delay_ms: Option<f64>,
+    /// People per episode.
+    #[arg(long)]
+    actors: Option<usize>,
+    /// Episode time limit in seconds.
+    #[arg(long)]
+    max_time: Option<f64>,
+}
+
+pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
+    use crate::risk::navigate::{Predictor, episode, table};
+    use crate::sim::crowd::Behaviour;
+    let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let mut cfg = p.navigate.clone();
+    if let Some(e) = a.episodes {
+        cfg.episodes = e;
+    }
+    if let Some(d) = a.delay_ms {
+        cfg.prediction_delay_s = Some(d / 1e3);
+    }
+    if let Some(n) = a.actors {
+        cfg.actors = n;
+    }
+    if let Some(t) = a.max_time {
+        cfg.max_time_s = t;
+    }
+    let world = crate::sim::world::World::load(&cfg.world)?;
+    let behaviours: Vec<Behaviour> = if a.behaviours.is_empty() {
+        vec![Behaviour::Bouncer, Behaviour::Wanderer, Behaviour::Flow]
+    } else {
+        a.behaviours
+            .iter()
+            .map(|b| match b.as_str() {
+                "bouncer" | "bounce" => Ok(Behaviour::Bouncer),
+                "wanderer" | "wander" => Ok(Behaviour::Wanderer),
+                "flow" => Ok(Behaviour::Flow),
+                other => Err(anyhow::anyhow!(
+                    "--behaviours takes bouncer, wanderer and flow (got {other:?})"
+                )),
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    let wanted: Vec<String> = if a.planners.is_empty() {
+        ["static", "constant_velocity", "sogm", "oracle"]
+            .map(String::from)
+            .to_vec()
+    } else {
+        a.planners.clone()
+    };
+    for w in &wanted {
+        anyhow::ensure!(
+            ["static", "constant_velocity", "sogm", "oracle"].contains(&w.as_str()),
+            "--planners takes static, constant_velocity, sogm and oracle (got {w:?})"
+        );
+    }
+    // The network, and the KPConv neighbour limits of the warehouse it was trained on.
+    let net = match &a.model {
+        Some(dir) => {
+            let net = crate::eval::sogm::Predictor::load(dir, &p.sogm)?;
+            let wh = Warehouse::open(&ctx.warehouse)?;
+            let first = crate::annotate::annotated_sessions(&wh)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("the SOGM planner needs the warehouse the model was trained on (--warehouse): it has no annotated session"))?;
+            let src = crate::sogm::sample::SampleSource::load(&wh, &first, &p.slam)?;
+            let limits = sogm::neighbour_limits(&wh, &src, &p.sogm)?;
+            Some((net, limits))
+        }
+        None => None,
+    };
+    if wanted.iter().any(|w| w == "sogm") && net.is_none() {
+        eprintln!("navigate: no --model, so the sogm planner is left out");
+    }
+    let mut predictors: Vec<Predictor> = Vec::new();
+    for w in &wanted {
+        match w.as_str() {
+            "static" => predictors.push(Predictor::Static),
+            "constant_velocity" => predictors.push(Predictor::ConstantVelocity),
+            "oracle" => predictors.push(Predictor::Oracle),
+            _ => {
+                if let Some((n, l)) = &net {
+                    predictors.push(Predictor::Sogm(n, l));
+                }
+            }
+        }
+    }
+    let jobs: Vec<(Behaviour, u64, usize)> = behaviours
+        .iter()
+        .enumerate()
+        .flat_map(|(bi, &b)| {
+            (0..cfg.episodes)
+                .flat_map(move |e| (0..4).map(move |pi| (b, cfg.seed + (bi * 1000 + e) as u64, pi)))
+        })
+        .collect();
+    let jobs: Vec<(Behaviour, u64, usize)> = jobs
+        .into_iter()
+        .filter(|j| j.2 < predictors.len())
+        .collect();
+    let pb = super::bar(jobs.len() as u64, "navigate");
+    // Episodes run in parallel; each is deterministic on its own (with --delay-ms).
+    use rayon::prelude::*;
+    let episodes: Vec<crate::risk::navigate::Episode> = jobs
+        .par_iter()
+        .map(|&(b, seed, pi)| {
+            let r = episode(&world, b, seed, &predictors[pi], &cfg, &p.sogm, &p.risk);
+            pb.inc(1);
+            r
+        })
+        .collect::<Result<_, _>>()?;
+    pb.finish_and_clear();
+    let rows = table(&episodes);
+    let v = serde_json::json!({ "rows": rows, "episodes": episodes, "delay_s": cfg.prediction_delay_s, "actors": cfg.actors });
+    emit(ctx, &v, || {
+        let mut s = String::from(
+            "| planner | behaviour | episodes | collision rate | collisions / ep | near misses / ep | min distance (m) | reached | time to goal (s) | path (m) | ms / prediction |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        );
+        for r in &rows {
+            s.push_str(&format!(
+                "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |\n",
+                r.planner,
+                r.behaviour,
+                r.episodes,
+                r.collision_rate,
+                r.collisions_per_episode,
+                r.near_misses_per_episode,
+                r.mean_min_distance_m,
+                r.success_rate,
+                r.mean_time_to_goal_s
+                    .map_or("-".into(), |t| format!("{t:.1}")),
+                r.mean_path_length_m,
+                r.mean_prediction_ms
+            ));
+        }
+        s
+    });
+    Ok(Outcome::Ok)
+}

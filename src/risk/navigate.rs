@@ -1,0 +1,530 @@
+//! Closed-loop risk-aware navigation in the simulator (`sogm navigate`): the evaluation the
+//! paper leaves to future work.
+//!
+//! Each episode puts the robot at the world's start with a goal among its tour waypoints and
+//! a crowd of one behaviour, on a seed no training session uses. Every 0.1 s the robot takes a
+//! lidar sweep, a predictor turns what it has seen into a SOGM around the robot, the SOGM
+//! becomes a risk map (`risk::RiskBuilder`) and the planner (`risk::planner`) picks the next
+//! control on the latest map available, so a prediction made from the sweep at t is used from
+//! t + delay on (the delay is measured, or fixed for reproducible runs).
+//!
+//! The static part of every map is the same for every predictor (the current sweep's walls and
+//! furniture, from the simulator's point classes), so the planners differ only in how they
+//! foresee people:
+//! - `static`: people stay where the sweep saw them (the t = 0 map repeated);
+//! - `constant_velocity`: the sweep's person points move with the velocity from the previous
+//!   sweep (as the evaluation baseline, `eval::sogm`);
+//! - `sogm`: a trained network on the last three sweeps;
+//! - `oracle`: the people's true future (a copy of the crowd run ahead with the robot held in
+//!   place), the upper bound.
+
+use super::planner::{Base, Planner, PlannerConfig};
+use super::{RiskBuilder, RiskConfig, RiskMap, Sogm};
+use crate::sim::crowd::{ACTOR_RADIUS, Behaviour, Crowd};
+use crate::sim::grid::Grid;
+use crate::sim::lidar::{LidarSpec, Scanner};
+use crate::sim::robot::ROBOT_RADIUS;
+use crate::sim::world::World;
+use crate::sogm::SogmConfig;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// `[navigate]` settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NavigateConfig {
+    pub world: std::path::PathBuf,
+    /// Episodes per behaviour.
+    pub episodes: usize,
+    pub actors: usize,
+    /// An episode that has not reached its goal by then counts as a failure.
+    pub max_time_s: f64,
+    /// First episode seed; training sessions use small seeds, so these are held out.
+    pub seed: u64,
+    /// Seconds from a sweep to its prediction's use; `None` measures the predictor's wall time.
+    pub prediction_delay_s: Option<f64>,
+    /// A person closer than this (surface to surface) is a near miss.
+    pub near_miss_m: f64,
+    pub planner: PlannerConfig,
+}
+
+impl Default for NavigateConfig {
+    fn default() -> Self {
+        NavigateConfig {
+            world: "pipelines/worlds/office.toml".into(),
+            episodes: 2,
+            actors: 30,
+            max_time_s: 40.0,
+            seed: 10_000,
+            prediction_delay_s: None,
+            near_miss_m: 0.5,
+            planner: PlannerConfig::default(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum NavigateError {
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    #[error("episode seed {seed}: {msg}")]
+    Episode { seed: u64, msg: String },
+    #[error(transparent)]
+    Risk(#[from] super::RiskError),
+}
+
+/// How a planner foresees people.
+pub enum Predictor<'a> {
+    Static,
+    ConstantVelocity,
+    /// A trained network, with the KPConv neighbour limits of its warehouse.
+    Sogm(
+        &'a crate::eval::sogm::Predictor,
+        &'a crate::sogm::pyramid::Limits,
+    ),
+    Oracle,
+}
+
+impl Predictor<'_> {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Predictor::Static => "static",
+            Predictor::ConstantVelocity => "constant_velocity",
+            Predictor::Sogm(..) => "sogm",
+            Predictor::Oracle => "oracle",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Episode {
+    pub planner: String,
+    pub behaviour: String,
+    pub seed: u64,
+    pub reached: bool,
+    pub time_s: f64,
+    pub path_length_m: f64,
+    /// Contacts (a person's body touching the robot's), counted once per approach.
+    pub collisions: usize,
+    pub near_misses: usize,
+    /// Smallest surface-to-surface distance to any person.
+    pub min_distance_m: f64,
+    pub predictions: usize,
+    pub mean_prediction_ms: f64,
+}
+
+/// One sweep as the network's sample builder wants it (map frame, labels from the simulator's
+/// classes) plus its 2D flattening and its person points.
+struct Sweep {
+    frame: crate::sogm::LabelledFrame,
+    flat: crate::sogm::Frame2d,
+    people: Vec<[f32; 2]>,
+    statics: Vec<([f32; 2], usize)>,
+}
+
+fn sweep(
+    scanner: &Scanner,
+    layout: &crate::sim::world::Layout,
+    base: &Base,
+    crowd: &Crowd,
+    k: i32,
+    now: f64,
+    sc: &SogmConfig,
+    rng: &mut ChaCha8Rng,
+) -> Sweep {
+    let spec = scanner.spec();
+    let [x, y, yaw] = base.pose;
+    let (sy, cy) = yaw.sin_cos();
+    let origin = [
+        x + cy * spec.mount_m[0] - sy * spec.mount_m[1],
+        y + sy * spec.mount_m[0] + cy * spec.mount_m[1],
+    ];
+    let people: Vec<([f64; 2], u32)> = crowd.actors.iter().map(|a| (a.pos, a.id)).collect();
+    // The robot is held still for the sweep: its 0.1 s motion blur is not what is studied here.
+    let scan = scanner.sweep(
+        layout,
+        |_, buf| {
+            buf.extend_from_slice(&people);
+            (origin, yaw)
+        },
+        rng,
+    );
+    let h = spec.mount_m[2];
+    let mut pts = Vec::with_capacity(scan.len());
+    let mut labels = Vec::with_capacity(scan.len());
+    let (mut ppl, mut statics) = (Vec::new(), Vec::new());
+    for i in 0..scan.len() {
+        let (px, py) = (scan.x[i] as f64, scan.y[i] as f64);
+        let p = [
+            (origin[0] + cy * px - sy * py) as f32,
+            (origin[1] + sy * px + cy * py) as f32,
+            (scan.z[i] as f64 + h) as f32,
+        ];
+        let label = match scan.class[i] {
+            0 => crate::annotate::labels::GROUND,
+            1 | 2 => crate::annotate::labels::PERMANENT,
+            4 => crate::annotate::labels::MOVABLE,
+            3 => crate::annotate::labels::DYNAMIC,
+            _ => crate::annotate::labels::UNCERTAIN,
+        };
+        if p[2] > sc.ground_clearance_m {
+            match label {
+                crate::annotate::labels::DYNAMIC => ppl.push([p[0], p[1]]),
+                crate::annotate::labels::PERMANENT => statics.push(([p[0], p[1]], 0)),
+                crate::annotate::labels::MOVABLE => statics.push(([p[0], p[1]], 1)),
+                _ => {}
+            }
+        }
+        pts.push(p);
+        labels.push(label);
+    }
+    let pose = nalgebra::Isometry3::new(
+        nalgebra::Vector3::new(origin[0], origin[1], h),
+        nalgebra::Vector3::new(0.0, 0.0, yaw),
+    );
+    let frame = crate::sogm::LabelledFrame {
+        frame: k,
+        stamp_ns: (now * 1e9).round() as i64,
+        pose,
+        pts,
+        labels,
+    };
+    let flat = crate::sogm::flatten(&frame, Some([0.0, 0.0, 1.0, 0.0]), sc);
+    Sweep {
+        frame,
+        flat,
+        people: ppl,
+        statics,
+    }
+}
+
+/// The SOGM grid around a point (axis-aligned, the evaluation samples' layout).
+fn empty_sogm(centre: [f64; 2], t0: f64, sc: &SogmConfig) -> Sogm {
+    let ticks = crate::sogm::sample::ticks(sc);
+    let g = ticks.len();
+    let first = ticks.first().copied().unwrap_or(0.0) as f64;
+    let layers = sc.n_2d_layers + 1;
+    Sogm {
+        layers,
+        grid: g,
+        dl_m: sc.dl_2d_m,
+        dt_s: sc.horizon_s / sc.n_2d_layers as f32,
+        corner: [centre[0] + first, centre[1] + first],
+        t0,
+        data: vec![0.0; layers * 3 * g * g],
+    }
+}
+
+impl Sogm {
+    fn splat(&mut self, layer: usize, channel: usize, p: [f64; 2], radius: f64, value: f32) {
+        let (g, dl) = (self.grid as isize, self.dl_m as f64);
+        let (u, v) = ((p[0] - self.corner[0]) / dl, (p[1] - self.corner[1]) / dl);
+        let r = (radius / dl).ceil() as isize + 1;
+        let (iu, iv) = (u.round() as isize, v.round() as isize);
+        for i in (iu - r).max(0)..(iu + r + 1).min(g) {
+            for j in (iv - r).max(0)..(iv + r + 1).min(g) {
+                let d2 = (i as f64 - u).powi(2) + (j as f64 - v).powi(2);
+                if d2 * dl * dl <= radius * radius {
+                    let c = &mut self.data
+                        [((layer * 3 + channel) * self.grid + i as usize) * self.grid + j as usize];
+                    *c = c.max(value);
+                }
+            }
+        }
+    }
+}
+
+/// Runs one episode with one predictor.
+#[allow(clippy::too_many_arguments)]
+pub fn episode(
+    world: &World,
+    behaviour: Behaviour,
+    seed: u64,
+    predictor: &Predictor,
+    cfg: &NavigateConfig,
+    sc: &SogmConfig,
+    risk_cfg: &RiskConfig,
+) -> Result<Episode, NavigateError> {
+    let ep_err = |msg: String| NavigateError::Episode { seed, msg };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let fill: f64 = rng.random_range(0.1..0.9);
+    let layout = world.layout(fill, &mut rng);
+    let grid = Grid::new(&layout, world.bounds, 0.1);
+    let start = [world.start[0], world.start[1]];
+    // The goal: a tour waypoint 8 to 20 m away (a walk of about half a minute), drawn by the seed.
+    let far: Vec<[f64; 2]> = world
+        .tour
+        .iter()
+        .copied()
+        .filter(|w| {
+            (8.0..=20.0).contains(&((w[0] - start[0]).powi(2) + (w[1] - start[1]).powi(2)).sqrt())
+        })
+        .collect();
+    let choices = if far.is_empty() {
+        world.tour.clone()
+    } else {
+        far
+    };
+    let goal = *choices
+        .get(rng.random_range(0..choices.len().max(1)))
+        .ok_or_else(|| ep_err("the world has no tour waypoint to use as a goal".into()))?;
+    let planner = Planner::new(&cfg.planner, &grid, goal, start).ok_or_else(|| {
+        ep_err(format!(
+            "goal ({:.1}, {:.1}) cannot be reached from the start",
+            goal[0], goal[1]
+        ))
+    })?;
+    let mut crowd = Crowd::spawn(
+        &vec![behaviour; cfg.actors],
+        &layout,
+        &grid,
+        &world.goals,
+        world.bounds,
+        start,
+        &mut rng,
+    )?;
+    // The lidar has its own generator, so its noise never shifts the crowd's.
+    let mut lidar_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_11DA);
+    let scanner = Scanner::new(LidarSpec::default());
+    let builder = RiskBuilder::new(risk_cfg, sc.dl_2d_m)?;
+    let mut base = Base {
+        pose: world.start,
+        v: 0.0,
+        w: 0.0,
+    };
+    let step_s = 0.02;
+    let replan_every = 5;
+    let (mut history, mut flats): (Vec<crate::sogm::LabelledFrame>, Vec<crate::sogm::Frame2d>) =
+        (Vec::new(), Vec::new());
+    let mut prev_people: Option<(Vec<[f32; 2]>, f64)> = None;
+    let mut maps: Vec<(f64, RiskMap)> = Vec::new();
+    let mut current: Option<RiskMap> = None;
+    let mut plan = planner.plan(&base, 0.0, None);
+    let (mut collisions, mut near, mut min_d, mut path, mut predictions, mut pred_ms) =
+        (0usize, 0usize, f64::INFINITY, 0.0, 0usize, 0.0);
+    let mut touching = vec![false; crowd.actors.len()];
+    let mut close = vec![false; crowd.actors.len()];
+    let steps = (cfg.max_time_s / step_s).round() as usize;
+    let mut reached_at = None;
+    for k in 0..steps {
+        let now = k as f64 * step_s;
+        if k % replan_every == 0 {
+            let mut sw = sweep(
+                &scanner,
+                &layout,
+                &base,
+                &crowd,
+                (k / replan_every) as i32,
+                now,
+                sc,
+                &mut lidar_rng,
+            );
+            let t = std::time::Instant::now();
+            let centre = [
+                sw.frame.pose.translation.vector[0],
+                sw.frame.pose.translation.vector[1],
+            ];
+            let (people, statics) = (sw.people.clone(), std::mem::take(&mut sw.statics));
+            let mut sogm = empty_sogm(centre, now, sc);
+            // A point counts in the cells whose centre is within dl/√2 (the SOGM's rule).
+            let member = sc.dl_2d_m as f64 / std::f64::consts::SQRT_2;
+            for &(p, c) in &statics {
+                sogm.splat(0, c, [p[0] as f64, p[1] as f64], member, 1.0);
+            }
+            let layers = sogm.layers;
+            match predictor {
+                Predictor::Static => {
+                    for p in &people {
+                        for l in 0..layers {
+                            sogm.splat(l, 2, [p[0] as f64, p[1] as f64], member, 1.0);
+                        }
+                    }
+                }
+                Predictor::ConstantVelocity => {
+                    let tree = prev_people.as_ref().map(|(pp, _)| {
+                        pp.iter()
+                            .map(|p| [p[0], p[1], 0.0])
+                            .collect::<Vec<[f32; 3]>>()
+                    });
+                    let grid_nn = tree.as_ref().map(|t| crate::slam::map::Grid::build(0.4, t));
+                    for p in &people {
+                        let vel = match (&prev_people, &tree, &grid_nn) {
+                            (Some((_, t_prev)), Some(tree), Some(gnn)) => {
+                                match gnn.nearest(tree, [p[0], p[1], 0.0], 0.4) {
+                                    Some((j, _)) => {
+                                        let dt = (now - t_prev).max(1e-3) as f32;
+                                        [
+                                            (p[0] - tree[j as usize][0]) / dt,
+                                            (p[1] - tree[j as usize][1]) / dt,
+                                        ]
+                                    }
+                                    None => [0.0, 0.0],
+                                }
+                            }
+                            _ => [0.0, 0.0],
+                        };
+                        for l in 0..layers {
+                            let tt = l as f32 * sogm.dt_s;
+                            sogm.splat(
+                                l,
+                                2,
+                                [(p[0] + vel[0] * tt) as f64, (p[1] + vel[1] * tt) as f64],
+                                member,
+                                1.0,
+                            );
+                        }
+                    }
+                }
+                Predictor::Oracle => {
+                    let mut ghost = crowd.clone();
+                    let mut ghost_rng = rng.clone();
+                    let per_layer = (sogm.dt_s as f64 / step_s).round() as usize;
+                    for l in 0..layers {
+                        if l > 0 {
+                            for _ in 0..per_layer {
+                                ghost.step(
+                                    &layout,
+                                    &grid,
+                                    [base.pose[0], base.pose[1]],
+                                    step_s,
+                                    &mut ghost_rng,
+                                );
+                            }
+                        }
+                        for a in &ghost.actors {
+                            sogm.splat(l, 2, a.pos, ACTOR_RADIUS, 1.0);
+                        }
+                    }
+                }
+                Predictor::Sogm(net, limits) => {
+                    history.push(sw.frame);
+                    flats.push(sw.flat);
+                    if history.len() > sc.n_frames {
+                        history.remove(0);
+                        flats.remove(0);
+                    }
+                    if history.len() == sc.n_frames {
+                        let src = crate::sogm::sample::SampleSource::new(
+                            "navigate".into(),
+                            std::mem::take(&mut history),
+                            std::mem::take(&mut flats),
+                        );
+                        let sample = src.sample(sc.n_frames - 1, sc, 0, limits, false);
+                        (history, flats) = (src.frames, src.frames_2d);
+                        let probs = net.predict(&sample, sc.n_2d_layers);
+                        let cells = sogm.grid * sogm.grid;
+                        // The network's dynamic channel; the static channels stay the sweep's.
+                        for l in 0..layers.min(probs.len() / (3 * cells)) {
+                            let dst = (l * 3 + 2) * cells;
+                            sogm.data[dst..dst + cells].copy_from_slice(&probs[dst..dst + cells]);
+                        }
+                    }
+                }
+            }
+            let map = builder.compute(&sogm)?;
+            let elapsed = t.elapsed().as_secs_f64();
+            predictions += 1;
+            pred_ms += elapsed * 1e3;
+            let delay = cfg.prediction_delay_s.unwrap_or(elapsed);
+            maps.push((now + delay, map));
+            prev_people = Some((people, now));
+            // The newest map whose prediction is ready.
+            while maps.first().is_some_and(|(ready, _)| *ready <= now + 1e-9) {
+                current = Some(maps.remove(0).1);
+            }
+            plan = planner.plan(&base, now, current.as_ref());
+        }
+        let before = [base.pose[0], base.pose[1]];
+        base.step(plan.v, plan.w, step_s, &cfg.planner);
+        path += ((base.pose[0] - before[0]).powi(2) + (base.pose[1] - before[1]).powi(2)).sqrt();
+        crowd.step(
+            &layout,
+            &grid,
+            [base.pose[0], base.pose[1]],
+            step_s,
+            &mut rng,
+        );
+        for (i, a) in crowd.actors.iter().enumerate() {
+            let d = ((a.pos[0] - base.pose[0]).powi(2) + (a.pos[1] - base.pose[1]).powi(2)).sqrt()
+                - ROBOT_RADIUS
+                - ACTOR_RADIUS;
+            min_d = min_d.min(d);
+            let (t, c) = (d <= 0.0, d < cfg.near_miss_m);
+            collisions += (t && !touching[i]) as usize;
+            near += (c && !close[i]) as usize;
+            touching[i] = t;
+            close[i] = c;
+        }
+        if ((base.pose[0] - goal[0]).powi(2) + (base.pose[1] - goal[1]).powi(2)).sqrt() < 0.3 {
+            reached_at = Some(now + step_s);
+            break;
+        }
+    }
+    Ok(Episode {
+        planner: predictor.name().into(),
+        behaviour: format!("{behaviour:?}").to_lowercase(),
+        seed,
+        reached: reached_at.is_some(),
+        time_s: reached_at.unwrap_or(cfg.max_time_s),
+        path_length_m: path,
+        collisions,
+        near_misses: near,
+        min_distance_m: min_d,
+        predictions,
+        mean_prediction_ms: pred_ms / predictions.max(1) as f64,
+    })
+}
+
+/// One row of the evaluation table: a planner on one behaviour, over its episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub planner: String,
+    pub behaviour: String,
+    pub episodes: usize,
+    /// Episodes with at least one collision.
+    pub collision_rate: f64,
+    pub collisions_per_episode: f64,
+    pub near_misses_per_episode: f64,
+    pub mean_min_distance_m: f64,
+    pub success_rate: f64,
+    /// Over the episodes that reached the goal.
+    pub mean_time_to_goal_s: Option<f64>,
+    pub mean_path_length_m: f64,
+    pub mean_prediction_ms: f64,
+}
+
+pub fn table(episodes: &[Episode]) -> Vec<Row> {
+    let mut keys: Vec<(String, String)> = episodes
+        .iter()
+        .map(|e| (e.planner.clone(), e.behaviour.clone()))
+        .collect();
+    keys.dedup();
+    let mut seen = std::collections::BTreeSet::new();
+    keys.retain(|k| seen.insert(k.clone()));
+    keys.iter()
+        .map(|(p, b)| {
+            let es: Vec<&Episode> = episodes
+                .iter()
+                .filter(|e| &e.planner == p && &e.behaviour == b)
+                .collect();
+            let n = es.len().max(1) as f64;
+            let mean = |f: &dyn Fn(&Episode) -> f64| es.iter().map(|e| f(e)).sum::<f64>() / n;
+            let reached: Vec<&&Episode> = es.iter().filter(|e| e.reached).collect();
+            Row {
+                planner: p.clone(),
+                behaviour: b.clone(),
+                episodes: es.len(),
+                collision_rate: mean(&|e| (e.collisions > 0) as u8 as f64),
+                collisions_per_episode: mean(&|e| e.collisions as f64),
+                near_misses_per_episode: mean(&|e| e.near_misses as f64),
+                mean_min_distance_m: mean(&|e| e.min_distance_m),
+                success_rate: reached.len() as f64 / n,
+                mean_time_to_goal_s: (!reached.is_empty())
+                    .then(|| reached.iter().map(|e| e.time_s).sum::<f64>() / reached.len() as f64),
+                mean_path_length_m: mean(&|e| e.path_length_m),
+                mean_prediction_ms: mean(&|e| e.mean_prediction_ms),
+            }
+        })
+        .collect()
+}

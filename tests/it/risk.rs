@@ -1,0 +1,178 @@
+//! Risk maps and closed-loop navigation through the `sogm` binary.
+
+use crate::util::{annotated_warehouse, short_config};
+use serde_json::Value;
+use std::path::Path;
+
+fn sogm(wh: &Path, args: &[&str]) -> (i32, Value, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("--json")
+        .arg("--warehouse")
+        .arg(wh)
+        .args(args)
+        .output()
+        .expect("run sogm");
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (
+        out.status.code().unwrap_or(-1),
+        v,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    let args = [
+        "navigate",
+        "--episodes",
+        "1",
+        "--behaviours",
+        "bouncer,flow",
+        "--planners",
+        "static,constant_velocity,oracle",
+        "--actors",
+        "12",
+        "--max-time",
+        "12",
+        "--delay-ms",
+        "100",
+    ];
+    let (code, first, err) = sogm(&wh, &args);
+    assert_eq!(code, 0, "{err}");
+    let rows = first["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 6, "3 planners x 2 behaviours: {rows:?}");
+    for r in rows {
+        assert_eq!(r["episodes"], 1);
+        let path = r["mean_path_length_m"].as_f64().expect("path");
+        // 12 s at up to 1 m/s: the robot moved, and not faster than it can.
+        assert!(path > 2.0 && path < 12.5, "{r}");
+        assert!(
+            r["mean_min_distance_m"]
+                .as_f64()
+                .expect("distance")
+                .is_finite()
+        );
+    }
+    // A fixed delay makes every episode deterministic: the same table twice (all but the
+    // measured wall time of the predictions).
+    let (_, again, _) = sogm(&wh, &args);
+    let strip = |v: &Value| -> Vec<Value> {
+        v["episodes"]
+            .as_array()
+            .expect("episodes")
+            .iter()
+            .map(|e| {
+                let mut e = e.clone();
+                e.as_object_mut()
+                    .expect("object")
+                    .remove("mean_prediction_ms");
+                e
+            })
+            .collect()
+    };
+    assert_eq!(strip(&first), strip(&again));
+    // A wrong planner name is refused with the names it takes.
+    let (code, _, err) = sogm(&wh, &["navigate", "--planners", "teb"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("static, constant_velocity, sogm and oracle"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
+    use sogm::slam::SlamConfig;
+    use sogm::sogm::SogmConfig;
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = annotated_warehouse(&short_config(61, 6.0), dir.path());
+    sogm::sogm::build_cache(
+        &wh,
+        &SlamConfig::default(),
+        &SogmConfig::default(),
+        &|_, _, _| {},
+    )
+    .expect("cache");
+    let root = wh.root().to_path_buf();
+    drop(wh);
+
+    // The true future's risk map: a PNG, and rows in risk_maps that a rerun replaces.
+    let png = dir.path().join("risk.png");
+    let (code, r, err) = sogm(
+        &root,
+        &["risk", "--out", png.to_str().expect("utf8"), "--store"],
+    );
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(r["layers"], 31);
+    assert!(png.exists());
+    let rows = r["rows_stored"].as_u64().expect("rows");
+    assert!(rows > 1000, "{r}");
+    let (_, again, _) = sogm(
+        &root,
+        &["risk", "--out", png.to_str().expect("utf8"), "--store"],
+    );
+    let wh = sogm::warehouse::Warehouse::open(&root).expect("open");
+    let stored: usize = wh
+        .read(sogm::warehouse::Table::RiskMaps, None)
+        .expect("read")
+        .iter()
+        .map(|b| b.num_rows())
+        .sum();
+    assert_eq!(
+        stored as u64, rows,
+        "the second run replaced the first one's rows"
+    );
+    assert_eq!(
+        again["rows_stored"], r["rows_stored"],
+        "same input, same map"
+    );
+    drop(wh);
+
+    // A small 2D-only network, then the SOGM planner on it for one short episode.
+    let model = dir.path().join("model");
+    let m = model.to_str().expect("utf8");
+    let (code, _, err) = sogm(
+        &root,
+        &[
+            "train",
+            "--grids-only",
+            "--epochs",
+            "1",
+            "--steps",
+            "2",
+            "--batch",
+            "1",
+            "--out",
+            m,
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let (code, nav, err) = sogm(
+        &root,
+        &[
+            "navigate",
+            "--model",
+            m,
+            "--episodes",
+            "1",
+            "--behaviours",
+            "wanderer",
+            "--planners",
+            "sogm",
+            "--actors",
+            "8",
+            "--max-time",
+            "4",
+            "--delay-ms",
+            "100",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let e = &nav["episodes"][0];
+    assert_eq!(e["planner"], "sogm");
+    assert_eq!(e["predictions"], 40, "one prediction per 0.1 s: {e}");
+    assert!(e["path_length_m"].as_f64().expect("path") > 0.5, "{e}");
+}
