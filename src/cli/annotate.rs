@@ -108,9 +108,13 @@ enum EvalWhat {
     Sogm {
         #[arg(long)]
         pipeline: Option<PathBuf>,
-        /// Checkpoint folder of `sogm train --out`.
+        /// Model: a checkpoint folder of `sogm train --out`, or the id (or a unique prefix)
+        /// of one the main job stored under `<warehouse>/models/`.
         #[arg(long)]
-        model: Option<PathBuf>,
+        model: Option<String>,
+        /// A 2D-only network (`sogm train --grids-only`) scored as the `2d_only` baseline.
+        #[arg(long)]
+        baseline_2d: Option<String>,
         /// Validation sessions (id prefixes); the last annotated session by default.
         #[arg(long)]
         session: Vec<String>,
@@ -130,6 +134,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
         EvalWhat::Sogm {
             pipeline,
             model,
+            baseline_2d,
             session,
         } => {
             let p = Pipeline::load_or_default(pipeline.as_deref())?;
@@ -156,8 +161,35 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
                 "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
                 ctx.warehouse.display()
             );
-            let r = crate::eval::sogm::evaluate(&wh, &slam, &sc, model.as_deref(), &chosen)?;
-            emit(ctx, &serde_json::to_value(&r)?, || {
+            let model = model
+                .map(|m| resolve_model(&ctx.warehouse, &m))
+                .transpose()?;
+            let base_2d = baseline_2d
+                .map(|m| resolve_model(&ctx.warehouse, &m))
+                .transpose()?;
+            let r = crate::eval::sogm::evaluate(
+                &wh,
+                &slam,
+                &sc,
+                model.as_deref(),
+                base_2d.as_deref(),
+                &chosen,
+            )?;
+            // The model's scores at the top, every other predictor under "baselines".
+            let mut v = serde_json::to_value(&r)?;
+            if let Some(m) = r.predictors.get("model") {
+                for (k, x) in serde_json::to_value(m)?.as_object().into_iter().flatten() {
+                    v[k.as_str()] = x.clone();
+                }
+                v["model"] = serde_json::json!(model.as_ref().map(|p| p.display().to_string()));
+            }
+            v["baselines"] = serde_json::to_value(
+                r.predictors
+                    .iter()
+                    .filter(|(k, _)| k.as_str() != "model")
+                    .collect::<std::collections::BTreeMap<_, _>>(),
+            )?;
+            emit(ctx, &v, || {
                 let mut s = format!(
                     "{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n",
                     r.frames,
@@ -351,4 +383,42 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         s
     });
     Ok(Outcome::Ok)
+}
+
+/// A model argument: a checkpoint folder, or the id (or a unique prefix) of a model stored under
+/// `<warehouse>/models/`.
+pub(crate) fn resolve_model(warehouse: &std::path::Path, arg: &str) -> anyhow::Result<PathBuf> {
+    let direct = PathBuf::from(arg);
+    if direct.join("checkpoint.json").exists() {
+        return Ok(direct);
+    }
+    let dir = warehouse.join("models");
+    let ids: Vec<String> = std::fs::read_dir(&dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter(|e| e.path().join("checkpoint.json").exists())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    let hits: Vec<&String> = ids.iter().filter(|id| id.starts_with(arg)).collect();
+    match hits.as_slice() {
+        [one] => Ok(dir.join(one)),
+        [] => anyhow::bail!(
+            "model {arg:?}: not a checkpoint folder, and no model under {} has that id (there: {})",
+            dir.display(),
+            if ids.is_empty() {
+                "none".to_string()
+            } else {
+                ids.join(", ")
+            }
+        ),
+        many => anyhow::bail!(
+            "model {arg:?} is ambiguous: {}",
+            many.iter()
+                .map(|s| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
 }

@@ -12,9 +12,9 @@ use std::path::PathBuf;
 pub struct Args {
     #[arg(long)]
     pipeline: Option<PathBuf>,
-    /// Checkpoint folder of `sogm train --out`; without it, the risk of the true future.
+    /// Model (checkpoint folder or stored model id); without it, the risk of the true future.
     #[arg(long)]
-    model: Option<PathBuf>,
+    model: Option<String>,
     /// Session id or prefix (the last annotated session by default).
     #[arg(long)]
     session: Option<String>,
@@ -68,7 +68,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
     let sample = src.sample(k, &sc, 0, &limits, false);
     let stamp = src.frames[k].stamp_ns;
-    let (sogm, source) = match &a.model {
+    let model = a
+        .model
+        .as_deref()
+        .map(|m| super::annotate::resolve_model(&ctx.warehouse, m))
+        .transpose()?;
+    let (sogm, source) = match &model {
         Some(dir) => {
             let net = crate::eval::sogm::Predictor::load(dir, &sc)?;
             let id = blake3::hash(&std::fs::read(dir.join("checkpoint.safetensors"))?).to_hex()
@@ -141,6 +146,9 @@ pub struct BenchArgs {
     /// Repetitions per input (the median is reported).
     #[arg(long, default_value_t = 20)]
     reps: usize,
+    /// Also time the SRM of this trained model's predictions of the same frames.
+    #[arg(long)]
+    model: Option<String>,
 }
 
 /// Milliseconds per SRM of a 31 x 95 x 95 x 3 SOGM on one thread, for inputs of three
@@ -174,15 +182,35 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
             let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
             let valid = src.valid(&sc);
             let step = (valid.len() / a.frames.max(1)).max(1);
-            let v: Vec<Sogm> = valid
+            let samples: Vec<_> = valid
                 .iter()
                 .step_by(step)
                 .take(a.frames)
-                .map(|&k| Sogm::truth(&src.sample(k, &sc, 0, &limits, false), &sc, 0))
+                .map(|&k| src.sample(k, &sc, 0, &limits, false))
                 .collect();
-            if !v.is_empty() {
+            if !samples.is_empty() {
                 inputs.push((
-                    format!("ground truth, {} frames of session {}", v.len(), &s[..8]),
+                    format!(
+                        "ground truth, {} frames of session {}",
+                        samples.len(),
+                        &s[..8]
+                    ),
+                    samples.iter().map(|x| Sogm::truth(x, &sc, 0)).collect(),
+                ));
+            }
+            if let Some(dir) = a
+                .model
+                .as_deref()
+                .map(|m| super::annotate::resolve_model(&ctx.warehouse, m))
+                .transpose()?
+            {
+                let net = crate::eval::sogm::Predictor::load(&dir, &sc)?;
+                let v: Vec<Sogm> = samples
+                    .iter()
+                    .map(|x| Sogm::predicted(x, &sc, 0, net.predict(x, sc.n_2d_layers)))
+                    .collect();
+                inputs.push((
+                    format!("predictions of model {}, same frames", dir.display()),
                     v,
                 ));
             }
@@ -257,6 +285,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
             serde_json::json!({ "input": name, "ms_per_srm": ms, "active_fraction": nonzero }),
         );
     }
+    // The headline figure is the first input: real frames when there are any.
     let first = rows.first().and_then(|r| r["ms_per_srm"].as_f64());
     let v = serde_json::json!({ "ms_per_srm": first, "grid": [layers, g, g, 3], "radius_m": p.risk.radius_m, "p": p.risk.p, "threads": 1, "rows": rows });
     emit(ctx, &v, || {
@@ -283,9 +312,10 @@ pub struct NavigateArgs {
     /// Pipeline file: [sogm] and [risk] describe the maps, [navigate] the episodes.
     #[arg(long)]
     pipeline: Option<PathBuf>,
-    /// Checkpoint folder for the SOGM planner (without it that planner is left out).
+    /// Model for the SOGM planner: checkpoint folder or stored model id (without it that
+    /// planner is left out).
     #[arg(long)]
-    model: Option<PathBuf>,
+    model: Option<String>,
     /// Episodes per behaviour (overrides [navigate] episodes).
     #[arg(long)]
     episodes: Option<usize>,
@@ -304,6 +334,9 @@ pub struct NavigateArgs {
     /// Episode time limit in seconds.
     #[arg(long)]
     max_time: Option<f64>,
+    /// Write one PNG per episode (the planners' paths over the floor) into this folder.
+    #[arg(long)]
+    png_dir: Option<PathBuf>,
 }
 
 pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
@@ -353,9 +386,14 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
         );
     }
     // The network, and the KPConv neighbour limits of the warehouse it was trained on.
-    let net = match &a.model {
+    let net = match a
+        .model
+        .as_deref()
+        .map(|m| super::annotate::resolve_model(&ctx.warehouse, m))
+        .transpose()?
+    {
         Some(dir) => {
-            let net = crate::eval::sogm::Predictor::load(dir, &p.sogm)?;
+            let net = crate::eval::sogm::Predictor::load(&dir, &p.sogm)?;
             let wh = Warehouse::open(&ctx.warehouse)?;
             let first = crate::annotate::annotated_sessions(&wh)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("the SOGM planner needs the warehouse the model was trained on (--warehouse): it has no annotated session"))?;
             let src = crate::sogm::sample::SampleSource::load(&wh, &first, &p.slam)?;
@@ -405,7 +443,11 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
         .collect::<Result<_, _>>()?;
     pb.finish_and_clear();
     let rows = table(&episodes);
-    let v = serde_json::json!({ "rows": rows, "episodes": episodes, "delay_s": cfg.prediction_delay_s, "actors": cfg.actors });
+    let pngs = match &a.png_dir {
+        Some(d) => crate::risk::navigate::write_pngs(&world, &episodes, d)?,
+        None => vec![],
+    };
+    let v = serde_json::json!({ "rows": rows, "episodes": episodes, "delay_s": cfg.prediction_delay_s, "actors": cfg.actors, "pngs": pngs });
     emit(ctx, &v, || {
         let mut s = String::from(
             "| planner | behaviour | episodes | collision rate | collisions / ep | near misses / ep | min distance (m) | reached | time to goal (s) | path (m) | ms / prediction |\n|---|---|---|---|---|---|---|---|---|---|---|\n",

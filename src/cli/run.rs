@@ -335,7 +335,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
         let model_dir = wh.root().join("models").join(&model);
         let done = st.stage("eval", params, eval_in, |_| {
-            let ev = crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), &val_s)?;
+            let ev =
+                crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), None, &val_s)?;
             Ok(ev)
         })?;
         let detail = match &done {

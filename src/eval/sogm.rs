@@ -271,9 +271,12 @@ pub fn evaluate(
     slam: &crate::slam::SlamConfig,
     sc: &SogmConfig,
     model_dir: Option<&std::path::Path>,
+    baseline_2d: Option<&std::path::Path>,
     sessions: &[String],
 ) -> Result<SogmEval, super::EvalError> {
     let net = model_dir.map(|d| Predictor::load(d, sc)).transpose()?;
+    // The paper's comparison with 2D video prediction: the same front-end on past grids.
+    let net_2d = baseline_2d.map(|d| Predictor::load(d, sc)).transpose()?;
     let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
     let steps = sc.n_2d_layers;
     let mut frames = 0;
@@ -302,17 +305,19 @@ pub fn evaluate(
                 .entry("true_future".into())
                 .or_insert_with(|| Counts::new(steps))
                 .add(&truth, &gt);
-            if let Some(net) = &net {
-                let probs = net.predict(&sample, steps);
-                let cells = sample.grid * sample.grid;
-                // Layers 1.. are the future steps; channel 2 is the dynamic one.
-                let pred: Vec<Vec<f32>> = (1..=steps)
-                    .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
-                    .collect();
-                counts
-                    .entry("model".into())
-                    .or_insert_with(|| Counts::new(steps))
-                    .add(&pred, &gt);
+            for (name, net) in [("model", &net), ("2d_only", &net_2d)] {
+                if let Some(net) = net {
+                    let probs = net.predict(&sample, steps);
+                    let cells = sample.grid * sample.grid;
+                    // Layers 1.. are the future steps; channel 2 is the dynamic one.
+                    let pred: Vec<Vec<f32>> = (1..=steps)
+                        .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
+                        .collect();
+                    counts
+                        .entry(name.into())
+                        .or_insert_with(|| Counts::new(steps))
+                        .add(&pred, &gt);
+                }
             }
         }
     }

@@ -408,7 +408,7 @@ pub struct RiskBuilder {
 
 /// A layer goes through the FFT when its non-zero cells times the kernel's taps exceed this
 /// many multiply-adds (measured crossover on this machine: `sogm bench srm`).
-const FFT_ABOVE_MACS: usize = 150_000;
+const FFT_ABOVE_MACS: usize = 300_000;
 
 impl RiskBuilder {
     pub fn new(cfg: &RiskConfig, dl_m: f32) -> Result<RiskBuilder, RiskError> {

@@ -112,6 +112,15 @@ pub struct Episode {
     pub min_distance_m: f64,
     pub predictions: usize,
     pub mean_prediction_ms: f64,
+    /// For the picture: the robot's path, where it touched someone, the goal, the floor.
+    #[serde(skip)]
+    pub track: Vec<[f64; 2]>,
+    #[serde(skip)]
+    pub contacts: Vec<[f64; 2]>,
+    #[serde(skip)]
+    pub goal: [f64; 2],
+    #[serde(skip)]
+    pub layout: Option<crate::sim::world::Layout>,
 }
 
 /// One sweep as the network's sample builder wants it (map frame, labels from the simulator's
@@ -307,6 +316,7 @@ pub fn episode(
     let mut close = vec![false; crowd.actors.len()];
     let steps = (cfg.max_time_s / step_s).round() as usize;
     let mut reached_at = None;
+    let (mut track, mut contacts) = (vec![start], Vec::new());
     for k in 0..steps {
         let now = k as f64 * step_s;
         if k % replan_every == 0 {
@@ -438,6 +448,9 @@ pub fn episode(
         let before = [base.pose[0], base.pose[1]];
         base.step(plan.v, plan.w, step_s, &cfg.planner);
         path += ((base.pose[0] - before[0]).powi(2) + (base.pose[1] - before[1]).powi(2)).sqrt();
+        if k % 5 == 4 {
+            track.push([base.pose[0], base.pose[1]]);
+        }
         crowd.step(
             &layout,
             &grid,
@@ -451,6 +464,9 @@ pub fn episode(
                 - ACTOR_RADIUS;
             min_d = min_d.min(d);
             let (t, c) = (d <= 0.0, d < cfg.near_miss_m);
+            if t && !touching[i] {
+                contacts.push([base.pose[0], base.pose[1]]);
+            }
             collisions += (t && !touching[i]) as usize;
             near += (c && !close[i]) as usize;
             touching[i] = t;
@@ -473,6 +489,10 @@ pub fn episode(
         min_distance_m: min_d,
         predictions,
         mean_prediction_ms: pred_ms / predictions.max(1) as f64,
+        track,
+        contacts,
+        goal,
+        layout: Some(layout),
     })
 }
 
@@ -527,4 +547,60 @@ pub fn table(episodes: &[Episode]) -> Vec<Row> {
             }
         })
         .collect()
+}
+
+/// Planner colours of the pictures: static grey-blue, constant velocity orange, SOGM green,
+/// oracle purple.
+fn colour(planner: &str) -> [u8; 3] {
+    match planner {
+        "static" => [70, 110, 200],
+        "constant_velocity" => [240, 140, 20],
+        "sogm" => [20, 170, 60],
+        _ => [150, 60, 200],
+    }
+}
+
+/// One PNG per episode seed: the floor, every planner's path in its colour, contacts as red
+/// dots, the start and goal in gold.
+pub fn write_pngs(
+    world: &World,
+    episodes: &[Episode],
+    dir: &std::path::Path,
+) -> Result<Vec<std::path::PathBuf>, crate::sim::SimError> {
+    std::fs::create_dir_all(dir).map_err(|e| crate::sim::SimError::Write {
+        path: dir.display().to_string(),
+        source: e,
+    })?;
+    let mut seeds: Vec<(u64, String)> = episodes
+        .iter()
+        .map(|e| (e.seed, e.behaviour.clone()))
+        .collect();
+    seeds.sort();
+    seeds.dedup();
+    let mut out = Vec::new();
+    for (seed, behaviour) in seeds {
+        let eps: Vec<&Episode> = episodes.iter().filter(|e| e.seed == seed).collect();
+        let mut c = crate::sim::picture::Canvas::new(world.bounds);
+        if let Some(l) = eps.first().and_then(|e| e.layout.as_ref()) {
+            c.floor_plan(l);
+        }
+        for e in &eps {
+            for p in &e.track {
+                c.dot(*p, 1, colour(&e.planner));
+            }
+        }
+        for e in &eps {
+            for p in &e.contacts {
+                c.dot(*p, 4, [220, 20, 20]);
+            }
+        }
+        if let Some(e) = eps.first() {
+            c.dot([world.start[0], world.start[1]], 4, [230, 180, 0]);
+            c.dot(e.goal, 4, [230, 180, 0]);
+        }
+        let path = dir.join(format!("episode-{behaviour}-{seed}.png"));
+        c.save(&path)?;
+        out.push(path);
+    }
+    Ok(out)
 }

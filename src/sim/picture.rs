@@ -45,6 +45,31 @@ impl Canvas {
             }
         }
     }
+    /// Walls dark grey, furniture brown.
+    pub fn floor_plan(&mut self, layout: &super::world::Layout) {
+        let (w, h) = (self.img.width(), self.img.height());
+        for y in 0..h {
+            for x in 0..w {
+                let p = self.center_of(x, y);
+                for solid in &layout.solids {
+                    let (cc, r) = solid.foot.bound();
+                    if (p[0] - cc[0]).abs() > r || (p[1] - cc[1]).abs() > r {
+                        continue;
+                    }
+                    if solid.foot.distance(p).0 <= 0.0 {
+                        let col = if solid.class == Class::Wall {
+                            [60, 60, 60]
+                        } else {
+                            [170, 120, 60]
+                        };
+                        self.img.put_pixel(x, y, Rgb(col));
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
     pub fn center_of(&self, x: u32, y: u32) -> [f64; 2] {
         [
             self.origin[0] + (x as f64 + 0.5) / PX_PER_M,
@@ -61,27 +86,7 @@ impl Canvas {
 
 pub fn session_png(s: &Session, path: &Path) -> Result<(), SimError> {
     let mut c = Canvas::new(s.world.bounds);
-    let (w, h) = (c.img.width(), c.img.height());
-    for y in 0..h {
-        for x in 0..w {
-            let p = c.center_of(x, y);
-            for solid in &s.layout.solids {
-                let (cc, r) = solid.foot.bound();
-                if (p[0] - cc[0]).abs() > r || (p[1] - cc[1]).abs() > r {
-                    continue;
-                }
-                if solid.foot.distance(p).0 <= 0.0 {
-                    let col = if solid.class == Class::Wall {
-                        [60, 60, 60]
-                    } else {
-                        [170, 120, 60]
-                    };
-                    c.img.put_pixel(x, y, Rgb(col));
-                    break;
-                }
-            }
-        }
-    }
+    c.floor_plan(&s.layout);
     let palette = [[220, 40, 40], [40, 160, 40], [40, 120, 220]];
     for (k, step) in s.actors.iter().enumerate().step_by(5) {
         let _ = k;

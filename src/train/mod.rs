@@ -448,7 +448,7 @@ pub fn train(
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
         let mut r = r;
         if !val.is_empty() {
-            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), &val)
+            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), None, &val)
                 .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
             // The state file now carries the validation result too (same atomic rename).
