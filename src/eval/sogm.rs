@@ -91,6 +91,23 @@ impl Counts {
             })
             .collect()
     }
+    /// `[recall, precision]` per threshold of one step, strictest first.
+    pub fn pr(&self, t: usize) -> Vec<[f64; 2]> {
+        if t >= self.steps {
+            return vec![];
+        }
+        (0..THRESHOLDS)
+            .map(|k| {
+                let i = t * THRESHOLDS + k;
+                let (tp, fp, fn_) = (self.tp[i] as f64, self.fp[i] as f64, self.fn_[i] as f64);
+                [
+                    if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 },
+                    if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 },
+                ]
+            })
+            .collect()
+    }
+
     pub fn mse(&self) -> f64 {
         self.se.iter().sum::<f64>()
             / (self.frames.max(1) * self.steps.max(1) * self.pixels.max(1)) as f64
@@ -104,6 +121,10 @@ pub struct PredictorScore {
     pub ap_tot: f64,
     pub mse: f64,
     pub ap_per_step: Vec<f64>,
+    /// Precision-recall curves at 1 s and 2 s: `[recall, precision]` at thresholds 0.99 down
+    /// to 0.00 (the reference's 100 thresholds; undefined precision as 1).
+    pub pr_1s: Vec<[f64; 2]>,
+    pub pr_2s: Vec<[f64; 2]>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -129,6 +150,8 @@ fn score(c: &Counts) -> PredictorScore {
         ap_tot,
         mse: c.mse() * 1e4,
         ap_per_step: ap,
+        pr_1s: c.pr(9),
+        pr_2s: c.pr(19),
     }
 }
 
@@ -354,5 +377,47 @@ mod tests {
             "constant prediction: AP = positive rate"
         );
         assert!((perfect.mse() - (0.01 + 0.01 + 0.04 + 0.04) / 4.0).abs() < 1e-9);
+        // The perfect predictor's curve reaches recall 1 at precision 1; the flat one sits at
+        // the positive rate once its threshold is passed.
+        let pr = perfect.pr(0);
+        assert_eq!(pr.len(), 100);
+        assert!(pr.iter().any(|&[r, p]| r == 1.0 && p == 1.0));
+        assert_eq!(flat.pr(0).last().copied(), Some([1.0, 0.5]));
+        assert!(flat.pr(1).is_empty());
+    }
+
+    #[test]
+    fn all_negative_and_all_positive_grids() {
+        // No positive pixel anywhere: AP is undefined (left out of AP_tot), MSE is the mean
+        // square of the predictions.
+        let mut none = Counts::new(2);
+        none.add(
+            &[vec![0.2, 0.0], vec![0.0, 0.0]],
+            &[vec![false, false], vec![false, false]],
+        );
+        assert!(none.ap().iter().all(|a| a.is_nan()));
+        assert!((none.mse() - 0.04 / 4.0).abs() < 1e-9);
+        let sc = score(&none);
+        assert!(sc.ap_tot.is_nan());
+        // Every pixel positive: any prediction above 0.01 is a true positive, so AP = 1 as soon
+        // as all predictions pass the loosest threshold, and stays below 1 otherwise.
+        let mut all = Counts::new(1);
+        all.add(&[vec![0.3, 0.7, 0.05]], &[vec![true, true, true]]);
+        assert!((all.ap()[0] - 1.0).abs() < 1e-12);
+        let mut missed = Counts::new(1);
+        missed.add(&[vec![0.3, 0.7, 0.0]], &[vec![true, true, true]]);
+        assert!(
+            (missed.ap()[0] - 2.0 / 3.0).abs() < 1e-12,
+            "{}",
+            missed.ap()[0]
+        );
+        // A step with positives next to one without: AP_tot averages only the defined one.
+        let mut mixed = Counts::new(2);
+        mixed.add(
+            &[vec![0.9, 0.1], vec![0.5, 0.5]],
+            &[vec![true, false], vec![false, false]],
+        );
+        let sc = score(&mixed);
+        assert!((sc.ap_tot - 100.0).abs() < 1e-9, "{}", sc.ap_tot);
     }
 }
