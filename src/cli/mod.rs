@@ -63,6 +63,8 @@ enum Command {
     Risk(risk::Args),
     /// Closed-loop navigation among simulated people: planners with static, constant-velocity, SOGM and true-future predictions.
     Navigate(risk::NavigateArgs),
+    /// Markdown and HTML report with PNG plots from the JSON of `eval sogm` and `navigate`.
+    Report(risk::ReportArgs),
     /// Benchmarks that print a table (or JSON with --json).
     Bench(BenchArgs),
 }
@@ -136,6 +138,7 @@ pub fn main() -> ExitCode {
         Command::Lineage(a) => lineage::lineage(&ctx, a),
         Command::Risk(a) => risk::run(&ctx, a),
         Command::Navigate(a) => risk::navigate(&ctx, a),
+        Command::Report(a) => risk::report(&ctx, a),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),

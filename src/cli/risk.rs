@@ -473,3 +473,37 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
     });
     Ok(Outcome::Ok)
 }
+
+/// Example: `sogm report --eval eval.json --navigate nav.json --episodes-dir episodes --out docs/report`
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// Output of `sogm eval sogm --json`.
+    #[arg(long)]
+    eval: PathBuf,
+    /// Output of `sogm navigate --json`.
+    #[arg(long)]
+    navigate: Option<PathBuf>,
+    /// The folder of `sogm navigate --png-dir` (a few episode pictures are copied in).
+    #[arg(long)]
+    episodes_dir: Option<PathBuf>,
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+}
+
+pub(crate) fn report(ctx: &Ctx, a: ReportArgs) -> anyhow::Result<Outcome> {
+    let w = crate::eval::report::write(
+        &a.eval,
+        a.navigate.as_deref(),
+        a.episodes_dir.as_deref(),
+        &a.out,
+    )?;
+    emit(ctx, &serde_json::to_value(&w)?, || {
+        format!(
+            "wrote {} and {} with {} plots",
+            w.markdown.display(),
+            w.html.display(),
+            w.pngs.len()
+        )
+    });
+    Ok(Outcome::Ok)
+}

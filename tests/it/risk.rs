@@ -175,4 +175,71 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     assert_eq!(e["planner"], "sogm");
     assert_eq!(e["predictions"], 40, "one prediction per 0.1 s: {e}");
     assert!(e["path_length_m"].as_f64().expect("path") > 0.5, "{e}");
+
+    // The report from the JSON of eval and navigate: tables in the paper's layout and plots.
+    let (code, ev, err) = sogm(&root, &["eval", "sogm", "--model", m, "--baseline-2d", m]);
+    assert_eq!(code, 0, "{err}");
+    assert!(ev["ap_tot"].is_number() || ev["ap_tot"].is_null());
+    for b in ["static", "constant_velocity", "2d_only", "true_future"] {
+        assert!(
+            ev["baselines"][b]["ap_per_step"]
+                .as_array()
+                .is_some_and(|a| a.len() == 30),
+            "{b}: {}",
+            ev["baselines"]
+        );
+    }
+    assert_eq!(
+        ev["baselines"]["true_future"]["pr_1s"]
+            .as_array()
+            .map(Vec::len),
+        Some(100)
+    );
+    let (ev_path, nav_path, out) = (
+        dir.path().join("eval.json"),
+        dir.path().join("nav.json"),
+        dir.path().join("report"),
+    );
+    std::fs::write(&ev_path, ev.to_string()).expect("write");
+    std::fs::write(&nav_path, nav.to_string()).expect("write");
+    let (code, rep, err) = sogm(
+        &root,
+        &[
+            "report",
+            "--eval",
+            ev_path.to_str().expect("utf8"),
+            "--navigate",
+            nav_path.to_str().expect("utf8"),
+            "--out",
+            out.to_str().expect("utf8"),
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let md = std::fs::read_to_string(out.join("report.md")).expect("report.md");
+    assert!(
+        md.contains("| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| true_future | 100.0 | 100.0 | 100.0 | 0.0 |"),
+        "{md}"
+    );
+    assert!(md.contains("| sogm | wanderer | 1 |"), "{md}");
+    for png in rep["pngs"].as_array().expect("pngs") {
+        let img = image::open(png.as_str().expect("path")).expect("a readable PNG");
+        assert!(img.width() >= 700, "{png}");
+    }
+    // A wrong input is named.
+    let (code, _, err) = sogm(
+        &root,
+        &[
+            "report",
+            "--eval",
+            nav_path.to_str().expect("utf8"),
+            "--out",
+            out.to_str().expect("utf8"),
+        ],
+    );
+    assert_eq!(code, 1);
+    assert!(err.contains("sogm eval sogm --json"), "{err}");
 }

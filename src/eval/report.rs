@@ -1,0 +1,542 @@
+//! `sogm report`: Markdown and HTML with the paper's table layout (section IV, Table I: AP at
+//! 1 s and 2 s, AP_tot and MSE per predictor), PNG plots of AP against the horizon and of the
+//! precision-recall curves, and the closed-loop navigation table with its plots.
+//!
+//! The report reads what the other commands print with `--json` (`sogm eval sogm`,
+//! `sogm navigate`), so it can be rebuilt from stored results without rerunning a model.
+//! Text in the plots uses the DejaVu Sans font compiled into the binary (its licence is beside
+//! it in `fonts/`), so a machine without fonts draws the same pictures.
+
+use plotters::prelude::*;
+use serde_json::Value;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {msg}")]
+    Input { path: String, msg: String },
+    #[error("{path}: {msg}")]
+    Write { path: String, msg: String },
+    #[error("plot {0}")]
+    Plot(String),
+}
+
+static FONT: &[u8] = include_bytes!("fonts/DejaVuSans.ttf");
+
+fn fonts() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The font is compiled in and known good; a failure would only leave text out.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// Colours per predictor or planner, the same in every plot.
+fn colour(name: &str) -> RGBColor {
+    match name {
+        "model" | "sogm" => RGBColor(20, 160, 60),
+        "2d_only" => RGBColor(30, 120, 220),
+        "constant_velocity" => RGBColor(240, 140, 20),
+        "static" => RGBColor(110, 110, 110),
+        "true_future" | "oracle" => RGBColor(150, 60, 200),
+        _ => RGBColor(0, 0, 0),
+    }
+}
+
+/// A line chart with a legend, saved as PNG.
+fn line_chart(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), ReportError> {
+    fonts();
+    let (w, h) = (720u32, 480u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let e = |e: &dyn std::fmt::Display| ReportError::Plot(format!("{}: {e}", path.display()));
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|x| e(&x))?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x, y)
+            .map_err(|x| e(&x))?;
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .y_desc(y_desc)
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|x| e(&x))?;
+        for (name, pts) in series {
+            let c = colour(name);
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().copied().filter(|p| p.1.is_finite()),
+                    c.stroke_width(2),
+                ))
+                .map_err(|x| e(&x))?
+                .label(name.as_str())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 22, y)], c.stroke_width(3))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font(("sans-serif", 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|x| e(&x))?;
+        root.present().map_err(|x| e(&x))?;
+    }
+    save_rgb(path, w, h, buf)
+}
+
+/// Grouped bars: one group per category, one bar per series.
+fn bar_chart(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    groups: &[String],
+    series: &[(String, Vec<f64>)],
+) -> Result<(), ReportError> {
+    fonts();
+    let (w, h) = (720u32, 420u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let e = |e: &dyn std::fmt::Display| ReportError::Plot(format!("{}: {e}", path.display()));
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|x| e(&x))?;
+        let top = series
+            .iter()
+            .flat_map(|s| s.1.iter().copied())
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max)
+            .max(1e-3)
+            * 1.15;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..groups.len() as f64, 0.0..top)
+            .map_err(|x| e(&x))?;
+        let names = groups.to_vec();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(groups.len() * 2 + 1)
+            .x_label_formatter(&move |v| {
+                let i = v.floor() as usize;
+                if (v - i as f64 - 0.5).abs() < 0.01 {
+                    names.get(i).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc(y_desc)
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|x| e(&x))?;
+        let n = series.len().max(1) as f64;
+        for (k, (name, values)) in series.iter().enumerate() {
+            let c = colour(name);
+            chart
+                .draw_series(values.iter().enumerate().map(|(g, &v)| {
+                    let x0 = g as f64 + 0.1 + 0.8 * k as f64 / n;
+                    Rectangle::new(
+                        [
+                            (x0, 0.0),
+                            (x0 + 0.8 / n * 0.9, if v.is_finite() { v } else { 0.0 }),
+                        ],
+                        c.filled(),
+                    )
+                }))
+                .map_err(|x| e(&x))?
+                .label(name.as_str())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], c.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font(("sans-serif", 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|x| e(&x))?;
+        root.present().map_err(|x| e(&x))?;
+    }
+    save_rgb(path, w, h, buf)
+}
+
+fn save_rgb(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<(), ReportError> {
+    let img = image::RgbImage::from_raw(w, h, buf)
+        .ok_or_else(|| ReportError::Plot(format!("{}: buffer size", path.display())))?;
+    img.save(path).map_err(|e| ReportError::Write {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })
+}
+
+fn read_json(path: &Path) -> Result<Value, ReportError> {
+    let bad = |msg: String| ReportError::Input {
+        path: path.display().to_string(),
+        msg,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| bad(format!("not the JSON of `sogm ... --json`: {e}")))
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+fn fmt1(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:.1}")
+    } else {
+        "-".into()
+    }
+}
+
+/// What the report was built from and where it went.
+#[derive(Debug, serde::Serialize)]
+pub struct Written {
+    pub markdown: PathBuf,
+    pub html: PathBuf,
+    pub pngs: Vec<PathBuf>,
+}
+
+/// A table as Markdown and as HTML.
+struct Table {
+    head: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    fn markdown(&self) -> String {
+        let mut s = format!(
+            "| {} |\n|{}\n",
+            self.head.join(" | "),
+            "---|".repeat(self.head.len())
+        );
+        for r in &self.rows {
+            let _ = writeln!(s, "| {} |", r.join(" | "));
+        }
+        s
+    }
+    fn html(&self) -> String {
+        let esc = |t: &str| t.replace('&', "&amp;").replace('<', "&lt;");
+        let mut s = String::from("<table>\n<tr>");
+        for h in &self.head {
+            let _ = write!(s, "<th>{}</th>", esc(h));
+        }
+        s.push_str("</tr>\n");
+        for r in &self.rows {
+            s.push_str("<tr>");
+            for c in r {
+                let _ = write!(s, "<td>{}</td>", esc(c));
+            }
+            s.push_str("</tr>\n");
+        }
+        s.push_str("</table>\n");
+        s
+    }
+}
+
+/// Writes `report.md`, `report.html` and the plots into `out` from the JSON of
+/// `sogm eval sogm` and, optionally, `sogm navigate` (whose episode PNGs, when `episodes_dir`
+/// holds them, are linked).
+pub fn write(
+    eval: &Path,
+    navigate: Option<&Path>,
+    episodes_dir: Option<&Path>,
+    out: &Path,
+) -> Result<Written, ReportError> {
+    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
+        path: out.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let ev = read_json(eval)?;
+    let preds = ev["predictors"]
+        .as_object()
+        .ok_or_else(|| ReportError::Input {
+            path: eval.display().to_string(),
+            msg: "no \"predictors\": write it with `sogm eval sogm --json`".into(),
+        })?;
+    // The paper's row order: learned models first, then the baselines, the bound last.
+    let order = [
+        "model",
+        "2d_only",
+        "constant_velocity",
+        "static",
+        "true_future",
+    ];
+    let mut names: Vec<&String> = preds.keys().collect();
+    names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
+    let mut md = String::from("# sogm report\n\n");
+    let mut html = String::from(
+        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>sogm report</title>\n<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.3em .6em;text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>\n<h1>sogm report</h1>\n",
+    );
+    let sessions = ev["sessions"].as_array().map_or(0, |a| a.len());
+    let intro = format!(
+        "SOGM prediction on {} frame(s) of {} validation session(s): the dynamic channel only, average precision from 100 thresholds pooled over frames and pixels, AP at 1 s and 2 s (step indices 9 and 19), AP_tot the mean over the 30 steps, MSE in units of 1e-4 (reference section 4).",
+        ev["frames"], sessions
+    );
+    let _ = write!(
+        md,
+        "## SOGM prediction (paper Table I layout)\n\n{intro}\n\n"
+    );
+    let _ = write!(
+        html,
+        "<h2>SOGM prediction (paper Table I layout)</h2>\n<p>{intro}</p>\n"
+    );
+    let table = Table {
+        head: ["predictor", "AP 1 s", "AP 2 s", "AP_tot", "MSE (1e-4)"]
+            .map(String::from)
+            .to_vec(),
+        rows: names
+            .iter()
+            .map(|n| {
+                let p = &preds[n.as_str()];
+                vec![
+                    n.to_string(),
+                    fmt1(num(&p["ap_1s"])),
+                    fmt1(num(&p["ap_2s"])),
+                    fmt1(num(&p["ap_tot"])),
+                    fmt1(num(&p["mse"])),
+                ]
+            })
+            .collect(),
+    };
+    md.push_str(&table.markdown());
+    html.push_str(&table.html());
+    let mut pngs = Vec::new();
+    // AP against the horizon (the bound is left out: it is 100 everywhere and flattens the rest).
+    let shown: Vec<&&String> = names
+        .iter()
+        .filter(|n| n.as_str() != "true_future")
+        .collect();
+    let ap_series: Vec<(String, Vec<(f64, f64)>)> = shown
+        .iter()
+        .map(|n| {
+            let pts = preds[n.as_str()]["ap_per_step"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .enumerate()
+                        .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            (n.to_string(), pts)
+        })
+        .collect();
+    let top = ap_series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .filter(|v| v.is_finite())
+        .fold(1.0f64, f64::max)
+        * 1.1;
+    let ap_png = out.join("ap_vs_time.png");
+    line_chart(
+        &ap_png,
+        "AP of the dynamic channel against the horizon",
+        "time ahead (s)",
+        "AP (%)",
+        0.0..3.05,
+        0.0..top,
+        &ap_series,
+    )?;
+    pngs.push(ap_png);
+    for (key, label) in [("pr_1s", "1 s"), ("pr_2s", "2 s")] {
+        let series: Vec<(String, Vec<(f64, f64)>)> = shown
+            .iter()
+            .map(|n| {
+                let pts = preds[n.as_str()][key]
+                    .as_array()
+                    .map(|a| a.iter().map(|p| (num(&p[0]), num(&p[1]))).collect())
+                    .unwrap_or_default();
+                (n.to_string(), pts)
+            })
+            .collect();
+        let png = out.join(format!("{key}.png"));
+        line_chart(
+            &png,
+            &format!("Precision-recall at {label}"),
+            "recall",
+            "precision",
+            0.0..1.0,
+            0.0..1.02,
+            &series,
+        )?;
+        pngs.push(png);
+    }
+    let figs = "![AP against the horizon](ap_vs_time.png)\n\n![Precision-recall at 1 s](pr_1s.png) ![Precision-recall at 2 s](pr_2s.png)\n\n";
+    md.push('\n');
+    md.push_str(figs);
+    html.push_str("<p><img src=\"ap_vs_time.png\"></p><p><img src=\"pr_1s.png\"> <img src=\"pr_2s.png\"></p>\n");
+
+    if let Some(nav_path) = navigate {
+        let nav = read_json(nav_path)?;
+        let rows = nav["rows"].as_array().ok_or_else(|| ReportError::Input {
+            path: nav_path.display().to_string(),
+            msg: "no \"rows\": write it with `sogm navigate --json`".into(),
+        })?;
+        let delay = nav["delay_s"]
+            .as_f64()
+            .map_or("each prediction's measured time".to_string(), |d| {
+                format!("{:.0} ms", d * 1e3)
+            });
+        let intro = format!(
+            "Closed-loop navigation in the simulator, {} people per episode, prediction delay {delay}. A collision is a person's body touching the robot's; a near miss is closer than 0.5 m; distances are surface to surface.",
+            nav["actors"]
+        );
+        let _ = write!(md, "## Closed-loop navigation\n\n{intro}\n\n");
+        let _ = write!(html, "<h2>Closed-loop navigation</h2>\n<p>{intro}</p>\n");
+        let t = Table {
+            head: [
+                "planner",
+                "behaviour",
+                "episodes",
+                "collision rate",
+                "collisions / episode",
+                "near misses / episode",
+                "min distance (m)",
+                "reached",
+                "time to goal (s)",
+                "path (m)",
+                "ms / prediction",
+            ]
+            .map(String::from)
+            .to_vec(),
+            rows: rows
+                .iter()
+                .map(|r| {
+                    vec![
+                        r["planner"].as_str().unwrap_or("").to_string(),
+                        r["behaviour"].as_str().unwrap_or("").to_string(),
+                        r["episodes"].to_string(),
+                        format!("{:.2}", num(&r["collision_rate"])),
+                        format!("{:.2}", num(&r["collisions_per_episode"])),
+                        format!("{:.2}", num(&r["near_misses_per_episode"])),
+                        format!("{:.2}", num(&r["mean_min_distance_m"])),
+                        format!("{:.2}", num(&r["success_rate"])),
+                        fmt1(num(&r["mean_time_to_goal_s"])),
+                        fmt1(num(&r["mean_path_length_m"])),
+                        fmt1(num(&r["mean_prediction_ms"])),
+                    ]
+                })
+                .collect(),
+        };
+        md.push_str(&t.markdown());
+        html.push_str(&t.html());
+        let mut behaviours: Vec<String> = rows
+            .iter()
+            .filter_map(|r| r["behaviour"].as_str().map(String::from))
+            .collect();
+        behaviours.dedup();
+        let mut seen = std::collections::BTreeSet::new();
+        behaviours.retain(|b| seen.insert(b.clone()));
+        let mut planners: Vec<String> = rows
+            .iter()
+            .filter_map(|r| r["planner"].as_str().map(String::from))
+            .collect();
+        let mut seen = std::collections::BTreeSet::new();
+        planners.retain(|p| seen.insert(p.clone()));
+        for (key, title, file) in [
+            (
+                "near_misses_per_episode",
+                "Near misses per episode",
+                "navigate_near_misses.png",
+            ),
+            (
+                "collisions_per_episode",
+                "Collisions per episode",
+                "navigate_collisions.png",
+            ),
+            (
+                "mean_min_distance_m",
+                "Mean minimum distance to people (m)",
+                "navigate_min_distance.png",
+            ),
+        ] {
+            let series: Vec<(String, Vec<f64>)> = planners
+                .iter()
+                .map(|p| {
+                    (
+                        p.clone(),
+                        behaviours
+                            .iter()
+                            .map(|b| {
+                                rows.iter()
+                                    .find(|r| {
+                                        r["planner"] == p.as_str() && r["behaviour"] == b.as_str()
+                                    })
+                                    .map_or(f64::NAN, |r| num(&r[key]))
+                            })
+                            .collect(),
+                    )
+                })
+                .collect();
+            let png = out.join(file);
+            bar_chart(&png, title, "", &behaviours, &series)?;
+            let _ = write!(md, "\n![{title}]({file})\n");
+            let _ = write!(html, "<p><img src=\"{file}\"></p>\n");
+            pngs.push(png);
+        }
+        if let Some(dir) = episodes_dir {
+            let mut eps: Vec<PathBuf> = std::fs::read_dir(dir)
+                .map(|r| {
+                    r.filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+                        .collect()
+                })
+                .unwrap_or_default();
+            eps.sort();
+            if !eps.is_empty() {
+                md.push_str("\nEpisodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):\n\n");
+                html.push_str("<p>Episodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):</p>\n");
+                for p in eps.iter().take(6) {
+                    let name = p
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default();
+                    let dst = out.join(&name);
+                    if p != &dst {
+                        std::fs::copy(p, &dst).map_err(|e| ReportError::Write {
+                            path: dst.display().to_string(),
+                            msg: e.to_string(),
+                        })?;
+                    }
+                    let _ = write!(md, "![{name}]({name}) ");
+                    let _ = write!(html, "<img src=\"{name}\" width=\"32%\"> ");
+                    pngs.push(dst);
+                }
+                md.push('\n');
+            }
+        }
+    }
+    html.push_str("</body></html>\n");
+    let (mp, hp) = (out.join("report.md"), out.join("report.html"));
+    for (p, text) in [(&mp, &md), (&hp, &html)] {
+        std::fs::write(p, text).map_err(|e| ReportError::Write {
+            path: p.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    }
+    Ok(Written {
+        markdown: mp,
+        html: hp,
+        pngs,
+    })
+}
