@@ -87,3 +87,43 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
         "dynamic cells within 0.6 m of a true actor position at their stamp: {frac:.3} of {occupied}"
     );
 }
+
+/// The 3D-to-2D projection and the ground truth share one grid, also under augmentation: the
+/// cells a dynamic input point pools into are, nearly always, dynamic at t = 0 in the target.
+/// A rotation or axis mismatch between the two would leave the 2D front-end learning from
+/// features in the wrong cells.
+#[test]
+fn projected_points_land_on_their_own_cells_of_the_ground_truth() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cfg = sogm::sim::SimConfig { actors: 25, ..short_config(23, 6.0) };
+    let (_, wh) = annotated_warehouse(&cfg, dir.path());
+    let slam = SlamConfig::default();
+    let sc = SogmConfig::default();
+    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let src = SampleSource::load(&wh, &session, &slam).expect("source");
+    let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
+    for augment in [false, true] {
+        let (mut hits, mut total) = (0usize, 0usize);
+        for &k in src.valid(&sc).iter().step_by(7) {
+            let s = src.sample(k, &sc, 3, &limits, augment);
+            let now = s.stamps.iter().position(|t| t.abs() < 1e-6).expect("t = 0 stamp");
+            let m = sc.max_2d_pools;
+            let shadow = s.points.len() as u32;
+            for cell in 0..s.grid * s.grid {
+                for &p in &s.pools_2d[cell * m..(cell + 1) * m] {
+                    // Points of the current frame (feature 0: age 0) labelled dynamic.
+                    if p == shadow || s.labels[p as usize] != 4 || s.features[p as usize][0] < 0.5 {
+                        continue;
+                    }
+                    total += 1;
+                    hits += (s.sogm[(now * s.grid * s.grid + cell) * 3 + 2] > 0.01) as usize;
+                }
+            }
+        }
+        eprintln!("augment {augment}: {hits} of {total}");
+        assert!(total > 30, "augment {augment}: {total} dynamic points pooled");
+        let frac = hits as f64 / total as f64;
+        assert!(frac > 0.8, "augment {augment}: {frac:.3} of {total} pooled dynamic points fall on dynamic target cells");
+    }
+}
