@@ -1,7 +1,8 @@
 //! `sogm run PIPELINE`: runs the stages a pipeline file declares: simulate (or an inbox of
 //! logs), ingest, annotate (SLAM, ray tracing, labels), cache (2D frames), train (KPConv
 //! back-end and 2D front-end, checkpoint under `<warehouse>/models/<stage key>/`), eval
-//! (per-step AP on the held-out session).
+//! (per-step AP on the held-out session), and writes the report of that evaluation under
+//! `<warehouse>/reports/<model>/`.
 //!
 //! Every stage is keyed (`pipeline::lineage`) and recorded in the `runs` table; a stage whose
 //! key and outputs are unchanged since an earlier run is skipped and says which run it reuses.
@@ -344,6 +345,15 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             Done::Skipped(prev) => prev.detail.clone(),
         };
         print_eval(&detail);
+        // The report is derived from the eval result alone and takes well under a second, so it
+        // is rewritten on every run rather than keyed.
+        let dir = wh.root().join("reports").join(&model);
+        std::fs::create_dir_all(&dir)?;
+        let ev_path = dir.join("eval.json");
+        std::fs::write(&ev_path, detail.to_string())?;
+        let w = crate::eval::report::write(&ev_path, None, None, &dir)?;
+        eprintln!("report: {}", w.markdown.display());
+        st.report.push(json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }));
     }
     emit(
         ctx,

@@ -20,11 +20,13 @@ fn sogm(wh: &Path, args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).expect("one JSON value on stdout")
 }
 
+/// The keyed stages' statuses (the report, rewritten on every run, is checked apart).
 fn statuses(run: &Value) -> Vec<(String, String)> {
     run["stages"]
         .as_array()
         .expect("stages")
         .iter()
+        .filter(|s| s["stage"] != "report")
         .map(|s| {
             (
                 s["stage"].as_str().unwrap_or("").to_string(),
@@ -60,6 +62,10 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         all_ran,
         "a fresh warehouse runs every stage"
     );
+
+    let report = first["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "report").expect("a report stage");
+    let md = std::fs::read_to_string(report["markdown"].as_str().expect("path")).expect("report.md");
+    assert!(md.contains("| model |"), "{md}");
 
     let again = sogm(&wh, &["run", p]);
     assert!(
