@@ -2,7 +2,7 @@
 
 use super::{Ctx, Outcome, emit};
 use crate::model::ModelConfig;
-use crate::train::{Mask, TrainConfig};
+use crate::train::{Mask, OptimizerKind, TrainConfig};
 use crate::warehouse::Warehouse;
 use std::path::PathBuf;
 
@@ -42,6 +42,12 @@ pub struct Args {
     mask: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Optimiser: sgd (the reference's, momentum 0.98) or adam.
+    #[arg(long, default_value = "sgd", value_parser = ["sgd", "adam"])]
+    optimizer: String,
+    /// Learning rate (default: 1e-2 for sgd, 1e-3 for adam).
+    #[arg(long)]
+    lr: Option<f64>,
     /// Fine-tune from this model folder's weights instead of a random start.
     #[arg(long)]
     init_from: Option<PathBuf>,
@@ -68,6 +74,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "active" => Mask::Active,
         m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
     };
+    let optimizer = if a.optimizer == "adam" {
+        OptimizerKind::Adam
+    } else {
+        OptimizerKind::Sgd
+    };
     let cfg = TrainConfig {
         model,
         epochs: a.epochs,
@@ -78,6 +89,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         mask,
         seed: a.seed,
         loss_3d: !a.no_3d_loss,
+        optimizer,
+        lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
+            1e-3
+        } else {
+            1e-2
+        }),
         ..TrainConfig::default()
     };
     let wh = Warehouse::open(&ctx.warehouse)?;

@@ -507,7 +507,17 @@ pub fn write(
                 md.push_str("\nEpisodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):\n\n");
                 html.push_str("<p>Episodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):</p>\n");
                 // Two of each behaviour (names are episode-<behaviour>-<seed>.png).
-                let behaviour = |p: &PathBuf| p.file_name().map(|n| n.to_string_lossy().split('-').nth(1).unwrap_or("").to_string()).unwrap_or_default();
+                let behaviour = |p: &PathBuf| {
+                    p.file_name()
+                        .map(|n| {
+                            n.to_string_lossy()
+                                .split('-')
+                                .nth(1)
+                                .unwrap_or("")
+                                .to_string()
+                        })
+                        .unwrap_or_default()
+                };
                 let mut per: std::collections::BTreeMap<String, usize> = Default::default();
                 eps.retain(|p| {
                     let n = per.entry(behaviour(p)).or_default();

@@ -24,6 +24,12 @@ pub struct PlannerConfig {
     /// weight_predicted_costmap plays this part: the reference sim used 2.0, on its own scale;
     /// 4.0 froze the robot behind flow followers in doorways).
     pub risk_weight: f64,
+    /// Risk above this means the rollout's pose would touch a confidently predicted person:
+    /// 1 − 0.6 m / 1.9 m, the robot's and a person's radii over the SRM's influence distance.
+    pub contact_risk: f64,
+    /// Seconds per (risk above `contact_risk`) · s: the linear risk alone (weight 2) would drive
+    /// through a person predicted to stand in the way rather than take a longer path.
+    pub contact_weight: f64,
     /// Jackal-class limits, as the simulated robot's (`sim::robot`).
     pub v_max: f64,
     pub a_max: f64,
@@ -40,6 +46,8 @@ impl Default for PlannerConfig {
             horizon_s: 3.0,
             dt_s: 0.1,
             risk_weight: 2.0,
+            contact_risk: 0.68,
+            contact_weight: 50.0,
             v_max: 1.0,
             a_max: 0.8,
             w_max: 1.5,
@@ -175,6 +183,7 @@ impl<'g> Planner<'g> {
         for (idx, c) in self.controls.iter().enumerate() {
             let mut b = *base;
             let mut integral = 0.0;
+            let mut contact = 0.0;
             let mut ok = true;
             let mut first = (0.0, 0.0);
             for k in 0..steps {
@@ -202,6 +211,7 @@ impl<'g> Planner<'g> {
                 }
                 if let Some(r) = risk.and_then(|m| m.at(p[0], p[1], now + t + self.cfg.dt_s)) {
                     integral += r as f64 * self.cfg.dt_s;
+                    contact += (r as f64 - self.cfg.contact_risk).max(0.0) * self.cfg.dt_s;
                 }
                 if ((p[0] - self.goal[0]).powi(2) + (p[1] - self.goal[1]).powi(2)).sqrt() < 0.3 {
                     break;
@@ -213,7 +223,8 @@ impl<'g> Planner<'g> {
             let end = [b.pose[0], b.pose[1]];
             let cost = self.cfg.horizon_s
                 + self.to_go_at(end) / self.cfg.v_max
-                + self.cfg.risk_weight * integral;
+                + self.cfg.risk_weight * integral
+                + self.cfg.contact_weight * contact;
             best.feasible += 1;
             // Ties go to the earlier control: deterministic.
             if cost < best.cost - 1e-12 || (idx == 0 && best.cost.is_infinite()) {

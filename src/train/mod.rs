@@ -44,6 +44,15 @@ pub enum Mask {
     Active,
 }
 
+/// The optimiser: the reference's SGD, or Adam (not in the reference; it learns faster within
+/// the few thousand samples a CPU run affords).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum OptimizerKind {
+    Sgd,
+    Adam,
+}
+
 /// Training settings (`[train]` in a pipeline file).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -59,6 +68,8 @@ pub struct TrainConfig {
     /// samples join a step while their points fit, so the step's memory and time are bounded
     /// whatever the clouds' sizes (`sogm::sample::BatchRule` gives the reasoning).
     pub batch_points: usize,
+    pub optimizer: OptimizerKind,
+    /// Learning rate (reference 1e-2 with SGD; 1e-3 is the usual start for Adam).
     pub lr: f64,
     pub lr_decay_per_epoch: f64,
     pub momentum: f64,
@@ -86,6 +97,7 @@ impl Default for TrainConfig {
             steps_per_epoch: 20,
             batch: 2,
             batch_points: 40_000,
+            optimizer: OptimizerKind::Sgd,
             lr: 1e-2,
             lr_decay_per_epoch: 0.1f64.powf(1.0 / 120.0),
             momentum: 0.98,
@@ -355,13 +367,24 @@ pub fn train(
             )
         })?;
     }
-    let mut optim = SgdConfig::new()
-        .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
-        .with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay as f32)))
-        .with_gradient_clipping(Some(burn::grad_clipping::GradientClippingConfig::Value(
-            cfg.grad_clip_value,
-        )))
-        .init();
+    // A resumed run starts the optimiser afresh (SGD momentum at zero): burn keys optimiser
+    // records by parameter ids drawn at random per process, which the safetensors weights do
+    // not carry, so a saved record could not be matched to the reloaded parameters.
+    let clip = Some(burn::grad_clipping::GradientClippingConfig::Value(
+        cfg.grad_clip_value,
+    ));
+    let decay = Some(WeightDecayConfig::new(cfg.weight_decay as f32));
+    let mut optim = match cfg.optimizer {
+        OptimizerKind::Sgd => SgdConfig::new()
+            .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
+            .with_weight_decay(decay)
+            .with_gradient_clipping(clip)
+            .init(),
+        OptimizerKind::Adam => burn::optim::AdamConfig::new()
+            .with_weight_decay(decay)
+            .with_grad_clipping(clip)
+            .init(),
+    };
     let mut reports = Vec::new();
     for epoch in start..cfg.epochs {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(

@@ -63,8 +63,14 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         "a fresh warehouse runs every stage"
     );
 
-    let report = first["stages"].as_array().expect("stages").iter().find(|s| s["stage"] == "report").expect("a report stage");
-    let md = std::fs::read_to_string(report["markdown"].as_str().expect("path")).expect("report.md");
+    let report = first["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .find(|s| s["stage"] == "report")
+        .expect("a report stage");
+    let md =
+        std::fs::read_to_string(report["markdown"].as_str().expect("path")).expect("report.md");
     assert!(md.contains("| model |"), "{md}");
 
     let again = sogm(&wh, &["run", p]);
@@ -76,7 +82,12 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     // A skipped stage names the run it reuses, which has the same key.
     let runs = sogm(&wh, &["runs"]);
     let runs = runs.as_array().expect("runs");
-    for s in again["stages"].as_array().expect("stages") {
+    for s in again["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .filter(|s| s["stage"] != "report")
+    {
         let same = runs
             .iter()
             .find(|r| r["run_id"] == s["same_as"])

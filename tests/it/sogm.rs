@@ -95,7 +95,10 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
 #[test]
 fn projected_points_land_on_their_own_cells_of_the_ground_truth() {
     let dir = tempfile::tempdir().expect("tmp");
-    let cfg = sogm::sim::SimConfig { actors: 25, ..short_config(23, 6.0) };
+    let cfg = sogm::sim::SimConfig {
+        actors: 25,
+        ..short_config(23, 6.0)
+    };
     let (_, wh) = annotated_warehouse(&cfg, dir.path());
     let slam = SlamConfig::default();
     let sc = SogmConfig::default();
@@ -107,7 +110,11 @@ fn projected_points_land_on_their_own_cells_of_the_ground_truth() {
         let (mut hits, mut total) = (0usize, 0usize);
         for &k in src.valid(&sc).iter().step_by(7) {
             let s = src.sample(k, &sc, 3, &limits, augment);
-            let now = s.stamps.iter().position(|t| t.abs() < 1e-6).expect("t = 0 stamp");
+            let now = s
+                .stamps
+                .iter()
+                .position(|t| t.abs() < 1e-6)
+                .expect("t = 0 stamp");
             let m = sc.max_2d_pools;
             let shadow = s.points.len() as u32;
             for cell in 0..s.grid * s.grid {
@@ -122,8 +129,14 @@ fn projected_points_land_on_their_own_cells_of_the_ground_truth() {
             }
         }
         eprintln!("augment {augment}: {hits} of {total}");
-        assert!(total > 30, "augment {augment}: {total} dynamic points pooled");
+        assert!(
+            total > 30,
+            "augment {augment}: {total} dynamic points pooled"
+        );
         let frac = hits as f64 / total as f64;
-        assert!(frac > 0.8, "augment {augment}: {frac:.3} of {total} pooled dynamic points fall on dynamic target cells");
+        assert!(
+            frac > 0.8,
+            "augment {augment}: {frac:.3} of {total} pooled dynamic points fall on dynamic target cells"
+        );
     }
 }
