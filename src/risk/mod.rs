@@ -559,6 +559,15 @@ impl RiskMap {
     /// layers. `None` past the last layer or before t0 (the planner ignores such poses, as the
     /// paper's TEB does); 0 off the grid, where nothing was predicted.
     pub fn at(&self, x: f64, y: f64, t: f64) -> Option<f32> {
+        self.interpolate(&self.risk, x, y, t)
+    }
+
+    /// The dynamic part alone, interpolated the same way.
+    pub fn dynamic_at(&self, x: f64, y: f64, t: f64) -> Option<f32> {
+        self.interpolate(&self.dynamic_risk, x, y, t)
+    }
+
+    fn interpolate(&self, data: &[f32], x: f64, y: f64, t: f64) -> Option<f32> {
         let w = (t - self.t0) / self.dt_s as f64;
         if !(0.0..=(self.layers - 1) as f64).contains(&w) {
             return None;
@@ -581,9 +590,11 @@ impl RiskMap {
             split(v, self.grid),
             split(w, self.layers),
         );
+        let g = self.grid;
+        let cell = |k: usize, i: usize, j: usize| data[(k * g + i) * g + j];
         let bil = |k: usize| {
-            let a = self.cell(k, i0, j0) * (1.0 - fv) + self.cell(k, i0, j1) * fv;
-            let b = self.cell(k, i1, j0) * (1.0 - fv) + self.cell(k, i1, j1) * fv;
+            let a = cell(k, i0, j0) * (1.0 - fv) + cell(k, i0, j1) * fv;
+            let b = cell(k, i1, j0) * (1.0 - fv) + cell(k, i1, j1) * fv;
             a * (1.0 - fu) + b * fu
         };
         Some(bil(k0) * (1.0 - fw) + bil(k1) * fw)

@@ -24,7 +24,7 @@ pub struct PlannerConfig {
     /// weight_predicted_costmap plays this part: the reference sim used 2.0, on its own scale;
     /// 4.0 froze the robot behind flow followers in doorways).
     pub risk_weight: f64,
-    /// Risk above this means the rollout's pose would touch a confidently predicted person:
+    /// Dynamic risk above this means the rollout's pose would touch a confidently predicted person:
     /// 1 − 0.6 m / 1.9 m, the robot's and a person's radii over the SRM's influence distance.
     pub contact_risk: f64,
     /// Seconds per (risk above `contact_risk`) · s: the linear risk alone (weight 2) would drive
@@ -88,7 +88,7 @@ pub struct Plan {
     pub v: f64,
     pub w: f64,
     pub cost: f64,
-    /// Risk integrated along the chosen rollout (risk · s).
+    /// Dynamic risk integrated along the chosen rollout (risk · s).
     pub risk: f64,
     pub feasible: usize,
 }
@@ -209,7 +209,14 @@ impl<'g> Planner<'g> {
                     ok = false;
                     break;
                 }
-                if let Some(r) = risk.and_then(|m| m.at(p[0], p[1], now + t + self.cfg.dt_s)) {
+                // Only the dynamic risk is integrated. The static part is time-invariant and lies
+                // on every way to the goal (a doorway's jambs); charging it inside a 3 s window,
+                // but not in the cost to go, made "wait, then go" always look cheaper than going
+                // now and froze the robot in front of doors. Walls are kept off by the clearance
+                // check and the clearance-weighted cost to go instead.
+                if let Some(r) =
+                    risk.and_then(|m| m.dynamic_at(p[0], p[1], now + t + self.cfg.dt_s))
+                {
                     integral += r as f64 * self.cfg.dt_s;
                     contact += (r as f64 - self.cfg.contact_risk).max(0.0) * self.cfg.dt_s;
                 }
