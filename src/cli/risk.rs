@@ -262,44 +262,41 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         vec![mk(vec![0.5; layers * 3 * cells])],
     ));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let mut rows = Vec::new();
-    for (name, sogms) in &inputs {
-        let (ms, nonzero) = pool.install(|| -> anyhow::Result<(f64, f64)> {
+    let sparse = RiskBuilder::new(&p.risk, sc.dl_2d_m)?.sparse_only();
+    let time = |b: &RiskBuilder, sogms: &[Sogm]| -> anyhow::Result<f64> {
+        pool.install(|| {
             let mut per = Vec::new();
             for _ in 0..a.reps.max(1) {
                 let t = std::time::Instant::now();
                 for s in sogms {
-                    std::hint::black_box(builder.compute(s)?);
+                    std::hint::black_box(b.compute(s)?);
                 }
                 per.push(t.elapsed().as_secs_f64() * 1e3 / sogms.len() as f64);
             }
             per.sort_by(f64::total_cmp);
-            let values: usize = sogms.iter().map(|s| s.data.len()).sum();
-            let active: usize = sogms
-                .iter()
-                .map(|s| s.data.iter().filter(|&&v| v > p.risk.hysteresis[0]).count())
-                .sum();
-            Ok((per[per.len() / 2], active as f64 / values.max(1) as f64))
-        })?;
-        rows.push(
-            serde_json::json!({ "input": name, "ms_per_srm": ms, "active_fraction": nonzero }),
-        );
+            Ok(per[per.len() / 2])
+        })
+    };
+    let mut rows = Vec::new();
+    for (name, sogms) in &inputs {
+        let ms = time(&builder, sogms)?;
+        // The peer in the same run: every layer by the sparse scatter.
+        let ms_sparse = time(&sparse, sogms)?;
+        let values: usize = sogms.iter().map(|s| s.data.len()).sum();
+        let active: usize = sogms.iter().map(|s| s.data.iter().filter(|&&v| v > p.risk.hysteresis[0]).count()).sum();
+        rows.push(serde_json::json!({ "input": name, "ms_per_srm": ms, "ms_per_srm_sparse_only": ms_sparse, "active_fraction": active as f64 / values.max(1) as f64 }));
     }
     // The headline figure is the first input: real frames when there are any.
     let first = rows.first().and_then(|r| r["ms_per_srm"].as_f64());
     let v = serde_json::json!({ "ms_per_srm": first, "grid": [layers, g, g, 3], "radius_m": p.risk.radius_m, "p": p.risk.p, "threads": 1, "rows": rows });
     emit(ctx, &v, || {
         let mut s = format!(
-            "SRM of a {layers} x {g} x {g} x 3 SOGM, one thread, d0 {} m, p {} (median of {} reps; goal at most 3 ms)\n| input | cells above the hysteresis | ms per SRM |\n|---|---|---|\n",
+            "SRM of a {layers} x {g} x {g} x 3 SOGM, one thread, d0 {} m, p {} (median of {} reps; goal at most 3 ms)\n| input | cells above the hysteresis | ms per SRM | sparse scatter only | ratio |\n|---|---|---|---|---|\n",
             p.risk.radius_m, p.risk.p, a.reps
         );
         for r in &rows {
-            s.push_str(&format!(
-                "| {} | {:.1}% | {:.2} |\n",
-                r["input"].as_str().unwrap_or(""),
-                100.0 * r["active_fraction"].as_f64().unwrap_or(0.0),
-                r["ms_per_srm"].as_f64().unwrap_or(f64::NAN)
-            ));
+            let (ms, sp) = (r["ms_per_srm"].as_f64().unwrap_or(f64::NAN), r["ms_per_srm_sparse_only"].as_f64().unwrap_or(f64::NAN));
+            s.push_str(&format!("| {} | {:.1}% | {ms:.2} | {sp:.2} | {:.1}x |\n", r["input"].as_str().unwrap_or(""), 100.0 * r["active_fraction"].as_f64().unwrap_or(0.0), sp / ms));
         }
         s
     });

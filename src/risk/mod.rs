@@ -404,6 +404,7 @@ pub struct RiskBuilder {
     dl: f32,
     /// Built on first use for a grid size.
     fft: std::sync::Mutex<Option<std::sync::Arc<FftConv>>>,
+    fft_above_macs: usize,
 }
 
 /// A layer goes through the FFT when its non-zero cells times the kernel's taps exceed this
@@ -427,7 +428,14 @@ impl RiskBuilder {
             kernel: Kernel::new(dl_m, cfg.radius_m, cfg.p),
             dl: dl_m,
             fft: std::sync::Mutex::new(None),
+            fft_above_macs: FFT_ABOVE_MACS,
         })
+    }
+
+    /// Every layer by the sparse scatter (the benchmark's peer for the FFT path).
+    pub fn sparse_only(mut self) -> RiskBuilder {
+        self.fft_above_macs = usize::MAX;
+        self
     }
 
     fn fft_for(&self, g: usize) -> std::sync::Arc<FftConv> {
@@ -482,7 +490,7 @@ impl RiskBuilder {
             for (o, &a) in src.iter_mut().zip(chan(layer, 2)) {
                 *o = hysteresis(a, lo, hi);
             }
-            if src.iter().filter(|&&v| v != 0.0).count() * self.kernel.taps() > FFT_ABOVE_MACS {
+            if src.iter().filter(|&&v| v != 0.0).count() * self.kernel.taps() > self.fft_above_macs {
                 dense.push((layer, src.clone()));
                 continue;
             }
