@@ -283,7 +283,10 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         // The peer in the same run: every layer by the sparse scatter.
         let ms_sparse = time(&sparse, sogms)?;
         let values: usize = sogms.iter().map(|s| s.data.len()).sum();
-        let active: usize = sogms.iter().map(|s| s.data.iter().filter(|&&v| v > p.risk.hysteresis[0]).count()).sum();
+        let active: usize = sogms
+            .iter()
+            .map(|s| s.data.iter().filter(|&&v| v > p.risk.hysteresis[0]).count())
+            .sum();
         rows.push(serde_json::json!({ "input": name, "ms_per_srm": ms, "ms_per_srm_sparse_only": ms_sparse, "active_fraction": active as f64 / values.max(1) as f64 }));
     }
     // The headline figure is the first input: real frames when there are any.
@@ -295,8 +298,16 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
             p.risk.radius_m, p.risk.p, a.reps
         );
         for r in &rows {
-            let (ms, sp) = (r["ms_per_srm"].as_f64().unwrap_or(f64::NAN), r["ms_per_srm_sparse_only"].as_f64().unwrap_or(f64::NAN));
-            s.push_str(&format!("| {} | {:.1}% | {ms:.2} | {sp:.2} | {:.1}x |\n", r["input"].as_str().unwrap_or(""), 100.0 * r["active_fraction"].as_f64().unwrap_or(0.0), sp / ms));
+            let (ms, sp) = (
+                r["ms_per_srm"].as_f64().unwrap_or(f64::NAN),
+                r["ms_per_srm_sparse_only"].as_f64().unwrap_or(f64::NAN),
+            );
+            s.push_str(&format!(
+                "| {} | {:.1}% | {ms:.2} | {sp:.2} | {:.1}x |\n",
+                r["input"].as_str().unwrap_or(""),
+                100.0 * r["active_fraction"].as_f64().unwrap_or(0.0),
+                sp / ms
+            ));
         }
         s
     });
@@ -485,13 +496,54 @@ pub struct ReportArgs {
     episodes_dir: Option<PathBuf>,
     #[arg(long, default_value = "report")]
     out: PathBuf,
+    /// Also draw this model's predictions (panels and a GIF) on a validation session of the
+    /// warehouse.
+    #[arg(long)]
+    model: Option<String>,
+    /// The session of the pictures (the eval's first session by default).
+    #[arg(long)]
+    session: Option<String>,
+    /// Frames in the GIF (0.1 s each).
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
 }
 
 pub(crate) fn report(ctx: &Ctx, a: ReportArgs) -> anyhow::Result<Outcome> {
+    let mut pictures = Vec::new();
+    if let Some(m) = &a.model {
+        let dir = super::annotate::resolve_model(&ctx.warehouse, m)?;
+        let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
+        let wh = Warehouse::open(&ctx.warehouse)?;
+        let sessions = crate::annotate::annotated_sessions(&wh)?;
+        let ev: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&a.eval)?).unwrap_or_default();
+        let wanted = a
+            .session
+            .clone()
+            .or_else(|| ev["sessions"][0].as_str().map(String::from))
+            .or_else(|| sessions.last().cloned())
+            .unwrap_or_default();
+        let session = sessions
+            .iter()
+            .find(|s| s.starts_with(&wanted))
+            .cloned()
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no annotated session starts with {wanted:?} in {}",
+                    ctx.warehouse.display()
+                )
+            })?;
+        pictures = crate::eval::report::write_predictions(
+            &wh, &p.slam, &p.sogm, &dir, &session, a.frames, &a.out,
+        )?;
+    }
     let w = crate::eval::report::write(
         &a.eval,
         a.navigate.as_deref(),
         a.episodes_dir.as_deref(),
+        &pictures,
         &a.out,
     )?;
     emit(ctx, &serde_json::to_value(&w)?, || {

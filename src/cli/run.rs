@@ -351,7 +351,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         std::fs::create_dir_all(&dir)?;
         let ev_path = dir.join("eval.json");
         std::fs::write(&ev_path, detail.to_string())?;
-        let w = crate::eval::report::write(&ev_path, None, None, &dir)?;
+        let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
         eprintln!("report: {}", w.markdown.display());
         st.report.push(json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }));
     }

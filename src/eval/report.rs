@@ -208,6 +208,57 @@ fn fmt1(v: f64) -> String {
     }
 }
 
+/// Panels of a model's predictions on consecutive frames of a session: `panels.png` (the
+/// middle frame) and `predictions.gif` (every frame, 0.1 s apart, shown at real time).
+pub fn write_predictions(
+    wh: &crate::warehouse::Warehouse,
+    slam: &crate::slam::SlamConfig,
+    sc: &crate::sogm::SogmConfig,
+    model_dir: &Path,
+    session: &str,
+    frames: usize,
+    out: &Path,
+) -> Result<Vec<PathBuf>, ReportError> {
+    let bad = |msg: String| ReportError::Input {
+        path: model_dir.display().to_string(),
+        msg,
+    };
+    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
+        path: out.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let net = super::sogm::Predictor::load(model_dir, sc).map_err(|e| bad(e.to_string()))?;
+    let src = crate::sogm::sample::SampleSource::load(wh, session, slam)
+        .map_err(|e| bad(e.to_string()))?;
+    let limits = crate::sogm::neighbour_limits(wh, &src, sc).map_err(|e| bad(e.to_string()))?;
+    let valid = src.valid(sc);
+    if valid.is_empty() {
+        return Err(bad(format!(
+            "session {session} has no frame with a full horizon"
+        )));
+    }
+    let start = valid.len().saturating_sub(frames) / 2;
+    let layer = (2.5 / (sc.horizon_s / sc.n_2d_layers as f32)).round() as usize;
+    let mut imgs = Vec::new();
+    for &k in valid.iter().skip(start).take(frames.max(1)) {
+        let s = src.sample(k, sc, 0, &limits, false);
+        let probs = net.predict(&s, sc.n_2d_layers);
+        imgs.push(super::panels::panel(&s, &probs, layer));
+    }
+    let (png, gif) = (out.join("panels.png"), out.join("predictions.gif"));
+    imgs[imgs.len() / 2]
+        .save(&png)
+        .map_err(|e| ReportError::Write {
+            path: png.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    super::panels::write_gif(&imgs, &gif, 100).map_err(|msg| ReportError::Write {
+        path: gif.display().to_string(),
+        msg,
+    })?;
+    Ok(vec![png, gif])
+}
+
 /// What the report was built from and where it went.
 #[derive(Debug, serde::Serialize)]
 pub struct Written {
@@ -255,11 +306,12 @@ impl Table {
 
 /// Writes `report.md`, `report.html` and the plots into `out` from the JSON of
 /// `sogm eval sogm` and, optionally, `sogm navigate` (whose episode PNGs, when `episodes_dir`
-/// holds them, are linked).
+/// holds them, are linked), with the prediction `pictures` of `write_predictions` shown.
 pub fn write(
     eval: &Path,
     navigate: Option<&Path>,
     episodes_dir: Option<&Path>,
+    pictures: &[PathBuf],
     out: &Path,
 ) -> Result<Written, ReportError> {
     std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
@@ -385,6 +437,20 @@ pub fn write(
     md.push('\n');
     md.push_str(figs);
     html.push_str("<p><img src=\"ap_vs_time.png\"></p><p><img src=\"pr_1s.png\"> <img src=\"pr_2s.png\"></p>\n");
+    if !pictures.is_empty() {
+        let what = "Predictions against the truth (left: future steps merged, predicted probability in red, true future cells from cyan at t0 to green at 3 s; right: the layer at 2.5 s with the true contour in black; static cells grey):";
+        let _ = write!(md, "{what}\n\n");
+        let _ = write!(html, "<p>{what}</p>\n");
+        for p in pictures {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let _ = write!(md, "![{name}]({name})\n\n");
+            let _ = write!(html, "<p><img src=\"{name}\"></p>\n");
+            pngs.push(p.clone());
+        }
+    }
 
     if let Some(nav_path) = navigate {
         let nav = read_json(nav_path)?;

@@ -490,7 +490,8 @@ impl RiskBuilder {
             for (o, &a) in src.iter_mut().zip(chan(layer, 2)) {
                 *o = hysteresis(a, lo, hi);
             }
-            if src.iter().filter(|&&v| v != 0.0).count() * self.kernel.taps() > self.fft_above_macs {
+            if src.iter().filter(|&&v| v != 0.0).count() * self.kernel.taps() > self.fft_above_macs
+            {
                 dense.push((layer, src.clone()));
                 continue;
             }

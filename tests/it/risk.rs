@@ -212,9 +212,21 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
             nav_path.to_str().expect("utf8"),
             "--out",
             out.to_str().expect("utf8"),
+            "--model",
+            m,
+            "--frames",
+            "5",
         ],
     );
     assert_eq!(code, 0, "{err}");
+    // The prediction panels and the GIF of five frames.
+    assert!(md_has_picture(&out, "panels.png") && md_has_picture(&out, "predictions.gif"));
+    let gif = std::fs::File::open(out.join("predictions.gif")).expect("gif");
+    let frames = image::AnimationDecoder::into_frames(
+        image::codecs::gif::GifDecoder::new(std::io::BufReader::new(gif)).expect("a GIF"),
+    )
+    .count();
+    assert_eq!(frames, 5);
     let md = std::fs::read_to_string(out.join("report.md")).expect("report.md");
     assert!(
         md.contains("| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |"),
@@ -225,7 +237,12 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
         "{md}"
     );
     assert!(md.contains("| sogm | wanderer | 1 |"), "{md}");
-    for png in rep["pngs"].as_array().expect("pngs") {
+    for png in rep["pngs"]
+        .as_array()
+        .expect("pngs")
+        .iter()
+        .filter(|p| p.as_str().is_some_and(|p| p.ends_with(".png")))
+    {
         let img = image::open(png.as_str().expect("path")).expect("a readable PNG");
         assert!(img.width() >= 700, "{png}");
     }
@@ -242,4 +259,10 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     );
     assert_eq!(code, 1);
     assert!(err.contains("sogm eval sogm --json"), "{err}");
+}
+
+fn md_has_picture(out: &Path, name: &str) -> bool {
+    out.join(name).exists()
+        && std::fs::read_to_string(out.join("report.md"))
+            .is_ok_and(|md| md.contains(&format!("]({name})")))
 }
