@@ -385,12 +385,16 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-/// A model argument: a checkpoint folder, or the id (or a unique prefix) of a model stored under
-/// `<warehouse>/models/`.
+/// A model argument: a checkpoint folder, an alias of the registry (`champion`,
+/// `challenger`), or the id (or a unique prefix) of a model stored under `<warehouse>/models/`.
 pub(crate) fn resolve_model(warehouse: &std::path::Path, arg: &str) -> anyhow::Result<PathBuf> {
     let direct = PathBuf::from(arg);
     if direct.join("checkpoint.json").exists() {
         return Ok(direct);
+    }
+    // An alias of the registry (champion, challenger).
+    if let Some(id) = crate::pipeline::registry::aliases(warehouse).0.get(arg) {
+        return Ok(warehouse.join("models").join(id));
     }
     let dir = warehouse.join("models");
     let ids: Vec<String> = std::fs::read_dir(&dir)

@@ -81,3 +81,74 @@ pub(crate) fn lineage(ctx: &Ctx, a: LineageArgs) -> anyhow::Result<Outcome> {
     });
     Ok(Outcome::Ok)
 }
+
+/// Example: `sogm models`, `sogm models promote 3f2a --alias champion`
+#[derive(clap::Args, Debug)]
+pub struct ModelsArgs {
+    #[command(subcommand)]
+    action: Option<ModelsAction>,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum ModelsAction {
+    /// Point an alias (champion or challenger) at a model.
+    Promote {
+        /// Model folder name under <warehouse>/models/ or a unique prefix.
+        model: String,
+        #[arg(long, default_value = "champion")]
+        alias: String,
+        /// Why, kept in the promotion history.
+        #[arg(long, default_value = "by hand")]
+        reason: String,
+    },
+}
+
+pub(crate) fn models(ctx: &Ctx, a: ModelsArgs) -> anyhow::Result<Outcome> {
+    use crate::pipeline::registry;
+    if let Some(ModelsAction::Promote {
+        model,
+        alias,
+        reason,
+    }) = a.action
+    {
+        let id = registry::promote(&ctx.warehouse, &model, &alias, &reason)?;
+        emit(
+            ctx,
+            &serde_json::json!({ "alias": alias, "model": id }),
+            || format!("{alias} is now {id}"),
+        );
+        return Ok(Outcome::Ok);
+    }
+    let all = registry::list(&ctx.warehouse);
+    emit(ctx, &serde_json::to_value(&all)?, || {
+        let mut s = String::from(
+            "| model | aliases | network | epochs | validation AP_tot | eval AP_tot | parent | code |\n|---|---|---|---|---|---|---|---|\n",
+        );
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
+        for m in &all {
+            s += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                m.id,
+                m.aliases.join(", "),
+                match m.kpconv {
+                    Some(true) => "3D-2D",
+                    Some(false) => "2D-only",
+                    None => "?",
+                },
+                m.epochs_done,
+                f(m.val_ap_tot),
+                f(m.eval_ap_tot),
+                m.parent.as_deref().unwrap_or("-"),
+                m.code_version.as_deref().unwrap_or("-")
+            );
+        }
+        if all.is_empty() {
+            s = format!(
+                "no model under {}: train one (sogm run pipelines/default.toml, or sogm train --out DIR)",
+                ctx.warehouse.join("models").display()
+            );
+        }
+        s
+    });
+    Ok(Outcome::Ok)
+}

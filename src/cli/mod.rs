@@ -65,6 +65,8 @@ enum Command {
     Navigate(risk::NavigateArgs),
     /// Markdown and HTML report with PNG plots from the JSON of `eval sogm` and `navigate`.
     Report(risk::ReportArgs),
+    /// The model registry: every model with its scores, lineage and aliases; `promote` moves champion / challenger.
+    Models(lineage::ModelsArgs),
     /// Benchmarks that print a table (or JSON with --json).
     Bench(BenchArgs),
 }
@@ -136,6 +138,7 @@ pub fn main() -> ExitCode {
         Command::Run(a) => run::run(&ctx, a),
         Command::Runs(a) => lineage::runs(&ctx, a),
         Command::Lineage(a) => lineage::lineage(&ctx, a),
+        Command::Models(a) => lineage::models(&ctx, a),
         Command::Risk(a) => risk::run(&ctx, a),
         Command::Navigate(a) => risk::navigate(&ctx, a),
         Command::Report(a) => risk::report(&ctx, a),

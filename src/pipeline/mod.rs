@@ -5,6 +5,7 @@
 //! annotates them (SLAM, ray tracing, labels), builds the 2D cache, trains and evaluates.
 
 pub mod lineage;
+pub mod registry;
 
 use crate::sim::SimConfig;
 use serde::Deserialize;

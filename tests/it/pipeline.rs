@@ -176,4 +176,52 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
             .expect("dot")
             .starts_with("digraph lineage")
     );
+
+    // The registry lists both models with their scores; promoting one makes it the champion
+    // every --model argument accepts.
+    let models = sogm(&wh, &["models"]);
+    let models = models.as_array().expect("models");
+    assert_eq!(models.len(), 2, "{models:?}");
+    // (AP_tot itself is undefined here: 7 s sessions leave the validation frames without a
+    // dynamic cell at every step.)
+    assert!(
+        models.iter().all(|m| m["dataset"].is_object()
+            && wh
+                .join("reports")
+                .join(m["id"].as_str().unwrap_or(""))
+                .join("eval.json")
+                .exists()),
+        "{models:?}"
+    );
+    let promoted = sogm(
+        &wh,
+        &[
+            "models",
+            "promote",
+            &model[..6],
+            "--alias",
+            "champion",
+            "--reason",
+            "test",
+        ],
+    );
+    assert_eq!(promoted["model"], model.as_str());
+    let listed = sogm(&wh, &["models"]);
+    let champion: Vec<&Value> = listed
+        .as_array()
+        .expect("models")
+        .iter()
+        .filter(|m| {
+            m["aliases"]
+                .as_array()
+                .is_some_and(|a| a.iter().any(|x| x == "champion"))
+        })
+        .collect();
+    assert_eq!(champion.len(), 1);
+    assert_eq!(champion[0]["id"], model.as_str());
+    let ev = sogm(&wh, &["eval", "sogm", "--model", "champion"]);
+    assert_eq!(
+        ev["ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"],
+        "the champion is the model the pipeline evaluated"
+    );
 }

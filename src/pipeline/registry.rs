@@ -1,0 +1,171 @@
+//! The model registry: every model folder under `<warehouse>/models/`, what made it, how it
+//! scored, and the aliases `champion` and `challenger` (`sogm models`).
+//!
+//! A model folder holds its weights and settings (`checkpoint.*`, written by `train`), its
+//! lineage card (`lineage.json`, written by `sogm run`: dataset table versions, parameters,
+//! code version) and, once evaluated by the main job, `<warehouse>/reports/<id>/eval.json`.
+//! Aliases live in `<warehouse>/models/aliases.json` with the history of every promotion,
+//! replaced atomically (write beside, rename over).
+
+use serde::Serialize;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+pub const ALIASES: [&str; 2] = ["champion", "challenger"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    #[error("{path}: {msg}")]
+    Io { path: String, msg: String },
+    #[error("{0}")]
+    Usage(String),
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelEntry {
+    /// Folder name under `models/` (the train stage's key prefix for the main job's models).
+    pub id: String,
+    /// First 16 hex digits of the BLAKE3 of the weights, when the lineage card records it.
+    pub weights_id: Option<String>,
+    pub epochs_done: u64,
+    pub kpconv: Option<bool>,
+    pub val_ap_tot: Option<f64>,
+    /// AP_tot of the main job's evaluation of this model, when it ran.
+    pub eval_ap_tot: Option<f64>,
+    /// The model it was fine-tuned from (`[train] init_from`), if any.
+    pub parent: Option<String>,
+    pub dataset: Option<Value>,
+    pub code_version: Option<String>,
+    pub aliases: Vec<String>,
+    pub path: PathBuf,
+}
+
+fn read(path: &Path) -> Option<Value> {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+}
+
+/// Alias → model id, and the promotions so far.
+pub fn aliases(warehouse: &Path) -> (BTreeMap<String, String>, Vec<Value>) {
+    let v = read(&warehouse.join("models").join("aliases.json")).unwrap_or_default();
+    let map = v["aliases"]
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string())))
+                .collect()
+        })
+        .unwrap_or_default();
+    let history = v["history"].as_array().cloned().unwrap_or_default();
+    (map, history)
+}
+
+/// Every model folder, oldest first.
+pub fn list(warehouse: &Path) -> Vec<ModelEntry> {
+    let dir = warehouse.join("models");
+    let (alias_map, _) = aliases(warehouse);
+    let mut out: Vec<(std::time::SystemTime, ModelEntry)> = std::fs::read_dir(&dir)
+        .map(|r| r.filter_map(|e| e.ok()).collect::<Vec<_>>())
+        .unwrap_or_default()
+        .into_iter()
+        .filter_map(|e| {
+            let path = e.path();
+            let ck = read(&path.join("checkpoint.json"))?;
+            let id = e.file_name().to_string_lossy().into_owned();
+            let card = read(&path.join("lineage.json"));
+            let eval = read(&warehouse.join("reports").join(&id).join("eval.json"));
+            let created = std::fs::metadata(path.join("checkpoint.json"))
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::UNIX_EPOCH);
+            let parent = card.as_ref().and_then(|c| {
+                c["params"]["train"]["init_from"].as_str().map(|p| {
+                    Path::new(p)
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_else(|| p.to_string())
+                })
+            });
+            let entry = ModelEntry {
+                weights_id: card
+                    .as_ref()
+                    .and_then(|c| c["model_id"].as_str().map(String::from)),
+                epochs_done: ck["epochs_done"].as_u64().unwrap_or(0),
+                kpconv: ck["model"]["kpconv"].as_bool(),
+                val_ap_tot: ck["last"]["val_ap_tot"].as_f64(),
+                eval_ap_tot: eval
+                    .as_ref()
+                    .and_then(|e| e["predictors"]["model"]["ap_tot"].as_f64()),
+                parent,
+                dataset: card.as_ref().map(|c| c["dataset"].clone()),
+                code_version: card
+                    .as_ref()
+                    .and_then(|c| c["code_version"].as_str().map(String::from)),
+                aliases: alias_map
+                    .iter()
+                    .filter(|(_, v)| **v == id)
+                    .map(|(k, _)| k.clone())
+                    .collect(),
+                path,
+                id,
+            };
+            Some((created, entry))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.id.cmp(&b.1.id)));
+    out.into_iter().map(|(_, e)| e).collect()
+}
+
+/// Points `alias` at model `id` (a folder name or unique prefix) and records the promotion.
+pub fn promote(
+    warehouse: &Path,
+    id: &str,
+    alias: &str,
+    reason: &str,
+) -> Result<String, RegistryError> {
+    if !ALIASES.contains(&alias) {
+        return Err(RegistryError::Usage(format!(
+            "alias must be champion or challenger (got {alias:?})"
+        )));
+    }
+    let models = list(warehouse);
+    let hits: Vec<&ModelEntry> = models.iter().filter(|m| m.id.starts_with(id)).collect();
+    let m = match hits.as_slice() {
+        [one] => *one,
+        [] => {
+            return Err(RegistryError::Usage(format!(
+                "no model under {} starts with {id:?} (see `sogm models`)",
+                warehouse.join("models").display()
+            )));
+        }
+        many => {
+            return Err(RegistryError::Usage(format!(
+                "{id:?} is ambiguous: {}",
+                many.iter()
+                    .map(|m| m.id.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
+    };
+    let (mut map, mut history) = aliases(warehouse);
+    let before = map.insert(alias.to_string(), m.id.clone());
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    history.push(serde_json::json!({ "alias": alias, "model": m.id, "replaced": before, "reason": reason, "unix_time": stamp }));
+    let path = warehouse.join("models").join("aliases.json");
+    let io = |e: std::io::Error| RegistryError::Io {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    };
+    let tmp = path.with_extension("json.partial");
+    let text =
+        serde_json::to_string_pretty(&serde_json::json!({ "aliases": map, "history": history }))
+            .unwrap_or_default();
+    std::fs::write(&tmp, text).map_err(io)?;
+    std::fs::rename(&tmp, &path).map_err(io)?;
+    Ok(m.id.clone())
+}
