@@ -23,6 +23,9 @@ pub struct Args {
     /// Folder of new logs to ingest instead of simulating.
     #[arg(long)]
     inbox: Option<PathBuf>,
+    /// Train (the [train] model and every ablation row) with the pipeline's [quick] profile.
+    #[arg(long)]
+    quick: bool,
 }
 
 const ANNOTATE_OUT: [Table; 5] = [
@@ -295,65 +298,37 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             Table::AnnotationRuns,
         ],
     )?;
-    let params = json!({ "train": p.train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
-    let done = st.stage("train", params, data.clone(), |rec| {
-        let name = rec.key[..16].to_string();
-        let dir = wh.root().join("models").join(&name);
-        match crate::train::train(&wh, &p.slam, &p.sogm, &p.train, &dir, &super::annotate::progress()) {
-            // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
-            // the data stages above are kept, training and evaluation are skipped with the reason.
-            Err(crate::train::TrainError::Usage(why)) => {
-                eprintln!("train: skipped: {why}");
-                rec.status = "skipped".into();
-                rec.detail = json!({ "reason": why });
-                Ok(None)
-            }
-            Err(e) => Err(e.into()),
-            Ok(tr) => {
-                for e in &tr.epochs {
-                    let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
-                    eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
-                }
-                let weights = std::fs::read(&tr.checkpoint)?;
-                let model_id = blake3::hash(&weights).to_hex()[..16].to_string();
-                write_model_card(&dir, rec, &model_id)?;
-                rec.outputs.insert("model".into(), name);
-                Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))
+    let base = crate::pipeline::AblationRow {
+        name: String::new(),
+        arch: None,
+        mask: None,
+        loss_3d: None,
+        shared: None,
+        kpconv: None,
+    };
+    let main_cfg = base.apply(&p.train, a.quick.then_some(&p.quick));
+    let main = train_eval(&mut st, &wh, &p, &main_cfg, &data, &train_s, &val_s)?;
+    // Ablation rows (pipelines/ablation.toml): the same data, one training and evaluation per
+    // row of settings, each keyed like the main one, then one table of them all.
+    if !p.ablation.is_empty() {
+        let mut rows = Vec::new();
+        if let Some((_, ev)) = &main {
+            rows.push(("base [train]".to_string(), ev.clone()));
+        }
+        for row in &p.ablation {
+            let cfg = row.apply(&p.train, a.quick.then_some(&p.quick));
+            eprintln!("ablation: {}", row.name);
+            if let Some((_, ev)) = train_eval(&mut st, &wh, &p, &cfg, &data, &train_s, &val_s)? {
+                rows.push((row.name.clone(), ev));
             }
         }
-    })?;
-    let model = match &done {
-        Done::Ran(Some(_)) => st
-            .history
-            .last()
-            .and_then(|r| r.outputs.get("model").cloned()),
-        Done::Ran(None) => None,
-        Done::Skipped(prev) => prev.outputs.get("model").cloned(),
-    };
-    if let Some(model) = model {
-        let mut eval_in = data;
-        eval_in.insert("model".into(), model.clone());
-        let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
-        let model_dir = wh.root().join("models").join(&model);
-        let done = st.stage("eval", params, eval_in, |_| {
-            let ev =
-                crate::eval::sogm::evaluate(&wh, &p.slam, &p.sogm, Some(&model_dir), None, &val_s)?;
-            Ok(ev)
-        })?;
-        let detail = match &done {
-            Done::Ran(ev) => serde_json::to_value(ev)?,
-            Done::Skipped(prev) => prev.detail.clone(),
-        };
-        print_eval(&detail);
-        // The report is derived from the eval result alone and takes well under a second, so it
-        // is rewritten on every run rather than keyed.
-        let dir = wh.root().join("reports").join(&model);
-        std::fs::create_dir_all(&dir)?;
-        let ev_path = dir.join("eval.json");
-        std::fs::write(&ev_path, detail.to_string())?;
-        let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
-        eprintln!("report: {}", w.markdown.display());
-        st.report.push(json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }));
+        let dir = wh
+            .root()
+            .join("reports")
+            .join(format!("ablation-{}", p.name));
+        let w = crate::eval::report::write_ablation(&rows, &dir)?;
+        eprintln!("ablation report: {}", w.display());
+        st.report.push(json!({ "stage": "ablation_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "name": n, "ap_tot": e["predictors"]["model"]["ap_tot"], "ap_1s": e["predictors"]["model"]["ap_1s"], "ap_2s": e["predictors"]["model"]["ap_2s"] })).collect::<Vec<_>>() }));
     }
     emit(
         ctx,
@@ -415,4 +390,79 @@ fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> anyhow::Resu
     std::fs::write(&tmp, serde_json::to_string_pretty(&card)?)?;
     std::fs::rename(&tmp, dir.join("lineage.json"))?;
     Ok(())
+}
+
+/// The train stage on `train`'s settings, then eval and the report of its model; the model
+/// folder and the eval result when a model came out.
+fn train_eval(
+    st: &mut Stages<'_>,
+    wh: &Warehouse,
+    p: &Pipeline,
+    train: &crate::train::TrainConfig,
+    data: &BTreeMap<String, String>,
+    train_s: &[String],
+    val_s: &[String],
+) -> anyhow::Result<Option<(String, serde_json::Value)>> {
+    let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
+    let done = st.stage("train", params, data.clone(), |rec| {
+        let name = rec.key[..16].to_string();
+        let dir = wh.root().join("models").join(&name);
+        match crate::train::train(wh, &p.slam, &p.sogm, train, &dir, &super::annotate::progress()) {
+            // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
+            // the data stages above are kept, training and evaluation are skipped with the reason.
+            Err(crate::train::TrainError::Usage(why)) => {
+                eprintln!("train: skipped: {why}");
+                rec.status = "skipped".into();
+                rec.detail = json!({ "reason": why });
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
+            Ok(tr) => {
+                for e in &tr.epochs {
+                    let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
+                    eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
+                }
+                let weights = std::fs::read(&tr.checkpoint)?;
+                let model_id = blake3::hash(&weights).to_hex()[..16].to_string();
+                write_model_card(&dir, rec, &model_id)?;
+                rec.outputs.insert("model".into(), name);
+                Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))
+            }
+        }
+    })?;
+    let model = match &done {
+        Done::Ran(Some(_)) => st
+            .history
+            .last()
+            .and_then(|r| r.outputs.get("model").cloned()),
+        Done::Ran(None) => None,
+        Done::Skipped(prev) => prev.outputs.get("model").cloned(),
+    };
+    if let Some(model) = model {
+        let mut eval_in = data.clone();
+        eval_in.insert("model".into(), model.clone());
+        let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
+        let model_dir = wh.root().join("models").join(&model);
+        let done = st.stage("eval", params, eval_in, |_| {
+            let ev =
+                crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(&model_dir), None, val_s)?;
+            Ok(ev)
+        })?;
+        let detail = match &done {
+            Done::Ran(ev) => serde_json::to_value(ev)?,
+            Done::Skipped(prev) => prev.detail.clone(),
+        };
+        print_eval(&detail);
+        // The report is derived from the eval result alone and takes well under a second, so it
+        // is rewritten on every run rather than keyed.
+        let dir = wh.root().join("reports").join(&model);
+        std::fs::create_dir_all(&dir)?;
+        let ev_path = dir.join("eval.json");
+        std::fs::write(&ev_path, detail.to_string())?;
+        let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
+        eprintln!("report: {}", w.markdown.display());
+        st.report.push(json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }));
+        return Ok(Some((model, detail)));
+    }
+    Ok(None)
 }

@@ -44,6 +44,27 @@ fn colour(name: &str) -> RGBColor {
     }
 }
 
+/// The colour of series `k`: the fixed one of a known predictor, else the k-th of a palette
+/// (ablation rows).
+fn colour_at(name: &str, k: usize) -> RGBColor {
+    const PALETTE: [RGBColor; 10] = [
+        RGBColor(20, 160, 60),
+        RGBColor(30, 120, 220),
+        RGBColor(220, 50, 50),
+        RGBColor(240, 140, 20),
+        RGBColor(150, 60, 200),
+        RGBColor(0, 150, 150),
+        RGBColor(120, 80, 40),
+        RGBColor(230, 80, 170),
+        RGBColor(110, 110, 110),
+        RGBColor(0, 0, 0),
+    ];
+    match colour(name) {
+        RGBColor(0, 0, 0) => PALETTE[k % PALETTE.len()],
+        c => c,
+    }
+}
+
 /// A line chart with a legend, saved as PNG.
 fn line_chart(
     path: &Path,
@@ -75,8 +96,8 @@ fn line_chart(
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(|x| e(&x))?;
-        for (name, pts) in series {
-            let c = colour(name);
+        for (k, (name, pts)) in series.iter().enumerate() {
+            let c = colour_at(name, k);
             chart
                 .draw_series(LineSeries::new(
                     pts.iter().copied().filter(|p| p.1.is_finite()),
@@ -206,6 +227,87 @@ fn fmt1(v: f64) -> String {
     } else {
         "-".into()
     }
+}
+
+/// The ablation table (paper Table I rows: one trained model each, same validation frames)
+/// and their AP against the horizon, into `out/report.md` and `out/ap_vs_time.png`.
+pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, ReportError> {
+    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
+        path: out.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let model = |e: &Value| e["predictors"]["model"].clone();
+    let mut md = String::from(
+        "# Ablation\n\nOne model per row, trained on the same sessions and scored on the same validation frames (dynamic channel, AP in %, MSE in 1e-4). The baselines are those frames' static and constant-velocity predictions.\n\n",
+    );
+    let mut t = Table {
+        head: ["row", "AP 1 s", "AP 2 s", "AP_tot", "MSE (1e-4)"]
+            .map(String::from)
+            .to_vec(),
+        rows: vec![],
+    };
+    for (name, e) in rows {
+        let m = model(e);
+        t.rows.push(vec![
+            name.clone(),
+            fmt1(num(&m["ap_1s"])),
+            fmt1(num(&m["ap_2s"])),
+            fmt1(num(&m["ap_tot"])),
+            fmt1(num(&m["mse"])),
+        ]);
+    }
+    if let Some((_, e)) = rows.first() {
+        for b in ["constant_velocity", "static"] {
+            let m = &e["predictors"][b];
+            t.rows.push(vec![
+                format!("baseline: {b}"),
+                fmt1(num(&m["ap_1s"])),
+                fmt1(num(&m["ap_2s"])),
+                fmt1(num(&m["ap_tot"])),
+                fmt1(num(&m["mse"])),
+            ]);
+        }
+    }
+    md.push_str(&t.markdown());
+    md.push_str("\n![AP against the horizon](ap_vs_time.png)\n");
+    let series: Vec<(String, Vec<(f64, f64)>)> = rows
+        .iter()
+        .map(|(n, e)| {
+            (
+                n.clone(),
+                model(e)["ap_per_step"]
+                    .as_array()
+                    .map(|a| {
+                        a.iter()
+                            .enumerate()
+                            .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
+                            .collect()
+                    })
+                    .unwrap_or_default(),
+            )
+        })
+        .collect();
+    let top = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .filter(|v| v.is_finite())
+        .fold(1.0f64, f64::max)
+        * 1.1;
+    line_chart(
+        &out.join("ap_vs_time.png"),
+        "AP against the horizon, per ablation row",
+        "time ahead (s)",
+        "AP (%)",
+        0.0..3.05,
+        0.0..top,
+        &series,
+    )?;
+    let path = out.join("report.md");
+    std::fs::write(&path, md).map_err(|e| ReportError::Write {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    Ok(path)
 }
 
 /// Panels of a model's predictions on consecutive frames of a session: `panels.png` (the

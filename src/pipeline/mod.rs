@@ -8,7 +8,7 @@ pub mod lineage;
 pub mod registry;
 
 use crate::sim::SimConfig;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +39,82 @@ pub struct Pipeline {
     pub risk: crate::risk::RiskConfig,
     #[serde(default)]
     pub navigate: crate::risk::navigate::NavigateConfig,
+    /// Rows of an ablation (`pipelines/ablation.toml`): each trains and evaluates the network
+    /// with these settings changed from `[train]`, on the same data.
+    #[serde(default)]
+    pub ablation: Vec<AblationRow>,
+    /// The `--quick` profile of the ablation rows.
+    #[serde(default)]
+    pub quick: QuickProfile,
+}
+
+/// One ablation row: a name and the settings it changes (absent ones keep `[train]`'s).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AblationRow {
+    pub name: String,
+    /// Architecture preset n1-n2-n3: 4-4-3, 3-2-2 or 2-2-1.
+    pub arch: Option<String>,
+    pub mask: Option<crate::train::Mask>,
+    pub loss_3d: Option<bool>,
+    pub shared: Option<bool>,
+    /// false: the 2D-only network on past grids.
+    pub kpconv: Option<bool>,
+}
+
+/// Shorter training for `sogm run --quick`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct QuickProfile {
+    pub epochs: usize,
+    pub steps_per_epoch: usize,
+}
+
+impl Default for QuickProfile {
+    fn default() -> Self {
+        QuickProfile {
+            epochs: 1,
+            steps_per_epoch: 10,
+        }
+    }
+}
+
+impl AblationRow {
+    /// `[train]` with this row's changes (and the quick profile's length when given).
+    pub fn apply(
+        &self,
+        base: &crate::train::TrainConfig,
+        quick: Option<&QuickProfile>,
+    ) -> crate::train::TrainConfig {
+        let mut t = base.clone();
+        if let Some(a) = &self.arch {
+            let width = if t.model.width >= 100 { "paper" } else { "cpu" };
+            if let Some(m) = crate::model::ModelConfig::preset(a, width) {
+                t.model = crate::model::ModelConfig {
+                    shared: t.model.shared,
+                    kpconv: t.model.kpconv,
+                    ..m
+                };
+            }
+        }
+        if let Some(m) = self.mask {
+            t.mask = m;
+        }
+        if let Some(l) = self.loss_3d {
+            t.loss_3d = l;
+        }
+        if let Some(s) = self.shared {
+            t.model.shared = s;
+        }
+        if let Some(k) = self.kpconv {
+            t.model.kpconv = k;
+        }
+        if let Some(q) = quick {
+            t.epochs = q.epochs;
+            t.steps_per_epoch = q.steps_per_epoch;
+        }
+        t
+    }
 }
 
 fn default_logs() -> PathBuf {
@@ -58,6 +134,8 @@ impl Default for Pipeline {
             train: Default::default(),
             risk: Default::default(),
             navigate: Default::default(),
+            ablation: vec![],
+            quick: Default::default(),
         }
     }
 }

@@ -20,13 +20,13 @@ fn sogm(wh: &Path, args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).expect("one JSON value on stdout")
 }
 
-/// The keyed stages' statuses (the report, rewritten on every run, is checked apart).
+/// The keyed stages' statuses (reports, rewritten on every run, are checked apart).
 fn statuses(run: &Value) -> Vec<(String, String)> {
     run["stages"]
         .as_array()
         .expect("stages")
         .iter()
-        .filter(|s| s["stage"] != "report")
+        .filter(|s| s["status"] != "written")
         .map(|s| {
             (
                 s["stage"].as_str().unwrap_or("").to_string(),
@@ -224,4 +224,74 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         ev["ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"],
         "the champion is the model the pipeline evaluated"
     );
+}
+
+#[test]
+fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    let pipeline = dir.path().join("a.toml");
+    let world = util::repo().join("pipelines/worlds/office.toml");
+    let text = format!(
+        "name = \"abl\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 10\nduration_s = 7.0\nseed = 5\nsessions = 2\n\
+         [train]\nepochs = 3\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[quick]\nepochs = 1\nsteps_per_epoch = 1\n\
+         [[ablation]]\nname = \"No Mask\"\nmask = \"none\"\n[[ablation]]\nname = \"2D-only\"\nkpconv = false\n",
+        dir.path().join("logs"),
+        world
+    );
+    std::fs::write(&pipeline, text).expect("write pipeline");
+    let p = pipeline.to_str().expect("utf8 path");
+    let first = sogm(&wh, &["run", p, "--quick"]);
+    let trains: Vec<(String, String)> = statuses(&first)
+        .into_iter()
+        .filter(|(s, _)| s == "train")
+        .collect();
+    assert_eq!(
+        trains.len(),
+        3,
+        "the base and two rows: {:?}",
+        statuses(&first)
+    );
+    let table = first["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .find(|s| s["stage"] == "ablation_report")
+        .expect("ablation report")
+        .clone();
+    let names: Vec<&str> = table["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .filter_map(|r| r["name"].as_str())
+        .collect();
+    assert_eq!(names, ["base [train]", "No Mask", "2D-only"]);
+    let md = std::fs::read_to_string(table["markdown"].as_str().expect("path")).expect("report");
+    assert!(
+        md.contains("| No Mask |") && md.contains("| baseline: static |"),
+        "{md}"
+    );
+    // Row models are stored with their settings: the 2D-only one has no back-end.
+    let models = sogm(&wh, &["models"]);
+    assert_eq!(
+        models
+            .as_array()
+            .map(|m| m.iter().filter(|m| m["kpconv"] == false).count()),
+        Some(1)
+    );
+    // Again: every row's training and evaluation comes from its key, with the same metrics.
+    let again = sogm(&wh, &["run", p, "--quick"]);
+    assert!(
+        statuses(&again).iter().all(|(_, st)| st == "skipped"),
+        "{:?}",
+        statuses(&again)
+    );
+    let again_table = again["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .find(|s| s["stage"] == "ablation_report")
+        .expect("ablation report")
+        .clone();
+    assert_eq!(table["rows"], again_table["rows"]);
 }
