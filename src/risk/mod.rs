@@ -13,7 +13,8 @@
 //! - d0 = 1.9 m (the paper says 2 m) and p = 3;
 //! - soft hysteresis on the probabilities (0 up to 0.06, a smooth ramp to 0.09);
 //! - static risk from max(permanent, movable) at t0, density-normalised so that a long wall is
-//!   no riskier than a post, then tiled over time;
+//!   no riskier than a post, then tiled over time (the paper computes one SRM per channel; the
+//!   code merges the two static channels first, and so does this module);
 //! - dynamic risk per layer; each part divided by its global maximum, and the SRM is the
 //!   pixel-wise maximum of the two.
 //!
