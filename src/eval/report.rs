@@ -474,6 +474,23 @@ pub fn write(
     };
     md.push_str(&table.markdown());
     html.push_str(&table.html());
+    if let Some(iou) = ev["iou_3d"].as_object() {
+        let parts: Vec<String> = iou
+            .iter()
+            .map(|(k, v)| {
+                format!(
+                    "{k} {}",
+                    v.as_f64().map_or("-".into(), |x| format!("{x:.3}"))
+                )
+            })
+            .collect();
+        let line = format!(
+            "3D segmentation IoU of the model's 3D head (level-0 points, uncertain left out): {}.",
+            parts.join(", ")
+        );
+        let _ = write!(md, "\n{line}\n");
+        let _ = write!(html, "<p>{line}</p>\n");
+    }
     let mut pngs = Vec::new();
     // AP against the horizon (the bound is left out: it is 100 everywhere and flattens the rest).
     let shown: Vec<&&String> = names

@@ -132,6 +132,9 @@ pub struct SogmEval {
     pub sessions: Vec<String>,
     pub frames: usize,
     pub predictors: BTreeMap<String, PredictorScore>,
+    /// The model's 3D segmentation IoU per class on the level-0 points of the evaluated
+    /// samples (uncertain points left out); absent for a network without the 3D back-end.
+    pub iou_3d: Option<BTreeMap<String, f64>>,
 }
 
 fn score(c: &Counts) -> PredictorScore {
@@ -264,6 +267,16 @@ impl Predictor {
     /// Occupancy probabilities `[1 + steps][3][grid][grid]`: layer 0 from the t = 0 head, then
     /// one layer per propagation step.
     pub fn predict(&self, sample: &SogmSample, steps: usize) -> Vec<f32> {
+        self.predict_with_classes(sample, steps).0
+    }
+
+    /// `predict`, plus the 3D head's class per level-0 point (0 ground, 1 permanent,
+    /// 2 movable, 3 dynamic) when the network has the KPConv back-end.
+    pub fn predict_with_classes(
+        &self,
+        sample: &SogmSample,
+        steps: usize,
+    ) -> (Vec<f32>, Option<Vec<u8>>) {
         let b = crate::train::batch(std::slice::from_ref(sample), &self.device);
         let clouds = if self.net.has_back_end() {
             vec![crate::model::kpfcnn::CloudTensors::new(
@@ -273,7 +286,18 @@ impl Predictor {
         } else {
             vec![]
         };
-        let out = self.net.forward(b.input, &clouds, steps).out;
+        let both = self.net.forward(b.input, &clouds, steps);
+        let classes = both.logits_3d.into_iter().next().map(|l| {
+            l.argmax(1)
+                .into_data()
+                .convert::<i64>()
+                .try_to_vec::<i64>()
+                .unwrap_or_default()
+                .into_iter()
+                .map(|c| c as u8)
+                .collect()
+        });
+        let out = both.out;
         let probs = |x| {
             burn::tensor::activation::sigmoid(x)
                 .into_data()
@@ -284,7 +308,7 @@ impl Predictor {
         for x in out.future {
             v.extend(probs(x));
         }
-        v
+        (v, classes)
     }
 }
 
@@ -301,6 +325,9 @@ pub fn evaluate(
     // The paper's comparison with 2D video prediction: the same front-end on past grids.
     let net_2d = baseline_2d.map(|d| Predictor::load(d, sc)).transpose()?;
     let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
+    // Rows: label (ground, permanent, movable, dynamic); columns: the 3D head's class.
+    let mut confusion = [[0u64; 4]; 4];
+    let mut any_3d = false;
     let steps = sc.n_2d_layers;
     let mut frames = 0;
     for s in sessions {
@@ -330,7 +357,15 @@ pub fn evaluate(
                 .add(&truth, &gt);
             for (name, net) in [("model", &net), ("2d_only", &net_2d)] {
                 if let Some(net) = net {
-                    let probs = net.predict(&sample, steps);
+                    let (probs, classes) = net.predict_with_classes(&sample, steps);
+                    if let (Some(classes), "model") = (classes, name) {
+                        for (&c, &l) in classes.iter().zip(&sample.labels) {
+                            if (1..=4).contains(&l) {
+                                confusion[(l - 1) as usize][(c as usize).min(3)] += 1;
+                                any_3d = true;
+                            }
+                        }
+                    }
                     let cells = sample.grid * sample.grid;
                     // Layers 1.. are the future steps; channel 2 is the dynamic one.
                     let pred: Vec<Vec<f32>> = (1..=steps)
@@ -349,7 +384,32 @@ pub fn evaluate(
             "no validation frame with a full horizon".into(),
         ));
     }
+    let iou_3d = any_3d.then(|| {
+        let names = ["ground", "permanent", "movable", "dynamic"];
+        (0..4)
+            .map(|k| {
+                let tp = confusion[k][k] as f64;
+                let fp: f64 = (0..4)
+                    .filter(|&r| r != k)
+                    .map(|r| confusion[r][k] as f64)
+                    .sum();
+                let fn_: f64 = (0..4)
+                    .filter(|&c| c != k)
+                    .map(|c| confusion[k][c] as f64)
+                    .sum();
+                (
+                    names[k].to_string(),
+                    if tp + fp + fn_ > 0.0 {
+                        tp / (tp + fp + fn_)
+                    } else {
+                        f64::NAN
+                    },
+                )
+            })
+            .collect()
+    });
     Ok(SogmEval {
+        iou_3d,
         sessions: sessions.to_vec(),
         frames,
         predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect(),

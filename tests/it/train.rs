@@ -48,6 +48,20 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     assert!(
         ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite()
     );
+    // The 3D head is scored too: one IoU per class, each in [0, 1] where the class occurs.
+    let iou = ev
+        .iou_3d
+        .as_ref()
+        .expect("a 3D-2D model has a 3D segmentation IoU");
+    assert_eq!(iou.len(), 4, "{iou:?}");
+    assert!(
+        iou.values().all(|v| v.is_nan() || (0.0..=1.0).contains(v)),
+        "{iou:?}"
+    );
+    assert!(
+        iou.values().any(|v| *v > 0.3),
+        "18 training samples already separate some class: {iou:?}"
+    );
     // Same seed, fresh folder: the same first-epoch loss.
     let again = train::train(
         &wh,
