@@ -388,41 +388,5 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
 /// A model argument: a checkpoint folder, an alias of the registry (`champion`,
 /// `challenger`), or the id (or a unique prefix) of a model stored under `<warehouse>/models/`.
 pub(crate) fn resolve_model(warehouse: &std::path::Path, arg: &str) -> anyhow::Result<PathBuf> {
-    let direct = PathBuf::from(arg);
-    if direct.join("checkpoint.json").exists() {
-        return Ok(direct);
-    }
-    // An alias of the registry (champion, challenger).
-    if let Some(id) = crate::pipeline::registry::aliases(warehouse).0.get(arg) {
-        return Ok(warehouse.join("models").join(id));
-    }
-    let dir = warehouse.join("models");
-    let ids: Vec<String> = std::fs::read_dir(&dir)
-        .map(|r| {
-            r.filter_map(|e| e.ok())
-                .filter(|e| e.path().join("checkpoint.json").exists())
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .collect()
-        })
-        .unwrap_or_default();
-    let hits: Vec<&String> = ids.iter().filter(|id| id.starts_with(arg)).collect();
-    match hits.as_slice() {
-        [one] => Ok(dir.join(one)),
-        [] => anyhow::bail!(
-            "model {arg:?}: not a checkpoint folder, and no model under {} has that id (there: {})",
-            dir.display(),
-            if ids.is_empty() {
-                "none".to_string()
-            } else {
-                ids.join(", ")
-            }
-        ),
-        many => anyhow::bail!(
-            "model {arg:?} is ambiguous: {}",
-            many.iter()
-                .map(|s| s.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    }
+    Ok(crate::pipeline::registry::resolve(warehouse, arg)?)
 }

@@ -298,15 +298,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             Table::AnnotationRuns,
         ],
     )?;
-    let base = crate::pipeline::AblationRow {
-        name: String::new(),
-        arch: None,
-        mask: None,
-        loss_3d: None,
-        shared: None,
-        kpconv: None,
+    let main_cfg = if a.quick {
+        p.quick.apply(&p.train)
+    } else {
+        p.train.clone()
     };
-    let main_cfg = base.apply(&p.train, a.quick.then_some(&p.quick));
     let main = train_eval(&mut st, &wh, &p, &main_cfg, &data, &train_s, &val_s)?;
     // Ablation rows (pipelines/ablation.toml): the same data, one training and evaluation per
     // row of settings, each keyed like the main one, then one table of them all.

@@ -70,6 +70,17 @@ pub struct QuickProfile {
     pub steps_per_epoch: usize,
 }
 
+impl QuickProfile {
+    /// `train` shortened to this profile's length.
+    pub fn apply(&self, train: &crate::train::TrainConfig) -> crate::train::TrainConfig {
+        crate::train::TrainConfig {
+            epochs: self.epochs,
+            steps_per_epoch: self.steps_per_epoch,
+            ..train.clone()
+        }
+    }
+}
+
 impl Default for QuickProfile {
     fn default() -> Self {
         QuickProfile {
@@ -109,11 +120,10 @@ impl AblationRow {
         if let Some(k) = self.kpconv {
             t.model.kpconv = k;
         }
-        if let Some(q) = quick {
-            t.epochs = q.epochs;
-            t.steps_per_epoch = q.steps_per_epoch;
+        match quick {
+            Some(q) => q.apply(&t),
+            None => t,
         }
-        t
     }
 }
 

@@ -129,33 +129,14 @@ pub fn promote(
             "alias must be champion or challenger (got {alias:?})"
         )));
     }
-    let models = list(warehouse);
-    let hits: Vec<&ModelEntry> = models.iter().filter(|m| m.id.starts_with(id)).collect();
-    let m = match hits.as_slice() {
-        [one] => *one,
-        [] => {
-            return Err(RegistryError::Usage(format!(
-                "no model under {} starts with {id:?} (see `sogm models`)",
-                warehouse.join("models").display()
-            )));
-        }
-        many => {
-            return Err(RegistryError::Usage(format!(
-                "{id:?} is ambiguous: {}",
-                many.iter()
-                    .map(|m| m.id.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )));
-        }
-    };
+    let id = find(warehouse, id)?;
     let (mut map, mut history) = aliases(warehouse);
-    let before = map.insert(alias.to_string(), m.id.clone());
+    let before = map.insert(alias.to_string(), id.clone());
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    history.push(serde_json::json!({ "alias": alias, "model": m.id, "replaced": before, "reason": reason, "unix_time": stamp }));
+    history.push(serde_json::json!({ "alias": alias, "model": id, "replaced": before, "reason": reason, "unix_time": stamp }));
     let path = warehouse.join("models").join("aliases.json");
     let io = |e: std::io::Error| RegistryError::Io {
         path: path.display().to_string(),
@@ -167,5 +148,51 @@ pub fn promote(
             .unwrap_or_default();
     std::fs::write(&tmp, text).map_err(io)?;
     std::fs::rename(&tmp, &path).map_err(io)?;
-    Ok(m.id.clone())
+    Ok(id)
+}
+
+/// The model folder name under `models/` that `id` names: the whole name or a unique prefix.
+fn find(warehouse: &Path, id: &str) -> Result<String, RegistryError> {
+    let dir = warehouse.join("models");
+    let ids: Vec<String> = std::fs::read_dir(&dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter(|e| e.path().join("checkpoint.json").exists())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    let hits: Vec<&String> = ids.iter().filter(|m| m.starts_with(id)).collect();
+    match hits.as_slice() {
+        [one] => Ok((*one).clone()),
+        [] => Err(RegistryError::Usage(format!(
+            "no model under {} has an id starting with {id:?} (there: {})",
+            dir.display(),
+            if ids.is_empty() {
+                "none".to_string()
+            } else {
+                ids.join(", ")
+            }
+        ))),
+        many => Err(RegistryError::Usage(format!(
+            "model {id:?} is ambiguous: {}",
+            many.iter()
+                .map(|s| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))),
+    }
+}
+
+/// A model argument: a checkpoint folder, an alias (`champion`, `challenger`), or the id (or
+/// a unique prefix) of a model stored under `<warehouse>/models/`.
+pub fn resolve(warehouse: &Path, arg: &str) -> Result<PathBuf, RegistryError> {
+    let direct = PathBuf::from(arg);
+    if direct.join("checkpoint.json").exists() {
+        return Ok(direct);
+    }
+    if let Some(id) = aliases(warehouse).0.get(arg) {
+        return Ok(warehouse.join("models").join(id));
+    }
+    find(warehouse, arg).map(|id| warehouse.join("models").join(id))
 }

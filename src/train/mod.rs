@@ -455,6 +455,14 @@ pub fn train(
             lr,
             val_ap_tot: None,
         };
+        // The state file (epochs done, last report, model settings), written beside and renamed
+        // over so a kill never leaves half of it.
+        let write_state = |r: &EpochReport| -> Result<(), TrainError> {
+            let tmp = dir.join("checkpoint.json.partial");
+            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
+            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
+            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))
+        };
         // Atomic checkpoint: write beside, then rename over.
         {
             use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -463,10 +471,7 @@ pub fn train(
             net.save_into(&mut store)
                 .map_err(|e| werr(&tmp, format!("{e:?}")))?;
             std::fs::rename(&tmp, &ckpt).map_err(|e| werr(&ckpt, e.to_string()))?;
-            let tmp = dir.join("checkpoint.json.partial");
-            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
-            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
-            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
+            write_state(&r)?;
         }
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
         let mut r = r;
@@ -474,11 +479,8 @@ pub fn train(
             let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), None, &val)
                 .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
-            // The state file now carries the validation result too (same atomic rename).
-            let tmp = dir.join("checkpoint.json.partial");
-            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
-            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
-            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
+            // The state file now carries the validation result too.
+            write_state(&r)?;
         }
         reports.push(r);
     }
