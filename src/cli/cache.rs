@@ -43,25 +43,72 @@ pub(crate) fn print_report(r: &sogm::CacheReport) {
     );
 }
 
-fn source(
+/// An annotated session by id prefix, or by default the first (`last == false`) or the last.
+pub(super) fn session_id(
     wh: &Warehouse,
-    slam: &crate::slam::SlamConfig,
-    session: Option<&str>,
-) -> anyhow::Result<SampleSource> {
+    prefix: Option<&str>,
+    last: bool,
+) -> anyhow::Result<String> {
     let sessions = crate::annotate::annotated_sessions(wh)?;
-    let s = match session {
+    match prefix {
         Some(p) => sessions
             .iter()
             .find(|s| s.starts_with(p))
             .cloned()
             .ok_or_else(|| {
                 anyhow::anyhow!("no annotated session starts with {p:?} (see `sogm sessions`)")
-            })?,
-        None => sessions.first().cloned().ok_or_else(|| {
-            anyhow::anyhow!("no annotated session: run `sogm annotate` and `sogm cache` first")
-        })?,
-    };
-    Ok(SampleSource::load(wh, &s, slam)?)
+            }),
+        None => if last {
+            sessions.last()
+        } else {
+            sessions.first()
+        }
+        .cloned()
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
+                wh.root().display()
+            )
+        }),
+    }
+}
+
+/// The index of lidar frame `frame` among the session's frames with a full horizon, or of the
+/// middle such frame by default.
+pub(super) fn frame_index(
+    src: &SampleSource,
+    cfg: &SogmConfig,
+    frame: Option<i32>,
+) -> anyhow::Result<usize> {
+    let valid = src.valid(cfg);
+    match frame {
+        Some(f) => valid
+            .iter()
+            .copied()
+            .find(|&k| src.frames[k].frame == f)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "frame {f} has no full {} s horizon in session {}",
+                    cfg.horizon_s,
+                    src.session
+                )
+            }),
+        None => valid.get(valid.len() / 2).copied().ok_or_else(|| {
+            anyhow::anyhow!("session {} has no frame with a full horizon", src.session)
+        }),
+    }
+}
+
+fn source(
+    wh: &Warehouse,
+    slam: &crate::slam::SlamConfig,
+    session: Option<&str>,
+) -> anyhow::Result<SampleSource> {
+    Ok(SampleSource::load(
+        wh,
+        &session_id(wh, session, false)?,
+        slam,
+    )?)
 }
 
 /// Example: `sogm bench sample --samples 50`
@@ -167,22 +214,7 @@ pub(crate) fn plot_sample(ctx: &Ctx, a: PlotSampleArgs) -> anyhow::Result<Outcom
     let (slam, cfg) = configs(a.pipeline.as_deref())?;
     let wh = Warehouse::open(&ctx.warehouse)?;
     let src = source(&wh, &slam, a.session.as_deref())?;
-    let valid = src.valid(&cfg);
-    let k = match a.frame {
-        Some(f) => *valid
-            .iter()
-            .find(|&&k| src.frames[k].frame == f)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "frame {f} has no full {} s horizon in session {}",
-                    cfg.horizon_s,
-                    src.session
-                )
-            })?,
-        None => *valid.get(valid.len() / 2).ok_or_else(|| {
-            anyhow::anyhow!("session {} has no frame with a full horizon", src.session)
-        })?,
-    };
+    let k = frame_index(&src, &cfg, a.frame)?;
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
     let s = src.sample(
         k,

@@ -33,38 +33,9 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
     let (slam, sc) = (p.slam, p.sogm);
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let sessions = crate::annotate::annotated_sessions(&wh)?;
-    let session = match &a.session {
-        Some(pre) => sessions
-            .iter()
-            .find(|s| s.starts_with(pre.as_str()))
-            .cloned()
-            .ok_or_else(|| {
-                anyhow::anyhow!("no annotated session starts with {pre:?} (see `sogm sessions`)")
-            })?,
-        None => sessions.last().cloned().ok_or_else(|| {
-            anyhow::anyhow!(
-                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
-                ctx.warehouse.display()
-            )
-        })?,
-    };
+    let session = super::cache::session_id(&wh, a.session.as_deref(), true)?;
     let src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
-    let valid = src.valid(&sc);
-    let k = match a.frame {
-        Some(f) => *valid
-            .iter()
-            .find(|&&k| src.frames[k].frame == f)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "frame {f} has no full {} s horizon in session {session}",
-                    sc.horizon_s
-                )
-            })?,
-        None => *valid
-            .get(valid.len() / 2)
-            .ok_or_else(|| anyhow::anyhow!("session {session} has no frame with a full horizon"))?,
-    };
+    let k = super::cache::frame_index(&src, &sc, a.frame)?;
     let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
     let sample = src.sample(k, &sc, 0, &limits, false);
     let stamp = src.frames[k].stamp_ns;
@@ -162,15 +133,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let g = sogm::sample::ticks(&sc).len();
     let layers = sc.n_2d_layers + 1;
     let cells = g * g;
-    let mk = |data: Vec<f32>| Sogm {
-        layers,
-        grid: g,
-        dl_m: sc.dl_2d_m,
-        dt_s: sc.horizon_s / sc.n_2d_layers as f32,
-        corner: [0.0, 0.0],
-        t0: 0.0,
-        data,
-    };
+    let mk = |data: Vec<f32>| Sogm::around([0.0, 0.0], 0.0, &sc, data);
     let mut inputs: Vec<(String, Vec<Sogm>)> = Vec::new();
     // Ground truth of a real warehouse, when there is one.
     if let Ok(wh) = Warehouse::open(&ctx.warehouse) {
@@ -516,25 +479,14 @@ pub(crate) fn report(ctx: &Ctx, a: ReportArgs) -> anyhow::Result<Outcome> {
         let dir = super::annotate::resolve_model(&ctx.warehouse, m)?;
         let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
         let wh = Warehouse::open(&ctx.warehouse)?;
-        let sessions = crate::annotate::annotated_sessions(&wh)?;
+        // The pictures show the session the evaluation scored, unless told otherwise.
         let ev: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&a.eval)?).unwrap_or_default();
         let wanted = a
             .session
             .clone()
-            .or_else(|| ev["sessions"][0].as_str().map(String::from))
-            .or_else(|| sessions.last().cloned())
-            .unwrap_or_default();
-        let session = sessions
-            .iter()
-            .find(|s| s.starts_with(&wanted))
-            .cloned()
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "no annotated session starts with {wanted:?} in {}",
-                    ctx.warehouse.display()
-                )
-            })?;
+            .or_else(|| ev["sessions"][0].as_str().map(String::from));
+        let session = super::cache::session_id(&wh, wanted.as_deref(), true)?;
         pictures = crate::eval::report::write_predictions(
             &wh, &p.slam, &p.sogm, &dir, &session, a.frames, &a.out,
         )?;

@@ -47,7 +47,7 @@ pub struct LabelEval {
 }
 
 /// Simulator truth class → label id (None: not scored).
-fn truth_label(c: i8) -> Option<usize> {
+pub(crate) fn truth_label(c: i8) -> Option<usize> {
     match c {
         0 => Some(1),
         1 | 2 => Some(2),

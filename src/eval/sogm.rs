@@ -181,6 +181,21 @@ fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
     (gt, now_map)
 }
 
+/// The velocity of every dynamic point of a frame: toward it from its nearest dynamic point of
+/// the frame `dt` seconds before, within 0.4 m (else zero). Points are `[x, y, _]`.
+pub(crate) fn point_velocities(now: &[[f32; 3]], before: &[[f32; 3]], dt: f32) -> Vec<[f32; 2]> {
+    let grid = crate::slam::map::Grid::build(0.4, before);
+    now.iter()
+        .map(|p| match grid.nearest(before, *p, 0.4) {
+            Some((j, _)) => [
+                (p[0] - before[j as usize][0]) / dt,
+                (p[1] - before[j as usize][1]) / dt,
+            ],
+            None => [0.0, 0.0],
+        })
+        .collect()
+}
+
 /// Constant-velocity baseline: every dynamic 2D point of the current frame moves with the
 /// velocity to it from its nearest dynamic point of the previous frame (within 0.4 m, else it
 /// stays), and the moved points are rasterised per future step like the ground truth
@@ -217,15 +232,7 @@ fn constant_velocity(
             .collect()
     };
     let (now, before) = (dyn_pts(cur), dyn_pts(prev));
-    let grid = crate::slam::map::Grid::build(0.4, &before);
-    for p in &now {
-        let v = match grid.nearest(&before, *p, 0.4) {
-            Some((j, _)) => [
-                (p[0] - before[j as usize][0]) / dt,
-                (p[1] - before[j as usize][1]) / dt,
-            ],
-            None => [0.0, 0.0],
-        };
+    for (p, v) in now.iter().zip(point_velocities(&now, &before, dt)) {
         for (t, grid_t) in out.iter_mut().enumerate() {
             let tt = (t + 1) as f32 * dt_step;
             grid_frame.for_cells([p[0] + v[0] * tt, p[1] + v[1] * tt], |c| grid_t[c] += 1.0);

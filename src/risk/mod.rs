@@ -82,19 +82,25 @@ pub struct Sogm {
 }
 
 impl Sogm {
-    /// The layout of a SOGM sample's grid (rotation 0, scale 1: evaluation samples).
-    fn frame_of(
-        sample: &crate::sogm::sample::SogmSample,
+    /// `data` laid on the SOGM grid centred on `centre` (map frame, axis-aligned as evaluation
+    /// samples are), layer 0 at `t0` seconds; the layer count follows from the data's length.
+    pub fn around(
+        centre: [f64; 2],
+        t0: f64,
         cfg: &crate::sogm::SogmConfig,
-        stamp_ns: i64,
-    ) -> ([f64; 2], f64, f32) {
+        data: Vec<f32>,
+    ) -> Sogm {
         let t = crate::sogm::sample::ticks(cfg);
-        let first = t.first().copied().unwrap_or(0.0) as f64;
-        (
-            [sample.origin[0] + first, sample.origin[1] + first],
-            stamp_ns as f64 * 1e-9,
-            cfg.horizon_s / cfg.n_2d_layers as f32,
-        )
+        let (g, first) = (t.len(), t.first().copied().unwrap_or(0.0) as f64);
+        Sogm {
+            layers: data.len() / (3 * g * g).max(1),
+            grid: g,
+            dl_m: cfg.dl_2d_m,
+            dt_s: cfg.horizon_s / cfg.n_2d_layers as f32,
+            corner: [centre[0] + first, centre[1] + first],
+            t0,
+            data,
+        }
     }
 
     /// A network's prediction (`eval::sogm::Predictor::predict`, `[layers][3][grid][grid]`).
@@ -104,17 +110,12 @@ impl Sogm {
         stamp_ns: i64,
         probs: Vec<f32>,
     ) -> Sogm {
-        let (corner, t0, dt) = Sogm::frame_of(sample, cfg, stamp_ns);
-        let g = sample.grid;
-        Sogm {
-            layers: probs.len() / (3 * g * g).max(1),
-            grid: g,
-            dl_m: cfg.dl_2d_m,
-            dt_s: dt,
-            corner,
-            t0,
-            data: probs,
-        }
+        Sogm::around(
+            [sample.origin[0], sample.origin[1]],
+            stamp_ns as f64 * 1e-9,
+            cfg,
+            probs,
+        )
     }
 
     /// The ground truth of a sample from its current stamp on (the upper bound of any
@@ -124,7 +125,6 @@ impl Sogm {
         cfg: &crate::sogm::SogmConfig,
         stamp_ns: i64,
     ) -> Sogm {
-        let (corner, t0, dt) = Sogm::frame_of(sample, cfg, stamp_ns);
         let g = sample.grid;
         let cells = g * g;
         let now = sample
@@ -142,15 +142,12 @@ impl Sogm {
                 }
             }
         }
-        Sogm {
-            layers,
-            grid: g,
-            dl_m: cfg.dl_2d_m,
-            dt_s: dt,
-            corner,
-            t0,
+        Sogm::around(
+            [sample.origin[0], sample.origin[1]],
+            stamp_ns as f64 * 1e-9,
+            cfg,
             data,
-        }
+        )
     }
 }
 

@@ -170,13 +170,8 @@ fn sweep(
             (origin[1] + sy * px + cy * py) as f32,
             (scan.z[i] as f64 + h) as f32,
         ];
-        let label = match scan.class[i] {
-            0 => crate::annotate::labels::GROUND,
-            1 | 2 => crate::annotate::labels::PERMANENT,
-            4 => crate::annotate::labels::MOVABLE,
-            3 => crate::annotate::labels::DYNAMIC,
-            _ => crate::annotate::labels::UNCERTAIN,
-        };
+        let label = crate::eval::truth_label(scan.class[i] as i8)
+            .map_or(crate::annotate::labels::UNCERTAIN, |l| l as i8);
         if p[2] > sc.ground_clearance_m {
             match label {
                 crate::annotate::labels::DYNAMIC => ppl.push([p[0], p[1]]),
@@ -205,23 +200,6 @@ fn sweep(
         flat,
         people: ppl,
         statics,
-    }
-}
-
-/// The SOGM grid around a point (axis-aligned, the evaluation samples' layout).
-fn empty_sogm(centre: [f64; 2], t0: f64, sc: &SogmConfig) -> Sogm {
-    let ticks = crate::sogm::sample::ticks(sc);
-    let g = ticks.len();
-    let first = ticks.first().copied().unwrap_or(0.0) as f64;
-    let layers = sc.n_2d_layers + 1;
-    Sogm {
-        layers,
-        grid: g,
-        dl_m: sc.dl_2d_m,
-        dt_s: sc.horizon_s / sc.n_2d_layers as f32,
-        corner: [centre[0] + first, centre[1] + first],
-        t0,
-        data: vec![0.0; layers * 3 * g * g],
     }
 }
 
@@ -297,6 +275,7 @@ pub fn episode(
     let mut lidar_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_11DA);
     let scanner = Scanner::new(LidarSpec::default());
     let builder = RiskBuilder::new(risk_cfg, sc.dl_2d_m)?;
+    let grid_cells = crate::sogm::sample::ticks(sc).len().pow(2);
     let mut base = Base {
         pose: world.start,
         v: 0.0,
@@ -336,7 +315,12 @@ pub fn episode(
                 sw.frame.pose.translation.vector[1],
             ];
             let (people, statics) = (sw.people.clone(), std::mem::take(&mut sw.statics));
-            let mut sogm = empty_sogm(centre, now, sc);
+            let mut sogm = Sogm::around(
+                centre,
+                now,
+                sc,
+                vec![0.0; (sc.n_2d_layers + 1) * 3 * grid_cells],
+            );
             // A point counts in the cells whose centre is within dl/√2 (the SOGM's rule).
             let member = sc.dl_2d_m as f64 / std::f64::consts::SQRT_2;
             for &(p, c) in &statics {
@@ -352,28 +336,21 @@ pub fn episode(
                     }
                 }
                 Predictor::ConstantVelocity => {
-                    let tree = prev_people.as_ref().map(|(pp, _)| {
-                        pp.iter()
+                    // The evaluation baseline's velocities (eval::sogm), on the last two sweeps.
+                    let lift = |v: &[[f32; 2]]| {
+                        v.iter()
                             .map(|p| [p[0], p[1], 0.0])
                             .collect::<Vec<[f32; 3]>>()
-                    });
-                    let grid_nn = tree.as_ref().map(|t| crate::slam::map::Grid::build(0.4, t));
-                    for p in &people {
-                        let vel = match (&prev_people, &tree, &grid_nn) {
-                            (Some((_, t_prev)), Some(tree), Some(gnn)) => {
-                                match gnn.nearest(tree, [p[0], p[1], 0.0], 0.4) {
-                                    Some((j, _)) => {
-                                        let dt = (now - t_prev).max(1e-3) as f32;
-                                        [
-                                            (p[0] - tree[j as usize][0]) / dt,
-                                            (p[1] - tree[j as usize][1]) / dt,
-                                        ]
-                                    }
-                                    None => [0.0, 0.0],
-                                }
-                            }
-                            _ => [0.0, 0.0],
-                        };
+                    };
+                    let vels = match &prev_people {
+                        Some((pp, t_prev)) => crate::eval::sogm::point_velocities(
+                            &lift(&people),
+                            &lift(pp),
+                            (now - t_prev).max(1e-3) as f32,
+                        ),
+                        None => vec![[0.0, 0.0]; people.len()],
+                    };
+                    for (p, vel) in people.iter().zip(vels) {
                         for l in 0..layers {
                             let tt = l as f32 * sogm.dt_s;
                             sogm.splat(
