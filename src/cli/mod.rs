@@ -7,6 +7,8 @@ mod annotate;
 mod cache;
 mod ingest;
 mod lineage;
+mod nightly;
+mod query;
 mod risk;
 mod run;
 mod simulate;
@@ -67,6 +69,10 @@ enum Command {
     Report(risk::ReportArgs),
     /// The model registry: every model with its scores, lineage and aliases; `promote` moves champion / challenger.
     Models(lineage::ModelsArgs),
+    /// SQL (polars) over every table and the model registry; `--save-as` keeps the selection as a dataset snapshot.
+    Query(query::Args),
+    /// The dataset snapshots (`query --save-as`) with their pinned table versions.
+    Snapshots,
     /// Benchmarks that print a table (or JSON with --json).
     Bench(BenchArgs),
 }
@@ -89,6 +95,8 @@ enum BenchWhat {
     Sample(cache::BenchArgs),
     /// Milliseconds per spatiotemporal risk map on one core.
     Srm(risk::BenchArgs),
+    /// The nightly job on N sessions plus a new one, against that session ingested and annotated alone.
+    Nightly(nightly::BenchArgs),
 }
 
 /// How a command ended.
@@ -142,12 +150,15 @@ pub fn main() -> ExitCode {
         Command::Risk(a) => risk::run(&ctx, a),
         Command::Navigate(a) => risk::navigate(&ctx, a),
         Command::Report(a) => risk::report(&ctx, a),
+        Command::Query(a) => query::run(&ctx, a),
+        Command::Snapshots => query::snapshots(&ctx),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),
             BenchWhat::Annotate(a) => annotate::bench(&ctx, a),
             BenchWhat::Sample(a) => cache::bench(&ctx, a),
             BenchWhat::Srm(a) => risk::bench(&ctx, a),
+            BenchWhat::Nightly(a) => nightly::bench(&ctx, a),
         },
     };
     match result {

@@ -56,28 +56,34 @@ fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
 }
 
 /// Runs stages against one warehouse and records each in `runs`.
-struct Stages<'a> {
+pub(super) struct Stages<'a> {
     wh: &'a Warehouse,
     pipeline: String,
-    history: Vec<RunRecord>,
+    pub(super) history: Vec<RunRecord>,
     /// What this invocation did, stage by stage, for `--json`.
-    report: Vec<serde_json::Value>,
+    pub(super) report: Vec<serde_json::Value>,
     /// The log files whose digest is the simulate stage's output and the ingest stage's input,
     /// and that digest once computed (hashing the logs is most of a run that skips everything).
     logs: Vec<PathBuf>,
     digest: std::cell::OnceCell<String>,
 }
 
-enum Done<T> {
+pub(super) enum Done<T> {
     Ran(T),
     /// Reused an earlier run (its record).
     Skipped(Box<RunRecord>),
 }
 
 impl Stages<'_> {
-    /// The current value of a recorded output: a table's version or the logs' digest (model
-    /// folders are checked by `rec_model`).
+    /// The current value of a recorded output: a table's version, the logs' digest or the
+    /// model an alias names (`alias.champion`); model folders are checked by `rec_model`.
     fn current(&self, name: &str) -> Option<String> {
+        if let Some(alias) = name.strip_prefix("alias.") {
+            return crate::pipeline::registry::aliases(self.wh.root())
+                .0
+                .get(alias)
+                .cloned();
+        }
         if let Some(t) = Table::from_name(name) {
             return self
                 .wh
@@ -105,7 +111,7 @@ impl Stages<'_> {
     }
 
     /// Runs `body` unless an earlier run with the same key still holds; records the run.
-    fn stage<T: serde::Serialize>(
+    pub(super) fn stage<T: serde::Serialize>(
         &mut self,
         stage: &str,
         params: serde_json::Value,
@@ -240,10 +246,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         rec.outputs = lineage::versions(&wh, &Table::INGEST)?;
         Ok(reports)
     })?;
+    let mut arrivals = super::nightly::Arrivals::default();
     if let Done::Ran(reports) = &done {
         lossy |= reports
             .iter()
             .any(|r| r.status != "clean" && r.status != "skipped");
+        arrivals.files = reports.clone();
     }
     let params = json!({ "slam": p.slam, "annotate": p.annotate });
     let done = st.stage(
@@ -262,6 +270,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     )?;
     if let Done::Ran(ann) = &done {
         lossy |= !ann.failed.is_empty();
+        arrivals.annotate = Some(ann.clone());
     }
     let params = json!({ "slam": p.slam, "sogm": p.sogm });
     let cache_in = lineage::versions(
@@ -279,16 +288,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         rec.outputs = lineage::versions(&wh, &[Table::Frames2d])?;
         Ok(cache)
     })?;
-    // The training data: every annotated session but the held-out ones, at these versions.
+    // The training data: the annotated sessions at these table versions.
     let sessions = crate::annotate::annotated_sessions(&wh)?;
-    // Split as `train::train` does; with no session held out, the last (at least one) training
-    // sessions are also the ones evaluated (the report names them).
-    let mut train_s = sessions.clone();
-    let mut val_s = crate::train::held_out(&mut train_s, p.train.val_sessions);
-    if val_s.is_empty() {
-        let n = p.train.val_sessions.max(1).min(sessions.len());
-        val_s = sessions[sessions.len() - n..].to_vec();
-    }
     let data = lineage::versions(
         &wh,
         &[
@@ -298,6 +299,18 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             Table::AnnotationRuns,
         ],
     )?;
+    if let Some(n) = &p.nightly {
+        let night = super::nightly::finish(&mut st, &wh, &p, n, &data, &sessions, &arrivals)?;
+        st.report.push(night);
+        return finish(ctx, &p, st, lossy);
+    }
+    // Split as `train::train` does; with no session held out, the last (at least one) training
+    // sessions are also the ones evaluated (the report names them).
+    let (train_s, mut val_s) = crate::train::split(&sessions, &p.train)?;
+    if val_s.is_empty() {
+        let n = p.train.val_sessions.max(1).min(sessions.len());
+        val_s = sessions[sessions.len() - n..].to_vec();
+    }
     let main_cfg = if a.quick {
         p.quick.apply(&p.train)
     } else {
@@ -326,6 +339,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         eprintln!("ablation report: {}", w.display());
         st.report.push(json!({ "stage": "ablation_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "name": n, "ap_tot": e["predictors"]["model"]["ap_tot"], "ap_1s": e["predictors"]["model"]["ap_1s"], "ap_2s": e["predictors"]["model"]["ap_2s"] })).collect::<Vec<_>>() }));
     }
+    finish(ctx, &p, st, lossy)
+}
+
+/// Prints what the run did and picks the exit status.
+fn finish(ctx: &Ctx, p: &Pipeline, st: Stages<'_>, lossy: bool) -> anyhow::Result<Outcome> {
     emit(
         ctx,
         &json!({ "pipeline": p.name, "stages": st.report }),
@@ -354,7 +372,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     })
 }
 
-fn print_eval(ev: &serde_json::Value) {
+pub(super) fn print_eval(ev: &serde_json::Value) {
     let Some(preds) = ev["predictors"].as_object() else {
         return;
     };
@@ -399,6 +417,23 @@ fn train_eval(
     train_s: &[String],
     val_s: &[String],
 ) -> anyhow::Result<Option<(String, serde_json::Value)>> {
+    let Some(model) = train_model(st, wh, p, train, data, train_s, val_s)? else {
+        return Ok(None);
+    };
+    let ev = eval_model(st, wh, p, &model, data, val_s)?;
+    Ok(Some((model, ev)))
+}
+
+/// The train stage: the model folder name under `models/` (None when the data held no sample).
+pub(super) fn train_model(
+    st: &mut Stages<'_>,
+    wh: &Warehouse,
+    p: &Pipeline,
+    train: &crate::train::TrainConfig,
+    data: &BTreeMap<String, String>,
+    train_s: &[String],
+    val_s: &[String],
+) -> anyhow::Result<Option<String>> {
     let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
     let done = st.stage("train", params, data.clone(), |rec| {
         let name = rec.key[..16].to_string();
@@ -426,39 +461,49 @@ fn train_eval(
             }
         }
     })?;
-    let model = match &done {
+    Ok(match &done {
         Done::Ran(Some(_)) => st
             .history
             .last()
             .and_then(|r| r.outputs.get("model").cloned()),
         Done::Ran(None) => None,
         Done::Skipped(prev) => prev.outputs.get("model").cloned(),
+    })
+}
+
+/// The eval stage of `model` on `val_s`, then its report under `reports/<model>/`: the eval
+/// result as JSON.
+pub(super) fn eval_model(
+    st: &mut Stages<'_>,
+    wh: &Warehouse,
+    p: &Pipeline,
+    model: &str,
+    data: &BTreeMap<String, String>,
+    val_s: &[String],
+) -> anyhow::Result<serde_json::Value> {
+    let mut eval_in = data.clone();
+    eval_in.insert("model".into(), model.to_string());
+    let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
+    let model_dir = wh.root().join("models").join(model);
+    let done = st.stage("eval", params, eval_in, |_| {
+        let ev = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(&model_dir), None, val_s)?;
+        Ok(ev)
+    })?;
+    let detail = match &done {
+        Done::Ran(ev) => serde_json::to_value(ev)?,
+        Done::Skipped(prev) => prev.detail.clone(),
     };
-    if let Some(model) = model {
-        let mut eval_in = data.clone();
-        eval_in.insert("model".into(), model.clone());
-        let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
-        let model_dir = wh.root().join("models").join(&model);
-        let done = st.stage("eval", params, eval_in, |_| {
-            let ev =
-                crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(&model_dir), None, val_s)?;
-            Ok(ev)
-        })?;
-        let detail = match &done {
-            Done::Ran(ev) => serde_json::to_value(ev)?,
-            Done::Skipped(prev) => prev.detail.clone(),
-        };
-        print_eval(&detail);
-        // The report is derived from the eval result alone and takes well under a second, so it
-        // is rewritten on every run rather than keyed.
-        let dir = wh.root().join("reports").join(&model);
-        std::fs::create_dir_all(&dir)?;
-        let ev_path = dir.join("eval.json");
-        std::fs::write(&ev_path, detail.to_string())?;
-        let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
-        eprintln!("report: {}", w.markdown.display());
-        st.report.push(json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }));
-        return Ok(Some((model, detail)));
-    }
-    Ok(None)
+    print_eval(&detail);
+    // The report is derived from the eval result alone and takes well under a second, so it
+    // is rewritten on every run rather than keyed.
+    let dir = wh.root().join("reports").join(model);
+    std::fs::create_dir_all(&dir)?;
+    let ev_path = dir.join("eval.json");
+    std::fs::write(&ev_path, detail.to_string())?;
+    let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
+    eprintln!("report: {}", w.markdown.display());
+    st.report.push(
+        json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }),
+    );
+    Ok(detail)
 }

@@ -51,6 +51,9 @@ pub struct Args {
     /// Fine-tune from this model folder's weights instead of a random start.
     #[arg(long)]
     init_from: Option<PathBuf>,
+    /// Train on a dataset snapshot (`sogm query ... --save-as NAME`; `sogm snapshots` lists them).
+    #[arg(long)]
+    snapshot: Option<String>,
     /// Checkpoint folder (resumed when it holds a checkpoint).
     #[arg(long, default_value = "models/latest")]
     out: PathBuf,
@@ -86,6 +89,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         batch: a.batch.max(1),
         batch_points: a.batch_points,
         init_from: a.init_from.clone(),
+        snapshot: a.snapshot.clone(),
         mask,
         seed: a.seed,
         loss_3d: !a.no_3d_loss,
@@ -118,6 +122,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "samples_per_s": r.epochs.last().map(|e| e.samples_per_s),
         "val_ap_tot": val_ap_tot,
         "val_sessions": r.val_sessions,
+        "samples": r.samples,
+        "snapshot": cfg.snapshot,
         "checkpoint": r.checkpoint,
         "resumed_from_epoch": r.resumed_from_epoch,
     });

@@ -6,6 +6,7 @@
 
 pub mod lineage;
 pub mod registry;
+pub mod snapshot;
 
 use crate::sim::SimConfig;
 use serde::{Deserialize, Serialize};
@@ -46,6 +47,24 @@ pub struct Pipeline {
     /// The `--quick` profile of the ablation rows.
     #[serde(default)]
     pub quick: QuickProfile,
+    /// Present in `pipelines/nightly.toml`: fine-tune the champion instead of training afresh.
+    #[serde(default)]
+    pub nightly: Option<NightlyConfig>,
+}
+
+/// The nightly job: after ingesting and annotating what arrived, fine-tune the champion
+/// (`[train]` with `init_from` set to it) on every training session, score the candidate and
+/// the champion on the same fixed validation sessions, and promote the candidate to champion
+/// only when its AP_tot is higher. Without a champion, the first model is trained from scratch
+/// and becomes it.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NightlyConfig {
+    /// The fixed validation sessions. Empty: the champion's own (its lineage card's), or for
+    /// the first model `[train]`'s split (the last `val_sessions`).
+    pub val_session_ids: Vec<String>,
+    /// The candidate must beat the champion's AP_tot by more than this many points (0: any gain).
+    pub min_gain: f64,
 }
 
 /// One ablation row: a name and the settings it changes (absent ones keep `[train]`'s).
@@ -146,6 +165,7 @@ impl Default for Pipeline {
             navigate: Default::default(),
             ablation: vec![],
             quick: Default::default(),
+            nightly: None,
         }
     }
 }

@@ -83,7 +83,14 @@ pub struct TrainConfig {
     pub neg_pos_ratio: f32,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
+    /// Validation sessions by id; when set they replace `val_sessions`. The nightly job fixes
+    /// them so that a fine-tuned model and its parent are scored on the same sessions while new
+    /// ones keep arriving at the end.
+    pub val_session_ids: Vec<String>,
     pub seed: u64,
+    /// Train on this dataset snapshot (`sogm query ... --save-as NAME`): its sessions and
+    /// frames, every table read at the versions it pins. None: every annotated session now.
+    pub snapshot: Option<String>,
     /// Fine-tune: start from this model folder's weights (with a fresh optimiser) instead of a
     /// random initialisation. Ignored when resuming a checkpoint of the run itself.
     pub init_from: Option<std::path::PathBuf>,
@@ -108,7 +115,9 @@ impl Default for TrainConfig {
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
             val_sessions: 1,
+            val_session_ids: vec![],
             seed: 0,
+            snapshot: None,
             init_from: None,
         }
     }
@@ -295,6 +304,34 @@ pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
     }
 }
 
+/// The training and validation sessions of `sessions` under `cfg`: the named ones when
+/// `val_session_ids` is set (each must be annotated), else the last `val_sessions`.
+pub fn split(
+    sessions: &[String],
+    cfg: &TrainConfig,
+) -> Result<(Vec<String>, Vec<String>), TrainError> {
+    if cfg.val_session_ids.is_empty() {
+        let mut train = sessions.to_vec();
+        let val = held_out(&mut train, cfg.val_sessions);
+        return Ok((train, val));
+    }
+    if let Some(missing) = cfg.val_session_ids.iter().find(|v| !sessions.contains(v)) {
+        return Err(TrainError::Usage(format!(
+            "validation session {missing} is not annotated in this warehouse (see `sogm sessions`)"
+        )));
+    }
+    let (val, train): (Vec<String>, Vec<String>) = sessions
+        .iter()
+        .cloned()
+        .partition(|s| cfg.val_session_ids.contains(s));
+    if train.is_empty() {
+        return Err(TrainError::Usage(
+            "every annotated session is a validation session: nothing left to train on".into(),
+        ));
+    }
+    Ok((train, val))
+}
+
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
 pub fn train(
     wh: &crate::warehouse::Warehouse,
@@ -304,13 +341,32 @@ pub fn train(
     dir: &std::path::Path,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<TrainReport, TrainError> {
-    let mut sessions = crate::annotate::annotated_sessions(wh)?;
-    if sessions.is_empty() {
+    let snap = cfg
+        .snapshot
+        .as_deref()
+        .map(|n| crate::pipeline::snapshot::Snapshot::load(wh.root(), n))
+        .transpose()
+        .map_err(|e| TrainError::Usage(e.to_string()))?;
+    // A snapshot's tables are read at its versions, whatever the warehouse holds now.
+    let pinned;
+    let wh = match &snap {
+        Some(s) => {
+            pinned = crate::warehouse::Warehouse::open_pinned(wh.root(), s.pins())
+                .map_err(|e| TrainError::Usage(format!("snapshot {}: {e}", s.name)))?;
+            &pinned
+        }
+        None => wh,
+    };
+    let mut all_sessions = crate::annotate::annotated_sessions(wh)?;
+    if let Some(s) = &snap {
+        all_sessions.retain(|x| s.sessions.contains(x));
+    }
+    if all_sessions.is_empty() {
         return Err(TrainError::Usage(
             "no annotated session: run `sogm annotate` and `sogm cache` first".into(),
         ));
     }
-    let val = held_out(&mut sessions, cfg.val_sessions);
+    let (sessions, val) = split(&all_sessions, cfg)?;
     let sources: Vec<SampleSource> = sessions
         .iter()
         .map(|s| SampleSource::load(wh, s, slam_cfg))
@@ -318,7 +374,15 @@ pub fn train(
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let mut all: Vec<(usize, usize)> = Vec::new();
     for (i, s) in sources.iter().enumerate() {
-        all.extend(s.valid(sc).into_iter().map(|k| (i, k)));
+        all.extend(
+            s.valid(sc)
+                .into_iter()
+                .filter(|&k| {
+                    snap.as_ref()
+                        .is_none_or(|sn| sn.selects(&s.session, i64::from(s.frames[k].frame)))
+                })
+                .map(|k| (i, k)),
+        );
     }
     if all.is_empty() {
         return Err(TrainError::Usage(format!(

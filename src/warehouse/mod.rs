@@ -10,6 +10,8 @@
 //! Schemas are declared in `schemas/<table>.json` and compiled in; every staged batch is checked
 //! against them.
 
+pub mod query;
+
 use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use deltalake::kernel::engine::arrow_conversion::TryIntoKernel;
@@ -22,7 +24,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use serde::Deserialize;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
@@ -56,6 +58,10 @@ pub enum WarehouseError {
         column: String,
         expected: &'static str,
     },
+    #[error(
+        "table {table} is pinned at version {version} (a dataset snapshot): it is read-only here"
+    )]
+    Pinned { table: String, version: u64 },
     #[error("io on {path}")]
     Io {
         path: String,
@@ -291,6 +297,9 @@ pub struct Staged {
 pub struct Warehouse {
     root: PathBuf,
     rt: tokio::runtime::Runtime,
+    /// Tables read at a fixed version (a dataset snapshot) instead of their latest; they
+    /// refuse writes.
+    pins: BTreeMap<Table, u64>,
 }
 
 fn writer_props(table: Table) -> WriterProperties {
@@ -330,11 +339,27 @@ impl Warehouse {
                 path: root.display().to_string(),
                 source: e,
             })?;
-        let wh = Warehouse { root, rt };
+        let wh = Warehouse {
+            root,
+            rt,
+            pins: BTreeMap::new(),
+        };
         // Creating tables up front keeps parallel ingests from racing to create version 0.
         for t in Table::ALL {
             wh.table(t)?;
         }
+        Ok(wh)
+    }
+
+    /// The same warehouse with `pins` read at those versions: every read (`files`, `read`,
+    /// `read_session`, `version`) of a pinned table sees that version, and writing it fails.
+    pub fn open_pinned(root: &Path, pins: BTreeMap<Table, u64>) -> Result<Warehouse> {
+        let mut wh = Warehouse::open(root)?;
+        for (t, v) in &pins {
+            // Fails now, naming the table, when the version is gone or never existed.
+            wh.open_version(*t, Some(*v))?;
+        }
+        wh.pins = pins;
         Ok(wh)
     }
 
@@ -395,6 +420,7 @@ impl Warehouse {
         if !self.exists(table) {
             return Err(WarehouseError::NoTable(table.name().to_string()));
         }
+        let version = version.or_else(|| self.pins.get(&table).copied());
         let url = url::Url::from_directory_path(self.table_dir(table))
             .map_err(|_| WarehouseError::NoTable(table.name().to_string()))?;
         self.rt
@@ -467,6 +493,12 @@ impl Warehouse {
 
     /// Commits added files and removed paths of one table as one Delta version.
     pub fn commit(&self, table: Table, adds: &[Staged], removes: &[String]) -> Result<u64> {
+        if let Some(v) = self.pins.get(&table) {
+            return Err(WarehouseError::Pinned {
+                table: table.name().to_string(),
+                version: *v,
+            });
+        }
         let mut t = self.table(table)?;
         let actions: Vec<Action> = adds
             .iter()

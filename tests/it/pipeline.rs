@@ -1,24 +1,7 @@
 //! Pipeline stages, their keys and the `runs` table, through the `sogm` binary.
 
-use crate::util;
+use crate::util::{self, sogm};
 use serde_json::Value;
-use std::path::Path;
-
-fn sogm(wh: &Path, args: &[&str]) -> Value {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
-        .arg("--json")
-        .arg("--warehouse")
-        .arg(wh)
-        .args(args)
-        .output()
-        .expect("run sogm");
-    assert!(
-        out.status.success(),
-        "sogm {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("one JSON value on stdout")
-}
 
 /// The keyed stages' statuses (reports, rewritten on every run, are checked apart).
 fn statuses(run: &Value) -> Vec<(String, String)> {
@@ -294,4 +277,224 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         .expect("ablation report")
         .clone();
     assert_eq!(table["rows"], again_table["rows"]);
+}
+
+/// The stage entry of `name` in a run's JSON (the last one, for stages that run twice).
+fn stage<'a>(run: &'a Value, name: &str) -> &'a Value {
+    run["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .rev()
+        .find(|s| s["stage"] == name)
+        .unwrap_or_else(|| panic!("no {name} stage in {run}"))
+}
+
+#[test]
+fn the_nightly_job_fine_tunes_the_champion_and_promotes_only_on_a_gain() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    let pipeline = dir.path().join("nightly.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
+         [train]\nepochs = 1\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
+    )
+    .expect("write pipeline");
+    let p = pipeline.to_str().expect("utf8");
+    let inbox = |name: &str, seeds: &[u64]| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).expect("inbox");
+        for s in seeds {
+            util::write_session(&util::short_config(*s, 7.0), &d);
+        }
+        d.to_str().expect("utf8").to_string()
+    };
+
+    // Night 1, no champion yet: a model from scratch becomes it.
+    let first = sogm(&wh, &["run", p, "--inbox", &inbox("in1", &[21, 22])]);
+    let n1 = stage(&first, "nightly");
+    assert_eq!(n1["decision"], "promoted", "{n1}");
+    assert_eq!(n1["reason"], "first model");
+    assert_eq!(n1["champion_after"], n1["candidate"]);
+    assert_eq!(n1["sessions_added"].as_array().map(Vec::len), Some(2));
+    let champion = n1["candidate"].as_str().expect("candidate").to_string();
+    let val = n1["val_sessions"].clone();
+    assert_eq!(val.as_array().map(Vec::len), Some(1), "{n1}");
+
+    // Night 2, one new session: it is ingested and labelled, the champion is fine-tuned and
+    // both are scored on the same validation session.
+    let second = sogm(&wh, &["run", p, "--inbox", &inbox("in2", &[23])]);
+    let ran: Vec<String> = statuses(&second)
+        .into_iter()
+        .filter(|(_, st)| st == "ran")
+        .map(|(s, _)| s)
+        .collect();
+    assert_eq!(
+        ran,
+        [
+            "ingest", "annotate", "cache", "train", "eval", "eval", "promote"
+        ]
+    );
+    let n2 = stage(&second, "nightly");
+    assert_eq!(n2["sessions_added"].as_array().map(Vec::len), Some(1));
+    assert!(n2["labels"]["frames_labelled"].as_u64() > Some(0), "{n2}");
+    assert_eq!(n2["val_sessions"], val, "validation stays fixed");
+    assert_eq!(n2["champion_before"], champion.as_str());
+    let train = stage(&second, "train");
+    let models = sogm(&wh, &["models"]);
+    let cand = n2["candidate"].as_str().expect("candidate");
+    assert_eq!(train["result"]["model"], cand);
+    let entry = models
+        .as_array()
+        .expect("models")
+        .iter()
+        .find(|m| m["id"] == cand)
+        .expect("the candidate is registered");
+    assert_eq!(
+        entry["parent"],
+        champion.as_str(),
+        "fine-tuned from the champion"
+    );
+    let (a, b) = (
+        n2["after"]["ap_tot"].as_f64().expect("after"),
+        n2["before"]["ap_tot"].as_f64().expect("before"),
+    );
+    assert_eq!(
+        n2["decision"] == "promoted",
+        a > b,
+        "promoted exactly when AP_tot improves: {n2}"
+    );
+    let expected = if a > b { cand } else { champion.as_str() };
+    assert_eq!(n2["champion_after"], expected);
+    let md = std::fs::read_to_string(wh.join("reports/nightly/latest.md")).expect("report");
+    assert!(
+        md.contains("champion (before)") && md.contains("frames labelled"),
+        "{md}"
+    );
+
+    // Night 3, nothing new: nothing reruns and nothing is fine-tuned.
+    let third = sogm(
+        &wh,
+        &[
+            "run",
+            p,
+            "--inbox",
+            dir.path().join("in2").to_str().expect("utf8"),
+        ],
+    );
+    assert!(
+        statuses(&third)
+            .iter()
+            .filter(|(s, _)| s != "nightly")
+            .all(|(_, st)| st == "skipped"),
+        "{:?}",
+        statuses(&third)
+    );
+    if n2["decision"] == "promoted" {
+        assert_eq!(stage(&third, "nightly")["decision"], "unchanged");
+    }
+}
+
+#[test]
+fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = util::annotated_warehouse(&util::short_config(31, 7.0), dir.path());
+    let root = wh.root().to_path_buf();
+    let labels_v1 = wh
+        .version(sogm::warehouse::Table::Labels)
+        .expect("version")
+        .expect("labels");
+    let one = sogm::sim::SimConfig {
+        seed: 32,
+        ..util::short_config(32, 7.0)
+    };
+    let (_, log) = util::write_session(&one, dir.path());
+    let r = sogm::ingest::ingest(&wh, &[log], &Default::default(), &|| {});
+    assert_eq!(r[0].status, "clean");
+    sogm::annotate::annotate(&wh, &Default::default(), &Default::default(), &|_, _, _| {})
+        .expect("annotate");
+    sogm::sogm::build_cache(&wh, &Default::default(), &Default::default(), &|_, _, _| {})
+        .expect("cache");
+    drop(wh);
+
+    let sql = "SELECT count(*) AS n, count(DISTINCT session_id) AS s FROM labels";
+    let table = root.join("labels").display().to_string();
+    for pin in [Some(labels_v1), None] {
+        let mut args = vec!["query", sql];
+        let at = pin.map(|v| format!("labels@{v}"));
+        if let Some(at) = &at {
+            args.extend(["--at", at]);
+        }
+        let ours = sogm(&root, &args);
+        let v = pin.map(|v| v.to_string());
+        let theirs = util::python(
+            "delta_read.py",
+            &std::iter::once(table.as_str())
+                .chain(v.as_deref())
+                .collect::<Vec<_>>(),
+        );
+        assert_eq!(ours[0]["n"], theirs["rows"], "rows at {pin:?}");
+        assert_eq!(ours[0]["s"], theirs["sessions"], "sessions at {pin:?}");
+    }
+    let then = sogm(
+        &root,
+        &["query", sql, "--at", &format!("labels@{labels_v1}")],
+    );
+    assert_eq!(
+        then[0]["s"], 1,
+        "the pinned version predates the second session"
+    );
+
+    // CSV and the registry are there too; a bad query names the tables.
+    let (code, _, err) = util::sogm_status(&root, &["query", "SELECT * FROM nope"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("labels") && err.contains("models"), "{err}");
+
+    // A frame selection becomes a snapshot that train accepts.
+    let frames = sogm(
+        &root,
+        &[
+            "query",
+            "SELECT DISTINCT session_id, frame FROM frames_2d WHERE frame % 2 = 0",
+        ],
+    );
+    let selected = frames.as_array().expect("rows").len();
+    let saved = sogm(
+        &root,
+        &[
+            "query",
+            "SELECT session_id, frame FROM frames_2d WHERE frame % 2 = 0",
+            "--save-as",
+            "even",
+        ],
+    );
+    assert_eq!(saved["frames"].as_u64(), Some(selected as u64));
+    let (code, _, err) = util::sogm_status(
+        &root,
+        &[
+            "query",
+            "SELECT session_id FROM sessions",
+            "--save-as",
+            "even",
+        ],
+    );
+    assert_eq!(code, 1, "snapshots are immutable");
+    assert!(err.contains("already exists"), "{err}");
+    let train = |out: &str, snapshot: Option<&str>| {
+        let mut args = vec!["train", "--epochs", "1", "--steps", "1", "--batch", "1"];
+        args.extend(["--batch-points", "0", "--out", out]);
+        args.extend(snapshot.iter().flat_map(|s| ["--snapshot", *s]));
+        sogm(&root, &args)
+    };
+    let m1 = dir.path().join("m1");
+    let m2 = dir.path().join("m2");
+    let whole = train(m1.to_str().expect("utf8"), None);
+    let even = train(m2.to_str().expect("utf8"), Some("even"));
+    let (w, e) = (
+        whole["samples"].as_u64().expect("samples"),
+        even["samples"].as_u64().expect("samples"),
+    );
+    assert!(e > 0 && e * 2 <= w + 2, "half the frames: {e} of {w}");
+    assert_eq!(even["snapshot"], "even");
 }

@@ -1,25 +1,8 @@
 //! Risk maps and closed-loop navigation through the `sogm` binary.
 
-use crate::util::{annotated_warehouse, short_config};
+use crate::util::{annotated_warehouse, short_config, sogm_status};
 use serde_json::Value;
 use std::path::Path;
-
-fn sogm(wh: &Path, args: &[&str]) -> (i32, Value, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .arg("--json")
-        .arg("--warehouse")
-        .arg(wh)
-        .args(args)
-        .output()
-        .expect("run sogm");
-    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
-    (
-        out.status.code().unwrap_or(-1),
-        v,
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
 
 #[test]
 fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
@@ -40,7 +23,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
         "--delay-ms",
         "100",
     ];
-    let (code, first, err) = sogm(&wh, &args);
+    let (code, first, err) = sogm_status(&wh, &args);
     assert_eq!(code, 0, "{err}");
     let rows = first["rows"].as_array().expect("rows");
     assert_eq!(rows.len(), 6, "3 planners x 2 behaviours: {rows:?}");
@@ -58,7 +41,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
     }
     // A fixed delay makes every episode deterministic: the same table twice (all but the
     // measured wall time of the predictions).
-    let (_, again, _) = sogm(&wh, &args);
+    let (_, again, _) = sogm_status(&wh, &args);
     let strip = |v: &Value| -> Vec<Value> {
         v["episodes"]
             .as_array()
@@ -75,7 +58,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
     };
     assert_eq!(strip(&first), strip(&again));
     // A wrong planner name is refused with the names it takes.
-    let (code, _, err) = sogm(&wh, &["navigate", "--planners", "teb"]);
+    let (code, _, err) = sogm_status(&wh, &["navigate", "--planners", "teb"]);
     assert_eq!(code, 1);
     assert!(
         err.contains("static, constant_velocity, sogm and oracle"),
@@ -101,7 +84,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
 
     // The true future's risk map: a PNG, and rows in risk_maps that a rerun replaces.
     let png = dir.path().join("risk.png");
-    let (code, r, err) = sogm(
+    let (code, r, err) = sogm_status(
         &root,
         &["risk", "--out", png.to_str().expect("utf8"), "--store"],
     );
@@ -110,7 +93,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     assert!(png.exists());
     let rows = r["rows_stored"].as_u64().expect("rows");
     assert!(rows > 1000, "{r}");
-    let (_, again, _) = sogm(
+    let (_, again, _) = sogm_status(
         &root,
         &["risk", "--out", png.to_str().expect("utf8"), "--store"],
     );
@@ -134,7 +117,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     // A small 2D-only network, then the SOGM planner on it for one short episode.
     let model = dir.path().join("model");
     let m = model.to_str().expect("utf8");
-    let (code, _, err) = sogm(
+    let (code, _, err) = sogm_status(
         &root,
         &[
             "train",
@@ -150,7 +133,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
         ],
     );
     assert_eq!(code, 0, "{err}");
-    let (code, nav, err) = sogm(
+    let (code, nav, err) = sogm_status(
         &root,
         &[
             "navigate",
@@ -177,7 +160,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     assert!(e["path_length_m"].as_f64().expect("path") > 0.5, "{e}");
 
     // The report from the JSON of eval and navigate: tables in the paper's layout and plots.
-    let (code, ev, err) = sogm(&root, &["eval", "sogm", "--model", m, "--baseline-2d", m]);
+    let (code, ev, err) = sogm_status(&root, &["eval", "sogm", "--model", m, "--baseline-2d", m]);
     assert_eq!(code, 0, "{err}");
     assert!(ev["ap_tot"].is_number() || ev["ap_tot"].is_null());
     for b in ["static", "constant_velocity", "2d_only", "true_future"] {
@@ -202,7 +185,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     );
     std::fs::write(&ev_path, ev.to_string()).expect("write");
     std::fs::write(&nav_path, nav.to_string()).expect("write");
-    let (code, rep, err) = sogm(
+    let (code, rep, err) = sogm_status(
         &root,
         &[
             "report",
@@ -247,7 +230,7 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
         assert!(img.width() >= 700, "{png}");
     }
     // A wrong input is named.
-    let (code, _, err) = sogm(
+    let (code, _, err) = sogm_status(
         &root,
         &[
             "report",

@@ -29,6 +29,31 @@ pub fn write_session(cfg: &SimConfig, dir: &Path) -> (sim::Session, PathBuf) {
     (s, path)
 }
 
+/// Runs the `sogm` binary with `--json` from the repository root: exit code, the JSON on
+/// stdout (Null when there is none) and stderr.
+pub fn sogm_status(wh: &Path, args: &[&str]) -> (i32, serde_json::Value, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_sogm"))
+        .current_dir(repo())
+        .arg("--json")
+        .arg("--warehouse")
+        .arg(wh)
+        .args(args)
+        .output()
+        .expect("run sogm");
+    (
+        out.status.code().unwrap_or(-1),
+        serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `sogm_status` for a command that must succeed: its JSON.
+pub fn sogm(wh: &Path, args: &[&str]) -> serde_json::Value {
+    let (code, v, err) = sogm_status(wh, args);
+    assert_eq!(code, 0, "sogm {args:?}: {err}");
+    v
+}
+
 /// Runs a script of tests/python and parses its JSON output.
 pub fn python(script: &str, args: &[&str]) -> serde_json::Value {
     let out = Command::new("python3")
