@@ -84,6 +84,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         slam.odometry_topic = t;
     }
     let wh = Warehouse::open(&ctx.warehouse)?;
+    let _lock = wh.lock_stages("annotate")?;
     let r = annotate::annotate(&wh, &slam, &cfg, &progress())?;
     print_report(&r);
     emit(ctx, &serde_json::to_value(&r)?, || {

@@ -21,6 +21,7 @@ fn configs(p: Option<&Path>) -> anyhow::Result<(crate::slam::SlamConfig, SogmCon
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let (slam, cfg) = configs(a.pipeline.as_deref())?;
     let wh = Warehouse::open(&ctx.warehouse)?;
+    let _lock = wh.lock_stages("cache")?;
     let r = sogm::build_cache(&wh, &slam, &cfg, &super::annotate::progress())?;
     print_report(&r);
     emit(ctx, &serde_json::to_value(&r)?, || {

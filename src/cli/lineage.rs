@@ -49,6 +49,9 @@ pub struct LineageArgs {
     /// Also write the graph as Graphviz DOT here.
     #[arg(long)]
     dot: Option<PathBuf>,
+    /// Also draw the graph as a PNG here.
+    #[arg(long)]
+    png: Option<PathBuf>,
 }
 
 pub(crate) fn lineage(ctx: &Ctx, a: LineageArgs) -> anyhow::Result<Outcome> {
@@ -56,6 +59,9 @@ pub(crate) fn lineage(ctx: &Ctx, a: LineageArgs) -> anyhow::Result<Outcome> {
     let g = lineage::lineage(&wh, &a.target)?;
     if let Some(path) = &a.dot {
         std::fs::write(path, g.dot()).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
+    if let Some(path) = &a.png {
+        g.write_png(path)?;
     }
     emit(ctx, &serde_json::to_value(&g)?, || {
         let mut s = format!("lineage of {}\n", a.target);
@@ -150,5 +156,149 @@ pub(crate) fn models(ctx: &Ctx, a: ModelsArgs) -> anyhow::Result<Outcome> {
         }
         s
     });
+    Ok(Outcome::Ok)
+}
+
+/// Example: `sogm rerun train-3f9c2a7b-1765590000000` (a run id from `sogm runs`, or a unique
+/// prefix).
+#[derive(clap::Args, Debug)]
+pub struct RerunArgs {
+    run_id: String,
+}
+
+/// The largest absolute difference between the numbers of two JSON values of the same shape
+/// (NaN on both sides counts as equal; a shape mismatch as infinite).
+fn max_diff(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
+    use serde_json::Value as J;
+    match (a, b) {
+        (J::Number(x), J::Number(y)) => {
+            (x.as_f64().unwrap_or(0.0) - y.as_f64().unwrap_or(0.0)).abs()
+        }
+        (J::Null, J::Null) => 0.0,
+        (J::Array(x), J::Array(y)) if x.len() == y.len() => x
+            .iter()
+            .zip(y)
+            .map(|(p, q)| max_diff(p, q))
+            .fold(0.0, f64::max),
+        (J::Object(x), J::Object(y)) if x.len() == y.len() => x
+            .iter()
+            .map(|(k, v)| y.get(k).map_or(f64::INFINITY, |w| max_diff(v, w)))
+            .fold(0.0, f64::max),
+        (x, y) if x == y => 0.0,
+        _ => f64::INFINITY,
+    }
+}
+
+/// Reproduces a train or eval run: the same parameters on every input table read at the
+/// version the run recorded, then compares what comes out with what the run wrote.
+pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
+    use crate::warehouse::Table;
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let all = lineage::runs(&wh)?;
+    let hits: Vec<&lineage::RunRecord> = all
+        .iter()
+        .filter(|r| r.run_id.starts_with(&a.run_id))
+        .collect();
+    let mut rec = match hits.as_slice() {
+        [one] => *one,
+        [] => anyhow::bail!("no run {:?} in the runs table (see `sogm runs`)", a.run_id),
+        _ => anyhow::bail!("run id {:?} is ambiguous: give more of it", a.run_id),
+    };
+    // A skipped run reused an earlier one: reproduce that.
+    if let Some(same) = rec.detail["same_as"].as_str() {
+        rec = all
+            .iter()
+            .find(|r| r.run_id == same)
+            .ok_or_else(|| anyhow::anyhow!("run {same}, which {} reused, is gone", rec.run_id))?;
+    }
+    let pins = rec
+        .inputs
+        .iter()
+        .filter_map(|(k, v)| Some((Table::from_name(k)?, v.parse::<u64>().ok()?)))
+        .collect();
+    let pinned = Warehouse::open_pinned(wh.root(), pins)?;
+    let p = &rec.params;
+    let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
+    let sc: crate::sogm::SogmConfig = serde_json::from_value(p["sogm"].clone())?;
+    let strings = |v: &serde_json::Value| -> Vec<String> {
+        v.as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|s| s.as_str().map(String::from))
+            .collect()
+    };
+    let out = wh.root().join("reruns").join(&rec.run_id);
+    let _ = std::fs::remove_dir_all(&out);
+    let result = match rec.stage.as_str() {
+        "train" => {
+            let cfg: crate::train::TrainConfig = serde_json::from_value(p["train"].clone())?;
+            let model = rec
+                .outputs
+                .get("model")
+                .ok_or_else(|| anyhow::anyhow!("run {} made no model", rec.run_id))?;
+            let r = crate::train::train(
+                &pinned,
+                &slam,
+                &sc,
+                &cfg,
+                &out,
+                &super::annotate::progress(),
+            )?;
+            let weights = |d: &std::path::Path| -> anyhow::Result<String> {
+                let b = std::fs::read(d.join("checkpoint.safetensors"))
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
+                Ok(blake3::hash(&b).to_hex()[..16].to_string())
+            };
+            let original = wh.root().join("models").join(model);
+            let (w0, w1) = (weights(&original)?, weights(&out)?);
+            let ck: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(original.join("checkpoint.json"))?)?;
+            let rerun_last = r.epochs.last().map(|e| (e.loss, e.val_ap_tot));
+            let loss0 = ck["last"]["loss"].as_f64();
+            serde_json::json!({
+                "stage": "train",
+                "weights_original": w0,
+                "weights_rerun": w1,
+                "identical_weights": w0 == w1,
+                "last_loss_original": loss0,
+                "last_loss_rerun": rerun_last.map(|l| l.0),
+                "val_ap_tot_original": ck["last"]["val_ap_tot"],
+                "val_ap_tot_rerun": rerun_last.and_then(|l| l.1),
+                "out": out,
+            })
+        }
+        "eval" => {
+            let model = rec
+                .inputs
+                .get("model")
+                .ok_or_else(|| anyhow::anyhow!("run {} names no model", rec.run_id))?;
+            let dir = wh.root().join("models").join(model);
+            let ev = crate::eval::sogm::evaluate(
+                &pinned,
+                &slam,
+                &sc,
+                Some(&dir),
+                None,
+                &strings(&p["val_sessions"]),
+            )?;
+            let now = serde_json::to_value(&ev)?;
+            let d = max_diff(&now["predictors"], &rec.detail["predictors"]);
+            serde_json::json!({
+                "stage": "eval",
+                "max_abs_difference": d,
+                "identical": d == 0.0,
+                "ap_tot_original": rec.detail["predictors"]["model"]["ap_tot"],
+                "ap_tot_rerun": now["predictors"]["model"]["ap_tot"],
+            })
+        }
+        s => anyhow::bail!(
+            "rerun reproduces train and eval runs; a {s} run writes tables, and replaying it beside the tables it wrote is not built (its determinism is checked by the tests: the same logs and seed give the same bytes)"
+        ),
+    };
+    emit(
+        ctx,
+        &serde_json::json!({ "run_id": rec.run_id, "result": result }),
+        || format!("rerun of {} at its input versions: {result:#}", rec.run_id),
+    );
     Ok(Outcome::Ok)
 }

@@ -61,6 +61,8 @@ enum Command {
     Runs(lineage::RunsArgs),
     /// The lineage of a model, a table version or a run: which runs and inputs made it.
     Lineage(lineage::LineageArgs),
+    /// Reproduce a train or eval run at the table versions it read, and compare the results.
+    Rerun(lineage::RerunArgs),
     /// Spatiotemporal risk map of one frame (a model's prediction or the true future): PNG, and the risk_maps table with --store.
     Risk(risk::Args),
     /// Closed-loop navigation among simulated people: planners with static, constant-velocity, SOGM and true-future predictions.
@@ -146,6 +148,7 @@ pub fn main() -> ExitCode {
         Command::Run(a) => run::run(&ctx, a),
         Command::Runs(a) => lineage::runs(&ctx, a),
         Command::Lineage(a) => lineage::lineage(&ctx, a),
+        Command::Rerun(a) => lineage::rerun(&ctx, a),
         Command::Models(a) => lineage::models(&ctx, a),
         Command::Risk(a) => risk::run(&ctx, a),
         Command::Navigate(a) => risk::navigate(&ctx, a),

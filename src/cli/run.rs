@@ -177,6 +177,8 @@ fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
     let wh = Warehouse::open(&ctx.warehouse)?;
+    // One pipeline run per warehouse at a time; the stage history is read under the lock.
+    let _lock = wh.lock_stages(&format!("run {}", a.pipeline.display()))?;
     let mut st = Stages {
         wh: &wh,
         pipeline: p.name.clone(),
@@ -290,6 +292,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     })?;
     // The training data: the annotated sessions at these table versions.
     let sessions = crate::annotate::annotated_sessions(&wh)?;
+    // Every table a sample is built from, so that `sogm rerun` can read them all at these
+    // versions.
     let data = lineage::versions(
         &wh,
         &[
@@ -297,6 +301,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             Table::Labels,
             Table::Poses,
             Table::AnnotationRuns,
+            Table::LidarPoints,
+            Table::LidarFrames,
         ],
     )?;
     if let Some(n) = &p.nightly {

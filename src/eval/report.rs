@@ -24,7 +24,7 @@ pub enum ReportError {
 
 static FONT: &[u8] = include_bytes!("fonts/DejaVuSans.ttf");
 
-fn fonts() {
+pub(crate) fn fonts() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         // The font is compiled in and known good; a failure would only leave text out.
@@ -199,7 +199,7 @@ fn bar_chart(
     save_rgb(path, w, h, buf)
 }
 
-fn save_rgb(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<(), ReportError> {
+pub(crate) fn save_rgb(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<(), ReportError> {
     let img = image::RgbImage::from_raw(w, h, buf)
         .ok_or_else(|| ReportError::Plot(format!("{}: buffer size", path.display())))?;
     img.save(path).map_err(|e| ReportError::Write {

@@ -327,6 +327,132 @@ impl Lineage {
     }
 }
 
+/// Left-to-right order of the stages in a lineage picture.
+fn stage_rank(stage: &str) -> usize {
+    [
+        "simulate", "ingest", "annotate", "cache", "train", "eval", "promote",
+    ]
+    .iter()
+    .position(|s| *s == stage)
+    .unwrap_or(7)
+}
+
+impl Lineage {
+    /// The graph as a PNG: artifacts (table@version, model@id) as rounded labels, runs as
+    /// boxes, in columns from the logs on the left to the target on the right.
+    pub fn write_png(
+        &self,
+        path: &std::path::Path,
+    ) -> Result<(), crate::eval::report::ReportError> {
+        use plotters::prelude::*;
+        crate::eval::report::fonts();
+        // Column of every node: a run at 2 * its stage's rank + 1, an artifact one right of
+        // the run that wrote it (0 when it came from outside the pipeline).
+        let mut col: BTreeMap<String, usize> = BTreeMap::new();
+        for r in &self.runs {
+            col.insert(r.run_id.clone(), 2 * stage_rank(&r.stage) + 1);
+        }
+        let mut arts: Vec<(String, Option<String>)> = self.nodes.clone();
+        for r in &self.runs {
+            for (k, v) in &r.outputs {
+                let a = format!("{k}@{v}");
+                if !arts.iter().any(|n| n.0 == a) {
+                    arts.push((a, Some(r.run_id.clone())));
+                }
+            }
+        }
+        for (a, by) in &arts {
+            let c = by.as_ref().and_then(|b| col.get(b)).map_or(0, |c| c + 1);
+            col.insert(a.clone(), c);
+        }
+        let columns = col.values().max().map_or(1, |m| m + 1);
+        let mut rows: BTreeMap<usize, Vec<String>> = BTreeMap::new();
+        for r in &self.runs {
+            rows.entry(col[&r.run_id])
+                .or_default()
+                .push(r.run_id.clone());
+        }
+        for (a, _) in &arts {
+            rows.entry(col[a]).or_default().push(a.clone());
+        }
+        let tallest = rows.values().map(Vec::len).max().unwrap_or(1);
+        let (cw, rh) = (190i32, 46i32);
+        let (w, h) = (
+            (columns as i32 * cw + 20) as u32,
+            (tallest as i32 * rh + 40) as u32,
+        );
+        let mut pos: BTreeMap<String, (i32, i32)> = BTreeMap::new();
+        for (c, names) in &rows {
+            for (i, n) in names.iter().enumerate() {
+                pos.insert(n.clone(), (*c as i32 * cw + 10, i as i32 * rh + 30));
+            }
+        }
+        let mut buf = vec![255u8; (w * h * 3) as usize];
+        let plot = |e: String| crate::eval::report::ReportError::Plot(e);
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            let text = ("sans-serif", 12).into_font().color(&BLACK);
+            let bw = cw - 30;
+            let line = |from: &str, to: &str| -> Result<(), crate::eval::report::ReportError> {
+                if let (Some(a), Some(b)) = (pos.get(from), pos.get(to)) {
+                    root.draw(&PathElement::new(
+                        vec![(a.0 + bw, a.1 + 14), (b.0, b.1 + 14)],
+                        RGBColor(120, 120, 120),
+                    ))
+                    .map_err(|e| plot(e.to_string()))?;
+                }
+                Ok(())
+            };
+            for (a, r) in &self.edges {
+                line(a, r)?;
+            }
+            for r in &self.runs {
+                for (k, v) in &r.outputs {
+                    line(&r.run_id, &format!("{k}@{v}"))?;
+                }
+            }
+            for r in &self.runs {
+                let (x, y) = pos[&r.run_id];
+                root.draw(&Rectangle::new(
+                    [(x, y), (x + bw, y + 28)],
+                    RGBColor(200, 220, 245).filled(),
+                ))
+                .map_err(|e| plot(e.to_string()))?;
+                root.draw(&Text::new(
+                    format!("{} {}", r.stage, &r.key[..8]),
+                    (x + 4, y + 8),
+                    text.clone(),
+                ))
+                .map_err(|e| plot(e.to_string()))?;
+            }
+            for (a, by) in &arts {
+                let (x, y) = pos[a];
+                let fill = if by.is_some() {
+                    RGBColor(235, 235, 235)
+                } else {
+                    RGBColor(250, 230, 200)
+                };
+                root.draw(&Rectangle::new(
+                    [(x, y + 2), (x + bw, y + 26)],
+                    fill.filled(),
+                ))
+                .map_err(|e| plot(e.to_string()))?;
+                let label: String = a.chars().take(26).collect();
+                root.draw(&Text::new(label, (x + 4, y + 8), text.clone()))
+                    .map_err(|e| plot(e.to_string()))?;
+            }
+            root.draw(&Text::new(
+                "boxes: stage runs (stage, key); grey: artifacts they wrote; orange: written outside a pipeline run",
+                (10, 8),
+                ("sans-serif", 12).into_font().color(&RGBColor(90, 90, 90)),
+            ))
+            .map_err(|e| plot(e.to_string()))?;
+            root.present().map_err(|e| plot(e.to_string()))?;
+        }
+        crate::eval::report::save_rgb(path, w, h, buf)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -294,6 +294,11 @@ pub struct Staged {
     pub partition: Vec<(String, String)>,
 }
 
+/// The stage lock of a warehouse, held while this lives (`Warehouse::lock_stages`).
+pub struct StageLock {
+    _file: std::fs::File,
+}
+
 pub struct Warehouse {
     root: PathBuf,
     rt: tokio::runtime::Runtime,
@@ -365,6 +370,57 @@ impl Warehouse {
 
     pub fn root(&self) -> &Path {
         &self.root
+    }
+
+    /// Holds the warehouse's stage lock (`<root>/.sogm.lock`) until the guard drops or the
+    /// process dies (an OS file lock, so a killed run never leaves it held). Runs that rewrite
+    /// whole tables (`sogm run`, `annotate`, `cache`) take it; when another process holds it,
+    /// this says which and waits.
+    pub fn lock_stages(&self, who: &str) -> Result<StageLock> {
+        use std::io::{Read, Seek, Write};
+        let path = self.root.join(".sogm.lock");
+        let io = |e: std::io::Error| WarehouseError::Io {
+            path: path.display().to_string(),
+            source: e,
+        };
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(&path)
+            .map_err(io)?;
+        match f.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = f.read_to_string(&mut holder);
+                eprintln!(
+                    "waiting for {} to finish: it holds {}",
+                    if holder.trim().is_empty() {
+                        "another sogm process"
+                    } else {
+                        holder.trim()
+                    },
+                    path.display()
+                );
+                f.lock().map_err(io)?;
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        let since = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        f.set_len(0).map_err(io)?;
+        f.rewind().map_err(io)?;
+        write!(
+            f,
+            "sogm {who} (pid {}, since unix time {since})",
+            std::process::id()
+        )
+        .map_err(io)?;
+        Ok(StageLock { _file: f })
     }
 
     pub fn table_dir(&self, table: Table) -> PathBuf {

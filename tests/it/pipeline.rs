@@ -121,10 +121,20 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         "the model folder says where it came from"
     );
     let dot = dir.path().join("l.dot");
+    let png = dir.path().join("l.png");
     let g = sogm(
         &wh,
-        &["lineage", &model, "--dot", dot.to_str().expect("utf8")],
+        &[
+            "lineage",
+            &model,
+            "--dot",
+            dot.to_str().expect("utf8"),
+            "--png",
+            png.to_str().expect("utf8"),
+        ],
     );
+    let picture = image::open(&png).expect("a lineage PNG").to_rgb8();
+    assert!(picture.width() > 400 && picture.pixels().any(|p| p.0 != [255, 255, 255]));
     let stages: Vec<&str> = g["runs"]
         .as_array()
         .expect("runs")
@@ -207,6 +217,19 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         ev["ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"],
         "the champion is the model the pipeline evaluated"
     );
+
+    // `sogm rerun` reproduces the eval and train runs at the table versions they read.
+    let r = sogm(&wh, &["rerun", eval["run_id"].as_str().expect("run id")]);
+    assert_eq!(r["result"]["identical"], true, "{r}");
+    let r = sogm(&wh, &["rerun", train["run_id"].as_str().expect("run id")]);
+    let (a, b) = (
+        r["result"]["last_loss_original"].as_f64().expect("loss"),
+        r["result"]["last_loss_rerun"].as_f64().expect("loss"),
+    );
+    assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{r}");
+    let (code, _, err) = util::sogm_status(&wh, &["rerun", "nope"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("sogm runs"), "{err}");
 }
 
 #[test]
@@ -497,4 +520,152 @@ fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train()
     );
     assert!(e > 0 && e * 2 <= w + 2, "half the frames: {e} of {w}");
     assert_eq!(even["snapshot"], "even");
+}
+
+/// What a warehouse holds, as `sogm query` sees it: rows and label sums per session of every
+/// data table, so that a lost, duplicated or half-written session shows.
+fn contents(wh: &std::path::Path) -> Vec<Value> {
+    [
+        "SELECT count(*) AS n FROM sessions",
+        "SELECT session_id, count(*) AS n FROM lidar_points GROUP BY session_id ORDER BY session_id",
+        "SELECT session_id, count(*) AS n FROM lidar_frames GROUP BY session_id ORDER BY session_id",
+        "SELECT session_id, count(*) AS n, sum(icp_iterations) AS it FROM poses GROUP BY session_id ORDER BY session_id",
+        "SELECT session_id, count(*) AS n, sum(label) AS l FROM labels GROUP BY session_id ORDER BY session_id",
+        "SELECT session_id, count(*) AS n, sum(label) AS l FROM frames_2d GROUP BY session_id ORDER BY session_id",
+        "SELECT count(*) AS n FROM permanent_map",
+    ]
+    .iter()
+    .map(|q| sogm(wh, &["query", q]))
+    .collect()
+}
+
+#[test]
+fn killing_the_pipeline_at_random_points_then_rerunning_loses_and_duplicates_nothing() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().expect("tmp");
+    let inbox = dir.path().join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    for s in [41, 42] {
+        util::write_session(&util::short_config(s, 7.0), &inbox);
+    }
+    let pipeline = dir.path().join("k.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"k\"\n[train]\nepochs = 2\nsteps_per_epoch = 3\nbatch = 1\nbatch_points = 0\nseed = 1\n",
+    )
+    .expect("write pipeline");
+    let args = [
+        "run",
+        pipeline.to_str().expect("utf8"),
+        "--inbox",
+        inbox.to_str().expect("utf8"),
+    ];
+
+    let clean = dir.path().join("clean");
+    let t0 = std::time::Instant::now();
+    sogm(&clean, &args);
+    let t_clean = t0.elapsed().as_secs_f64();
+    let expected = contents(&clean);
+
+    // Kill -9 at random moments of the whole run (ingest, annotate, cache, train, eval), each
+    // time on the state the previous kill left, then let one run finish.
+    let killed = dir.path().join("killed");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for _ in 0..5 {
+        let delay = rng.random_range(0.2..t_clean * 0.95);
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
+            .arg("--warehouse")
+            .arg(&killed)
+            .args(args)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("spawn sogm");
+        std::thread::sleep(std::time::Duration::from_secs_f64(delay));
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    let last = sogm(&killed, &args);
+    assert!(
+        statuses(&last)
+            .iter()
+            .all(|(_, st)| st == "ran" || st == "skipped"),
+        "{last}"
+    );
+    assert_eq!(contents(&killed), expected, "same tables as one clean run");
+    // Exactly one model came out of the finished train stage, with its evaluation.
+    let models = sogm(&killed, &["models"]);
+    assert_eq!(models.as_array().map(Vec::len), Some(1), "{models}");
+    assert!(models[0]["eval_ap_tot"].is_number() || models[0]["eval_ap_tot"].is_null());
+    assert!(
+        killed
+            .join("reports")
+            .join(models[0]["id"].as_str().expect("id"))
+            .join("eval.json")
+            .exists()
+    );
+}
+
+#[test]
+fn two_runs_on_one_warehouse_take_turns_and_end_as_one_run_does() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let inbox = dir.path().join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    util::write_session(&util::short_config(51, 6.0), &inbox);
+    let pipeline = dir.path().join("c.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"c\"\n[train]\nepochs = 1\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n",
+    )
+    .expect("write pipeline");
+    let args = [
+        "run",
+        pipeline.to_str().expect("utf8"),
+        "--inbox",
+        inbox.to_str().expect("utf8"),
+    ];
+    let clean = dir.path().join("clean");
+    sogm(&clean, &args);
+    let wh = dir.path().join("shared");
+    let spawn = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
+            .arg("--json")
+            .arg("--warehouse")
+            .arg(&wh)
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("spawn sogm")
+    };
+    let (a, b) = (spawn(), spawn());
+    let (a, b) = (
+        a.wait_with_output().expect("a"),
+        b.wait_with_output().expect("b"),
+    );
+    assert!(a.status.success() && b.status.success());
+    let err = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).into_owned();
+    let waited = [&a, &b]
+        .iter()
+        .filter(|o| err(o).contains("waiting for sogm run"))
+        .count();
+    assert_eq!(
+        waited,
+        1,
+        "one run says it waits: {}\n---\n{}",
+        err(&a),
+        err(&b)
+    );
+    // The one that waited found everything done.
+    let later = if err(&a).contains("waiting for") {
+        &a
+    } else {
+        &b
+    };
+    let later: Value = serde_json::from_slice(&later.stdout).expect("json");
+    assert!(
+        statuses(&later).iter().all(|(_, st)| st == "skipped"),
+        "{later}"
+    );
+    assert_eq!(contents(&wh), contents(&clean));
 }
