@@ -16,10 +16,24 @@ pub struct Args {
     /// The PointCloud2 topic to use as the lidar when a log has several.
     #[arg(long)]
     lidar_topic: Option<String>,
+    /// Ingest only this worker's part of the inputs (I/N, e.g. a Kubernetes Indexed Job's
+    /// completion index out of its completions): N workers with the same inputs, on one
+    /// warehouse, ingest every log exactly once between them.
+    #[arg(long)]
+    shard: Option<crate::pipeline::Shard>,
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
-    let files = ingest::collect_inputs(&a.inputs);
+    let mut files = ingest::collect_inputs(&a.inputs);
+    if let Some(s) = a.shard {
+        files.retain(|f| s.owns(f));
+        eprintln!(
+            "ingest: shard {}/{}: {} logs",
+            s.index,
+            s.count,
+            files.len()
+        );
+    }
     for i in &a.inputs {
         if !i.exists() {
             anyhow::bail!("input {} does not exist", i.display());

@@ -26,6 +26,10 @@ pub struct Args {
     /// Train (the [train] model and every ablation row) with the pipeline's [quick] profile.
     #[arg(long)]
     quick: bool,
+    /// Run only the per-session stage (ingest) on this worker's part of the inbox (I/N), then
+    /// stop; a last `sogm run` without --shard does the rest once every shard is in.
+    #[arg(long, requires = "inbox")]
+    shard: Option<crate::pipeline::Shard>,
 }
 
 const ANNOTATE_OUT: [Table; 5] = [
@@ -176,9 +180,56 @@ fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
-    let wh = Warehouse::open(&ctx.warehouse)?;
+    let mut done = execute(&p, &a, &ctx.warehouse)?;
+    // The behaviour comparison: one sub-pipeline per crowd behaviour, each in its own
+    // warehouse under <warehouse>/behaviours/<behaviour>/ (its own sessions, map and model).
+    if let (Some(b), None) = (&p.behaviours, a.shard) {
+        let mut rows = Vec::new();
+        for sc in &b.scenarios {
+            let sub = b.pipeline(&p, *sc);
+            let root = ctx.warehouse.join("behaviours").join(sc.name());
+            eprintln!("behaviours: {} (warehouse {})", sc.name(), root.display());
+            let sub_args = Args {
+                pipeline: a.pipeline.clone(),
+                inbox: None,
+                quick: a.quick,
+                shard: None,
+            };
+            let d = execute(&sub, &sub_args, &root)?;
+            done.lossy |= d.lossy;
+            done.report.push(json!({ "stage": "behaviour", "status": "written", "behaviour": sc.name(), "warehouse": root, "stages": d.report }));
+            if let Some((_, ev)) = d.main {
+                rows.push((sc.name().to_string(), ev));
+            }
+        }
+        let dir = ctx
+            .warehouse
+            .join("reports")
+            .join(format!("behaviours-{}", p.name));
+        let w = crate::eval::report::write_behaviours(&rows, &dir)?;
+        eprintln!("behaviour report: {}", w.display());
+        done.report.push(json!({ "stage": "behaviour_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "behaviour": n, "model": e["predictors"]["model"]["ap_tot"], "constant_velocity": e["predictors"]["constant_velocity"]["ap_tot"], "static": e["predictors"]["static"]["ap_tot"] })).collect::<Vec<_>>() }));
+    }
+    finish(ctx, &p, &done.report, done.lossy)
+}
+
+/// What one pipeline execution did: its stage entries, whether input was lost, and the main
+/// model's folder and evaluation.
+struct Executed {
+    report: Vec<serde_json::Value>,
+    lossy: bool,
+    main: Option<(String, serde_json::Value)>,
+}
+
+/// Runs the stages of `p` against the warehouse at `root`.
+fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
+    let wh = Warehouse::open(root)?;
     // One pipeline run per warehouse at a time; the stage history is read under the lock.
-    let _lock = wh.lock_stages(&format!("run {}", a.pipeline.display()))?;
+    // Shards only ingest, which is safe side by side (one commit per session), so they share.
+    let _lock = match a.shard {
+        None => Some(wh.lock_stages(&format!("run {}", a.pipeline.display()))?),
+        Some(_) => None,
+    };
     let mut st = Stages {
         wh: &wh,
         pipeline: p.name.clone(),
@@ -223,7 +274,10 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             a.pipeline.display()
         ),
     };
-    let files = ingest::collect_inputs(&inputs);
+    let mut files = ingest::collect_inputs(&inputs);
+    if let Some(sh) = a.shard {
+        files.retain(|f| sh.owns(f));
+    }
     st.set_logs(files.clone());
     let mut lossy = false;
     let ingest_in = BTreeMap::from([("logs".to_string(), st.logs_digest()?)]);
@@ -254,6 +308,20 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             .iter()
             .any(|r| r.status != "clean" && r.status != "skipped");
         arrivals.files = reports.clone();
+    }
+    if let Some(sh) = a.shard {
+        eprintln!(
+            "shard {}/{}: {} logs ingested; run `sogm run {}` once without --shard when every shard is done",
+            sh.index,
+            sh.count,
+            files.len(),
+            a.pipeline.display()
+        );
+        return Ok(Executed {
+            report: st.report,
+            lossy,
+            main: None,
+        });
     }
     let params = json!({ "slam": p.slam, "annotate": p.annotate });
     let done = st.stage(
@@ -306,9 +374,13 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         ],
     )?;
     if let Some(n) = &p.nightly {
-        let night = super::nightly::finish(&mut st, &wh, &p, n, &data, &sessions, &arrivals)?;
+        let night = super::nightly::finish(&mut st, &wh, p, n, &data, &sessions, &arrivals)?;
         st.report.push(night);
-        return finish(ctx, &p, st, lossy);
+        return Ok(Executed {
+            report: st.report,
+            lossy,
+            main: None,
+        });
     }
     // Split as `train::train` does; with no session held out, the last (at least one) training
     // sessions are also the ones evaluated (the report names them).
@@ -345,17 +417,25 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         eprintln!("ablation report: {}", w.display());
         st.report.push(json!({ "stage": "ablation_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "name": n, "ap_tot": e["predictors"]["model"]["ap_tot"], "ap_1s": e["predictors"]["model"]["ap_1s"], "ap_2s": e["predictors"]["model"]["ap_2s"] })).collect::<Vec<_>>() }));
     }
-    finish(ctx, &p, st, lossy)
+    Ok(Executed {
+        report: st.report,
+        lossy,
+        main,
+    })
 }
 
 /// Prints what the run did and picks the exit status.
-fn finish(ctx: &Ctx, p: &Pipeline, st: Stages<'_>, lossy: bool) -> anyhow::Result<Outcome> {
+fn finish(
+    ctx: &Ctx,
+    p: &Pipeline,
+    report: &[serde_json::Value],
+    lossy: bool,
+) -> anyhow::Result<Outcome> {
     emit(
         ctx,
-        &json!({ "pipeline": p.name, "stages": st.report }),
+        &json!({ "pipeline": p.name, "stages": report }),
         || {
-            let ran: Vec<&str> = st
-                .report
+            let ran: Vec<&str> = report
                 .iter()
                 .filter(|s| s["status"] != "skipped")
                 .filter_map(|s| s["stage"].as_str())

@@ -269,6 +269,17 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         }
     }
     md.push_str(&t.markdown());
+    let checks = orderings(rows);
+    if !checks.is_empty() {
+        md.push_str("\n## The paper's orderings on these rows\n\n| expectation | holds | numbers |\n|---|---|---|\n");
+        for (what, holds, numbers) in &checks {
+            let _ = writeln!(
+                md,
+                "| {what} | {} | {numbers} |",
+                if *holds { "yes" } else { "**no**" }
+            );
+        }
+    }
     md.push_str("\n![AP against the horizon](ap_vs_time.png)\n");
     let series: Vec<(String, Vec<(f64, f64)>)> = rows
         .iter()
@@ -302,6 +313,159 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         0.0..top,
         &series,
     )?;
+    let path = out.join("report.md");
+    std::fs::write(&path, md).map_err(|e| ReportError::Write {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    Ok(path)
+}
+
+/// The orderings the paper reports (section IV, Table I), checked on ablation rows: (what,
+/// whether it holds, the numbers). Rows are found by the names `pipelines/ablation.toml` gives
+/// them; a check whose rows are missing or unscored is left out.
+pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
+    let ap = |name: &str, predictor: &str| -> Option<f64> {
+        rows.iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, e)| num(&e["predictors"][predictor]["ap_tot"]))
+            .filter(|v| v.is_finite())
+    };
+    let base = "base [train]";
+    let mut out = Vec::new();
+    let chain = [
+        ("3D-2D", ap(base, "model")),
+        ("2D-only", ap("2D-only (past grids)", "model")),
+        ("constant velocity", ap(base, "constant_velocity")),
+        ("static", ap(base, "static")),
+    ];
+    for w in chain.windows(2) {
+        if let ((a, Some(x)), (b, Some(y))) = (w[0], w[1]) {
+            out.push((
+                format!("{a} above {b} (AP_tot)"),
+                x > y,
+                format!("{x:.2} vs {y:.2}"),
+            ));
+        }
+    }
+    if let Some(active) = ap(base, "model") {
+        for other in ["GT-Mask", "No Mask"] {
+            if let Some(o) = ap(other, "model") {
+                out.push((
+                    format!("Active-Mask at least {other}"),
+                    active >= o,
+                    format!("{active:.2} vs {o:.2}"),
+                ));
+            }
+        }
+    }
+    if let Some(shared) = ap("shared weights", "model") {
+        let others: Vec<f64> = rows
+            .iter()
+            .filter(|(n, _)| n != "shared weights")
+            .map(|(_, e)| num(&e["predictors"]["model"]["ap_tot"]))
+            .filter(|v| v.is_finite())
+            .collect();
+        if !others.is_empty() {
+            let lowest = others.iter().copied().fold(f64::INFINITY, f64::min);
+            out.push((
+                "shared weights lowest of the networks".into(),
+                shared < lowest,
+                format!("{shared:.2} vs the others' lowest {lowest:.2}"),
+            ));
+        }
+    }
+    if let Some((_, e)) = rows.iter().find(|(n, _)| n == base) {
+        let m = &e["predictors"]["model"];
+        let (a1, a2) = (num(&m["ap_1s"]), num(&m["ap_2s"]));
+        if a1.is_finite() && a2.is_finite() {
+            out.push((
+                "AP falls with the horizon (1 s above 2 s)".into(),
+                a1 > a2,
+                format!("{a1:.2} vs {a2:.2}"),
+            ));
+        }
+    }
+    out
+}
+
+/// The behaviour comparison: one row per crowd behaviour (its own sessions and model) with the
+/// model and the baselines, and a plot of AP against the horizon per behaviour
+/// (`ap_<behaviour>.png`).
+pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, ReportError> {
+    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
+        path: out.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let mut md = String::from(
+        "# Crowd behaviours\n\nPer behaviour, its own simulated sessions (own warehouse, map and model): the network trained on all but the last session, scored on the last (dynamic channel, AP in %).\n\n",
+    );
+    let mut t = Table {
+        head: [
+            "behaviour",
+            "predictor",
+            "AP 1 s",
+            "AP 2 s",
+            "AP_tot",
+            "MSE (1e-4)",
+            "frames",
+        ]
+        .map(String::from)
+        .to_vec(),
+        rows: vec![],
+    };
+    let predictors = ["model", "constant_velocity", "static"];
+    for (name, e) in rows {
+        for p in predictors {
+            let m = &e["predictors"][p];
+            t.rows.push(vec![
+                name.clone(),
+                p.replace('_', " "),
+                fmt1(num(&m["ap_1s"])),
+                fmt1(num(&m["ap_2s"])),
+                fmt1(num(&m["ap_tot"])),
+                fmt1(num(&m["mse"])),
+                e["frames"].to_string(),
+            ]);
+        }
+    }
+    md.push_str(&t.markdown());
+    for (name, e) in rows {
+        let series: Vec<(String, Vec<(f64, f64)>)> = predictors
+            .iter()
+            .map(|p| {
+                (
+                    p.to_string(),
+                    e["predictors"][*p]["ap_per_step"]
+                        .as_array()
+                        .map(|a| {
+                            a.iter()
+                                .enumerate()
+                                .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
+                                .collect()
+                        })
+                        .unwrap_or_default(),
+                )
+            })
+            .collect();
+        let top = series
+            .iter()
+            .flat_map(|s| s.1.iter().map(|p| p.1))
+            .filter(|v| v.is_finite())
+            .fold(1.0f64, f64::max)
+            * 1.1;
+        let file = format!("ap_{name}.png");
+        line_chart(
+            &out.join(&file),
+            &format!("AP against the horizon: {name}"),
+            "time ahead (s)",
+            "AP (%)",
+            0.0..3.05,
+            0.0..top,
+            &series,
+        )?;
+        let _ = writeln!(md, "\n![{name}]({file})");
+    }
     let path = out.join("report.md");
     std::fs::write(&path, md).map_err(|e| ReportError::Write {
         path: path.display().to_string(),
@@ -742,4 +906,46 @@ pub fn write(
         html: hp,
         pngs,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(name: &str, model: f64, cv: f64, st: f64, a1: f64, a2: f64) -> (String, Value) {
+        let p = |v: f64| serde_json::json!({ "ap_tot": v, "ap_1s": a1, "ap_2s": a2 });
+        (
+            name.to_string(),
+            serde_json::json!({ "predictors": { "model": p(model), "constant_velocity": p(cv), "static": p(st) } }),
+        )
+    }
+
+    #[test]
+    fn orderings_say_which_of_the_papers_expectations_hold() {
+        let rows = vec![
+            row("base [train]", 30.0, 10.0, 5.0, 40.0, 20.0),
+            row("2D-only (past grids)", 20.0, 10.0, 5.0, 0.0, 0.0),
+            row("GT-Mask", 31.0, 10.0, 5.0, 0.0, 0.0),
+            row("No Mask", 12.0, 10.0, 5.0, 0.0, 0.0),
+            row("shared weights", 11.0, 10.0, 5.0, 0.0, 0.0),
+        ];
+        let got: Vec<(String, bool)> = orderings(&rows)
+            .into_iter()
+            .map(|(w, h, _)| (w, h))
+            .collect();
+        let expect = [
+            ("3D-2D above 2D-only (AP_tot)", true),
+            ("2D-only above constant velocity (AP_tot)", true),
+            ("constant velocity above static (AP_tot)", true),
+            ("Active-Mask at least GT-Mask", false),
+            ("Active-Mask at least No Mask", true),
+            ("shared weights lowest of the networks", true),
+            ("AP falls with the horizon (1 s above 2 s)", true),
+        ];
+        assert_eq!(got, expect.map(|(w, h)| (w.to_string(), h)).to_vec());
+        // Unscored (NaN) or missing rows leave their checks out.
+        let few = vec![row("base [train]", f64::NAN, 10.0, 5.0, f64::NAN, 1.0)];
+        let got: Vec<String> = orderings(&few).into_iter().map(|c| c.0).collect();
+        assert_eq!(got, ["constant velocity above static (AP_tot)"]);
+    }
 }

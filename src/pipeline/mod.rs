@@ -18,6 +18,45 @@ pub enum PipelineError {
     File { path: String, msg: String },
 }
 
+/// One of N workers of a per-session stage (`--shard I/N`): a log belongs to the shard its file
+/// name hashes to, so every worker, given the same inbox, picks a disjoint part of it and
+/// together they cover it, whatever order the files are listed in or arrive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: u64,
+    pub count: u64,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Shard, String> {
+        let bad = || format!("--shard {s:?}: expected I/N with 0 <= I < N, e.g. 0/4");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse::<u64>().map_err(|_| bad())?,
+            n.trim().parse::<u64>().map_err(|_| bad())?,
+        );
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl Shard {
+    /// Whether the log at `path` is this shard's.
+    pub fn owns(&self, path: &Path) -> bool {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let h = blake3::hash(name.as_bytes());
+        let mut first = [0u8; 8];
+        first.copy_from_slice(&h.as_bytes()[..8]);
+        u64::from_le_bytes(first) % self.count == self.index
+    }
+}
+
 /// A pipeline file.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -50,6 +89,69 @@ pub struct Pipeline {
     /// Present in `pipelines/nightly.toml`: fine-tune the champion instead of training afresh.
     #[serde(default)]
     pub nightly: Option<NightlyConfig>,
+    /// The comparison across crowd behaviours (`pipelines/ablation.toml`).
+    #[serde(default)]
+    pub behaviours: Option<BehaviourStudy>,
+}
+
+/// The paper's comparison of crowd behaviours (bouncers, wanderers, flow followers): per
+/// behaviour, its own simulated sessions in its own warehouse (`<warehouse>/behaviours/<name>/`),
+/// annotated and cached there, a `[train]` model trained on all but the last session and
+/// evaluated on the last beside the baselines.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BehaviourStudy {
+    pub scenarios: Vec<crate::sim::Scenario>,
+    /// Sessions per behaviour (the last is held out).
+    pub sessions: usize,
+    pub duration_s: f64,
+    pub actors: usize,
+    pub seed: u64,
+}
+
+impl Default for BehaviourStudy {
+    fn default() -> Self {
+        BehaviourStudy {
+            scenarios: vec![
+                crate::sim::Scenario::Bounce,
+                crate::sim::Scenario::Wander,
+                crate::sim::Scenario::Flow,
+            ],
+            sessions: 3,
+            duration_s: 30.0,
+            actors: 20,
+            seed: 100,
+        }
+    }
+}
+
+impl BehaviourStudy {
+    /// The sub-pipeline of one behaviour: `base`'s stage settings and world, this study's
+    /// sessions, no ablation rows.
+    pub fn pipeline(&self, base: &Pipeline, scenario: crate::sim::Scenario) -> Pipeline {
+        let world = base.simulate.as_ref().map_or_else(
+            || PathBuf::from("pipelines/worlds/office.toml"),
+            |s| s.world.clone(),
+        );
+        Pipeline {
+            name: format!("{}-{}", base.name, scenario.name()),
+            // Beside the base logs, not inside: the base simulation's digest covers its folder.
+            logs: PathBuf::from(format!("{}-{}", base.logs.display(), scenario.name())),
+            simulate: Some(SimConfig {
+                world,
+                scenario,
+                actors: self.actors,
+                duration_s: self.duration_s,
+                seed: self.seed,
+                sessions: self.sessions,
+                ..base.simulate.clone().unwrap_or_default()
+            }),
+            ablation: vec![],
+            behaviours: None,
+            nightly: None,
+            ..base.clone()
+        }
+    }
 }
 
 /// The nightly job: after ingesting and annotating what arrived, fine-tune the champion
@@ -166,6 +268,7 @@ impl Default for Pipeline {
             ablation: vec![],
             quick: Default::default(),
             nightly: None,
+            behaviours: None,
         }
     }
 }
@@ -201,5 +304,35 @@ impl Pipeline {
             p.navigate.world = base.join(&p.navigate.world);
         }
         Ok(p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_an_inbox_into_disjoint_parts_that_cover_it() {
+        let files: Vec<PathBuf> = (0..200)
+            .map(|i| PathBuf::from(format!("inbox/office-s{i}.mcap")))
+            .collect();
+        let shards: Vec<Shard> = (0..3)
+            .map(|i| format!("{i}/3").parse().expect("shard"))
+            .collect();
+        for f in &files {
+            assert_eq!(shards.iter().filter(|s| s.owns(f)).count(), 1, "{f:?}");
+        }
+        for s in &shards {
+            let n = files.iter().filter(|f| s.owns(f)).count();
+            assert!((40..=95).contains(&n), "a shard's share: {n} of 200");
+        }
+        // The folder does not matter, only the name.
+        assert_eq!(
+            shards[0].owns(Path::new("a/x.mcap")),
+            shards[0].owns(Path::new("b/x.mcap"))
+        );
+        for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
     }
 }

@@ -241,7 +241,8 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
     let text = format!(
         "name = \"abl\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 10\nduration_s = 7.0\nseed = 5\nsessions = 2\n\
          [train]\nepochs = 3\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[quick]\nepochs = 1\nsteps_per_epoch = 1\n\
-         [[ablation]]\nname = \"No Mask\"\nmask = \"none\"\n[[ablation]]\nname = \"2D-only\"\nkpconv = false\n",
+         [[ablation]]\nname = \"No Mask\"\nmask = \"none\"\n[[ablation]]\nname = \"2D-only\"\nkpconv = false\n\
+         [behaviours]\nscenarios = [\"bounce\", \"flow\"]\nsessions = 2\nduration_s = 6.0\nactors = 8\nseed = 9\n",
         dir.path().join("logs"),
         world
     );
@@ -300,6 +301,49 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         .expect("ablation report")
         .clone();
     assert_eq!(table["rows"], again_table["rows"]);
+
+    // The behaviour comparison: one sub-pipeline (own warehouse, sessions, model) per behaviour.
+    let behaviours = stage(&first, "behaviour_report");
+    let names: Vec<&str> = behaviours["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .filter_map(|r| r["behaviour"].as_str())
+        .collect();
+    assert_eq!(names, ["bounce", "flow"]);
+    let md = std::fs::read_to_string(behaviours["markdown"].as_str().expect("path")).expect("md");
+    assert!(
+        md.contains("| bounce | model |") && md.contains("ap_flow.png"),
+        "{md}"
+    );
+    assert!(wh.join("reports/behaviours-abl/ap_bounce.png").exists());
+    assert_eq!(
+        sogm(&wh.join("behaviours/flow"), &["sessions"])
+            .as_array()
+            .map(Vec::len),
+        Some(2)
+    );
+    let nested = |run: &Value| -> Vec<String> {
+        run["stages"]
+            .as_array()
+            .expect("stages")
+            .iter()
+            .filter(|s| s["stage"] == "behaviour")
+            .flat_map(|b| b["stages"].as_array().cloned().unwrap_or_default())
+            .filter(|s| s["status"] != "written")
+            .filter_map(|s| s["status"].as_str().map(String::from))
+            .collect()
+    };
+    assert_eq!(nested(&first).len(), 12, "simulate to eval, twice");
+    assert!(
+        nested(&again).iter().all(|s| s == "skipped"),
+        "{:?}",
+        nested(&again)
+    );
+    assert_eq!(
+        stage(&again, "behaviour_report")["rows"],
+        behaviours["rows"]
+    );
 }
 
 /// The stage entry of `name` in a run's JSON (the last one, for stages that run twice).
@@ -668,4 +712,67 @@ fn two_runs_on_one_warehouse_take_turns_and_end_as_one_run_does() {
         "{later}"
     );
     assert_eq!(contents(&wh), contents(&clean));
+}
+
+#[test]
+fn two_shards_ingesting_side_by_side_write_the_tables_one_process_writes() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let inbox = dir.path().join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    for s in 61..65 {
+        util::write_session(&util::short_config(s, 4.0), &inbox);
+    }
+    let pipeline = dir.path().join("s.toml");
+    std::fs::write(&pipeline, "name = \"s\"\n").expect("write pipeline");
+    let (p, i) = (
+        pipeline.to_str().expect("utf8"),
+        inbox.to_str().expect("utf8"),
+    );
+    let one = dir.path().join("one");
+    sogm(&one, &["ingest", i]);
+    let sharded = dir.path().join("sharded");
+    let children: Vec<_> = ["0/2", "1/2"]
+        .iter()
+        .map(|sh| {
+            std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
+                .arg("--json")
+                .arg("--warehouse")
+                .arg(&sharded)
+                .args(["run", p, "--inbox", i, "--shard", sh])
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .expect("spawn sogm")
+        })
+        .collect();
+    let mut ingested = 0;
+    for c in children {
+        let out = c.wait_with_output().expect("shard");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).expect("json");
+        assert_eq!(statuses(&v), [("ingest".to_string(), "ran".to_string())]);
+        ingested += stage(&v, "ingest")["result"]
+            .as_array()
+            .map_or(0, |r| r.iter().filter(|f| f["status"] == "clean").count());
+    }
+    assert_eq!(ingested, 4, "every log once between the shards");
+    let tables = |wh: &std::path::Path| -> Vec<Value> {
+        [
+            "SELECT session_id, source_path, messages FROM sessions ORDER BY session_id",
+            "SELECT session_id, count(*) AS n, sum(ring) AS r FROM lidar_points GROUP BY session_id ORDER BY session_id",
+            "SELECT session_id, count(*) AS n FROM odometry GROUP BY session_id ORDER BY session_id",
+            "SELECT session_id, count(*) AS n FROM topics GROUP BY session_id ORDER BY session_id",
+        ]
+        .iter()
+        .map(|q| sogm(wh, &["query", q]))
+        .collect()
+    };
+    assert_eq!(tables(&sharded), tables(&one));
+    // A bad shard is a usage error.
+    let (code, _, _) = util::sogm_status(&sharded, &["run", p, "--inbox", i, "--shard", "2/2"]);
+    assert_eq!(code, 2);
 }
