@@ -291,19 +291,14 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     use crate::ingest::{self, IngestOptions};
     let dir = std::env::temp_dir().join(format!("sogm-bench-annotate-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let cfg = crate::sim::SimConfig {
-        world: a.world.clone(),
-        actors: a.actors,
-        duration_s: super::simulate::parse_duration(&a.duration)?,
-        seed: a.seed,
-        sessions: a.sessions + 1,
-        ..crate::sim::SimConfig::default()
-    };
-    let pb = super::bar(cfg.sessions as u64, "simulate");
-    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
-    pb.finish_and_clear();
-    let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
-    files.sort();
+    let mut files = super::simulate::bench_sessions(
+        &a.world,
+        a.actors,
+        &a.duration,
+        a.seed,
+        a.sessions + 1,
+        &dir,
+    )?;
     let last = files
         .pop()
         .ok_or_else(|| anyhow::anyhow!("the simulator wrote no session"))?;

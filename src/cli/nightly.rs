@@ -7,7 +7,7 @@
 //! The champion is whatever the `champion` alias names (`sogm models`); the first night, with
 //! none, trains from scratch and promotes that model.
 
-use super::run::{Done, Stages, eval_model, train_model};
+use super::run::{Dataset, Done, Stages, eval_model, train_model};
 use crate::annotate::AnnotateReport;
 use crate::ingest::InputReport;
 use crate::pipeline::registry;
@@ -39,13 +39,13 @@ fn scores(ev: &Value) -> Value {
 /// written under `<warehouse>/reports/nightly/`).
 pub(super) fn finish(
     st: &mut Stages<'_>,
-    wh: &Warehouse,
     p: &Pipeline,
     cfg: &NightlyConfig,
     data: &BTreeMap<String, String>,
     sessions: &[String],
     arrivals: &Arrivals,
 ) -> anyhow::Result<Value> {
+    let wh = st.wh;
     let root = wh.root();
     let champion = registry::aliases(root)
         .0
@@ -112,14 +112,19 @@ pub(super) fn finish(
         return write(root, report);
     }
 
-    let Some(candidate) = train_model(st, wh, p, &train_cfg, data, &train_s, &val_s)? else {
+    let ds = Dataset {
+        versions: data,
+        train: &train_s,
+        val: &val_s,
+    };
+    let Some(candidate) = train_model(st, p, &train_cfg, &ds)? else {
         report["decision"] = json!("no_samples");
         report["champion_after"] = json!(champion);
         return write(root, report);
     };
-    let after = eval_model(st, wh, p, &candidate, data, &val_s)?;
+    let after = eval_model(st, p, &candidate, &ds)?;
     let before = match &champion {
-        Some(ch) => Some(eval_model(st, wh, p, ch, data, &val_s)?),
+        Some(ch) => Some(eval_model(st, p, ch, &ds)?),
         None => None,
     };
     let ap = |ev: &Value| ev["predictors"]["model"]["ap_tot"].as_f64();
@@ -349,19 +354,14 @@ fn timed(wh: &Path, args: &[&str]) -> anyhow::Result<(Value, f64)> {
 pub(crate) fn bench(ctx: &super::Ctx, a: BenchArgs) -> anyhow::Result<super::Outcome> {
     let dir = std::env::temp_dir().join(format!("sogm-bench-nightly-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let cfg = crate::sim::SimConfig {
-        world: a.world.clone(),
-        actors: a.actors,
-        duration_s: super::simulate::parse_duration(&a.duration)?,
-        seed: a.seed,
-        sessions: a.sessions + 1,
-        ..crate::sim::SimConfig::default()
-    };
-    let pb = super::bar(cfg.sessions as u64, "simulate");
-    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
-    pb.finish_and_clear();
-    let mut files: Vec<std::path::PathBuf> = sim.files.iter().map(Into::into).collect();
-    files.sort();
+    let files = super::simulate::bench_sessions(
+        &a.world,
+        a.actors,
+        &a.duration,
+        a.seed,
+        a.sessions + 1,
+        &dir,
+    )?;
     let (old, new) = (dir.join("old"), dir.join("new"));
     std::fs::create_dir_all(&old)?;
     std::fs::create_dir_all(&new)?;

@@ -61,7 +61,7 @@ fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
 
 /// Runs stages against one warehouse and records each in `runs`.
 pub(super) struct Stages<'a> {
-    wh: &'a Warehouse,
+    pub(super) wh: &'a Warehouse,
     pipeline: String,
     pub(super) history: Vec<RunRecord>,
     /// What this invocation did, stage by stage, for `--json`.
@@ -374,7 +374,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
         ],
     )?;
     if let Some(n) = &p.nightly {
-        let night = super::nightly::finish(&mut st, &wh, p, n, &data, &sessions, &arrivals)?;
+        let night = super::nightly::finish(&mut st, p, n, &data, &sessions, &arrivals)?;
         st.report.push(night);
         return Ok(Executed {
             report: st.report,
@@ -394,7 +394,12 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
     } else {
         p.train.clone()
     };
-    let main = train_eval(&mut st, &wh, &p, &main_cfg, &data, &train_s, &val_s)?;
+    let ds = Dataset {
+        versions: &data,
+        train: &train_s,
+        val: &val_s,
+    };
+    let main = train_eval(&mut st, p, &main_cfg, &ds)?;
     // Ablation rows (pipelines/ablation.toml): the same data, one training and evaluation per
     // row of settings, each keyed like the main one, then one table of them all.
     if !p.ablation.is_empty() {
@@ -405,7 +410,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
         for row in &p.ablation {
             let cfg = row.apply(&p.train, a.quick.then_some(&p.quick));
             eprintln!("ablation: {}", row.name);
-            if let Some((_, ev)) = train_eval(&mut st, &wh, &p, &cfg, &data, &train_s, &val_s)? {
+            if let Some((_, ev)) = train_eval(&mut st, p, &cfg, &ds)? {
                 rows.push((row.name.clone(), ev));
             }
         }
@@ -492,34 +497,37 @@ fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> anyhow::Resu
     Ok(())
 }
 
+/// What a model stage works on: the table versions it reads and the session split.
+pub(super) struct Dataset<'a> {
+    pub versions: &'a BTreeMap<String, String>,
+    pub train: &'a [String],
+    pub val: &'a [String],
+}
+
 /// The train stage on `train`'s settings, then eval and the report of its model; the model
 /// folder and the eval result when a model came out.
 fn train_eval(
     st: &mut Stages<'_>,
-    wh: &Warehouse,
     p: &Pipeline,
     train: &crate::train::TrainConfig,
-    data: &BTreeMap<String, String>,
-    train_s: &[String],
-    val_s: &[String],
+    ds: &Dataset<'_>,
 ) -> anyhow::Result<Option<(String, serde_json::Value)>> {
-    let Some(model) = train_model(st, wh, p, train, data, train_s, val_s)? else {
+    let Some(model) = train_model(st, p, train, ds)? else {
         return Ok(None);
     };
-    let ev = eval_model(st, wh, p, &model, data, val_s)?;
+    let ev = eval_model(st, p, &model, ds)?;
     Ok(Some((model, ev)))
 }
 
 /// The train stage: the model folder name under `models/` (None when the data held no sample).
 pub(super) fn train_model(
     st: &mut Stages<'_>,
-    wh: &Warehouse,
     p: &Pipeline,
     train: &crate::train::TrainConfig,
-    data: &BTreeMap<String, String>,
-    train_s: &[String],
-    val_s: &[String],
+    ds: &Dataset<'_>,
 ) -> anyhow::Result<Option<String>> {
+    let wh = st.wh;
+    let (data, train_s, val_s) = (ds.versions, ds.train, ds.val);
     let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
     let done = st.stage("train", params, data.clone(), |rec| {
         let name = rec.key[..16].to_string();
@@ -561,12 +569,12 @@ pub(super) fn train_model(
 /// result as JSON.
 pub(super) fn eval_model(
     st: &mut Stages<'_>,
-    wh: &Warehouse,
     p: &Pipeline,
     model: &str,
-    data: &BTreeMap<String, String>,
-    val_s: &[String],
+    ds: &Dataset<'_>,
 ) -> anyhow::Result<serde_json::Value> {
+    let wh = st.wh;
+    let (data, val_s) = (ds.versions, ds.val);
     let mut eval_in = data.clone();
     eval_in.insert("model".into(), model.to_string());
     let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });

@@ -3,7 +3,7 @@
 use super::{Ctx, Outcome, emit};
 use crate::sim::{self, Scenario, SimConfig};
 use anyhow::Context;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Examples: `sogm simulate --scenario flow --actors 30 --duration 120s --seed 1 --sessions 3 --out logs/`
 #[derive(clap::Args, Debug)]
@@ -141,4 +141,29 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
     let d = std::env::temp_dir().join(format!("sogm-bench-{}", std::process::id()));
     std::fs::create_dir_all(&d)?;
     Ok(d)
+}
+
+/// Simulates `sessions` sessions for a benchmark into `<dir>/logs`; their files, sorted.
+pub(crate) fn bench_sessions(
+    world: &Path,
+    actors: usize,
+    duration: &str,
+    seed: u64,
+    sessions: usize,
+    dir: &Path,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let cfg = crate::sim::SimConfig {
+        world: world.to_path_buf(),
+        actors,
+        duration_s: parse_duration(duration)?,
+        seed,
+        sessions,
+        ..crate::sim::SimConfig::default()
+    };
+    let pb = super::bar(cfg.sessions as u64, "simulate");
+    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
+    pb.finish_and_clear();
+    let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
+    files.sort();
+    Ok(files)
 }

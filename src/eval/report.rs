@@ -283,34 +283,11 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
     md.push_str("\n![AP against the horizon](ap_vs_time.png)\n");
     let series: Vec<(String, Vec<(f64, f64)>)> = rows
         .iter()
-        .map(|(n, e)| {
-            (
-                n.clone(),
-                model(e)["ap_per_step"]
-                    .as_array()
-                    .map(|a| {
-                        a.iter()
-                            .enumerate()
-                            .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
-                            .collect()
-                    })
-                    .unwrap_or_default(),
-            )
-        })
+        .map(|(n, e)| (n.clone(), ap_series(&model(e))))
         .collect();
-    let top = series
-        .iter()
-        .flat_map(|s| s.1.iter().map(|p| p.1))
-        .filter(|v| v.is_finite())
-        .fold(1.0f64, f64::max)
-        * 1.1;
-    line_chart(
+    ap_chart(
         &out.join("ap_vs_time.png"),
         "AP against the horizon, per ablation row",
-        "time ahead (s)",
-        "AP (%)",
-        0.0..3.05,
-        0.0..top,
         &series,
     )?;
     let path = out.join("report.md");
@@ -319,6 +296,42 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         msg: e.to_string(),
     })?;
     Ok(path)
+}
+
+/// A predictor's AP (%) per future step as (seconds ahead, AP) points.
+fn ap_series(score: &Value) -> Vec<(f64, f64)> {
+    score["ap_per_step"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .enumerate()
+                .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// AP against the horizon (0 to 3 s), the y axis up to just above the highest point.
+fn ap_chart(
+    path: &Path,
+    title: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), ReportError> {
+    let top = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .filter(|v| v.is_finite())
+        .fold(1.0f64, f64::max)
+        * 1.1;
+    line_chart(
+        path,
+        title,
+        "time ahead (s)",
+        "AP (%)",
+        0.0..3.05,
+        0.0..top,
+        series,
+    )
 }
 
 /// The orderings the paper reports (section IV, Table I), checked on ablation rows: (what,
@@ -433,35 +446,12 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
     for (name, e) in rows {
         let series: Vec<(String, Vec<(f64, f64)>)> = predictors
             .iter()
-            .map(|p| {
-                (
-                    p.to_string(),
-                    e["predictors"][*p]["ap_per_step"]
-                        .as_array()
-                        .map(|a| {
-                            a.iter()
-                                .enumerate()
-                                .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
-                                .collect()
-                        })
-                        .unwrap_or_default(),
-                )
-            })
+            .map(|p| (p.to_string(), ap_series(&e["predictors"][*p])))
             .collect();
-        let top = series
-            .iter()
-            .flat_map(|s| s.1.iter().map(|p| p.1))
-            .filter(|v| v.is_finite())
-            .fold(1.0f64, f64::max)
-            * 1.1;
         let file = format!("ap_{name}.png");
-        line_chart(
+        ap_chart(
             &out.join(&file),
             &format!("AP against the horizon: {name}"),
-            "time ahead (s)",
-            "AP (%)",
-            0.0..3.05,
-            0.0..top,
             &series,
         )?;
         let _ = writeln!(md, "\n![{name}]({file})");
@@ -661,36 +651,15 @@ pub fn write(
         .iter()
         .filter(|n| n.as_str() != "true_future")
         .collect();
-    let ap_series: Vec<(String, Vec<(f64, f64)>)> = shown
+    let series: Vec<(String, Vec<(f64, f64)>)> = shown
         .iter()
-        .map(|n| {
-            let pts = preds[n.as_str()]["ap_per_step"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .enumerate()
-                        .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
-                        .collect()
-                })
-                .unwrap_or_default();
-            (n.to_string(), pts)
-        })
+        .map(|n| (n.to_string(), ap_series(&preds[n.as_str()])))
         .collect();
-    let top = ap_series
-        .iter()
-        .flat_map(|s| s.1.iter().map(|p| p.1))
-        .filter(|v| v.is_finite())
-        .fold(1.0f64, f64::max)
-        * 1.1;
     let ap_png = out.join("ap_vs_time.png");
-    line_chart(
+    ap_chart(
         &ap_png,
         "AP of the dynamic channel against the horizon",
-        "time ahead (s)",
-        "AP (%)",
-        0.0..3.05,
-        0.0..top,
-        &ap_series,
+        &series,
     )?;
     pngs.push(ap_png);
     for (key, label) in [("pr_1s", "1 s"), ("pr_2s", "2 s")] {

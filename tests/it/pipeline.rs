@@ -671,18 +671,7 @@ fn two_runs_on_one_warehouse_take_turns_and_end_as_one_run_does() {
     let clean = dir.path().join("clean");
     sogm(&clean, &args);
     let wh = dir.path().join("shared");
-    let spawn = || {
-        std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
-            .arg("--json")
-            .arg("--warehouse")
-            .arg(&wh)
-            .args(args)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .expect("spawn sogm")
-    };
-    let (a, b) = (spawn(), spawn());
+    let (a, b) = (util::spawn_sogm(&wh, &args), util::spawn_sogm(&wh, &args));
     let (a, b) = (
         a.wait_with_output().expect("a"),
         b.wait_with_output().expect("b"),
@@ -733,17 +722,7 @@ fn two_shards_ingesting_side_by_side_write_the_tables_one_process_writes() {
     let sharded = dir.path().join("sharded");
     let children: Vec<_> = ["0/2", "1/2"]
         .iter()
-        .map(|sh| {
-            std::process::Command::new(env!("CARGO_BIN_EXE_sogm"))
-                .arg("--json")
-                .arg("--warehouse")
-                .arg(&sharded)
-                .args(["run", p, "--inbox", i, "--shard", sh])
-                .stdout(std::process::Stdio::piped())
-                .stderr(std::process::Stdio::piped())
-                .spawn()
-                .expect("spawn sogm")
-        })
+        .map(|sh| util::spawn_sogm(&sharded, &["run", p, "--inbox", i, "--shard", sh]))
         .collect();
     let mut ingested = 0;
     for c in children {

@@ -47,6 +47,20 @@ pub fn sogm_status(wh: &Path, args: &[&str]) -> (i32, serde_json::Value, String)
     )
 }
 
+/// Starts the `sogm` binary with `--json` in the background, stdout and stderr captured.
+pub fn spawn_sogm(wh: &Path, args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_sogm"))
+        .current_dir(repo())
+        .arg("--json")
+        .arg("--warehouse")
+        .arg(wh)
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn sogm")
+}
+
 /// `sogm_status` for a command that must succeed: its JSON.
 pub fn sogm(wh: &Path, args: &[&str]) -> serde_json::Value {
     let (code, v, err) = sogm_status(wh, args);
