@@ -272,17 +272,8 @@ pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
 /// Example: `sogm bench annotate --sessions 10 --duration 10s`
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
-    #[arg(long, default_value = "pipelines/worlds/office.toml")]
-    world: PathBuf,
-    /// Sessions annotated before the one that is added.
-    #[arg(long, default_value_t = 10)]
-    sessions: usize,
-    #[arg(long, default_value = "10s")]
-    duration: String,
-    #[arg(long, default_value_t = 20)]
-    actors: usize,
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    #[command(flatten)]
+    s: super::simulate::BenchSessions,
 }
 
 /// Annotates N simulated sessions, then adds one more, then annotates that one alone in a fresh
@@ -291,14 +282,8 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     use crate::ingest::{self, IngestOptions};
     let dir = std::env::temp_dir().join(format!("sogm-bench-annotate-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let mut files = super::simulate::bench_sessions(
-        &a.world,
-        a.actors,
-        &a.duration,
-        a.seed,
-        a.sessions + 1,
-        &dir,
-    )?;
+    let a = a.s;
+    let mut files = a.simulate(&dir)?;
     let last = files
         .pop()
         .ok_or_else(|| anyhow::anyhow!("the simulator wrote no session"))?;

@@ -318,17 +318,8 @@ pub struct BenchArgs {
     /// The nightly pipeline file.
     #[arg(long, default_value = "pipelines/nightly.toml")]
     pipeline: std::path::PathBuf,
-    #[arg(long, default_value = "pipelines/worlds/office.toml")]
-    world: std::path::PathBuf,
-    /// Sessions in the warehouse before the new one arrives.
-    #[arg(long, default_value_t = 10)]
-    sessions: usize,
-    #[arg(long, default_value = "10s")]
-    duration: String,
-    #[arg(long, default_value_t = 20)]
-    actors: usize,
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    #[command(flatten)]
+    s: super::simulate::BenchSessions,
 }
 
 /// Runs this binary with `args` against `wh`: its JSON and the wall time.
@@ -354,14 +345,9 @@ fn timed(wh: &Path, args: &[&str]) -> anyhow::Result<(Value, f64)> {
 pub(crate) fn bench(ctx: &super::Ctx, a: BenchArgs) -> anyhow::Result<super::Outcome> {
     let dir = std::env::temp_dir().join(format!("sogm-bench-nightly-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let files = super::simulate::bench_sessions(
-        &a.world,
-        a.actors,
-        &a.duration,
-        a.seed,
-        a.sessions + 1,
-        &dir,
-    )?;
+    let pipeline = a.pipeline;
+    let a = a.s;
+    let files = a.simulate(&dir)?;
     let (old, new) = (dir.join("old"), dir.join("new"));
     std::fs::create_dir_all(&old)?;
     std::fs::create_dir_all(&new)?;
@@ -372,7 +358,7 @@ pub(crate) fn bench(ctx: &super::Ctx, a: BenchArgs) -> anyhow::Result<super::Out
             .ok_or_else(|| anyhow::anyhow!("{}: no file name", f.display()))?;
         std::fs::rename(f, to.join(name))?;
     }
-    let pipe = a.pipeline.to_string_lossy().into_owned();
+    let pipe = pipeline.to_string_lossy().into_owned();
     let s = |p: &Path| p.to_string_lossy().into_owned();
     let wh = dir.join("wh");
     eprintln!(

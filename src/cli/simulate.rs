@@ -143,27 +143,39 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
     Ok(d)
 }
 
-/// Simulates `sessions` sessions for a benchmark into `<dir>/logs`; their files, sorted.
-pub(crate) fn bench_sessions(
-    world: &Path,
-    actors: usize,
-    duration: &str,
-    seed: u64,
-    sessions: usize,
-    dir: &Path,
-) -> anyhow::Result<Vec<PathBuf>> {
-    let cfg = crate::sim::SimConfig {
-        world: world.to_path_buf(),
-        actors,
-        duration_s: parse_duration(duration)?,
-        seed,
-        sessions,
-        ..crate::sim::SimConfig::default()
-    };
-    let pb = super::bar(cfg.sessions as u64, "simulate");
-    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
-    pb.finish_and_clear();
-    let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
-    files.sort();
-    Ok(files)
+/// The simulated sessions of a benchmark that adds one session to N (`bench annotate`,
+/// `bench nightly`).
+#[derive(clap::Args, Debug)]
+pub struct BenchSessions {
+    #[arg(long, default_value = "pipelines/worlds/office.toml")]
+    pub world: PathBuf,
+    /// Sessions in the warehouse before the one that is added.
+    #[arg(long, default_value_t = 10)]
+    pub sessions: usize,
+    #[arg(long, default_value = "10s")]
+    pub duration: String,
+    #[arg(long, default_value_t = 20)]
+    pub actors: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl BenchSessions {
+    /// Simulates the N + 1 sessions into `<dir>/logs`; their files, sorted (the added one last).
+    pub(crate) fn simulate(&self, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+        let cfg = crate::sim::SimConfig {
+            world: self.world.clone(),
+            actors: self.actors,
+            duration_s: parse_duration(&self.duration)?,
+            seed: self.seed,
+            sessions: self.sessions + 1,
+            ..crate::sim::SimConfig::default()
+        };
+        let pb = super::bar(cfg.sessions as u64, "simulate");
+        let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+        let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
+        files.sort();
+        Ok(files)
+    }
 }

@@ -290,6 +290,11 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         "AP against the horizon, per ablation row",
         &series,
     )?;
+    write_markdown(out, &md)
+}
+
+/// Writes `<out>/report.md`; its path.
+fn write_markdown(out: &Path, md: &str) -> Result<PathBuf, ReportError> {
     let path = out.join("report.md");
     std::fs::write(&path, md).map_err(|e| ReportError::Write {
         path: path.display().to_string(),
@@ -456,12 +461,7 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
         )?;
         let _ = writeln!(md, "\n![{name}]({file})");
     }
-    let path = out.join("report.md");
-    std::fs::write(&path, md).map_err(|e| ReportError::Write {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })?;
-    Ok(path)
+    write_markdown(out, &md)
 }
 
 /// Panels of a model's predictions on consecutive frames of a session: `panels.png` (the

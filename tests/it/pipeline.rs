@@ -566,6 +566,30 @@ fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train()
     assert_eq!(even["snapshot"], "even");
 }
 
+/// An inbox of short simulated sessions under `dir` and a pipeline file that trains a few
+/// steps on them: (pipeline path, inbox path).
+fn inbox_pipeline(
+    dir: &std::path::Path,
+    seeds: &[u64],
+    seconds: f64,
+    epochs: usize,
+    steps: usize,
+) -> (String, String) {
+    let inbox = dir.join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    for s in seeds {
+        util::write_session(&util::short_config(*s, seconds), &inbox);
+    }
+    let pipeline = dir.join("p.toml");
+    std::fs::write(
+        &pipeline,
+        format!("name = \"p\"\n[train]\nepochs = {epochs}\nsteps_per_epoch = {steps}\nbatch = 1\nbatch_points = 0\nseed = 1\n"),
+    )
+    .expect("write pipeline");
+    let s = |p: std::path::PathBuf| p.to_str().expect("utf8").to_string();
+    (s(pipeline), s(inbox))
+}
+
 /// What a warehouse holds, as `sogm query` sees it: rows and label sums per session of every
 /// data table, so that a lost, duplicated or half-written session shows.
 fn contents(wh: &std::path::Path) -> Vec<Value> {
@@ -587,23 +611,8 @@ fn contents(wh: &std::path::Path) -> Vec<Value> {
 fn killing_the_pipeline_at_random_points_then_rerunning_loses_and_duplicates_nothing() {
     use rand::{Rng, SeedableRng};
     let dir = tempfile::tempdir().expect("tmp");
-    let inbox = dir.path().join("inbox");
-    std::fs::create_dir_all(&inbox).expect("inbox");
-    for s in [41, 42] {
-        util::write_session(&util::short_config(s, 7.0), &inbox);
-    }
-    let pipeline = dir.path().join("k.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"k\"\n[train]\nepochs = 2\nsteps_per_epoch = 3\nbatch = 1\nbatch_points = 0\nseed = 1\n",
-    )
-    .expect("write pipeline");
-    let args = [
-        "run",
-        pipeline.to_str().expect("utf8"),
-        "--inbox",
-        inbox.to_str().expect("utf8"),
-    ];
+    let (pipeline, inbox) = inbox_pipeline(dir.path(), &[41, 42], 7.0, 2, 3);
+    let args = ["run", &pipeline, "--inbox", &inbox];
 
     let clean = dir.path().join("clean");
     let t0 = std::time::Instant::now();
@@ -653,21 +662,8 @@ fn killing_the_pipeline_at_random_points_then_rerunning_loses_and_duplicates_not
 #[test]
 fn two_runs_on_one_warehouse_take_turns_and_end_as_one_run_does() {
     let dir = tempfile::tempdir().expect("tmp");
-    let inbox = dir.path().join("inbox");
-    std::fs::create_dir_all(&inbox).expect("inbox");
-    util::write_session(&util::short_config(51, 6.0), &inbox);
-    let pipeline = dir.path().join("c.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"c\"\n[train]\nepochs = 1\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n",
-    )
-    .expect("write pipeline");
-    let args = [
-        "run",
-        pipeline.to_str().expect("utf8"),
-        "--inbox",
-        inbox.to_str().expect("utf8"),
-    ];
+    let (pipeline, inbox) = inbox_pipeline(dir.path(), &[51], 6.0, 1, 1);
+    let args = ["run", &pipeline, "--inbox", &inbox];
     let clean = dir.path().join("clean");
     sogm(&clean, &args);
     let wh = dir.path().join("shared");
