@@ -28,7 +28,7 @@ pub enum IngestError {
     #[error("{path}: several lidar topics ({candidates}); choose one with --lidar-topic")]
     AmbiguousLidar { path: String, candidates: String },
     #[error(
-        "{path}: lidar topic {topic} named by --lidar-topic is not a PointCloud2 topic of this log (PointCloud2 topics: {candidates})"
+        "{path}: lidar topic {topic} named by --lidar-topic is not a PointCloud2 or LaserScan topic of this log (lidar topics: {candidates})"
     )]
     NoSuchLidar {
         path: String,

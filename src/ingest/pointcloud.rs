@@ -1,6 +1,7 @@
 //! sensor_msgs/PointCloud2 in full generality: any field datatype and count, offsets with gaps,
 //! point_step and row_step padding, organized clouds, either endianness. Points with a
 //! non-finite coordinate are dropped and counted, as a lidar driver's "no return" points are.
+//! sensor_msgs/LaserScan becomes a planar cloud of the same shape (`from_laserscan`).
 
 use crate::ros::decode::{DecodeError, View};
 
@@ -195,6 +196,50 @@ pub fn decode(m: &View) -> Result<Cloud, CloudError> {
             if let (Some(v), Some((name, r))) = (c.time.as_mut(), ft.as_ref()) {
                 v.push(time_of(name, r, p));
             }
+        }
+    }
+    Ok(c)
+}
+
+/// A sensor_msgs/LaserScan as a planar cloud in the scan's frame: range `r_i` at angle
+/// `angle_min + i * angle_increment` gives (r cos a, r sin a, 0), with ring 0, the intensity
+/// when the scan has one per range, and time offset `i * time_increment`. Ranges outside
+/// [range_min, range_max] or not finite are "no return": dropped and counted.
+pub fn from_laserscan(m: &View) -> Result<Cloud, CloudError> {
+    let header = m.msg("header")?;
+    let stamp_ns = header.stamp_ns("stamp")?;
+    let frame_id = header.str("frame_id")?.to_string();
+    let (a0, da) = (m.f64("angle_min")?, m.f64("angle_increment")?);
+    let dt = m.f64("time_increment")?;
+    let (rmin, rmax) = (m.f64("range_min")?, m.f64("range_max")?);
+    let ranges = m.floats("ranges")?;
+    let intensities = m.floats("intensities")?;
+    let with_intensity = intensities.len() == ranges.len() && !ranges.is_empty();
+    let mut c = Cloud {
+        stamp_ns,
+        frame_id,
+        intensity: with_intensity.then(Vec::new),
+        ring: Some(Vec::new()),
+        time: Some(Vec::new()),
+        ..Cloud::default()
+    };
+    for (i, &r) in ranges.iter().enumerate() {
+        if !(r.is_finite() && r >= rmin && r <= rmax) {
+            c.dropped += 1;
+            continue;
+        }
+        let a = a0 + i as f64 * da;
+        c.x.push((r * a.cos()) as f32);
+        c.y.push((r * a.sin()) as f32);
+        c.z.push(0.0);
+        if let Some(v) = c.intensity.as_mut() {
+            v.push(intensities[i] as f32);
+        }
+        if let Some(v) = c.ring.as_mut() {
+            v.push(0);
+        }
+        if let Some(v) = c.time.as_mut() {
+            v.push((i as f64 * dt) as f32);
         }
     }
     Ok(c)

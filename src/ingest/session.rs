@@ -106,6 +106,7 @@ impl Sink for Catalogue {
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 enum Kind {
     Cloud,
+    Scan,
     Tf { is_static: bool },
     Odometry,
     Truth,
@@ -155,6 +156,7 @@ pub struct SessionBuilder<'w> {
 fn kind_of(ty: &str, topic: &str) -> Option<Kind> {
     Some(match normalize_type_name(ty).as_str() {
         "sensor_msgs/PointCloud2" => Kind::Cloud,
+        "sensor_msgs/LaserScan" => Kind::Scan,
         "tf2_msgs/TFMessage" | "tf/tfMessage" => Kind::Tf {
             is_static: topic == "/tf_static" || topic.ends_with("/tf_static"),
         },
@@ -216,8 +218,13 @@ impl<'w> SessionBuilder<'w> {
     ) -> Result<(), String> {
         let e = |e: decode::DecodeError| e.to_string();
         match kind {
-            Kind::Cloud => {
-                let cloud = pointcloud::decode(m).map_err(|e| e.to_string())?;
+            Kind::Cloud | Kind::Scan => {
+                let cloud = if matches!(kind, Kind::Scan) {
+                    pointcloud::from_laserscan(m)
+                } else {
+                    pointcloud::decode(m)
+                }
+                .map_err(|e| e.to_string())?;
                 let truth = self
                     .truth
                     .remove(&cloud.stamp_ns)
@@ -632,13 +639,23 @@ pub fn ingest_one(
         }
         b.flush_lidar(t);
     }
-    let candidates: Vec<String> = b
-        .cat
-        .rows()
-        .into_iter()
-        .filter(|r| r.ty == "sensor_msgs/PointCloud2")
-        .map(|r| r.topic)
-        .collect();
+    // PointCloud2 topics are the lidar; a log without one falls back to its LaserScan topics
+    // (a planar lidar), and the choice and its errors work the same for either.
+    let of_type = |ty: &str| -> Vec<String> {
+        b.cat
+            .rows()
+            .into_iter()
+            .filter(|r| normalize_type_name(&r.ty) == ty)
+            .map(|r| r.topic)
+            .collect()
+    };
+    let clouds = of_type("sensor_msgs/PointCloud2");
+    let scans = of_type("sensor_msgs/LaserScan");
+    let candidates: Vec<String> = match &opts.lidar_topic {
+        Some(t) if scans.contains(t) => scans.clone(),
+        _ if clouds.is_empty() => scans.clone(),
+        _ => clouds.clone(),
+    };
     let lidar_topic = match &opts.lidar_topic {
         Some(t) if candidates.contains(t) => Some(t.clone()),
         Some(t) => {
@@ -659,8 +676,15 @@ pub fn ingest_one(
         None => candidates.first().cloned(),
     };
     if lidar_topic.is_none() {
-        b.notes
-            .insert("no PointCloud2 lidar topic: lidar tables get no rows for this session".into());
+        b.notes.insert(
+            "no PointCloud2 or LaserScan lidar topic: lidar tables get no rows for this session"
+                .into(),
+        );
+    } else if clouds.is_empty() {
+        b.notes.insert(format!(
+            "lidar is the LaserScan topic {}: a planar cloud (z = 0, ring 0)",
+            lidar_topic.as_deref().unwrap_or("")
+        ));
     }
     let lidar = lidar_topic.as_ref().and_then(|t| b.lidar.remove(t));
     let session_s = session.to_string();

@@ -363,3 +363,73 @@ fn embag_lidar_log_converted_to_ros2_mcap_gives_identical_points() {
         "ROS 1 bag and its ROS 2 MCAP conversion must give identical points"
     );
 }
+
+/// A LaserScan-only log (written by the mcap-ros2-support writer) and the real `embag-test`
+/// bag's /base_scan become planar lidar frames with the points the rosbags reader counts.
+#[test]
+fn laserscan_logs_become_planar_lidar_frames_as_the_python_readers_count_them() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let log = dir.path().join("scan.mcap");
+    let log_s = log.to_str().expect("utf8");
+    let written = python("laserscan.py", &["write", log_s]);
+    assert_eq!(python("laserscan.py", &["count", log_s, "/scan"]), written);
+    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
+    let r = ingest::ingest(&wh, &[log.clone()], &IngestOptions::default(), &|| {});
+    assert_eq!(r[0].status, "clean", "{r:?}");
+    assert_eq!(Some(r[0].lidar_frames as u64), written["frames"].as_u64());
+    assert_eq!(Some(r[0].lidar_points as u64), written["points"].as_u64());
+    assert!(
+        r[0].note
+            .as_deref()
+            .is_some_and(|n| n.contains("LaserScan")),
+        "{r:?}"
+    );
+    let session = r[0].session_id.clone().expect("session");
+    let frames = wh
+        .read_session(Table::LidarFrames, &session, None)
+        .expect("frames");
+    let dropped: i64 = frames
+        .iter()
+        .map(|b| {
+            let c = b
+                .column_by_name("points_dropped")
+                .and_then(|c| c.as_any().downcast_ref::<Int32Array>().cloned());
+            c.map_or(0, |c| c.values().iter().map(|v| i64::from(*v)).sum())
+        })
+        .sum();
+    assert_eq!(Some(dropped as u64), written["dropped"].as_u64());
+    let pts = wh
+        .read_session(Table::LidarPoints, &session, None)
+        .expect("points");
+    let col = |n: &str| {
+        pts[0]
+            .column_by_name(n)
+            .and_then(|c| c.as_any().downcast_ref::<Float32Array>().cloned())
+            .expect("float column")
+    };
+    let (x, y) = (col("x").value(0) as f64, col("y").value(0) as f64);
+    let first = &written["first"];
+    assert!(
+        (x - first[0].as_f64().expect("x")).abs() < 1e-5
+            && (y - first[1].as_f64().expect("y")).abs() < 1e-5,
+        "({x}, {y}) against {first}"
+    );
+
+    // The real bag has a PointCloud2 too; --lidar-topic picks its LaserScan.
+    let bag = real_data().join("embag-test/test.bag");
+    let reference = python(
+        "laserscan.py",
+        &["count", bag.to_str().expect("utf8"), "/base_scan"],
+    );
+    let wh2 = Warehouse::open(&dir.path().join("wh2")).expect("wh");
+    let opts = IngestOptions {
+        lidar_topic: Some("/base_scan".into()),
+    };
+    let r = ingest::ingest(&wh2, &[bag], &opts, &|| {});
+    assert_eq!(
+        Some(r[0].lidar_frames as u64),
+        reference["frames"].as_u64(),
+        "{r:?}"
+    );
+    assert_eq!(Some(r[0].lidar_points as u64), reference["points"].as_u64());
+}
