@@ -199,9 +199,18 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
         .iter()
         .filter(|r| r.run_id.starts_with(&a.run_id))
         .collect();
+    // Runs that reused one another share their key (and so their id's prefix): any of them
+    // names the same computation, the one that ran.
+    let same_key = hits.windows(2).all(|w| w[0].key == w[1].key);
     let mut rec = match hits.as_slice() {
-        [one] => *one,
         [] => anyhow::bail!("no run {:?} in the runs table (see `sogm runs`)", a.run_id),
+        [one] => *one,
+        [..] if same_key => hits
+            .iter()
+            .rev()
+            .find(|r| r.status == "ran")
+            .copied()
+            .unwrap_or(hits[hits.len() - 1]),
         _ => anyhow::bail!("run id {:?} is ambiguous: give more of it", a.run_id),
     };
     // A skipped run reused an earlier one: reproduce that.

@@ -67,7 +67,7 @@ fn text_table(names: &[String], rows: &[serde_json::Value]) -> String {
                 .chain([n.len()])
                 .max()
                 .unwrap_or(0)
-                .min(60)
+                .min(100)
         })
         .collect();
     let line = |vals: &[String]| {
@@ -151,11 +151,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
                 .map_or("all".to_string(), |f| f.len().to_string()),
             path.display()
         );
-        if ctx.json {
-            println!(
-                "{}",
-                json!({ "snapshot": snap.name, "path": path, "sessions": snap.sessions.len(), "frames": snap.frames.as_ref().map(Vec::len), "tables": snap.tables })
-            );
+        // The selection itself is printed only when asked for (--out), not flooded to stdout.
+        if ctx.json || a.out.is_none() {
+            let v = json!({ "snapshot": snap.name, "path": path, "sessions": snap.sessions.len(), "frames": snap.frames.as_ref().map(Vec::len), "tables": snap.tables });
+            emit(ctx, &v, || {
+                format!("snapshot {name} saved: {}", path.display())
+            });
             return Ok(Outcome::Ok);
         }
     }
