@@ -273,11 +273,7 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
     if !checks.is_empty() {
         md.push_str("\n## The paper's orderings on these rows\n\n| expectation | holds | numbers |\n|---|---|---|\n");
         for (what, holds, numbers) in &checks {
-            let _ = writeln!(
-                md,
-                "| {what} | {} | {numbers} |",
-                if *holds { "yes" } else { "**no**" }
-            );
+            let _ = writeln!(md, "| {what} | {} | {numbers} |", holds.text());
         }
     }
     md.push_str("\n![AP against the horizon](ap_vs_time.png)\n");
@@ -339,10 +335,41 @@ fn ap_chart(
     )
 }
 
+/// How an expected ordering came out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    Holds,
+    Fails,
+    /// The two numbers are within 0.1 AP points: the table, at one decimal, cannot tell them
+    /// apart, and neither can this check.
+    TooClose,
+}
+
+impl Verdict {
+    /// `x` above `y` (AP in points).
+    fn above(x: f64, y: f64) -> Verdict {
+        if (x - y).abs() < 0.1 {
+            Verdict::TooClose
+        } else if x > y {
+            Verdict::Holds
+        } else {
+            Verdict::Fails
+        }
+    }
+
+    fn text(self) -> &'static str {
+        match self {
+            Verdict::Holds => "yes",
+            Verdict::Fails => "**no**",
+            Verdict::TooClose => "undecided (within 0.1)",
+        }
+    }
+}
+
 /// The orderings the paper reports (section IV, Table I), checked on ablation rows: (what,
-/// whether it holds, the numbers). Rows are found by the names `pipelines/ablation.toml` gives
-/// them; a check whose rows are missing or unscored is left out.
-pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
+/// verdict, the numbers). Rows are found by the names `pipelines/ablation.toml` gives them; a
+/// check whose rows are missing or unscored is left out.
+pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
     let ap = |name: &str, predictor: &str| -> Option<f64> {
         rows.iter()
             .find(|(n, _)| n == name)
@@ -361,7 +388,7 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
         if let ((a, Some(x)), (b, Some(y))) = (w[0], w[1]) {
             out.push((
                 format!("{a} above {b} (AP_tot)"),
-                x > y,
+                Verdict::above(x, y),
                 format!("{x:.2} vs {y:.2}"),
             ));
         }
@@ -369,9 +396,14 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
     if let Some(active) = ap(base, "model") {
         for other in ["GT-Mask", "No Mask"] {
             if let Some(o) = ap(other, "model") {
+                // "At least": a tie holds.
+                let v = match Verdict::above(active, o) {
+                    Verdict::TooClose => Verdict::Holds,
+                    v => v,
+                };
                 out.push((
                     format!("Active-Mask at least {other}"),
-                    active >= o,
+                    v,
                     format!("{active:.2} vs {o:.2}"),
                 ));
             }
@@ -388,7 +420,7 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
             let lowest = others.iter().copied().fold(f64::INFINITY, f64::min);
             out.push((
                 "shared weights lowest of the networks".into(),
-                shared < lowest,
+                Verdict::above(lowest, shared),
                 format!("{shared:.2} vs the others' lowest {lowest:.2}"),
             ));
         }
@@ -399,7 +431,7 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, bool, String)> {
         if a1.is_finite() && a2.is_finite() {
             out.push((
                 "AP falls with the horizon (1 s above 2 s)".into(),
-                a1 > a2,
+                Verdict::above(a1, a2),
                 format!("{a1:.2} vs {a2:.2}"),
             ));
         }
@@ -898,20 +930,30 @@ mod tests {
             row("No Mask", 12.0, 10.0, 5.0, 0.0, 0.0),
             row("shared weights", 11.0, 10.0, 5.0, 0.0, 0.0),
         ];
-        let got: Vec<(String, bool)> = orderings(&rows)
+        let got: Vec<(String, Verdict)> = orderings(&rows)
             .into_iter()
             .map(|(w, h, _)| (w, h))
             .collect();
+        use Verdict::{Fails, Holds, TooClose};
         let expect = [
-            ("3D-2D above 2D-only (AP_tot)", true),
-            ("2D-only above constant velocity (AP_tot)", true),
-            ("constant velocity above static (AP_tot)", true),
-            ("Active-Mask at least GT-Mask", false),
-            ("Active-Mask at least No Mask", true),
-            ("shared weights lowest of the networks", true),
-            ("AP falls with the horizon (1 s above 2 s)", true),
+            ("3D-2D above 2D-only (AP_tot)", Holds),
+            ("2D-only above constant velocity (AP_tot)", Holds),
+            ("constant velocity above static (AP_tot)", Holds),
+            ("Active-Mask at least GT-Mask", Fails),
+            ("Active-Mask at least No Mask", Holds),
+            ("shared weights lowest of the networks", Holds),
+            ("AP falls with the horizon (1 s above 2 s)", Holds),
         ];
         assert_eq!(got, expect.map(|(w, h)| (w.to_string(), h)).to_vec());
+        // Networks that all sit near 0 cannot be ranked: 0.03 against 0.01 is undecided, and
+        // a tie satisfies "at least".
+        let flat = vec![
+            row("base [train]", 0.01, 9.0, 1.8, 0.0, 0.0),
+            row("2D-only (past grids)", 0.03, 9.0, 1.8, 0.0, 0.0),
+            row("No Mask", 0.02, 9.0, 1.8, 0.0, 0.0),
+        ];
+        let got: Vec<Verdict> = orderings(&flat).into_iter().map(|c| c.1).collect();
+        assert_eq!(got, [TooClose, Fails, Holds, Holds, TooClose]);
         // Unscored (NaN) or missing rows leave their checks out.
         let few = vec![row("base [train]", f64::NAN, 10.0, 5.0, f64::NAN, 1.0)];
         let got: Vec<String> = orderings(&few).into_iter().map(|c| c.0).collect();
