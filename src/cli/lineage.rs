@@ -253,12 +253,8 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
                 &out,
                 &super::annotate::progress(),
             )?;
-            let weights = |d: &std::path::Path| -> anyhow::Result<String> {
-                let b = std::fs::read(d.join("checkpoint.safetensors"))
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
-                Ok(blake3::hash(&b).to_hex()[..16].to_string())
-            };
             let original = wh.root().join("models").join(model);
+            let weights = crate::pipeline::registry::weights_id;
             let (w0, w1) = (weights(&original)?, weights(&out)?);
             let ck: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(original.join("checkpoint.json"))?)?;

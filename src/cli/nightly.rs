@@ -25,10 +25,6 @@ pub(super) struct Arrivals {
     pub annotate: Option<AnnotateReport>,
 }
 
-fn read_json(path: &Path) -> Option<Value> {
-    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
-}
-
 /// Scores of the model predictor in an eval result.
 fn scores(ev: &Value) -> Value {
     let m = &ev["predictors"]["model"];
@@ -59,7 +55,7 @@ pub(super) fn finish(
         .cloned();
     let card = champion
         .as_ref()
-        .and_then(|id| read_json(&root.join("models").join(id).join("lineage.json")));
+        .and_then(|id| registry::read_json(&root.join("models").join(id).join("lineage.json")));
     // Fixed validation sessions: the file's, else the champion's own, so that before and after
     // are measured on the same frames however many sessions arrive.
     let champion_val: Vec<String> = card
@@ -212,17 +208,19 @@ fn write(root: &Path, mut report: Value) -> anyhow::Result<Value> {
     Ok(report)
 }
 
+/// Session ids of a JSON array, cut to their first 8 hex digits for reading.
+fn short_ids(v: &Value) -> Vec<&str> {
+    v.as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(Value::as_str)
+        .map(|s| s.get(..8).unwrap_or(s))
+        .collect()
+}
+
 fn markdown(r: &Value) -> String {
     let mut s = String::from("# Nightly report\n\n## What arrived\n\n");
-    let added: Vec<&str> = r["sessions_added"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(Value::as_str)
-                .map(|s| s.get(..8).unwrap_or(s))
-                .collect()
-        })
-        .unwrap_or_default();
+    let added = short_ids(&r["sessions_added"]);
     let _ = writeln!(
         s,
         "- sessions ingested: {}",
@@ -267,15 +265,7 @@ fn markdown(r: &Value) -> String {
     let _ = writeln!(
         s,
         "Validation sessions (fixed): {}\n",
-        r["val_sessions"]
-            .as_array()
-            .map(|a| a
-                .iter()
-                .filter_map(Value::as_str)
-                .map(|s| s.get(..8).unwrap_or(s))
-                .collect::<Vec<_>>()
-                .join(", "))
-            .unwrap_or_default()
+        short_ids(&r["val_sessions"]).join(", ")
     );
     let row = |name: &str, id: &Value, m: &Value| {
         let f = |k: &str| m[k].as_f64().map_or("-".into(), |v| format!("{v:.2}"));

@@ -47,9 +47,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let (sogm, source) = match &model {
         Some(dir) => {
             let net = crate::eval::sogm::Predictor::load(dir, &sc)?;
-            let id = blake3::hash(&std::fs::read(dir.join("checkpoint.safetensors"))?).to_hex()
-                [..16]
-                .to_string();
+            let id = crate::pipeline::registry::weights_id(dir)?;
             (
                 Sogm::predicted(&sample, &sc, stamp, net.predict(&sample, sc.n_2d_layers)),
                 id,

@@ -547,8 +547,7 @@ pub(super) fn train_model(
                     let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
                     eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
                 }
-                let weights = std::fs::read(&tr.checkpoint)?;
-                let model_id = blake3::hash(&weights).to_hex()[..16].to_string();
+                let model_id = crate::pipeline::registry::weights_id(&dir)?;
                 write_model_card(&dir, rec, &model_id)?;
                 rec.outputs.insert("model".into(), name);
                 Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))

@@ -114,8 +114,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     }
     // Validation ran after every epoch on the held-out sessions (the last `val_sessions`).
     let val_ap_tot = r.epochs.last().and_then(|e| e.val_ap_tot);
-    let bytes = std::fs::read(&r.checkpoint)?;
-    let model_id = blake3::hash(&bytes).to_hex()[..16].to_string();
+    let model_id = crate::pipeline::registry::weights_id(&a.out)?;
     let v = serde_json::json!({
         "model_id": model_id,
         "epochs": r.epochs,

@@ -247,25 +247,12 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         rows: vec![],
     };
     for (name, e) in rows {
-        let m = model(e);
-        t.rows.push(vec![
-            name.clone(),
-            fmt1(num(&m["ap_1s"])),
-            fmt1(num(&m["ap_2s"])),
-            fmt1(num(&m["ap_tot"])),
-            fmt1(num(&m["mse"])),
-        ]);
+        t.rows.push(row_of(name.clone(), &model(e)));
     }
     if let Some((_, e)) = rows.first() {
         for b in ["constant_velocity", "static"] {
-            let m = &e["predictors"][b];
-            t.rows.push(vec![
-                format!("baseline: {b}"),
-                fmt1(num(&m["ap_1s"])),
-                fmt1(num(&m["ap_2s"])),
-                fmt1(num(&m["ap_tot"])),
-                fmt1(num(&m["mse"])),
-            ]);
+            t.rows
+                .push(row_of(format!("baseline: {b}"), &e["predictors"][b]));
         }
     }
     md.push_str(&t.markdown());
@@ -287,6 +274,14 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         &series,
     )?;
     write_markdown(out, &md)
+}
+
+/// A table row in the paper's Table I layout: the name, then a predictor's AP 1 s, AP 2 s,
+/// AP_tot and MSE.
+fn row_of(name: String, score: &Value) -> Vec<String> {
+    let mut row = vec![name];
+    row.extend(["ap_1s", "ap_2s", "ap_tot", "mse"].map(|k| fmt1(num(&score[k]))));
+    row
 }
 
 /// Writes `<out>/report.md`; its path.
@@ -467,16 +462,10 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
     let predictors = ["model", "constant_velocity", "static"];
     for (name, e) in rows {
         for p in predictors {
-            let m = &e["predictors"][p];
-            t.rows.push(vec![
-                name.clone(),
-                p.replace('_', " "),
-                fmt1(num(&m["ap_1s"])),
-                fmt1(num(&m["ap_2s"])),
-                fmt1(num(&m["ap_tot"])),
-                fmt1(num(&m["mse"])),
-                e["frames"].to_string(),
-            ]);
+            let mut row = vec![name.clone()];
+            row.extend(row_of(p.replace('_', " "), &e["predictors"][p]));
+            row.push(e["frames"].to_string());
+            t.rows.push(row);
         }
     }
     md.push_str(&t.markdown());
@@ -646,16 +635,7 @@ pub fn write(
             .to_vec(),
         rows: names
             .iter()
-            .map(|n| {
-                let p = &preds[n.as_str()];
-                vec![
-                    n.to_string(),
-                    fmt1(num(&p["ap_1s"])),
-                    fmt1(num(&p["ap_2s"])),
-                    fmt1(num(&p["ap_tot"])),
-                    fmt1(num(&p["mse"])),
-                ]
-            })
+            .map(|n| row_of(n.to_string(), &preds[n.as_str()]))
             .collect(),
     };
     md.push_str(&table.markdown());

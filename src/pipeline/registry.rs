@@ -41,15 +41,31 @@ pub struct ModelEntry {
     pub path: PathBuf,
 }
 
-fn read(path: &Path) -> Option<Value> {
+/// A JSON file of the registry (a lineage card, a checkpoint state, an eval), when it is there
+/// and parses.
+pub(crate) fn read_json(path: &Path) -> Option<Value> {
     std::fs::read_to_string(path)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
 }
 
+/// A model's weights id: the first 16 hex digits of the BLAKE3 of
+/// `<dir>/checkpoint.safetensors`.
+pub fn weights_id(dir: &Path) -> Result<String, RegistryError> {
+    let path = dir.join("checkpoint.safetensors");
+    let io = |e: std::io::Error| RegistryError::Io {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    };
+    let mut h = blake3::Hasher::new();
+    h.update_reader(std::fs::File::open(&path).map_err(io)?)
+        .map_err(io)?;
+    Ok(h.finalize().to_hex()[..16].to_string())
+}
+
 /// Alias → model id, and the promotions so far.
 pub fn aliases(warehouse: &Path) -> (BTreeMap<String, String>, Vec<Value>) {
-    let v = read(&warehouse.join("models").join("aliases.json")).unwrap_or_default();
+    let v = read_json(&warehouse.join("models").join("aliases.json")).unwrap_or_default();
     let map = v["aliases"]
         .as_object()
         .map(|m| {
@@ -72,10 +88,10 @@ pub fn list(warehouse: &Path) -> Vec<ModelEntry> {
         .into_iter()
         .filter_map(|e| {
             let path = e.path();
-            let ck = read(&path.join("checkpoint.json"))?;
+            let ck = read_json(&path.join("checkpoint.json"))?;
             let id = e.file_name().to_string_lossy().into_owned();
-            let card = read(&path.join("lineage.json"));
-            let eval = read(&warehouse.join("reports").join(&id).join("eval.json"));
+            let card = read_json(&path.join("lineage.json"));
+            let eval = read_json(&warehouse.join("reports").join(&id).join("eval.json"));
             let created = std::fs::metadata(path.join("checkpoint.json"))
                 .and_then(|m| m.modified())
                 .unwrap_or(std::time::UNIX_EPOCH);

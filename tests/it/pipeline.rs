@@ -46,12 +46,7 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         "a fresh warehouse runs every stage"
     );
 
-    let report = first["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .find(|s| s["stage"] == "report")
-        .expect("a report stage");
+    let report = stage(&first, "report");
     let md =
         std::fs::read_to_string(report["markdown"].as_str().expect("path")).expect("report.md");
     assert!(md.contains("| model |"), "{md}");
@@ -93,24 +88,12 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     assert_eq!(sessions.as_array().map(Vec::len), Some(3));
 
     // The new model's lineage reaches back through the stages that made its data.
-    let train = third["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .find(|s| s["stage"] == "train")
-        .expect("train")
-        .clone();
+    let train = stage(&third, "train").clone();
     let model = train["result"]["model"]
         .as_str()
         .expect("model folder")
         .to_string();
-    let eval = third["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .find(|s| s["stage"] == "eval")
-        .expect("eval")
-        .clone();
+    let eval = stage(&third, "eval").clone();
     assert_eq!(
         train["result"]["train"]["epochs"][0]["val_ap_tot"],
         eval["result"]["predictors"]["model"]["ap_tot"],
@@ -259,13 +242,7 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         "the base and two rows: {:?}",
         statuses(&first)
     );
-    let table = first["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .find(|s| s["stage"] == "ablation_report")
-        .expect("ablation report")
-        .clone();
+    let table = stage(&first, "ablation_report").clone();
     let names: Vec<&str> = table["rows"]
         .as_array()
         .expect("rows")
@@ -293,13 +270,7 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         "{:?}",
         statuses(&again)
     );
-    let again_table = again["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .find(|s| s["stage"] == "ablation_report")
-        .expect("ablation report")
-        .clone();
+    let again_table = stage(&again, "ablation_report").clone();
     assert_eq!(table["rows"], again_table["rows"]);
 
     // The behaviour comparison: one sub-pipeline (own warehouse, sessions, model) per behaviour.
