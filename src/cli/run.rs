@@ -210,6 +210,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         eprintln!("behaviour report: {}", w.display());
         done.report.push(json!({ "stage": "behaviour_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "behaviour": n, "model": e["predictors"]["model"]["ap_tot"], "constant_velocity": e["predictors"]["constant_velocity"]["ap_tot"], "static": e["predictors"]["static"]["ap_tot"] })).collect::<Vec<_>>() }));
     }
+    if let (Some(h), None) = (&p.heldout, a.shard) {
+        let (d, table) = heldout(h, &p, &a, &ctx.warehouse, &done.models)?;
+        done.lossy |= d.lossy;
+        done.report.push(json!({ "stage": "heldout", "status": "written", "world": h.name(), "warehouse": ctx.warehouse.join("heldout").join(h.name()), "stages": d.report }));
+        done.report.push(table);
+    }
     finish(ctx, &p, &done.report, done.lossy)
 }
 
@@ -219,25 +225,39 @@ struct Executed {
     report: Vec<serde_json::Value>,
     lossy: bool,
     main: Option<(String, serde_json::Value)>,
+    /// Every model trained: (row name, model folder under `models/`).
+    models: Vec<(String, String)>,
 }
 
-/// Runs the stages of `p` against the warehouse at `root`.
-fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
-    let wh = Warehouse::open(root)?;
-    // One pipeline run per warehouse at a time; the stage history is read under the lock.
-    // Shards only ingest, which is safe side by side (one commit per session), so they share.
-    let _lock = match a.shard {
-        None => Some(wh.lock_stages(&format!("run {}", a.pipeline.display()))?),
-        Some(_) => None,
-    };
-    let mut st = Stages {
-        wh: &wh,
-        pipeline: p.name.clone(),
-        history: lineage::runs(&wh)?,
-        report: vec![],
-        logs: vec![],
-        digest: Default::default(),
-    };
+/// What the data stages leave for the model stages: what arrived, the table versions a sample
+/// is built from, and the annotated sessions.
+struct Prepared {
+    arrivals: super::nightly::Arrivals,
+    data: BTreeMap<String, String>,
+    sessions: Vec<String>,
+}
+
+impl<'a> Stages<'a> {
+    fn new(wh: &'a Warehouse, pipeline: &str) -> anyhow::Result<Stages<'a>> {
+        Ok(Stages {
+            wh,
+            pipeline: pipeline.to_string(),
+            history: lineage::runs(wh)?,
+            report: vec![],
+            logs: vec![],
+            digest: Default::default(),
+        })
+    }
+}
+
+/// The data stages of `p` (simulate or the inbox, ingest, annotate, cache): whether input was
+/// lost, and what the model stages need (None for a shard, which only ingests).
+fn prepare(
+    st: &mut Stages<'_>,
+    p: &Pipeline,
+    a: &Args,
+) -> anyhow::Result<(bool, Option<Prepared>)> {
+    let wh = st.wh;
     let inputs = match (&a.inbox, &p.simulate) {
         (Some(inbox), _) => vec![inbox.clone()],
         (None, Some(sim)) => {
@@ -317,11 +337,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
             files.len(),
             a.pipeline.display()
         );
-        return Ok(Executed {
-            report: st.report,
-            lossy,
-            main: None,
-        });
+        return Ok((lossy, None));
     }
     let params = json!({ "slam": p.slam, "annotate": p.annotate });
     let done = st.stage(
@@ -373,6 +389,40 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
             Table::LidarFrames,
         ],
     )?;
+    Ok((
+        lossy,
+        Some(Prepared {
+            arrivals,
+            data,
+            sessions,
+        }),
+    ))
+}
+
+/// Runs the stages of `p` against the warehouse at `root`.
+fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
+    let wh = Warehouse::open(root)?;
+    // One pipeline run per warehouse at a time; the stage history is read under the lock.
+    // Shards only ingest, which is safe side by side (one commit per session), so they share.
+    let _lock = match a.shard {
+        None => Some(wh.lock_stages(&format!("run {}", a.pipeline.display()))?),
+        Some(_) => None,
+    };
+    let mut st = Stages::new(&wh, &p.name)?;
+    let (lossy, prepared) = prepare(&mut st, p, a)?;
+    let Some(Prepared {
+        arrivals,
+        data,
+        sessions,
+    }) = prepared
+    else {
+        return Ok(Executed {
+            report: st.report,
+            lossy,
+            main: None,
+            models: vec![],
+        });
+    };
     if let Some(n) = &p.nightly {
         let night = super::nightly::finish(&mut st, p, n, &data, &sessions, &arrivals)?;
         st.report.push(night);
@@ -380,6 +430,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
             report: st.report,
             lossy,
             main: None,
+            models: vec![],
         });
     }
     // Split as `train::train` does; with no session held out, the last (at least one) training
@@ -400,6 +451,10 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
         val: &val_s,
     };
     let main = train_eval(&mut st, p, &main_cfg, &ds)?;
+    let mut models: Vec<(String, String)> = main
+        .iter()
+        .map(|(m, _)| ("base [train]".to_string(), m.clone()))
+        .collect();
     // Ablation rows (pipelines/ablation.toml): the same data, one training and evaluation per
     // row of settings, each keyed like the main one, then one table of them all.
     if !p.ablation.is_empty() {
@@ -410,23 +465,114 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
         for row in &p.ablation {
             let cfg = row.apply(&p.train, a.quick.then_some(&p.quick));
             eprintln!("ablation: {}", row.name);
-            if let Some((_, ev)) = train_eval(&mut st, p, &cfg, &ds)? {
+            if let Some((m, ev)) = train_eval(&mut st, p, &cfg, &ds)? {
                 rows.push((row.name.clone(), ev));
+                models.push((row.name.clone(), m));
             }
         }
         let dir = wh
             .root()
             .join("reports")
             .join(format!("ablation-{}", p.name));
-        let w = crate::eval::report::write_ablation(&rows, &dir)?;
+        let w = crate::eval::report::write_ablation(&rows, &dir, &ABLATION_HEADING)?;
         eprintln!("ablation report: {}", w.display());
-        st.report.push(json!({ "stage": "ablation_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "name": n, "ap_tot": e["predictors"]["model"]["ap_tot"], "ap_1s": e["predictors"]["model"]["ap_1s"], "ap_2s": e["predictors"]["model"]["ap_2s"] })).collect::<Vec<_>>() }));
+        st.report.push(table_entry("ablation_report", &w, &rows));
     }
     Ok(Executed {
         report: st.report,
         lossy,
         main,
+        models,
     })
+}
+
+const ABLATION_HEADING: crate::eval::report::Heading = crate::eval::report::Heading {
+    title: "Ablation",
+    intro: "One model per row, trained on the same sessions and scored on the same validation frames (dynamic channel, AP in %, MSE in 1e-4). The baselines are those frames' static and constant-velocity predictions.",
+};
+
+/// The `--json` entry of a written table of rows (ablation, held-out world).
+fn table_entry(
+    stage: &str,
+    markdown: &Path,
+    rows: &[(String, serde_json::Value)],
+) -> serde_json::Value {
+    let rows: Vec<_> = rows
+        .iter()
+        .map(|(n, e)| {
+            let m = &e["predictors"]["model"];
+            json!({ "name": n, "ap_tot": m["ap_tot"], "ap_1s": m["ap_1s"], "ap_2s": m["ap_2s"] })
+        })
+        .collect();
+    json!({ "stage": stage, "status": "written", "markdown": markdown, "rows": rows })
+}
+
+/// Scores every model of the run (`models`: row name, folder under `<root>/models/`) on the
+/// held-out world's sessions, in their own warehouse (`<root>/heldout/<world>/`): its data
+/// stages, one keyed eval stage per model, and the table in
+/// `<root>/reports/heldout-<pipeline>/report.md`.
+fn heldout(
+    h: &crate::pipeline::HeldOutWorld,
+    base: &Pipeline,
+    a: &Args,
+    root: &Path,
+    models: &[(String, String)],
+) -> anyhow::Result<(Executed, serde_json::Value)> {
+    let sub = h.pipeline(base);
+    let dir = root.join("heldout").join(h.name());
+    eprintln!("held-out world: {} (warehouse {})", h.name(), dir.display());
+    let wh = Warehouse::open(&dir)?;
+    let _lock = wh.lock_stages(&format!("run {} (held-out world)", a.pipeline.display()))?;
+    let mut st = Stages::new(&wh, &sub.name)?;
+    let (lossy, prepared) = prepare(&mut st, &sub, a)?;
+    let mut rows = Vec::new();
+    if let Some(prep) = prepared {
+        // Nothing here is trained on: every session is evaluated.
+        let ds = Dataset {
+            versions: &prep.data,
+            train: &[],
+            val: &prep.sessions,
+        };
+        for (name, model) in models {
+            eprintln!("held-out world: {name}");
+            let ev = eval_model_at(&mut st, &sub, model, &root.join("models").join(model), &ds)?;
+            rows.push((name.clone(), ev));
+        }
+    }
+    let out = root.join("reports").join(format!("heldout-{}", base.name));
+    let title = format!("Held-out world: {}", h.name());
+    let intro = format!(
+        "Every model of the ablation, trained in `{}`, scored on {} sessions of a world none of them saw (`{}`, {} people, seed {}), beside the baselines on the same frames (dynamic channel, AP in %, MSE in 1e-4).",
+        base.simulate
+            .as_ref()
+            .map_or("the training world".into(), |s| s
+                .world
+                .display()
+                .to_string()),
+        h.sessions,
+        h.world.display(),
+        h.actors,
+        h.seed
+    );
+    let w = crate::eval::report::write_ablation(
+        &rows,
+        &out,
+        &crate::eval::report::Heading {
+            title: &title,
+            intro: &intro,
+        },
+    )?;
+    eprintln!("held-out world report: {}", w.display());
+    let entry = table_entry("heldout_report", &w, &rows);
+    Ok((
+        Executed {
+            report: st.report,
+            lossy,
+            main: None,
+            models: vec![],
+        },
+        entry,
+    ))
 }
 
 /// Prints what the run did and picks the exit status.
@@ -572,14 +718,26 @@ pub(super) fn eval_model(
     model: &str,
     ds: &Dataset<'_>,
 ) -> anyhow::Result<serde_json::Value> {
+    let dir = st.wh.root().join("models").join(model);
+    eval_model_at(st, p, model, &dir, ds)
+}
+
+/// The eval stage of the model in `model_dir` (named `model`, its folder name where it was
+/// trained), then its report under `reports/<model>/` of this warehouse.
+fn eval_model_at(
+    st: &mut Stages<'_>,
+    p: &Pipeline,
+    model: &str,
+    model_dir: &Path,
+    ds: &Dataset<'_>,
+) -> anyhow::Result<serde_json::Value> {
     let wh = st.wh;
     let (data, val_s) = (ds.versions, ds.val);
     let mut eval_in = data.clone();
     eval_in.insert("model".into(), model.to_string());
     let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
-    let model_dir = wh.root().join("models").join(model);
     let done = st.stage("eval", params, eval_in, |_| {
-        let ev = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(&model_dir), None, val_s)?;
+        let ev = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(model_dir), None, val_s)?;
         Ok(ev)
     })?;
     let detail = match &done {

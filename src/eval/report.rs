@@ -229,17 +229,26 @@ fn fmt1(v: f64) -> String {
     }
 }
 
+/// The title and first paragraph of a table of rows (`write_ablation`).
+pub struct Heading<'a> {
+    pub title: &'a str,
+    pub intro: &'a str,
+}
+
 /// The ablation table (paper Table I rows: one trained model each, same validation frames)
 /// and their AP against the horizon, into `out/report.md` and `out/ap_vs_time.png`.
-pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, ReportError> {
+
+pub fn write_ablation(
+    rows: &[(String, Value)],
+    out: &Path,
+    heading: &Heading<'_>,
+) -> Result<PathBuf, ReportError> {
     std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
         path: out.display().to_string(),
         msg: e.to_string(),
     })?;
     let model = |e: &Value| e["predictors"]["model"].clone();
-    let mut md = String::from(
-        "# Ablation\n\nOne model per row, trained on the same sessions and scored on the same validation frames (dynamic channel, AP in %, MSE in 1e-4). The baselines are those frames' static and constant-velocity predictions.\n\n",
-    );
+    let mut md = format!("# {}\n\n{}\n\n", heading.title, heading.intro);
     let mut t = Table {
         head: ["row", "AP 1 s", "AP 2 s", "AP_tot", "MSE (1e-4)"]
             .map(String::from)
@@ -270,7 +279,7 @@ pub fn write_ablation(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, R
         .collect();
     ap_chart(
         &out.join("ap_vs_time.png"),
-        "AP against the horizon, per ablation row",
+        &format!("AP against the horizon: {}", heading.title),
         &series,
     )?;
     write_markdown(out, &md)

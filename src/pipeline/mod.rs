@@ -92,6 +92,72 @@ pub struct Pipeline {
     /// The comparison across crowd behaviours (`pipelines/ablation.toml`).
     #[serde(default)]
     pub behaviours: Option<BehaviourStudy>,
+    /// Evaluation on a world no model was trained in (`pipelines/ablation.toml`).
+    #[serde(default)]
+    pub heldout: Option<HeldOutWorld>,
+}
+
+/// Sessions simulated in a world that no model of the pipeline was trained in, with their own
+/// seeds, ingested, annotated and cached in their own warehouse (`<warehouse>/heldout/<name>/`).
+/// Every model the pipeline trained (the `[train]` one and each ablation row) is scored there,
+/// beside the baselines on the same frames: the paper's question of whether what was learnt in
+/// one place carries to another.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HeldOutWorld {
+    /// World file, relative to the repository root like `[simulate].world`.
+    pub world: PathBuf,
+    pub scenario: crate::sim::Scenario,
+    /// Sessions, all evaluated (none is trained on).
+    pub sessions: usize,
+    pub duration_s: f64,
+    pub actors: usize,
+    pub seed: u64,
+}
+
+impl Default for HeldOutWorld {
+    fn default() -> Self {
+        HeldOutWorld {
+            world: PathBuf::from("pipelines/worlds/hall.toml"),
+            scenario: crate::sim::Scenario::Mixed,
+            sessions: 2,
+            duration_s: 30.0,
+            actors: 20,
+            seed: 200,
+        }
+    }
+}
+
+impl HeldOutWorld {
+    /// The world's name for folders and reports: its file stem.
+    pub fn name(&self) -> String {
+        self.world
+            .file_stem()
+            .map_or_else(|| "world".into(), |s| s.to_string_lossy().into_owned())
+    }
+
+    /// The data-only sub-pipeline of the held-out sessions: `base`'s stage settings, this
+    /// world and these sessions.
+    pub fn pipeline(&self, base: &Pipeline) -> Pipeline {
+        Pipeline {
+            name: format!("{}-heldout-{}", base.name, self.name()),
+            logs: PathBuf::from(format!("{}-heldout-{}", base.logs.display(), self.name())),
+            simulate: Some(SimConfig {
+                world: self.world.clone(),
+                scenario: self.scenario,
+                actors: self.actors,
+                duration_s: self.duration_s,
+                seed: self.seed,
+                sessions: self.sessions,
+                ..base.simulate.clone().unwrap_or_default()
+            }),
+            ablation: vec![],
+            behaviours: None,
+            heldout: None,
+            nightly: None,
+            ..base.clone()
+        }
+    }
 }
 
 /// The paper's comparison of crowd behaviours (bouncers, wanderers, flow followers): per
@@ -148,6 +214,7 @@ impl BehaviourStudy {
             }),
             ablation: vec![],
             behaviours: None,
+            heldout: None,
             nightly: None,
             ..base.clone()
         }
@@ -269,6 +336,7 @@ impl Default for Pipeline {
             quick: Default::default(),
             nightly: None,
             behaviours: None,
+            heldout: None,
         }
     }
 }
@@ -287,22 +355,23 @@ impl Pipeline {
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let mut p: Pipeline = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
         // World paths are relative to the repository root (the pipeline folder's parent).
-        if let Some(sim) = p.simulate.as_mut() {
-            if sim.world.is_relative() {
-                let base = path
-                    .parent()
-                    .and_then(Path::parent)
-                    .unwrap_or(Path::new("."));
-                sim.world = base.join(&sim.world);
+        let root = path
+            .parent()
+            .and_then(Path::parent)
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        let rebase = |w: &mut PathBuf| {
+            if w.is_relative() {
+                *w = root.join(&*w);
             }
+        };
+        if let Some(sim) = p.simulate.as_mut() {
+            rebase(&mut sim.world);
         }
-        if p.navigate.world.is_relative() {
-            let base = path
-                .parent()
-                .and_then(Path::parent)
-                .unwrap_or(Path::new("."));
-            p.navigate.world = base.join(&p.navigate.world);
+        if let Some(h) = p.heldout.as_mut() {
+            rebase(&mut h.world);
         }
+        rebase(&mut p.navigate.world);
         Ok(p)
     }
 }

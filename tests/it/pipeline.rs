@@ -225,9 +225,11 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         "name = \"abl\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 10\nduration_s = 7.0\nseed = 5\nsessions = 2\n\
          [train]\nepochs = 3\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[quick]\nepochs = 1\nsteps_per_epoch = 1\n\
          [[ablation]]\nname = \"No Mask\"\nmask = \"none\"\n[[ablation]]\nname = \"2D-only\"\nkpconv = false\n\
-         [behaviours]\nscenarios = [\"bounce\", \"flow\"]\nsessions = 2\nduration_s = 6.0\nactors = 8\nseed = 9\n",
+         [behaviours]\nscenarios = [\"bounce\", \"flow\"]\nsessions = 2\nduration_s = 6.0\nactors = 8\nseed = 9\n\
+         [heldout]\nworld = {:?}\nsessions = 1\nduration_s = 6.0\nactors = 8\nseed = 21\n",
         dir.path().join("logs"),
-        world
+        world,
+        util::repo().join("pipelines/worlds/hall.toml")
     );
     std::fs::write(&pipeline, text).expect("write pipeline");
     let p = pipeline.to_str().expect("utf8 path");
@@ -315,6 +317,65 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         stage(&again, "behaviour_report")["rows"],
         behaviours["rows"]
     );
+
+    // The held-out world: its own sessions in its own warehouse, every model scored there.
+    let held = stage(&first, "heldout_report");
+    let names: Vec<&str> = held["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .filter_map(|r| r["name"].as_str())
+        .collect();
+    assert_eq!(names, ["base [train]", "No Mask", "2D-only"]);
+    let md = std::fs::read_to_string(held["markdown"].as_str().expect("path")).expect("md");
+    assert!(
+        md.contains("# Held-out world: hall") && md.contains("| baseline: static |"),
+        "{md}"
+    );
+    let trained_on: Vec<String> = sogm(&wh, &["sessions"])
+        .as_array()
+        .expect("sessions")
+        .iter()
+        .filter_map(|s| s["session_id"].as_str().map(String::from))
+        .collect();
+    let held_sessions = sogm(&wh.join("heldout/hall"), &["sessions"]);
+    let held_sessions: Vec<&str> = held_sessions
+        .as_array()
+        .expect("sessions")
+        .iter()
+        .filter_map(|s| s["session_id"].as_str())
+        .collect();
+    assert_eq!(held_sessions.len(), 1);
+    assert!(
+        held_sessions
+            .iter()
+            .all(|s| !trained_on.iter().any(|t| t == s)),
+        "{held_sessions:?} vs {trained_on:?}"
+    );
+    let held_stages = |run: &Value| -> Vec<(String, String)> {
+        stage(run, "heldout")["stages"]
+            .as_array()
+            .expect("stages")
+            .iter()
+            .filter_map(|s| {
+                Some((
+                    s["stage"].as_str()?.to_string(),
+                    s["status"].as_str()?.to_string(),
+                ))
+            })
+            .filter(|(_, st)| st != "written")
+            .collect()
+    };
+    let ran: Vec<String> = held_stages(&first).into_iter().map(|(s, _)| s).collect();
+    assert_eq!(
+        ran,
+        [
+            "simulate", "ingest", "annotate", "cache", "eval", "eval", "eval"
+        ],
+        "data stages once, one eval per model, no training"
+    );
+    assert!(held_stages(&again).iter().all(|(_, st)| st == "skipped"));
+    assert_eq!(stage(&again, "heldout_report")["rows"], held["rows"]);
 }
 
 /// The stage entry of `name` in a run's JSON (the last one, for stages that run twice).
