@@ -192,7 +192,7 @@ impl<'a> Writes<'a> {
 
     /// A folder name under `data/<session>/` no earlier attempt used.
     fn attempt(&self, t: Table, session: &str) -> String {
-        let base = self.wh.table_dir(t).join("data").join(session);
+        let taken = self.wh.attempts(t, session).unwrap_or_default();
         let mut k = 0;
         loop {
             let a = if k == 0 {
@@ -200,7 +200,7 @@ impl<'a> Writes<'a> {
             } else {
                 format!("r{}.{k}", self.run)
             };
-            if !base.join(&a).exists() {
+            if !taken.contains(&a) {
                 return a;
             }
             k += 1;

@@ -28,7 +28,8 @@ pub struct Cli {
     /// Print one JSON object with the result on stdout.
     #[arg(long, global = true)]
     json: bool,
-    /// Warehouse root folder.
+    /// Warehouse root folder, or s3://bucket/prefix for the per-session stage on an object store
+    /// (credentials and endpoint from the AWS_* environment variables).
     #[arg(long, global = true, default_value = "warehouse")]
     warehouse: PathBuf,
     #[command(subcommand)]
@@ -131,6 +132,25 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // Object-store warehouses hold the tables the per-session stage writes; the commands that
+    // keep models, reports, snapshots or the stage lock in folders beside them need a local one.
+    let remote_ok = matches!(
+        cli.command,
+        Command::Simulate(_)
+            | Command::Ingest(_)
+            | Command::Inspect(_)
+            | Command::Sessions
+            | Command::Runs(_)
+            | Command::Run(_)
+            | Command::Bench(_)
+    );
+    if !remote_ok && crate::warehouse::Warehouse::names_object_store(&cli.warehouse) {
+        eprintln!(
+            "error: --warehouse {} is an object store; this command needs a local warehouse folder (on an object store: ingest, sessions, runs, and `run --shard I/N`)",
+            cli.warehouse.display()
+        );
+        return ExitCode::from(2);
+    }
     let ctx = Ctx {
         json: cli.json,
         warehouse: cli.warehouse,

@@ -180,6 +180,12 @@ fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load(&a.pipeline)?;
+    if a.shard.is_none() && crate::warehouse::Warehouse::names_object_store(&ctx.warehouse) {
+        anyhow::bail!(
+            "--warehouse {} is an object store: there `sogm run` runs only the per-session stage (--shard I/N); annotate, cache, train and eval run on a local warehouse",
+            ctx.warehouse.display()
+        );
+    }
     let mut done = execute(&p, &a, &ctx.warehouse)?;
     // The behaviour comparison: one sub-pipeline per crowd behaviour, each in its own
     // warehouse under <warehouse>/behaviours/<behaviour>/ (its own sessions, map and model).

@@ -608,19 +608,12 @@ pub fn ingest_one(
         })?
         .len();
     remove_orphans(wh, session)?;
-    let session_dir = wh.table_dir(Table::LidarPoints).join("data").join(session);
-    let attempt = format!(
-        "a{}",
-        std::fs::read_dir(&session_dir)
-            .map(|r| r.count())
-            .unwrap_or(0)
-    );
+    let attempt = format!("a{}", wh.attempts(Table::LidarPoints, session)?.len());
     let mut b = SessionBuilder::new(wh, session, attempt.clone());
     let end = format.reader().read(path, total, &mut b);
     let discard = |wh: &Warehouse| {
         for t in Table::INGEST {
-            let _ =
-                std::fs::remove_dir_all(wh.table_dir(t).join("data").join(session).join(&attempt));
+            wh.discard(t, &format!("data/{session}/{attempt}"));
         }
     };
     if end.fatal {
@@ -722,7 +715,7 @@ pub fn ingest_one(
     // Files of lidar topics that were not chosen are never committed.
     for s in b.lidar.values() {
         for f in &s.staged {
-            let _ = std::fs::remove_file(wh.table_dir(Table::LidarPoints).join(&f.rel_path));
+            wh.discard(Table::LidarPoints, &f.rel_path);
         }
     }
     if let Some(e) = b.write_error.take() {

@@ -400,11 +400,7 @@ pub fn build_cache(
             continue;
         }
         let batches = frames_2d_batches(&built, run);
-        let dir = wh.table_dir(Table::Frames2d).join("data").join(s);
-        let attempt = format!(
-            "c{}",
-            std::fs::read_dir(&dir).map(|r| r.count()).unwrap_or(0)
-        );
+        let attempt = format!("c{}", wh.attempts(Table::Frames2d, s)?.len());
         adds.push(wh.stage(Table::Frames2d, s, &attempt, 0, &mut batches.into_iter())?);
         removes.extend(wh.session_files(Table::Frames2d, s, None)?);
         rep.sessions_rewritten += 1;
@@ -417,11 +413,7 @@ pub fn build_cache(
             .files(t, None)?
             .iter()
             .filter(|p| sessions.iter().any(|s| p.contains(s.as_str())))
-            .map(|p| {
-                std::fs::metadata(wh.table_dir(t).join(p))
-                    .map(|m| m.len())
-                    .unwrap_or(0)
-            })
+            .map(|p| wh.file_size(t, p))
             .sum())
     };
     rep.cache_bytes = size(Table::Frames2d)?;

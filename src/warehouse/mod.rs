@@ -11,6 +11,7 @@
 //! against them.
 
 pub mod query;
+mod store;
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
@@ -20,6 +21,7 @@ use deltalake::kernel::{Action, Add, Remove, StructType};
 use deltalake::operations::create::CreateBuilder;
 use deltalake::protocol::{DeltaOperation, SaveMode};
 use deltalake::{DeltaTable, TableProperty};
+use object_store::ObjectStoreExt;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
@@ -62,6 +64,17 @@ pub enum WarehouseError {
         "table {table} is pinned at version {version} (a dataset snapshot): it is read-only here"
     )]
     Pinned { table: String, version: u64 },
+    #[error("warehouse {location}: {msg}")]
+    Location { location: String, msg: String },
+    #[error(
+        "warehouse {location} is on an object store, where {what} is not supported; run it on a local warehouse (copy the tables with `aws s3 sync`), or use the object store for the per-session stage (`sogm ingest --shard I/N`, `sogm run --shard I/N`)"
+    )]
+    LocalOnly { location: String, what: String },
+    #[error("object store {path}")]
+    Store {
+        path: String,
+        source: object_store::Error,
+    },
     #[error("io on {path}")]
     Io {
         path: String,
@@ -300,7 +313,10 @@ pub struct StageLock {
 }
 
 pub struct Warehouse {
+    /// The folder, or for an object-store warehouse its URL as given.
     root: PathBuf,
+    /// Set when the warehouse is on an object store (`store`).
+    remote: Option<store::Remote>,
     rt: tokio::runtime::Runtime,
     /// Tables read at a fixed version (a dataset snapshot) instead of their latest; they
     /// refuse writes.
@@ -326,26 +342,80 @@ fn writer_props(table: Table) -> WriterProperties {
     b.build()
 }
 
+/// Writes `batches` (checked against the table's declared file schema) as one Parquet file into
+/// `w`, one row group per batch; the writer back and the rows written.
+fn write_parquet<W: std::io::Write + Send>(
+    w: W,
+    table: Table,
+    batches: &mut dyn Iterator<Item = RecordBatch>,
+    werr: &dyn Fn(String) -> WarehouseError,
+) -> Result<(W, i64)> {
+    let schema = table.file_schema();
+    let mut w = ArrowWriter::try_new(w, schema.clone(), Some(writer_props(table)))
+        .map_err(|e| werr(e.to_string()))?;
+    let mut rows = 0i64;
+    for b in batches {
+        if b.schema().fields() != schema.fields() {
+            return Err(WarehouseError::SchemaMismatch {
+                table: table.name().into(),
+                expected: format!("{:?}", schema.fields()),
+                found: format!("{:?}", b.schema().fields()),
+            });
+        }
+        w.write(&b).map_err(|e| werr(e.to_string()))?;
+        w.flush().map_err(|e| werr(e.to_string()))?;
+        rows += b.num_rows() as i64;
+    }
+    let inner = w.into_inner().map_err(|e| werr(e.to_string()))?;
+    Ok((inner, rows))
+}
+
+fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
+    r: R,
+    rerr: &dyn Fn(String) -> WarehouseError,
+) -> Result<Vec<RecordBatch>> {
+    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
+        .map_err(|e| rerr(e.to_string()))?
+        .with_batch_size(64 * 1024)
+        .build()
+        .map_err(|e| rerr(e.to_string()))?
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| rerr(e.to_string()))
+}
+
+fn runtime(root: &Path) -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| WarehouseError::Io {
+            path: root.display().to_string(),
+            source: e,
+        })
+}
+
 impl Warehouse {
+    /// Opens (creating its tables when missing) the warehouse in the folder `root`, or on the
+    /// object store `root` names (`s3://bucket/prefix`).
     pub fn open(root: &Path) -> Result<Warehouse> {
-        std::fs::create_dir_all(root).map_err(|e| WarehouseError::Io {
-            path: root.display().to_string(),
-            source: e,
-        })?;
-        let root = root.canonicalize().map_err(|e| WarehouseError::Io {
-            path: root.display().to_string(),
-            source: e,
-        })?;
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()
-            .map_err(|e| WarehouseError::Io {
-                path: root.display().to_string(),
-                source: e,
-            })?;
+        let (root, remote) = match store::remote_url(root)? {
+            Some(url) => (root.to_path_buf(), Some(store::Remote::open(url)?)),
+            None => {
+                std::fs::create_dir_all(root).map_err(|e| WarehouseError::Io {
+                    path: root.display().to_string(),
+                    source: e,
+                })?;
+                let root = root.canonicalize().map_err(|e| WarehouseError::Io {
+                    path: root.display().to_string(),
+                    source: e,
+                })?;
+                (root, None)
+            }
+        };
+        let rt = runtime(&root)?;
         let wh = Warehouse {
             root,
+            remote,
             rt,
             pins: BTreeMap::new(),
         };
@@ -354,6 +424,28 @@ impl Warehouse {
             wh.table(t)?;
         }
         Ok(wh)
+    }
+
+    /// Whether `root` names an object store (a URL) rather than a folder.
+    pub fn names_object_store(root: &Path) -> bool {
+        !matches!(store::remote_url(root), Ok(None))
+    }
+
+    /// Whether the warehouse is on an object store.
+    pub fn is_remote(&self) -> bool {
+        self.remote.is_some()
+    }
+
+    /// Fails, naming `what`, on an object-store warehouse: for the work that needs local
+    /// folders beside the tables (the stage lock, models, reports, snapshots).
+    pub fn require_local(&self, what: &str) -> Result<()> {
+        match &self.remote {
+            Some(r) => Err(WarehouseError::LocalOnly {
+                location: r.url.to_string(),
+                what: what.to_string(),
+            }),
+            None => Ok(()),
+        }
     }
 
     /// The same warehouse with `pins` read at those versions: every read (`files`, `read`,
@@ -378,6 +470,7 @@ impl Warehouse {
     /// this says which and waits.
     pub fn lock_stages(&self, who: &str) -> Result<StageLock> {
         use std::io::{Read, Seek, Write};
+        self.require_local("a whole-warehouse stage (it takes the stage lock)")?;
         let path = self.root.join(".sogm.lock");
         let io = |e: std::io::Error| WarehouseError::Io {
             path: path.display().to_string(),
@@ -435,26 +528,127 @@ impl Warehouse {
     }
 
     fn exists(&self, table: Table) -> bool {
-        self.table_dir(table).join("_delta_log").is_dir()
+        match &self.remote {
+            None => self.table_dir(table).join("_delta_log").is_dir(),
+            Some(r) => {
+                let log = r.path(table.name(), "_delta_log");
+                self.rt.block_on(async {
+                    use futures::StreamExt;
+                    matches!(r.store.list(Some(&log)).next().await, Some(Ok(_)))
+                })
+            }
+        }
+    }
+
+    /// Where deltalake finds a table: its folder or its URL.
+    fn table_url(&self, table: Table) -> Result<url::Url> {
+        match &self.remote {
+            Some(r) => Ok(r.table_url(table.name())),
+            None => url::Url::from_directory_path(self.table_dir(table))
+                .map_err(|_| WarehouseError::NoTable(table.name().to_string())),
+        }
+    }
+
+    /// Where a file of a table is, for messages.
+    fn file_location(&self, table: Table, rel: &str) -> String {
+        match &self.remote {
+            Some(r) => format!("{}{rel}", r.table_url(table.name())),
+            None => self.table_dir(table).join(rel).display().to_string(),
+        }
+    }
+
+    /// The attempt folders (`data/<session>/<attempt>/`) a table holds for a session, committed
+    /// or not.
+    pub fn attempts(&self, table: Table, session: &str) -> Result<Vec<String>> {
+        let rel = format!("data/{session}");
+        match &self.remote {
+            None => Ok(std::fs::read_dir(self.table_dir(table).join(&rel))
+                .map(|r| {
+                    r.filter_map(|e| e.ok())
+                        .map(|e| e.file_name().to_string_lossy().into_owned())
+                        .collect()
+                })
+                .unwrap_or_default()),
+            Some(r) => {
+                let p = r.path(table.name(), &rel);
+                let l = self
+                    .rt
+                    .block_on(r.store.list_with_delimiter(Some(&p)))
+                    .map_err(|e| WarehouseError::Store {
+                        path: self.file_location(table, &rel),
+                        source: e,
+                    })?;
+                Ok(l.common_prefixes
+                    .iter()
+                    .filter_map(|p| p.filename().map(String::from))
+                    .collect())
+            }
+        }
+    }
+
+    /// Deletes staged files that will never be committed: the file or the whole folder at
+    /// `rel` under a table. Best effort: what is left is unreferenced and harmless.
+    pub fn discard(&self, table: Table, rel: &str) {
+        match &self.remote {
+            None => {
+                let p = self.table_dir(table).join(rel);
+                let _ = std::fs::remove_file(&p).or_else(|_| std::fs::remove_dir_all(&p));
+            }
+            Some(r) => {
+                let p = r.path(table.name(), rel);
+                self.rt.block_on(async {
+                    use futures::StreamExt;
+                    let _ = r.store.delete(&p).await;
+                    let under: Vec<_> = r
+                        .store
+                        .list(Some(&p))
+                        .filter_map(|m| async move { m.ok().map(|m| m.location) })
+                        .collect()
+                        .await;
+                    for f in under {
+                        let _ = r.store.delete(&f).await;
+                    }
+                });
+            }
+        }
+    }
+
+    /// Size in bytes of a table's file (0 when it cannot be read).
+    pub fn file_size(&self, table: Table, rel: &str) -> u64 {
+        match &self.remote {
+            None => std::fs::metadata(self.table_dir(table).join(rel))
+                .map(|m| m.len())
+                .unwrap_or(0),
+            Some(r) => self
+                .rt
+                .block_on(r.store.head(&r.path(table.name(), rel)))
+                .map(|m| m.size)
+                .unwrap_or(0),
+        }
     }
 
     /// Opens the table, creating it when missing.
     fn table(&self, table: Table) -> Result<DeltaTable> {
         let dir = self.table_dir(table);
-        std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io {
-            path: dir.display().to_string(),
-            source: e,
-        })?;
+        if self.remote.is_none() {
+            std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io {
+                path: dir.display().to_string(),
+                source: e,
+            })?;
+        }
+        let loc = match &self.remote {
+            Some(r) => r.table_url(table.name()).to_string(),
+            None => dir.display().to_string(),
+        };
         let schema: StructType = table
             .schema()
             .as_ref()
             .try_into_kernel()
             .map_err(|e: arrow::error::ArrowError| Self::delta_err(table)(e.into()))?;
         let create = || {
-            let loc = dir.display().to_string();
             self.rt.block_on(async {
                 CreateBuilder::new()
-                    .with_location(loc)
+                    .with_location(loc.clone())
                     .with_columns(schema.fields().cloned())
                     .with_partition_columns(table.partition_columns())
                     .with_configuration_property(
@@ -477,8 +671,7 @@ impl Warehouse {
             return Err(WarehouseError::NoTable(table.name().to_string()));
         }
         let version = version.or_else(|| self.pins.get(&table).copied());
-        let url = url::Url::from_directory_path(self.table_dir(table))
-            .map_err(|_| WarehouseError::NoTable(table.name().to_string()))?;
+        let url = self.table_url(table)?;
         self.rt
             .block_on(async {
                 match version {
@@ -498,41 +691,44 @@ impl Warehouse {
         part: usize,
         batches: &mut dyn Iterator<Item = RecordBatch>,
     ) -> Result<Staged> {
-        let schema = table.file_schema();
         let rel = format!("data/{session}/{attempt}/part-{part:05}.parquet");
-        let path = self.table_dir(table).join(&rel);
         let werr = |msg: String| WarehouseError::Write {
-            path: path.display().to_string(),
+            path: self.file_location(table, &rel),
             msg,
         };
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| werr(e.to_string()))?;
-        }
-        let file = std::fs::File::create(&path).map_err(|e| werr(e.to_string()))?;
-        let mut w = ArrowWriter::try_new(
-            std::io::BufWriter::new(file),
-            schema.clone(),
-            Some(writer_props(table)),
-        )
-        .map_err(|e| werr(e.to_string()))?;
-        let mut rows = 0i64;
-        for b in batches {
-            if b.schema().fields() != schema.fields() {
-                let _ = std::fs::remove_file(&path);
-                return Err(WarehouseError::SchemaMismatch {
-                    table: table.name().into(),
-                    expected: format!("{:?}", schema.fields()),
-                    found: format!("{:?}", b.schema().fields()),
-                });
+        let (rows, size) = match &self.remote {
+            None => {
+                let path = self.table_dir(table).join(&rel);
+                if let Some(parent) = path.parent() {
+                    std::fs::create_dir_all(parent).map_err(|e| werr(e.to_string()))?;
+                }
+                let file = std::fs::File::create(&path).map_err(|e| werr(e.to_string()))?;
+                let written = write_parquet(std::io::BufWriter::new(file), table, batches, &werr);
+                let rows = match written.and_then(|(bw, rows)| {
+                    bw.into_inner().map_err(|e| werr(e.to_string()))?;
+                    Ok(rows)
+                }) {
+                    Ok(rows) => rows,
+                    Err(e) => {
+                        let _ = std::fs::remove_file(&path);
+                        return Err(e);
+                    }
+                };
+                let size = std::fs::metadata(&path)
+                    .map_err(|e| werr(e.to_string()))?
+                    .len() as i64;
+                (rows, size)
             }
-            w.write(&b).map_err(|e| werr(e.to_string()))?;
-            w.flush().map_err(|e| werr(e.to_string()))?;
-            rows += b.num_rows() as i64;
-        }
-        w.close().map_err(|e| werr(e.to_string()))?;
-        let size = std::fs::metadata(&path)
-            .map_err(|e| werr(e.to_string()))?
-            .len() as i64;
+            Some(r) => {
+                // One put per file: parts are a session's points of one topic, tens of MB.
+                let (buf, rows) = write_parquet(Vec::new(), table, batches, &werr)?;
+                let size = buf.len() as i64;
+                self.rt
+                    .block_on(r.store.put(&r.path(table.name(), &rel), buf.into()))
+                    .map_err(|e| werr(e.to_string()))?;
+                (rows, size)
+            }
+        };
         let partition = table
             .partition_columns()
             .into_iter()
@@ -665,20 +861,26 @@ impl Warehouse {
     }
 
     pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
-        let path = self.table_dir(table).join(rel);
         let rerr = |msg: String| WarehouseError::Read {
-            path: path.display().to_string(),
+            path: self.file_location(table, rel),
             msg,
         };
-        let file = std::fs::File::open(&path).map_err(|e| rerr(e.to_string()))?;
-        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| rerr(e.to_string()))?
-            .with_batch_size(64 * 1024)
-            .build()
-            .map_err(|e| rerr(e.to_string()))?;
-        let batches = reader
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| rerr(e.to_string()))?;
+        let batches = match &self.remote {
+            None => {
+                let file = std::fs::File::open(self.table_dir(table).join(rel))
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(file, &rerr)?
+            }
+            Some(r) => {
+                let bytes = self
+                    .rt
+                    .block_on(async {
+                        r.store.get(&r.path(table.name(), rel)).await?.bytes().await
+                    })
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(bytes, &rerr)?
+            }
+        };
         if table.partition_columns().is_empty() {
             return Ok(batches);
         }

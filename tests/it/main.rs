@@ -6,5 +6,6 @@ mod pipeline;
 mod risk;
 mod sim;
 mod sogm;
+mod store;
 mod train;
 mod util;

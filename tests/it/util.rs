@@ -32,14 +32,7 @@ pub fn write_session(cfg: &SimConfig, dir: &Path) -> (sim::Session, PathBuf) {
 /// Runs the `sogm` binary with `--json` from the repository root: exit code, the JSON on
 /// stdout (Null when there is none) and stderr.
 pub fn sogm_status(wh: &Path, args: &[&str]) -> (i32, serde_json::Value, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_sogm"))
-        .current_dir(repo())
-        .arg("--json")
-        .arg("--warehouse")
-        .arg(wh)
-        .args(args)
-        .output()
-        .expect("run sogm");
+    let out = sogm_command(wh, args).output().expect("run sogm");
     (
         out.status.code().unwrap_or(-1),
         serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null),
@@ -49,16 +42,22 @@ pub fn sogm_status(wh: &Path, args: &[&str]) -> (i32, serde_json::Value, String)
 
 /// Starts the `sogm` binary with `--json` in the background, stdout and stderr captured.
 pub fn spawn_sogm(wh: &Path, args: &[&str]) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_sogm"))
-        .current_dir(repo())
-        .arg("--json")
-        .arg("--warehouse")
-        .arg(wh)
-        .args(args)
+    sogm_command(wh, args)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("spawn sogm")
+}
+
+/// The `sogm` command line with `--json` and `--warehouse wh`, run from the repository root.
+pub fn sogm_command(wh: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sogm"));
+    c.current_dir(repo())
+        .arg("--json")
+        .arg("--warehouse")
+        .arg(wh)
+        .args(args);
+    c
 }
 
 /// `sogm_status` for a command that must succeed: its JSON.
@@ -70,9 +69,15 @@ pub fn sogm(wh: &Path, args: &[&str]) -> serde_json::Value {
 
 /// Runs a script of tests/python and parses its JSON output.
 pub fn python(script: &str, args: &[&str]) -> serde_json::Value {
+    python_env(script, args, &[])
+}
+
+/// `python` with extra environment variables.
+pub fn python_env(script: &str, args: &[&str], env: &[(&str, String)]) -> serde_json::Value {
     let out = Command::new("python3")
         .arg(repo().join("tests/python").join(script))
         .args(args)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
         .output()
         .expect("python3 must be installed (.ci/run installs tests/python/requirements.txt)");
     assert!(

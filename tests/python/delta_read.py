@@ -1,8 +1,11 @@
 """Reads a sogm Delta table with engines that never saw sogm: the `deltalake` package (Delta log
-and time travel) feeding DuckDB. Prints {"version", "rows", "frames", "sessions"}.
+and time travel) feeding DuckDB. Prints {"version", "rows", "frames", "sessions", "digest"}: the
+digest is SHA-256 over every row in sorted order, so two tables with the same rows agree on it.
+TABLE may be a folder or an s3:// URL (credentials and endpoint from the AWS_* environment).
 
-Usage: delta_read.py TABLE_DIR [VERSION]
+Usage: delta_read.py TABLE [VERSION]
 """
+import hashlib
 import json
 import sys
 
@@ -18,4 +21,7 @@ con.register("t", arrow_table)
 names = arrow_table.column_names
 frames = con.execute("SELECT count(DISTINCT (session_id, frame)) FROM t").fetchone()[0] if "frame" in names else None
 rows, sessions = con.execute("SELECT count(*), count(DISTINCT session_id) FROM t").fetchone()
-print(json.dumps({"version": dt.version(), "rows": rows, "frames": frames, "sessions": sessions}))
+digest = hashlib.sha256()
+for row in con.execute("SELECT * FROM t ORDER BY ALL").fetchall():
+    digest.update(repr(row).encode())
+print(json.dumps({"version": dt.version(), "rows": rows, "frames": frames, "sessions": sessions, "digest": digest.hexdigest()}))

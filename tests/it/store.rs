@@ -1,0 +1,198 @@
+//! Warehouses on an object store: sharded ingest into an `s3://` warehouse on a local
+//! S3-compatible server (moto, from PyPI, started here on 127.0.0.1), read back by the Python
+//! `deltalake` package, against the same logs ingested by one process into a local folder.
+
+use crate::util::{self, sogm};
+use serde_json::Value;
+use std::io::BufRead;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+/// A moto S3 server with one bucket, stopped when dropped.
+struct S3 {
+    child: Child,
+    endpoint: String,
+}
+
+impl S3 {
+    fn start(bucket: &str) -> S3 {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let mut child = Command::new("python3")
+            .arg(util::repo().join("tests/python/s3_server.py"))
+            .arg(port.to_string())
+            .arg(bucket)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("python3 must be installed (.ci/run installs tests/python/requirements.txt)");
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("stdout");
+        std::io::BufReader::new(stdout)
+            .read_line(&mut line)
+            .expect("s3_server.py output");
+        let v: Value = serde_json::from_str(&line).unwrap_or_else(|_| {
+            panic!("s3_server.py did not start (moto[server] installed?): {line:?}")
+        });
+        S3 {
+            child,
+            endpoint: v["endpoint"].as_str().expect("endpoint").to_string(),
+        }
+    }
+
+    /// What sogm and deltalake read to reach the server.
+    fn env(&self) -> Vec<(&'static str, String)> {
+        vec![
+            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+            ("AWS_ALLOW_HTTP", "true".into()),
+            ("AWS_ACCESS_KEY_ID", "test".into()),
+            ("AWS_SECRET_ACCESS_KEY", "test".into()),
+            ("AWS_REGION", "us-east-1".into()),
+        ]
+    }
+
+    fn sogm(&self, wh: &str, args: &[&str]) -> Command {
+        let mut c = util::sogm_command(Path::new(wh), args);
+        c.envs(self.env());
+        c
+    }
+}
+
+impl Drop for S3 {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn json_of(out: &std::process::Output, what: &str) -> Value {
+    assert!(
+        out.status.success(),
+        "{what}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+#[test]
+fn sharded_ingest_into_an_s3_warehouse_writes_the_tables_one_local_process_writes() {
+    let s3 = S3::start("sogm-test");
+    let dir = tempfile::tempdir().expect("tmp");
+    let inbox = dir.path().join("inbox");
+    std::fs::create_dir_all(&inbox).expect("inbox");
+    for s in 71..75 {
+        util::write_session(&util::short_config(s, 3.0), &inbox);
+    }
+    let pipeline = dir.path().join("s.toml");
+    std::fs::write(&pipeline, "name = \"fleet\"\n").expect("write pipeline");
+    let (p, i) = (
+        pipeline.to_str().expect("utf8"),
+        inbox.to_str().expect("utf8"),
+    );
+    let one = dir.path().join("one");
+    sogm(&one, &["ingest", i]);
+
+    // Two workers, side by side, each committing its share into the bucket.
+    let wh = "s3://sogm-test/fleet";
+    let children: Vec<Child> = ["0/2", "1/2"]
+        .iter()
+        .map(|sh| {
+            s3.sogm(wh, &["run", p, "--inbox", i, "--shard", sh])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .expect("spawn sogm")
+        })
+        .collect();
+    let mut ingested = 0;
+    for c in children {
+        let v = json_of(&c.wait_with_output().expect("shard"), "shard");
+        let ingest = &v["stages"][0];
+        assert_eq!(ingest["stage"], "ingest", "{v}");
+        ingested += ingest["result"]
+            .as_array()
+            .map_or(0, |r| r.iter().filter(|f| f["status"] == "clean").count());
+    }
+    assert_eq!(ingested, 4, "every log once between the shards");
+
+    // sogm lists the same sessions from the bucket as from the folder.
+    let fields = |v: &Value| -> Vec<Value> {
+        v.as_array()
+            .expect("sessions")
+            .iter()
+            .map(|s| {
+                serde_json::json!([
+                    s["session_id"],
+                    s["status"],
+                    s["lidar_frames"],
+                    s["lidar_points"],
+                    s["source_path"]
+                ])
+            })
+            .collect()
+    };
+    let remote = json_of(
+        &s3.sogm(wh, &["sessions"]).output().expect("sessions"),
+        "sessions",
+    );
+    assert_eq!(fields(&remote), fields(&sogm(&one, &["sessions"])));
+    assert_eq!(fields(&remote).len(), 4);
+
+    // An engine that never saw sogm reads the same rows from the bucket as from the folder.
+    for t in [
+        "lidar_points",
+        "lidar_frames",
+        "odometry",
+        "transforms",
+        "topics",
+    ] {
+        let there = util::python_env("delta_read.py", &[&format!("{wh}/{t}")], &s3.env());
+        let here = util::python("delta_read.py", &[one.join(t).to_str().expect("utf8")]);
+        for k in ["rows", "frames", "sessions", "digest"] {
+            assert_eq!(there[k], here[k], "{t}.{k}");
+        }
+        assert_eq!(there["sessions"], 4, "{t}");
+    }
+
+    // A worker run again finds its logs stored and adds nothing.
+    let again = json_of(
+        &s3.sogm(wh, &["ingest", i, "--shard", "0/2"])
+            .output()
+            .expect("ingest"),
+        "again",
+    );
+    let statuses: Vec<&str> = again["inputs"]
+        .as_array()
+        .map(|f| f.iter().filter_map(|f| f["status"].as_str()).collect())
+        .unwrap_or_default();
+    assert!(
+        !statuses.is_empty() && statuses.iter().all(|s| *s == "skipped"),
+        "{again}"
+    );
+
+    // Copied down (as `aws s3 sync` would), the bucket's warehouse is a local one that the
+    // whole-warehouse stages and queries take as it is.
+    let copy = dir.path().join("copy");
+    let got = util::python_env(
+        "s3_download.py",
+        &["sogm-test", "fleet", copy.to_str().expect("utf8")],
+        &s3.env(),
+    );
+    assert!(got["objects"].as_u64().unwrap_or(0) > 20, "{got}");
+    let q = "SELECT session_id, count(*) AS n, sum(ring) AS r FROM lidar_points GROUP BY session_id ORDER BY session_id";
+    assert_eq!(sogm(&copy, &["query", q]), sogm(&one, &["query", q]));
+
+    // What keeps folders beside the tables is refused with the reason.
+    let out = s3.sogm(wh, &["annotate"]).output().expect("annotate");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("local warehouse"));
+    let out = s3
+        .sogm(wh, &["run", p, "--inbox", i])
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+}
