@@ -309,7 +309,7 @@ fn prepare(
     let ingest_in = BTreeMap::from([("logs".to_string(), st.logs_digest()?)]);
     let done = st.stage("ingest", json!({ "lidar_topic": null }), ingest_in, |rec| {
         let pb = super::bar(files.len() as u64, "ingest");
-        let reports = ingest::ingest(&wh, &files, &IngestOptions::default(), &|| pb.inc(1));
+        let reports = ingest::ingest(wh, &files, &IngestOptions::default(), &|| pb.inc(1));
         pb.finish_and_clear();
         for r in &reports {
             eprintln!(
@@ -325,7 +325,7 @@ fn prepare(
                 ));
             }
         }
-        rec.outputs = lineage::versions(&wh, &Table::INGEST)?;
+        rec.outputs = lineage::versions(wh, &Table::INGEST)?;
         Ok(reports)
     })?;
     let mut arrivals = super::nightly::Arrivals::default();
@@ -349,14 +349,14 @@ fn prepare(
     let done = st.stage(
         "annotate",
         params,
-        lineage::versions(&wh, &Table::INGEST)?,
+        lineage::versions(wh, &Table::INGEST)?,
         |rec| {
             let ann =
-                crate::annotate::annotate(&wh, &p.slam, &p.annotate, &super::annotate::progress())?;
+                crate::annotate::annotate(wh, &p.slam, &p.annotate, &super::annotate::progress())?;
             super::annotate::print_report(&ann);
             rec.warnings
                 .extend(ann.failed.iter().map(|f| format!("{f:?}")));
-            rec.outputs = lineage::versions(&wh, &ANNOTATE_OUT)?;
+            rec.outputs = lineage::versions(wh, &ANNOTATE_OUT)?;
             Ok(ann)
         },
     )?;
@@ -366,7 +366,7 @@ fn prepare(
     }
     let params = json!({ "slam": p.slam, "sogm": p.sogm });
     let cache_in = lineage::versions(
-        &wh,
+        wh,
         &[
             Table::LidarPoints,
             Table::Poses,
@@ -375,17 +375,17 @@ fn prepare(
         ],
     )?;
     st.stage("cache", params, cache_in, |rec| {
-        let cache = crate::sogm::build_cache(&wh, &p.slam, &p.sogm, &super::annotate::progress())?;
+        let cache = crate::sogm::build_cache(wh, &p.slam, &p.sogm, &super::annotate::progress())?;
         super::cache::print_report(&cache);
-        rec.outputs = lineage::versions(&wh, &[Table::Frames2d])?;
+        rec.outputs = lineage::versions(wh, &[Table::Frames2d])?;
         Ok(cache)
     })?;
     // The training data: the annotated sessions at these table versions.
-    let sessions = crate::annotate::annotated_sessions(&wh)?;
+    let sessions = crate::annotate::annotated_sessions(wh)?;
     // Every table a sample is built from, so that `sogm rerun` can read them all at these
     // versions.
     let data = lineage::versions(
-        &wh,
+        wh,
         &[
             Table::Frames2d,
             Table::Labels,
