@@ -147,30 +147,41 @@ impl<'a> PermIndex<'a> {
     }
 }
 
+/// The label of a day-map point from its ray counts alone, before the permanent and ground
+/// tests: dynamic when mostly seen through, movable when mostly hit, else uncertain.
+fn ray_label(seen: u32, passes: u32, cfg: &AnnotateConfig) -> i8 {
+    let p = pass_ratio(seen, passes, cfg.min_rays);
+    if p > cfg.dynamic_threshold {
+        DYNAMIC
+    } else if p >= 0.0 && 1.0 - p > cfg.movable_threshold {
+        MOVABLE
+    } else {
+        UNCERTAIN
+    }
+}
+
+/// Whether day-map point `i` is a permanent candidate: a point of the permanent map, or a new
+/// point within the margin of it.
+fn candidate(d: &DayMap, perm: &PermIndex, i: usize, margin: f32) -> bool {
+    if d.perm_id[i] >= 0 {
+        perm.ids.contains(&d.perm_id[i])
+    } else {
+        perm.grid.nearest(perm.pts, d.pts[i], margin).is_some()
+    }
+}
+
 /// Labels every day-map point against the current permanent map.
 pub(crate) fn label_map(d: &DayMap, perm: &PermIndex, cfg: &AnnotateConfig, seed: u64) -> Vec<i8> {
     let n = d.pts.len();
-    let mut lab = vec![UNCERTAIN; n];
-    for i in 0..n {
-        let p = pass_ratio(d.seen[i], d.passes[i], cfg.min_rays);
-        if p > cfg.dynamic_threshold {
-            lab[i] = DYNAMIC;
-        } else if p >= 0.0 && 1.0 - p > cfg.movable_threshold {
-            lab[i] = MOVABLE;
-        }
-    }
+    let mut lab: Vec<i8> = (0..n)
+        .map(|i| ray_label(d.seen[i], d.passes[i], cfg))
+        .collect();
     // Permanent: points of the permanent map and new points within the margin of it, minus any
     // within the margin of a point that is neither (reference double_still_reproj).
     let margin = cfg.still_margin_m;
     let cand: Vec<bool> = (0..n)
         .into_par_iter()
-        .map(|i| {
-            if d.perm_id[i] >= 0 {
-                perm.ids.contains(&d.perm_id[i])
-            } else {
-                perm.grid.nearest(perm.pts, d.pts[i], margin).is_some()
-            }
-        })
+        .map(|i| candidate(d, perm, i, margin))
         .collect();
     let non: Vec<[f32; 3]> = (0..n).filter(|&i| !cand[i]).map(|i| d.pts[i]).collect();
     let ngrid = Grid::build(margin, &non);
@@ -190,6 +201,69 @@ pub(crate) fn label_map(d: &DayMap, perm: &PermIndex, cfg: &AnnotateConfig, seed
         }
     }
     lab
+}
+
+/// The permanent-map points a refinement removed: their ids and positions.
+pub(crate) struct Removed {
+    pub ids: HashSet<i64>,
+    pub pts: Vec<[f32; 3]>,
+}
+
+/// Brings `lab`, the labels `label_map` gave a day map against an earlier permanent map, up to
+/// date with `perm`, that map less the points `removed` (refinement only ever removes), and
+/// returns the day-map points whose label changed. Equal to `label_map` against `perm` but
+/// local: the ray and ground labels do not depend on the permanent map, and removing points
+/// only turns candidates into non-candidates, so only points labelled permanent within the
+/// margin of a removed point, or of a point that stopped being a candidate, can change, and they
+/// fall back to their ray label.
+pub(crate) fn relabel_after_removal(
+    d: &DayMap,
+    lab: &mut [i8],
+    perm: &PermIndex,
+    removed: &Removed,
+    cfg: &AnnotateConfig,
+) -> Vec<u32> {
+    if removed.pts.is_empty() && removed.ids.is_empty() {
+        return vec![];
+    }
+    let margin = cfg.still_margin_m;
+    let rgrid = Grid::build(margin, &removed.pts);
+    let near_removed = |i: usize| {
+        removed.ids.contains(&d.perm_id[i])
+            || rgrid.nearest(&removed.pts, d.pts[i], margin).is_some()
+    };
+    // Points that stopped being candidates are all near a removed point (their candidate test
+    // found one there before); points that never were cannot be near a point still labelled
+    // permanent, or it would not be.
+    let (near, lost): (Vec<bool>, Vec<bool>) = (0..d.pts.len())
+        .into_par_iter()
+        .map(|i| {
+            let near = near_removed(i);
+            (near, near && !candidate(d, perm, i, margin))
+        })
+        .unzip();
+    let non: Vec<[f32; 3]> = (0..d.pts.len())
+        .filter(|&i| lost[i])
+        .map(|i| d.pts[i])
+        .collect();
+    let ngrid = Grid::build(margin, &non);
+    let changed: Vec<u32> = (0..d.pts.len())
+        .into_par_iter()
+        .filter(|&i| {
+            lab[i] == PERMANENT
+                && ((near[i] && lost[i]) || ngrid.nearest(&non, d.pts[i], margin).is_some())
+        })
+        .map(|i| i as u32)
+        .collect();
+    let mut out = Vec::with_capacity(changed.len());
+    for i in changed {
+        let l = ray_label(d.seen[i as usize], d.passes[i as usize], cfg);
+        if l != lab[i as usize] {
+            lab[i as usize] = l;
+            out.push(i);
+        }
+    }
+    out
 }
 
 /// Index of the nearest day-map point of every world point (-1 when none within `rings` cells).
@@ -297,6 +371,69 @@ mod tests {
         // 3 and 4 are within 0.1 m of the permanent map but 3 is within 0.1 m of 4 and vice versa: both candidates.
         assert_eq!(l2[3], PERMANENT);
         assert_eq!(l2[4], PERMANENT);
+    }
+
+    #[test]
+    fn relabelling_after_a_removal_equals_labelling_afresh() {
+        use rand::Rng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let cfg = AnnotateConfig::default();
+        // A permanent map of 3000 points on a 3 x 3 m patch, a day map of those (with their ids)
+        // plus 3000 new points, some near the permanent ones.
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        let mut perm_id = Vec::new();
+        for k in 0..6000 {
+            let p = [
+                rng.random_range(0.0..3.0f32),
+                rng.random_range(0.0..3.0f32),
+                rng.random_range(0.2..1.5f32),
+            ];
+            pts.push(p);
+            perm_id.push(if k < 3000 { k as i64 } else { -1 });
+        }
+        let normals = vec![[1.0, 0.0, 0.0]; pts.len()];
+        let seen: Vec<u32> = (0..pts.len()).map(|_| rng.random_range(0..30)).collect();
+        let passes: Vec<u32> = seen.iter().map(|&s| rng.random_range(0..=s)).collect();
+        let d = DayMap {
+            pts: &pts,
+            normals: &normals,
+            perm_id: &perm_id,
+            seen: &seen,
+            passes: &passes,
+        };
+        let ids0: Vec<i64> = (0..3000).collect();
+        let before = label_map(&d, &PermIndex::new(&ids0, &pts[..3000], &cfg), &cfg, 3);
+        assert!(before.iter().filter(|l| **l == PERMANENT).count() > 1000);
+        // The refinement removes a patch of the permanent map and scattered points.
+        let keep: Vec<usize> = (0..3000)
+            .filter(|&k| !(pts[k][0] < 1.0 && pts[k][1] < 1.0) && k % 17 != 0)
+            .collect();
+        let ids1: Vec<i64> = keep.iter().map(|&k| k as i64).collect();
+        let pts1: Vec<[f32; 3]> = keep.iter().map(|&k| pts[k]).collect();
+        let removed = Removed {
+            ids: (0..3000i64).filter(|k| !ids1.contains(k)).collect(),
+            pts: (0..3000)
+                .filter(|k| !keep.contains(k))
+                .map(|k| pts[k])
+                .collect(),
+        };
+        let perm1 = PermIndex::new(&ids1, &pts1, &cfg);
+        let afresh = label_map(&d, &perm1, &cfg, 3);
+        let mut lab = before.clone();
+        let changed = relabel_after_removal(&d, &mut lab, &perm1, &removed, &cfg);
+        assert_eq!(lab, afresh);
+        let differ: Vec<u32> = (0..lab.len() as u32)
+            .filter(|&i| before[i as usize] != afresh[i as usize])
+            .collect();
+        assert!(!differ.is_empty());
+        assert_eq!(changed, differ);
+        // Nothing removed: nothing to do.
+        let mut same = afresh.clone();
+        let none = Removed {
+            ids: HashSet::new(),
+            pts: vec![],
+        };
+        assert!(relabel_after_removal(&d, &mut same, &perm1, &none, &cfg).is_empty());
     }
 
     #[test]

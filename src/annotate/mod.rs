@@ -261,6 +261,12 @@ pub fn annotate(
         None => Permanent::default(),
     };
     let perm_before = perm.id.len();
+    let perm_start: Vec<(i64, [f32; 3])> = perm
+        .id
+        .iter()
+        .copied()
+        .zip(perm.pts.iter().copied())
+        .collect();
     let mut perm_created = 0usize;
     let mut states: Vec<DayState> = Vec::new();
     let time = |k: &str, t: f64, rep: &mut AnnotateReport| {
@@ -408,12 +414,52 @@ pub fn annotate(
     let perm_index = labels::PermIndex::new(&perm.id, &perm.pts, cfg);
     let mut sessions: Vec<String> = done.clone();
     sessions.extend(rep.added.iter().cloned());
-    let mut writes = tables::Writes::new(wh, rep.run);
-    for s in &done {
-        let mut st = tables::read_day_state(wh, s)?;
-        let n = label_session(&mut st, &perm_index, cfg, &mut rep, progress);
-        if n > 0 {
-            writes.day(&st)?;
+    let writes = tables::Writes::new(wh, rep.run);
+    // Earlier sessions were labelled against the map as the last run left it; this run only
+    // removed points from it, so each is brought up to date locally and rewritten only if a
+    // label changed.
+    let removed = labels::Removed {
+        ids: perm_start
+            .iter()
+            .filter(|(id, _)| !perm_index.ids.contains(id))
+            .map(|(id, _)| *id)
+            .collect(),
+        pts: perm_start
+            .iter()
+            .filter(|(id, _)| !perm_index.ids.contains(id))
+            .map(|(_, p)| *p)
+            .collect(),
+    };
+    // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
+    let relabelled: Vec<Relabelled> = done
+        .par_iter()
+        .with_max_len(1)
+        .map(|s| {
+            progress(&format!("relabel {}", &s[..8.min(s.len())]), 0, 1);
+            let mut st = tables::read_day_map(wh, s)?;
+            let mut lab = st.map_labels.take().unwrap_or_default();
+            let d = DayMap {
+                pts: &st.pts,
+                normals: &st.normals,
+                perm_id: &st.perm_id,
+                seen: &st.seen,
+                passes: &st.passes,
+            };
+            let changed = labels::relabel_after_removal(&d, &mut lab, &perm_index, &removed, cfg);
+            st.map_labels = Some(lab);
+            let mut out = Relabelled::default();
+            if !changed.is_empty() {
+                tables::read_point_index(wh, &mut st)?;
+                out = relabel_points(&mut st, &changed);
+                writes.day(&st)?;
+            }
+            Ok(out)
+        })
+        .collect::<Result<_, AnnotateError>>()?;
+    for r in relabelled {
+        rep.frames_relabelled += r.frames;
+        for (k, v) in r.points {
+            *rep.points_changed.entry(k).or_default() += v;
         }
     }
     for st in &mut states {
@@ -501,6 +547,37 @@ fn refine(perm: &mut Permanent, st: &DayState, cfg: &AnnotateConfig) {
     perm.scores.truncate(k);
     perm.session.truncate(k);
     perm.max_ratio.truncate(k);
+}
+
+/// What relabelling one earlier session changed: frames, and points per new label.
+#[derive(Default)]
+struct Relabelled {
+    frames: u64,
+    points: BTreeMap<String, u64>,
+}
+
+/// Gives the lidar points of `st` whose day-map point is in `changed` that point's new label.
+fn relabel_points(st: &mut DayState, changed: &[u32]) -> Relabelled {
+    let mut out = Relabelled::default();
+    let (Some(lab), Some(point_labels)) = (&st.map_labels, st.point_labels.as_mut()) else {
+        return out;
+    };
+    let mut mark = vec![false; lab.len()];
+    for &j in changed {
+        mark[j as usize] = true;
+    }
+    let mut frames = std::collections::BTreeSet::new();
+    for (i, &j) in st.point_map.iter().enumerate() {
+        if j >= 0 && mark[j as usize] && point_labels[i] != lab[j as usize] {
+            point_labels[i] = lab[j as usize];
+            frames.insert(st.point_frame[i]);
+            *out.points
+                .entry(labels::NAMES[lab[j as usize] as usize].to_string())
+                .or_default() += 1;
+        }
+    }
+    out.frames = frames.len() as u64;
+    out
 }
 
 /// Labels a day map and its points; returns how many points changed (all, for a new session).

@@ -91,7 +91,8 @@ pub(crate) fn read_permanent(wh: &Warehouse, version: u64) -> Result<Permanent, 
     Ok(p)
 }
 
-pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, AnnotateError> {
+/// A session's stored day map (`map_points`), without its lidar points' index.
+pub(crate) fn read_day_map(wh: &Warehouse, session: &str) -> Result<DayState, AnnotateError> {
     let mut st = DayState {
         session: session.to_string(),
         pts: vec![],
@@ -134,9 +135,16 @@ pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, 
         }
     }
     st.map_labels = Some(labels);
+    Ok(st)
+}
+
+/// Adds to a day map read by `read_day_map` its lidar points' frames, labels and day-map points
+/// (`labels`).
+pub(crate) fn read_point_index(wh: &Warehouse, st: &mut DayState) -> Result<(), AnnotateError> {
+    let session = st.session.clone();
     let t = Table::Labels;
     let mut pl = Vec::new();
-    for b in wh.read_session(t, session, None)? {
+    for b in wh.read_session(t, &session, None)? {
         let (fr, lab, mp) = (
             column::<Int32Array>(t, &b, "frame")?,
             column::<Int8Array>(t, &b, "label")?,
@@ -156,13 +164,18 @@ pub(crate) fn read_day_state(wh: &Warehouse, session: &str) -> Result<DayState, 
         }
     }
     st.point_labels = Some(pl);
-    Ok(st)
+    Ok(())
 }
 
-/// Files staged by a run, committed together at the end.
+/// Files staged by a run, committed together at the end. Sessions stage side by side.
 pub(crate) struct Writes<'a> {
     wh: &'a Warehouse,
     run: i64,
+    staged: std::sync::Mutex<Staging>,
+}
+
+#[derive(Default)]
+struct Staging {
     adds: HashMap<Table, Vec<Staged>>,
     removes: HashMap<Table, Vec<String>>,
 }
@@ -185,8 +198,7 @@ impl<'a> Writes<'a> {
         Writes {
             wh,
             run,
-            adds: HashMap::new(),
-            removes: HashMap::new(),
+            staged: Default::default(),
         }
     }
 
@@ -208,7 +220,7 @@ impl<'a> Writes<'a> {
     }
 
     fn stage(
-        &mut self,
+        &self,
         t: Table,
         session: &str,
         batches: Vec<RecordBatch>,
@@ -218,13 +230,14 @@ impl<'a> Writes<'a> {
             .wh
             .stage(t, session, &attempt, 0, &mut batches.into_iter())?;
         let old = self.wh.session_files(t, session, None)?;
-        self.removes.entry(t).or_default().extend(old);
-        self.adds.entry(t).or_default().push(s);
+        let mut st = self.staged.lock().unwrap_or_else(|e| e.into_inner());
+        st.removes.entry(t).or_default().extend(old);
+        st.adds.entry(t).or_default().push(s);
         Ok(())
     }
 
     /// Stages a session's day map, labels and (new sessions) poses, replacing its old files.
-    pub fn day(&mut self, st: &DayState) -> Result<(), AnnotateError> {
+    pub fn day(&self, st: &DayState) -> Result<(), AnnotateError> {
         let n = st.pts.len();
         let lab = st.map_labels.clone().unwrap_or_else(|| vec![0; n]);
         let mut mb = Vec::new();
@@ -315,10 +328,15 @@ impl<'a> Writes<'a> {
     }
 
     /// Commits everything: data tables, then the permanent map, then the run row.
-    pub fn commit(mut self, perm: &Permanent, rep: &AnnotateReport) -> Result<(), AnnotateError> {
+    pub fn commit(self, perm: &Permanent, rep: &AnnotateReport) -> Result<(), AnnotateError> {
+        let mut staged =
+            std::mem::take(&mut *self.staged.lock().unwrap_or_else(|e| e.into_inner()));
         for t in [Table::Poses, Table::MapPoints, Table::Labels] {
-            let adds = self.adds.remove(&t).unwrap_or_default();
-            let removes = self.removes.remove(&t).unwrap_or_default();
+            // Sessions staged in any order; the log lists them in one.
+            let mut adds = staged.adds.remove(&t).unwrap_or_default();
+            adds.sort_by(|a, b| a.rel_path.cmp(&b.rel_path));
+            let mut removes = staged.removes.remove(&t).unwrap_or_default();
+            removes.sort();
             if !adds.is_empty() || !removes.is_empty() {
                 self.wh.commit(t, &adds, &removes)?;
             }

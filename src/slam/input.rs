@@ -70,6 +70,19 @@ impl SessionInput {
         cfg: &SlamConfig,
         initial_base: Isometry3<f64>,
     ) -> Result<SessionInput, SlamError> {
+        Self::load_frames(wh, session, cfg, initial_base, None)
+    }
+
+    /// `load` with the points of the frames `only` alone (every frame is listed, the others
+    /// empty): what rebuilding a few frames needs, without decoding the rest of the session.
+    /// Whether points carry usable sweep times is judged on the frames loaded.
+    pub fn load_frames(
+        wh: &Warehouse,
+        session: &str,
+        cfg: &SlamConfig,
+        initial_base: Isometry3<f64>,
+        only: Option<&std::collections::BTreeSet<i32>>,
+    ) -> Result<SessionInput, SlamError> {
         let mut warnings = Vec::new();
         let mut frames: Vec<LidarFrame> = Vec::new();
         let mut lidar_frame_id = String::new();
@@ -100,7 +113,11 @@ impl SessionInput {
         let order: Vec<i32> = frames.iter().map(|f| f.index).collect();
         let pos = |idx: i32| order.binary_search(&idx).ok();
         let mut any_time = false;
-        for b in wh.read_session(Table::LidarPoints, session, None)? {
+        let points = match only {
+            Some(f) => wh.read_session_frames(Table::LidarPoints, session, f)?,
+            None => wh.read_session(Table::LidarPoints, session, None)?,
+        };
+        for b in points {
             let t = Table::LidarPoints;
             let fr = column::<Int32Array>(t, &b, "frame")?;
             let (x, y, z) = (
@@ -110,6 +127,9 @@ impl SessionInput {
             );
             let tm = column::<Float32Array>(t, &b, "time_offset_s")?;
             for i in 0..b.num_rows() {
+                if only.is_some_and(|o| !o.contains(&fr.value(i))) {
+                    continue;
+                }
                 let Some(k) = pos(fr.value(i)) else { continue };
                 let f = &mut frames[k];
                 f.pts.push([x.value(i), y.value(i), z.value(i)]);

@@ -19,7 +19,7 @@ use arrow::array::{
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
 #[derive(Debug, thiserror::Error)]
@@ -127,7 +127,18 @@ pub fn labelled_frames(
     session: &str,
     slam_cfg: &SlamConfig,
 ) -> Result<Vec<LabelledFrame>, SogmError> {
-    let input = SessionInput::load(wh, session, slam_cfg, Isometry3::identity())?;
+    labelled_frames_of(wh, session, slam_cfg, None)
+}
+
+/// `labelled_frames` of the frames `only` (all when None), reading only the row groups of the
+/// lidar points and labels that hold them.
+fn labelled_frames_of(
+    wh: &Warehouse,
+    session: &str,
+    slam_cfg: &SlamConfig,
+    only: Option<&BTreeSet<i32>>,
+) -> Result<Vec<LabelledFrame>, SogmError> {
+    let input = SessionInput::load_frames(wh, session, slam_cfg, Isometry3::identity(), only)?;
     let mut poses: BTreeMap<i32, Isometry3<f64>> = BTreeMap::new();
     for b in wh.read_session(Table::Poses, session, None)? {
         let t = Table::Poses;
@@ -159,34 +170,47 @@ pub fn labelled_frames(
     }
     let pose_list: Vec<Isometry3<f64>> = input.frames.iter().map(|f| poses[&f.index]).collect();
     let desk = slam::deskew_with_poses(&input, &pose_list);
-    let labels: Vec<i8> = wh
-        .read_session(Table::Labels, session, None)?
-        .iter()
-        .map(|b| column::<Int8Array>(Table::Labels, b, "label").map(|a| a.values().to_vec()))
-        .collect::<Result<Vec<_>, _>>()?
-        .concat();
-    let total: usize = desk.iter().map(Vec::len).sum();
-    if labels.len() != total {
-        return Err(session_err(format!(
-            "{} labels for {} lidar points: the labels table does not match lidar_points; re-run sogm annotate",
-            labels.len(),
-            total
-        )));
+    // Labels are stored frame by frame in lidar-point order.
+    let t = Table::Labels;
+    let batches = match only {
+        Some(f) => wh.read_session_frames(t, session, f)?,
+        None => wh.read_session(t, session, None)?,
+    };
+    let mut labels: BTreeMap<i32, Vec<i8>> = BTreeMap::new();
+    for b in &batches {
+        let (fr, lab) = (
+            column::<Int32Array>(t, b, "frame")?,
+            column::<Int8Array>(t, b, "label")?,
+        );
+        for i in 0..b.num_rows() {
+            let f = fr.value(i);
+            if only.is_none_or(|o| o.contains(&f)) {
+                labels.entry(f).or_default().push(lab.value(i));
+            }
+        }
     }
     let mut out = Vec::with_capacity(desk.len());
-    let mut at = 0;
     for (k, pts) in desk.into_iter().enumerate() {
+        let frame = input.frames[k].index;
+        if only.is_some_and(|o| !o.contains(&frame)) {
+            continue;
+        }
+        let lab = labels.remove(&frame).unwrap_or_default();
+        if lab.len() != pts.len() {
+            return Err(session_err(format!(
+                "frame {frame}: {} labels for {} lidar points: the labels table does not match lidar_points; re-run sogm annotate",
+                lab.len(),
+                pts.len()
+            )));
+        }
         let pose = pose_list[k];
-        let n = pts.len();
-        let world = pts.iter().map(|p| slam::transform(&pose, *p)).collect();
         out.push(LabelledFrame {
-            frame: input.frames[k].index,
+            frame,
             stamp_ns: input.frames[k].stamp_ns,
             pose,
-            pts: world,
-            labels: labels[at..at + n].to_vec(),
+            pts: pts.iter().map(|p| slam::transform(&pose, *p)).collect(),
+            labels: lab,
         });
-        at += n;
     }
     Ok(out)
 }
@@ -330,6 +354,23 @@ pub fn read_frames_2d(wh: &Warehouse, session: &str) -> Result<Vec<Frame2d>, Sog
     Ok(out)
 }
 
+/// The session's lidar frame indices, in order.
+fn frame_list(wh: &Warehouse, session: &str) -> Result<Vec<i32>, SogmError> {
+    let t = Table::LidarFrames;
+    let mut out = Vec::new();
+    for b in wh.read_session(t, session, None)? {
+        out.extend(
+            column::<Int32Array>(t, &b, "frame")?
+                .values()
+                .iter()
+                .copied(),
+        );
+    }
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
 /// What `sogm cache` did.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct CacheReport {
@@ -359,51 +400,28 @@ pub fn build_cache(
         sessions: sessions.len(),
         ..Default::default()
     };
+    // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let per: Vec<SessionCache> = sessions
+        .par_iter()
+        .with_max_len(1)
+        .map(|s| {
+            let c = cache_session(wh, s, slam_cfg, cfg, run);
+            let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            progress("cache", k, sessions.len() as u64);
+            c
+        })
+        .collect::<Result<_, _>>()?;
     let (mut adds, mut removes) = (Vec::new(), Vec::new());
-    for (k, s) in sessions.iter().enumerate() {
-        progress("cache", k as u64, sessions.len() as u64);
-        let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?
-            .into_iter()
-            .map(|f| (f.frame, f))
-            .collect();
-        // The labels alone say whether anything changed: only then are the points loaded.
-        let digests = frame_digests(wh, s)?;
-        if digests.len() == old.len()
-            && digests
-                .iter()
-                .all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d))
-        {
-            rep.frames += old.len();
-            rep.points_2d += old.values().map(|f| f.xy.len() as u64).sum::<u64>();
-            continue;
+    for c in per {
+        rep.frames += c.frames;
+        rep.frames_rebuilt += c.rebuilt;
+        rep.points_2d += c.points_2d;
+        if let Some((add, remove)) = c.staged {
+            adds.push(add);
+            removes.extend(remove);
+            rep.sessions_rewritten += 1;
         }
-        let frames = labelled_frames(wh, s, slam_cfg)?;
-        let plane = ground_plane(wh, s, cfg)?;
-        let mut rebuilt = 0usize;
-        let built: Vec<Frame2d> = frames
-            .par_iter()
-            .map(|f| match old.get(&f.frame) {
-                Some(o) if digests.get(&f.frame) == Some(&o.digest) => (o.clone(), false),
-                _ => (flatten(f, plane, cfg), true),
-            })
-            .collect::<Vec<_>>()
-            .into_iter()
-            .map(|(f, r)| {
-                rebuilt += r as usize;
-                f
-            })
-            .collect();
-        rep.frames += built.len();
-        rep.frames_rebuilt += rebuilt;
-        rep.points_2d += built.iter().map(|f| f.xy.len() as u64).sum::<u64>();
-        if rebuilt == 0 && old.len() == built.len() {
-            continue;
-        }
-        let batches = frames_2d_batches(&built, run);
-        let attempt = format!("c{}", wh.attempts(Table::Frames2d, s)?.len());
-        adds.push(wh.stage(Table::Frames2d, s, &attempt, 0, &mut batches.into_iter())?);
-        removes.extend(wh.session_files(Table::Frames2d, s, None)?);
-        rep.sessions_rewritten += 1;
     }
     if !adds.is_empty() {
         wh.commit(Table::Frames2d, &adds, &removes)?;
@@ -423,6 +441,91 @@ pub fn build_cache(
     rep.seconds = started.elapsed().as_secs_f64();
     progress("cache", sessions.len() as u64, sessions.len() as u64);
     Ok(rep)
+}
+
+/// What caching one session did: its frames and 2D points, how many frames were rebuilt, and
+/// the file staged to replace its old ones (None when nothing changed).
+struct SessionCache {
+    frames: usize,
+    rebuilt: usize,
+    points_2d: u64,
+    staged: Option<(crate::warehouse::Staged, Vec<String>)>,
+}
+
+/// Brings one session's 2D cache up to date with its labels: stages its new `frames_2d` file
+/// when a frame's labels changed.
+fn cache_session(
+    wh: &Warehouse,
+    s: &str,
+    slam_cfg: &SlamConfig,
+    cfg: &SogmConfig,
+    run: i64,
+) -> Result<SessionCache, SogmError> {
+    let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?
+        .into_iter()
+        .map(|f| (f.frame, f))
+        .collect();
+    let points = |frames: &mut dyn Iterator<Item = &Frame2d>| -> u64 {
+        frames.map(|f| f.xy.len() as u64).sum()
+    };
+    // The labels alone say whether anything changed: only then are the points loaded.
+    let digests = frame_digests(wh, s)?;
+    if digests.len() == old.len()
+        && digests
+            .iter()
+            .all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d))
+    {
+        return Ok(SessionCache {
+            frames: old.len(),
+            rebuilt: 0,
+            points_2d: points(&mut old.values()),
+            staged: None,
+        });
+    }
+    // Only the frames whose labels changed (or that are not cached yet) are loaded and
+    // flattened again: on a night that relabels a few frames per session, that is a few row
+    // groups of each instead of every point.
+    let listed = frame_list(wh, s)?;
+    let stale: BTreeSet<i32> = listed
+        .iter()
+        .copied()
+        .filter(|f| match (old.get(f), digests.get(f)) {
+            (Some(o), Some(d)) => o.digest != *d,
+            // A frame without points has no labels: as cached.
+            (Some(_), None) => false,
+            (None, _) => true,
+        })
+        .collect();
+    let only = (!old.is_empty()).then_some(&stale);
+    let fresh: Vec<LabelledFrame> = labelled_frames_of(wh, s, slam_cfg, only)?
+        .into_iter()
+        .filter(|f| stale.contains(&f.frame))
+        .collect();
+    let plane = ground_plane(wh, s, cfg)?;
+    let mut flat: BTreeMap<i32, Frame2d> = fresh
+        .par_iter()
+        .map(|f| (f.frame, flatten(f, plane, cfg)))
+        .collect();
+    drop(fresh);
+    let rebuilt = flat.len();
+    let built: Vec<Frame2d> = listed
+        .iter()
+        .filter_map(|f| flat.remove(f).or_else(|| old.get(f).cloned()))
+        .collect();
+    let mut out = SessionCache {
+        frames: built.len(),
+        rebuilt,
+        points_2d: points(&mut built.iter()),
+        staged: None,
+    };
+    if rebuilt == 0 && old.len() == built.len() {
+        return Ok(out);
+    }
+    let batches = frames_2d_batches(&built, run);
+    let attempt = format!("c{}", wh.attempts(Table::Frames2d, s)?.len());
+    let add = wh.stage(Table::Frames2d, s, &attempt, 0, &mut batches.into_iter())?;
+    out.staged = Some((add, wh.session_files(Table::Frames2d, s, None)?));
+    Ok(out)
 }
 
 fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {

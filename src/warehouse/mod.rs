@@ -370,14 +370,41 @@ fn write_parquet<W: std::io::Write + Send>(
     Ok((inner, rows))
 }
 
+/// Which frames to read of a table with a `frame` column (None: every row).
+type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
+
 fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     r: R,
+    frames: Frames<'_>,
     rerr: &dyn Fn(String) -> WarehouseError,
 ) -> Result<Vec<RecordBatch>> {
-    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
+    let mut b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
         .map_err(|e| rerr(e.to_string()))?
-        .with_batch_size(64 * 1024)
-        .build()
+        .with_batch_size(64 * 1024);
+    if let Some(frames) = frames {
+        // Row groups hold whole frames in order (lidar_points, labels): those whose frame
+        // range holds none of the wanted frames are skipped without being decoded.
+        let meta = b.metadata().clone();
+        let col = b
+            .parquet_schema()
+            .columns()
+            .iter()
+            .position(|c| c.name() == "frame")
+            .ok_or_else(|| rerr("no frame column to select frames by".into()))?;
+        let keep: Vec<usize> = (0..meta.num_row_groups())
+            .filter(|&g| match meta.row_group(g).column(col).statistics() {
+                Some(parquet::file::statistics::Statistics::Int32(st)) => {
+                    match (st.min_opt(), st.max_opt()) {
+                        (Some(lo), Some(hi)) => frames.range(*lo..=*hi).next().is_some(),
+                        _ => true,
+                    }
+                }
+                _ => true,
+            })
+            .collect();
+        b = b.with_row_groups(keep);
+    }
+    b.build()
         .map_err(|e| rerr(e.to_string()))?
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(|e| rerr(e.to_string()))
@@ -861,6 +888,31 @@ impl Warehouse {
     }
 
     pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
+        self.read_file_frames(table, rel, None)
+    }
+
+    /// The rows of one session's `frames` (a table with a `frame` column, in row groups of
+    /// whole frames), reading only the row groups that hold them; rows of other frames that
+    /// share those groups come too.
+    pub fn read_session_frames(
+        &self,
+        table: Table,
+        session: &str,
+        frames: &std::collections::BTreeSet<i32>,
+    ) -> Result<Vec<RecordBatch>> {
+        let mut out = Vec::new();
+        for rel in self.session_files(table, session, None)? {
+            out.extend(self.read_file_frames(table, &rel, Some(frames))?);
+        }
+        Ok(out)
+    }
+
+    fn read_file_frames(
+        &self,
+        table: Table,
+        rel: &str,
+        frames: Frames<'_>,
+    ) -> Result<Vec<RecordBatch>> {
         let rerr = |msg: String| WarehouseError::Read {
             path: self.file_location(table, rel),
             msg,
@@ -869,7 +921,7 @@ impl Warehouse {
             None => {
                 let file = std::fs::File::open(self.table_dir(table).join(rel))
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(file, &rerr)?
+                read_parquet(file, frames, &rerr)?
             }
             Some(r) => {
                 let bytes = self
@@ -878,7 +930,7 @@ impl Warehouse {
                         r.store.get(&r.path(table.name(), rel)).await?.bytes().await
                     })
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(bytes, &rerr)?
+                read_parquet(bytes, frames, &rerr)?
             }
         };
         if table.partition_columns().is_empty() {
