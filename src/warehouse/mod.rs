@@ -332,6 +332,12 @@ fn writer_props(table: Table) -> WriterProperties {
     // Floats: no dictionary, byte-stream-split (1.4x smaller and faster to write than the
     // defaults on lidar data; performance-anchors.md section 4c).
     for f in table.file_schema().fields() {
+        // Point indices are nearly all distinct: a dictionary only costs time before Parquet
+        // falls back to plain pages.
+        if matches!(f.name().as_str(), "map_point" | "point" | "perm_id") {
+            let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
+            b = b.set_column_dictionary_enabled(col, false);
+        }
         if matches!(f.data_type(), DataType::Float32 | DataType::Float64) {
             let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
             b = b
