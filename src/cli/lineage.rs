@@ -225,6 +225,16 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
         .iter()
         .filter_map(|(k, v)| Some((Table::from_name(k)?, v.parse::<u64>().ok()?)))
         .collect();
+    let out = wh.root().join("reruns").join(&rec.run_id);
+    let _ = std::fs::remove_dir_all(&out);
+    if let Some(result) = super::replay::data_stage(&wh, rec, &out)? {
+        emit(
+            ctx,
+            &serde_json::json!({ "run_id": rec.run_id, "result": result }),
+            || format!("rerun of {} at its input versions: {result:#}", rec.run_id),
+        );
+        return Ok(Outcome::Ok);
+    }
     let pinned = Warehouse::open_pinned(wh.root(), pins)?;
     let p = &rec.params;
     let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
@@ -236,8 +246,6 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
             .filter_map(|s| s.as_str().map(String::from))
             .collect()
     };
-    let out = wh.root().join("reruns").join(&rec.run_id);
-    let _ = std::fs::remove_dir_all(&out);
     let result = match rec.stage.as_str() {
         "train" => {
             let cfg: crate::train::TrainConfig = serde_json::from_value(p["train"].clone())?;
@@ -297,7 +305,7 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
             })
         }
         s => anyhow::bail!(
-            "rerun reproduces train and eval runs; a {s} run writes tables, and replaying it beside the tables it wrote is not built (its determinism is checked by the tests: the same logs and seed give the same bytes)"
+            "rerun reproduces simulate, ingest, annotate, cache, train and eval runs, not {s} runs"
         ),
     };
     emit(

@@ -9,6 +9,7 @@ mod ingest;
 mod lineage;
 mod nightly;
 mod query;
+mod replay;
 mod risk;
 mod run;
 mod simulate;

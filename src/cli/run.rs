@@ -41,7 +41,7 @@ const ANNOTATE_OUT: [Table; 5] = [
 ];
 
 /// Digest of a set of log files: names, sizes and contents (length-prefixed).
-fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
+pub(super) fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
     let mut h = blake3::Hasher::new();
     for f in files {
         let name = f
@@ -365,11 +365,16 @@ fn prepare(
         arrivals.annotate = Some(ann.clone());
     }
     let params = json!({ "slam": p.slam, "sogm": p.sogm });
+    // Every table the cache reads, so that `sogm rerun` can replay it at these versions.
     let cache_in = lineage::versions(
         wh,
         &[
+            Table::LidarFrames,
             Table::LidarPoints,
+            Table::Odometry,
+            Table::Transforms,
             Table::Poses,
+            Table::MapPoints,
             Table::Labels,
             Table::AnnotationRuns,
         ],

@@ -210,6 +210,29 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         r["result"]["last_loss_rerun"].as_f64().expect("loss"),
     );
     assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{r}");
+    // The data stages too: each replays in a scratch warehouse holding the tables it read at
+    // their versions, and writes byte-identical files, session by session. The annotate and
+    // cache runs of the third night start from the state the first left.
+    for (run, what) in [
+        (&first, "simulate"),
+        (&third, "ingest"),
+        (&third, "annotate"),
+        (&third, "cache"),
+    ] {
+        let id = stage(run, what)["run_id"]
+            .as_str()
+            .expect("run id")
+            .to_string();
+        let r = sogm(&wh, &["rerun", &id]);
+        assert_eq!(r["result"]["identical"], true, "{what}: {r}");
+        if what != "simulate" {
+            let tables = r["result"]["tables"].as_object().expect("tables");
+            assert!(
+                tables.values().all(|t| t["sessions"].as_u64() > Some(0)),
+                "{what} compared something: {r}"
+            );
+        }
+    }
     let (code, _, err) = util::sogm_status(&wh, &["rerun", "nope"]);
     assert_eq!(code, 1);
     assert!(err.contains("sogm runs"), "{err}");
