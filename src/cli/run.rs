@@ -552,16 +552,17 @@ fn heldout(
     }
     let out = root.join("reports").join(format!("heldout-{}", base.name));
     let title = format!("Held-out world: {}", h.name());
+    let stem = |p: &Path| {
+        p.file_stem()
+            .map_or_else(String::new, |s| s.to_string_lossy().into_owned())
+    };
     let intro = format!(
-        "Every model of the ablation, trained in `{}`, scored on {} sessions of a world none of them saw (`{}`, {} people, seed {}), beside the baselines on the same frames (dynamic channel, AP in %, MSE in 1e-4).",
+        "Every model of the ablation, trained in the `{}` world, scored on {} sessions of the `{}` world, which none of them saw ({} people, seed {}), beside the baselines on the same frames (dynamic channel, AP in %, MSE in 1e-4).",
         base.simulate
             .as_ref()
-            .map_or("the training world".into(), |s| s
-                .world
-                .display()
-                .to_string()),
+            .map_or_else(|| "training".into(), |s| stem(&s.world)),
         h.sessions,
-        h.world.display(),
+        h.name(),
         h.actors,
         h.seed
     );
