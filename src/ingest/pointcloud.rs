@@ -174,19 +174,22 @@ pub fn decode(m: &View) -> Result<Cloud, CloudError> {
             _ => v as f32,
         }
     };
-    for row in 0..height {
+    // An empty cloud may still claim billions of rows of zero width.
+    let rows = if n == 0 { 0 } else { height };
+    for row in 0..rows {
         let base = row * if height > 1 { row_step } else { 0 };
         for col in 0..width {
             let s = base + col * point_step;
             let p = &data[s..s + point_step.max(max_end)];
-            let (x, y, z) = (fx.read(p), fy.read(p), fz.read(p));
+            // Checked as stored: a finite float64 beyond f32's range would become infinite.
+            let (x, y, z) = (fx.read(p) as f32, fy.read(p) as f32, fz.read(p) as f32);
             if !(x.is_finite() && y.is_finite() && z.is_finite()) {
                 c.dropped += 1;
                 continue;
             }
-            c.x.push(x as f32);
-            c.y.push(y as f32);
-            c.z.push(z as f32);
+            c.x.push(x);
+            c.y.push(y);
+            c.z.push(z);
             if let (Some(v), Some(r)) = (c.intensity.as_mut(), fi) {
                 v.push(r.read(p) as f32);
             }
@@ -229,8 +232,14 @@ pub fn from_laserscan(m: &View) -> Result<Cloud, CloudError> {
             continue;
         }
         let a = a0 + i as f64 * da;
-        c.x.push((r * a.cos()) as f32);
-        c.y.push((r * a.sin()) as f32);
+        let (x, y) = ((r * a.cos()) as f32, (r * a.sin()) as f32);
+        // A non-finite angle (NaN or infinite angle_min or increment) places nothing.
+        if !(x.is_finite() && y.is_finite()) {
+            c.dropped += 1;
+            continue;
+        }
+        c.x.push(x);
+        c.y.push(y);
         c.z.push(0.0);
         if let Some(v) = c.intensity.as_mut() {
             v.push(intensities[i] as f32);
@@ -282,6 +291,23 @@ mod tests {
         assert_eq!(c.time, Some(vec![0.0, 0.02]));
         assert_eq!(c.dropped, 1);
         assert_eq!(c.stamp_ns, 5_000_000_123);
+    }
+
+    /// Found by `cargo fuzz run ros_message` (fuzz/): a LaserScan whose angles are not finite
+    /// gave NaN points; they are dropped as no returns now.
+    #[test]
+    fn laserscans_with_non_finite_angles_place_no_points() {
+        let bytes = include_bytes!("../../tests/data/fuzz/laserscan-infinite-point.bin");
+        let text = crate::ros::builtin::ros2msg_schema("sensor_msgs/LaserScan").expect("builtin");
+        let s = Schema::parse("sensor_msgs/LaserScan", &text).expect("parse");
+        // The fuzz target's first byte picks the type; the message follows.
+        let m = decode_msg(&s, Wire::Cdr, &bytes[1..]).expect("cdr");
+        let c = from_laserscan(&m.root()).expect("scan");
+        assert!(c.x.iter().chain(&c.y).all(|v| v.is_finite()), "{c:?}");
+        assert_eq!(
+            c.x.len() + c.dropped,
+            m.root().floats("ranges").expect("ranges").len()
+        );
     }
 
     /// A cheap stand-in for fuzzing: thousands of truncations and bit flips of a valid cloud
