@@ -190,6 +190,19 @@ pub(crate) struct DayState {
     pub poses: Option<(Vec<i32>, Vec<i64>, Vec<Isometry3<f64>>, Vec<slam::FrameFit>)>,
 }
 
+impl DayState {
+    /// The day map as the labelling reads it.
+    fn day_map(&self) -> DayMap<'_> {
+        DayMap {
+            pts: &self.pts,
+            normals: &self.normals,
+            perm_id: &self.perm_id,
+            seen: &self.seen,
+            passes: &self.passes,
+        }
+    }
+}
+
 /// Sessions of the warehouse with lidar frames, by start time.
 pub(crate) fn lidar_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> {
     use crate::warehouse::column;
@@ -353,13 +366,7 @@ pub fn annotate(
         let t3 = std::time::Instant::now();
         if perm.id.is_empty() {
             // Mapping session: its non-dynamic points are the first permanent map.
-            let d = DayMap {
-                pts: &st.pts,
-                normals: &st.normals,
-                perm_id: &st.perm_id,
-                seen: &st.seen,
-                passes: &st.passes,
-            };
+            let d = st.day_map();
             let lab = labels::label_map(&d, &labels::PermIndex::new(&[], &[], cfg), cfg, cfg.seed);
             for i in 0..st.pts.len() {
                 if lab[i] != labels::DYNAMIC {
@@ -438,13 +445,7 @@ pub fn annotate(
             progress(&format!("relabel {}", &s[..8.min(s.len())]), 0, 1);
             let mut st = tables::read_day_map(wh, s)?;
             let mut lab = st.map_labels.take().unwrap_or_default();
-            let d = DayMap {
-                pts: &st.pts,
-                normals: &st.normals,
-                perm_id: &st.perm_id,
-                seen: &st.seen,
-                passes: &st.passes,
-            };
+            let d = st.day_map();
             let changed = labels::relabel_after_removal(&d, &mut lab, &perm_index, &removed, cfg);
             st.map_labels = Some(lab);
             let mut out = Relabelled::default();
@@ -593,13 +594,7 @@ fn label_session(
         0,
         1,
     );
-    let d = DayMap {
-        pts: &st.pts,
-        normals: &st.normals,
-        perm_id: &st.perm_id,
-        seen: &st.seen,
-        passes: &st.passes,
-    };
+    let d = st.day_map();
     let lab = labels::label_map(&d, perm, cfg, cfg.seed);
     let point_labels: Vec<i8> = st
         .point_map

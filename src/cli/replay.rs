@@ -9,7 +9,7 @@ use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The tables annotate writes, and the cache's inputs beyond the ones every run records.
+/// The tables annotate writes (but for its run log, which holds timings).
 const ANNOTATED: [Table; 4] = [
     Table::Poses,
     Table::MapPoints,
@@ -27,14 +27,20 @@ pub(super) fn data_stage(
     Ok(Some(match rec.stage.as_str() {
         "simulate" => simulate(rec, out)?,
         "ingest" => {
-            let paths: Vec<std::path::PathBuf> = rec
+            // The logs it ingested (not those it found stored or could not read), and their sessions.
+            let (paths, sessions): (Vec<std::path::PathBuf>, Vec<String>) = rec
                 .detail
                 .as_array()
                 .into_iter()
                 .flatten()
                 .filter(|r| r["status"] != "skipped" && r["status"] != "failed")
-                .filter_map(|r| r["path"].as_str().map(Into::into))
-                .collect();
+                .filter_map(|r| {
+                    Some((
+                        r["path"].as_str()?.into(),
+                        r["session_id"].as_str()?.to_string(),
+                    ))
+                })
+                .unzip();
             for f in &paths {
                 anyhow::ensure!(
                     f.exists(),
@@ -48,14 +54,6 @@ pub(super) fn data_stage(
                 lidar_topic: p["lidar_topic"].as_str().map(String::from),
             };
             crate::ingest::ingest(&scratch, &paths, &opts, &|| {});
-            let sessions: Vec<String> = rec
-                .detail
-                .as_array()
-                .into_iter()
-                .flatten()
-                .filter(|r| r["status"] != "skipped" && r["status"] != "failed")
-                .filter_map(|r| r["session_id"].as_str().map(String::from))
-                .collect();
             compare(wh, rec, &scratch, &Table::INGEST, Some(&sessions))?
         }
         "annotate" => {
@@ -92,17 +90,7 @@ pub(super) fn data_stage(
             compare(wh, rec, &scratch, &ANNOTATED, None)?
         }
         "cache" => {
-            let needed = [
-                Table::LidarFrames,
-                Table::LidarPoints,
-                Table::Odometry,
-                Table::Transforms,
-                Table::Poses,
-                Table::MapPoints,
-                Table::Labels,
-                Table::AnnotationRuns,
-            ];
-            let pins = recorded(rec, &needed, "inputs")?;
+            let pins = recorded(rec, &super::run::CACHE_IN, "inputs")?;
             let scratch = wh.clone_at(&out.join("warehouse"), &pins)?;
             let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
             let cfg: crate::sogm::SogmConfig = serde_json::from_value(p["sogm"].clone())?;

@@ -40,6 +40,18 @@ const ANNOTATE_OUT: [Table; 5] = [
     Table::AnnotationRuns,
 ];
 
+/// Every table the cache reads, recorded so that `sogm rerun` can replay it at these versions.
+pub(super) const CACHE_IN: [Table; 8] = [
+    Table::LidarFrames,
+    Table::LidarPoints,
+    Table::Odometry,
+    Table::Transforms,
+    Table::Poses,
+    Table::MapPoints,
+    Table::Labels,
+    Table::AnnotationRuns,
+];
+
 /// Digest of a set of log files: names, sizes and contents (length-prefixed).
 pub(super) fn logs_digest(files: &[PathBuf]) -> anyhow::Result<String> {
     let mut h = blake3::Hasher::new();
@@ -365,20 +377,7 @@ fn prepare(
         arrivals.annotate = Some(ann.clone());
     }
     let params = json!({ "slam": p.slam, "sogm": p.sogm });
-    // Every table the cache reads, so that `sogm rerun` can replay it at these versions.
-    let cache_in = lineage::versions(
-        wh,
-        &[
-            Table::LidarFrames,
-            Table::LidarPoints,
-            Table::Odometry,
-            Table::Transforms,
-            Table::Poses,
-            Table::MapPoints,
-            Table::Labels,
-            Table::AnnotationRuns,
-        ],
-    )?;
+    let cache_in = lineage::versions(wh, &CACHE_IN)?;
     st.stage("cache", params, cache_in, |rec| {
         let cache = crate::sogm::build_cache(wh, &p.slam, &p.sogm, &super::annotate::progress())?;
         super::cache::print_report(&cache);

@@ -139,10 +139,9 @@ impl HeldOutWorld {
     /// The data-only sub-pipeline of the held-out sessions: `base`'s stage settings, this
     /// world and these sessions.
     pub fn pipeline(&self, base: &Pipeline) -> Pipeline {
-        Pipeline {
-            name: format!("{}-heldout-{}", base.name, self.name()),
-            logs: PathBuf::from(format!("{}-heldout-{}", base.logs.display(), self.name())),
-            simulate: Some(SimConfig {
+        base.sub_pipeline(
+            &format!("heldout-{}", self.name()),
+            SimConfig {
                 world: self.world.clone(),
                 scenario: self.scenario,
                 actors: self.actors,
@@ -150,13 +149,8 @@ impl HeldOutWorld {
                 seed: self.seed,
                 sessions: self.sessions,
                 ..base.simulate.clone().unwrap_or_default()
-            }),
-            ablation: vec![],
-            behaviours: None,
-            heldout: None,
-            nightly: None,
-            ..base.clone()
-        }
+            },
+        )
     }
 }
 
@@ -199,11 +193,9 @@ impl BehaviourStudy {
             || PathBuf::from("pipelines/worlds/office.toml"),
             |s| s.world.clone(),
         );
-        Pipeline {
-            name: format!("{}-{}", base.name, scenario.name()),
-            // Beside the base logs, not inside: the base simulation's digest covers its folder.
-            logs: PathBuf::from(format!("{}-{}", base.logs.display(), scenario.name())),
-            simulate: Some(SimConfig {
+        base.sub_pipeline(
+            scenario.name(),
+            SimConfig {
                 world,
                 scenario,
                 actors: self.actors,
@@ -211,13 +203,8 @@ impl BehaviourStudy {
                 seed: self.seed,
                 sessions: self.sessions,
                 ..base.simulate.clone().unwrap_or_default()
-            }),
-            ablation: vec![],
-            behaviours: None,
-            heldout: None,
-            nightly: None,
-            ..base.clone()
-        }
+            },
+        )
     }
 }
 
@@ -342,6 +329,22 @@ impl Default for Pipeline {
 }
 
 impl Pipeline {
+    /// A pipeline of this one's stage settings on its own simulated sessions: named and with
+    /// logs `<name>-<suffix>` (beside this one's logs, not inside: the simulation's digest
+    /// covers its whole folder), no ablation rows and no studies of its own.
+    fn sub_pipeline(&self, suffix: &str, sim: SimConfig) -> Pipeline {
+        Pipeline {
+            name: format!("{}-{suffix}", self.name),
+            logs: PathBuf::from(format!("{}-{suffix}", self.logs.display())),
+            simulate: Some(sim),
+            ablation: vec![],
+            behaviours: None,
+            heldout: None,
+            nightly: None,
+            ..self.clone()
+        }
+    }
+
     /// The stage settings of a pipeline file, or every stage's defaults without one.
     pub fn load_or_default(path: Option<&Path>) -> Result<Pipeline, PipelineError> {
         path.map_or_else(|| Ok(Pipeline::default()), Pipeline::load)

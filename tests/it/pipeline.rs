@@ -268,13 +268,10 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
         statuses(&first)
     );
     let table = stage(&first, "ablation_report").clone();
-    let names: Vec<&str> = table["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .filter_map(|r| r["name"].as_str())
-        .collect();
-    assert_eq!(names, ["base [train]", "No Mask", "2D-only"]);
+    assert_eq!(
+        row_names(&table, "name"),
+        ["base [train]", "No Mask", "2D-only"]
+    );
     let md = std::fs::read_to_string(table["markdown"].as_str().expect("path")).expect("report");
     assert!(
         md.contains("| No Mask |") && md.contains("| baseline: static |"),
@@ -300,13 +297,7 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
 
     // The behaviour comparison: one sub-pipeline (own warehouse, sessions, model) per behaviour.
     let behaviours = stage(&first, "behaviour_report");
-    let names: Vec<&str> = behaviours["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .filter_map(|r| r["behaviour"].as_str())
-        .collect();
-    assert_eq!(names, ["bounce", "flow"]);
+    assert_eq!(row_names(behaviours, "behaviour"), ["bounce", "flow"]);
     let md = std::fs::read_to_string(behaviours["markdown"].as_str().expect("path")).expect("md");
     assert!(
         md.contains("| bounce | model |") && md.contains("ap_flow.png"),
@@ -343,13 +334,10 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
 
     // The held-out world: its own sessions in its own warehouse, every model scored there.
     let held = stage(&first, "heldout_report");
-    let names: Vec<&str> = held["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .filter_map(|r| r["name"].as_str())
-        .collect();
-    assert_eq!(names, ["base [train]", "No Mask", "2D-only"]);
+    assert_eq!(
+        row_names(held, "name"),
+        ["base [train]", "No Mask", "2D-only"]
+    );
     let md = std::fs::read_to_string(held["markdown"].as_str().expect("path")).expect("md");
     assert!(
         md.contains("# Held-out world: hall") && md.contains("| baseline: static |"),
@@ -399,6 +387,16 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
     );
     assert!(held_stages(&again).iter().all(|(_, st)| st == "skipped"));
     assert_eq!(stage(&again, "heldout_report")["rows"], held["rows"]);
+}
+
+/// The `key` of every row of a table entry (`ablation_report`, `heldout_report`, ...).
+fn row_names(table: &Value, key: &str) -> Vec<String> {
+    table["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .filter_map(|r| r[key].as_str().map(String::from))
+        .collect()
 }
 
 /// The stage entry of `name` in a run's JSON (the last one, for stages that run twice).
