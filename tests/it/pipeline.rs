@@ -249,7 +249,7 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
          [train]\nepochs = 3\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[quick]\nepochs = 1\nsteps_per_epoch = 1\n\
          [[ablation]]\nname = \"No Mask\"\nmask = \"none\"\n[[ablation]]\nname = \"2D-only\"\nkpconv = false\n\
          [behaviours]\nscenarios = [\"bounce\", \"flow\"]\nsessions = 2\nduration_s = 6.0\nactors = 8\nseed = 9\n\
-         [heldout]\nworld = {:?}\nsessions = 1\nduration_s = 6.0\nactors = 8\nseed = 21\n",
+         [heldout]\nworld = {:?}\nsessions = 1\nduration_s = 8.0\nactors = 25\nseed = 21\n",
         dir.path().join("logs"),
         world,
         util::repo().join("pipelines/worlds/hall.toml")
@@ -340,7 +340,10 @@ fn ablation_rows_train_and_evaluate_once_each_and_rerun_from_their_keys() {
     );
     let md = std::fs::read_to_string(held["markdown"].as_str().expect("path")).expect("md");
     assert!(
-        md.contains("# Held-out world: hall") && md.contains("| baseline: static |"),
+        md.contains("# Held-out world: hall")
+            && md.contains("| baseline: static |")
+            && md.contains("## The paper's orderings on these rows")
+            && md.contains("| constant velocity above static (AP_tot) |"),
         "{md}"
     );
     let trained_on: Vec<String> = sogm(&wh, &["sessions"])
