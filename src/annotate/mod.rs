@@ -29,6 +29,8 @@ pub mod plot;
 pub(crate) mod raytrace;
 mod tables;
 
+pub(crate) use tables::written_by_run;
+
 use crate::slam::input::SessionInput;
 use crate::slam::map::{Grid, PointMap};
 use crate::slam::{self, SlamConfig, SlamError};
@@ -425,18 +427,11 @@ pub fn annotate(
     // Earlier sessions were labelled against the map as the last run left it; this run only
     // removed points from it, so each is brought up to date locally and rewritten only if a
     // label changed.
-    let removed = labels::Removed {
-        ids: perm_start
-            .iter()
-            .filter(|(id, _)| !perm_index.ids.contains(id))
-            .map(|(id, _)| *id)
-            .collect(),
-        pts: perm_start
-            .iter()
-            .filter(|(id, _)| !perm_index.ids.contains(id))
-            .map(|(_, p)| *p)
-            .collect(),
-    };
+    let (ids, pts): (std::collections::HashSet<i64>, Vec<[f32; 3]>) = perm_start
+        .into_iter()
+        .filter(|(id, _)| !perm_index.ids.contains(id))
+        .unzip();
+    let removed = labels::Removed { ids, pts };
     // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
     let relabelled: Vec<Relabelled> = done
         .par_iter()
@@ -581,14 +576,14 @@ fn relabel_points(st: &mut DayState, changed: &[u32]) -> Relabelled {
     out
 }
 
-/// Labels a day map and its points; returns how many points changed (all, for a new session).
+/// Labels a new session's day map and its points against the final permanent map.
 fn label_session(
     st: &mut DayState,
     perm: &labels::PermIndex,
     cfg: &AnnotateConfig,
     rep: &mut AnnotateReport,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
-) -> u64 {
+) {
     progress(
         &format!("label {}", &st.session[..8.min(st.session.len())]),
         0,
@@ -607,27 +602,8 @@ fn label_session(
             }
         })
         .collect();
-    let mut changed = 0u64;
-    match &st.point_labels {
-        Some(old) => {
-            let mut frames = std::collections::BTreeSet::new();
-            for i in 0..point_labels.len() {
-                if old.get(i) != Some(&point_labels[i]) {
-                    changed += 1;
-                    frames.insert(st.point_frame[i]);
-                    *rep.points_changed
-                        .entry(labels::NAMES[point_labels[i] as usize].to_string())
-                        .or_default() += 1;
-                }
-            }
-            rep.frames_relabelled += frames.len() as u64;
-        }
-        None => {
-            changed = point_labels.len() as u64;
-            let frames: std::collections::BTreeSet<i32> = st.point_frame.iter().copied().collect();
-            rep.frames_labelled += frames.len() as u64;
-        }
-    }
+    let frames: std::collections::BTreeSet<i32> = st.point_frame.iter().copied().collect();
+    rep.frames_labelled += frames.len() as u64;
     st.map_labels = Some(lab);
     st.point_labels = Some(point_labels);
     progress(
@@ -635,7 +611,6 @@ fn label_session(
         1,
         1,
     );
-    changed
 }
 
 /// Sessions the last committed annotation run lists, in annotation order.

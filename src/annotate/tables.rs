@@ -167,6 +167,14 @@ pub(crate) fn read_point_index(wh: &Warehouse, st: &mut DayState) -> Result<(), 
     Ok(())
 }
 
+/// Whether the data file at `rel` was staged by annotation run `run`: its attempt folder is one
+/// `Writes::attempt` names for that run.
+pub(crate) fn written_by_run(rel: &str, run: i64) -> bool {
+    let a = crate::warehouse::attempt_of(rel);
+    let tag = format!("r{run}");
+    a == tag || a.strip_prefix(&tag).is_some_and(|k| k.starts_with('.'))
+}
+
 /// Files staged by a run, committed together at the end. Sessions stage side by side.
 pub(crate) struct Writes<'a> {
     wh: &'a Warehouse,
@@ -202,7 +210,8 @@ impl<'a> Writes<'a> {
         }
     }
 
-    /// A folder name under `data/<session>/` no earlier attempt used.
+    /// A folder name under `data/<session>/` no earlier attempt used: `r<run>`, else
+    /// `r<run>.<k>` (`written_by_run` reads them back).
     fn attempt(&self, t: Table, session: &str) -> String {
         let taken = self.wh.attempts(t, session).unwrap_or_default();
         let mut k = 0;
@@ -404,5 +413,18 @@ impl<'a> Writes<'a> {
             .stage(t, "runs", &attempt, 0, &mut std::iter::once(b))?;
         self.wh.commit(t, &[staged], &[])?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_runs_files_are_told_by_their_attempt_folder() {
+        use super::written_by_run;
+        assert!(written_by_run("data/s1/r3/part-00000.parquet", 3));
+        assert!(written_by_run("data/s1/r3.2/part-00000.parquet", 3));
+        assert!(!written_by_run("data/s1/r31/part-00000.parquet", 3));
+        assert!(!written_by_run("data/s1/r2/part-00000.parquet", 3));
+        assert!(!written_by_run("data/s1/a0/part-00000.parquet", 3));
     }
 }

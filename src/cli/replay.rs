@@ -60,22 +60,19 @@ pub(super) fn data_stage(
             let run = rec.detail["run"].as_i64().ok_or_else(|| {
                 anyhow::anyhow!("run {} records no annotation run number", rec.run_id)
             })?;
-            let mut pins = recorded(rec, &Table::INGEST, "inputs")?;
-            // The annotation state it started from: every table as before its own commit.
-            for t in ANNOTATED.into_iter().chain([Table::AnnotationRuns]) {
-                let v = recorded(rec, &[t], "outputs")?[&t];
-                let ours = |rel: &String| {
-                    rel.split('/').nth(2).is_some_and(|a| {
-                        a == format!("r{run}") || a.starts_with(&format!("r{run}."))
-                    })
-                };
+            let mut pins = recorded(rec, &Table::INGEST, Inputs)?;
+            // The annotation state it started from: every table as before its own commit (the
+            // permanent map and the run log are committed by every run, the others when the
+            // run staged files for them).
+            let written = ANNOTATED.into_iter().chain([Table::AnnotationRuns]);
+            for (t, v) in recorded(rec, &written.collect::<Vec<_>>(), Outputs)? {
                 let committed = matches!(t, Table::PermanentMap | Table::AnnotationRuns)
-                    || wh.files(t, Some(v))?.iter().any(ours);
-                if committed && v > 0 {
-                    pins.insert(t, v - 1);
-                } else if !committed {
-                    pins.insert(t, v);
-                }
+                    || wh
+                        .files(t, Some(v))?
+                        .iter()
+                        .any(|rel| crate::annotate::written_by_run(rel, run));
+                // Version 0 is the empty table every warehouse starts with.
+                pins.insert(t, if committed { v.saturating_sub(1) } else { v });
             }
             let scratch = wh.clone_at(&out.join("warehouse"), &pins)?;
             let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
@@ -90,7 +87,7 @@ pub(super) fn data_stage(
             compare(wh, rec, &scratch, &ANNOTATED, None)?
         }
         "cache" => {
-            let pins = recorded(rec, &super::run::CACHE_IN, "inputs")?;
+            let pins = recorded(rec, &super::run::CACHE_IN, Inputs)?;
             let scratch = wh.clone_at(&out.join("warehouse"), &pins)?;
             let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
             let cfg: crate::sogm::SogmConfig = serde_json::from_value(p["sogm"].clone())?;
@@ -101,13 +98,20 @@ pub(super) fn data_stage(
     }))
 }
 
+/// Which versions of a run record to read.
+#[derive(Clone, Copy)]
+enum Side {
+    Inputs,
+    Outputs,
+}
+use Side::{Inputs, Outputs};
+
 /// The versions `rec` recorded (in its `inputs` or `outputs`) for `tables`; an error naming the
 /// first it lacks.
-fn recorded(rec: &RunRecord, tables: &[Table], side: &str) -> anyhow::Result<BTreeMap<Table, u64>> {
-    let map = if side == "inputs" {
-        &rec.inputs
-    } else {
-        &rec.outputs
+fn recorded(rec: &RunRecord, tables: &[Table], side: Side) -> anyhow::Result<BTreeMap<Table, u64>> {
+    let (map, name) = match side {
+        Inputs => (&rec.inputs, "inputs"),
+        Outputs => (&rec.outputs, "outputs"),
     };
     tables
         .iter()
@@ -117,7 +121,7 @@ fn recorded(rec: &RunRecord, tables: &[Table], side: &str) -> anyhow::Result<BTr
                 .map(|v| (*t, v))
                 .ok_or_else(|| {
                     anyhow::anyhow!(
-                        "run {} did not record the version of {} among its {side} (recorded by an older sogm): it cannot be replayed",
+                        "run {} did not record the version of {} among its {name} (recorded by an older sogm): it cannot be replayed",
                         rec.run_id,
                         t.name()
                     )
@@ -135,15 +139,15 @@ fn compare(
     tables: &[Table],
     sessions: Option<&[String]>,
 ) -> anyhow::Result<Value> {
-    let outputs = recorded(rec, tables, "outputs")?;
+    let outputs = recorded(rec, tables, Outputs)?;
+    let keep = |m: BTreeMap<String, String>| -> BTreeMap<String, String> {
+        m.into_iter()
+            .filter(|(s, _)| sessions.is_none_or(|ss| ss.contains(s)))
+            .collect()
+    };
     let mut per_table = serde_json::Map::new();
     let mut identical = true;
     for t in tables {
-        let keep = |m: BTreeMap<String, String>| -> BTreeMap<String, String> {
-            m.into_iter()
-                .filter(|(s, _)| sessions.is_none_or(|ss| ss.contains(s)))
-                .collect()
-        };
         let (a, b) = (
             keep(wh.session_digests(*t, Some(outputs[t]))?),
             keep(scratch.session_digests(*t, None)?),

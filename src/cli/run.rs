@@ -551,15 +551,12 @@ fn heldout(
     }
     let out = root.join("reports").join(format!("heldout-{}", base.name));
     let title = format!("Held-out world: {}", h.name());
-    let stem = |p: &Path| {
-        p.file_stem()
-            .map_or_else(String::new, |s| s.to_string_lossy().into_owned())
-    };
     let intro = format!(
         "Every model of the ablation, trained in the `{}` world, scored on {} sessions of the `{}` world, which none of them saw ({} people, seed {}), beside the baselines on the same frames (dynamic channel, AP in %, MSE in 1e-4).",
-        base.simulate
-            .as_ref()
-            .map_or_else(|| "training".into(), |s| stem(&s.world)),
+        base.simulate.as_ref().map_or_else(
+            || "training".into(),
+            |s| crate::pipeline::world_name(&s.world)
+        ),
         h.sessions,
         h.name(),
         h.actors,

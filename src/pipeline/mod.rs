@@ -97,6 +97,13 @@ pub struct Pipeline {
     pub heldout: Option<HeldOutWorld>,
 }
 
+/// A world's name for folders and reports: its file's stem.
+pub fn world_name(world: &Path) -> String {
+    world
+        .file_stem()
+        .map_or_else(|| "world".into(), |s| s.to_string_lossy().into_owned())
+}
+
 /// Sessions simulated in a world that no model of the pipeline was trained in, with their own
 /// seeds, ingested, annotated and cached in their own warehouse (`<warehouse>/heldout/<name>/`).
 /// Every model the pipeline trained (the `[train]` one and each ablation row) is scored there,
@@ -129,11 +136,9 @@ impl Default for HeldOutWorld {
 }
 
 impl HeldOutWorld {
-    /// The world's name for folders and reports: its file stem.
+    /// The world's name for folders and reports.
     pub fn name(&self) -> String {
-        self.world
-            .file_stem()
-            .map_or_else(|| "world".into(), |s| s.to_string_lossy().into_owned())
+        world_name(&self.world)
     }
 
     /// The data-only sub-pipeline of the held-out sessions: `base`'s stage settings, this

@@ -113,11 +113,7 @@ impl SessionInput {
         let order: Vec<i32> = frames.iter().map(|f| f.index).collect();
         let pos = |idx: i32| order.binary_search(&idx).ok();
         let mut any_time = false;
-        let points = match only {
-            Some(f) => wh.read_session_frames(Table::LidarPoints, session, f)?,
-            None => wh.read_session(Table::LidarPoints, session, None)?,
-        };
-        for b in points {
+        for b in wh.read_session_frames(Table::LidarPoints, session, only)? {
             let t = Table::LidarPoints;
             let fr = column::<Int32Array>(t, &b, "frame")?;
             let (x, y, z) = (

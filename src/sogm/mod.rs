@@ -172,12 +172,8 @@ fn labelled_frames_of(
     let desk = slam::deskew_with_poses(&input, &pose_list);
     // Labels are stored frame by frame in lidar-point order.
     let t = Table::Labels;
-    let batches = match only {
-        Some(f) => wh.read_session_frames(t, session, f)?,
-        None => wh.read_session(t, session, None)?,
-    };
     let mut labels: BTreeMap<i32, Vec<i8>> = BTreeMap::new();
-    for b in &batches {
+    for b in &wh.read_session_frames(t, session, only)? {
         let (fr, lab) = (
             column::<Int32Array>(t, b, "frame")?,
             column::<Int8Array>(t, b, "label")?,
@@ -497,10 +493,8 @@ fn cache_session(
         })
         .collect();
     let only = (!old.is_empty()).then_some(&stale);
-    let fresh: Vec<LabelledFrame> = labelled_frames_of(wh, s, slam_cfg, only)?
-        .into_iter()
-        .filter(|f| stale.contains(&f.frame))
-        .collect();
+    // Without a cache yet every frame is stale, and all of them are read.
+    let fresh = labelled_frames_of(wh, s, slam_cfg, only)?;
     let plane = ground_plane(wh, s, cfg)?;
     let mut flat: BTreeMap<i32, Frame2d> = fresh
         .par_iter()

@@ -376,8 +376,18 @@ fn write_parquet<W: std::io::Write + Send>(
     Ok((inner, rows))
 }
 
+/// The session folder of a data file's path (`data/<session>/<attempt>/part-N.parquet`).
+pub fn session_of(rel: &str) -> &str {
+    rel.split('/').nth(1).unwrap_or("")
+}
+
+/// The attempt folder of a data file's path (`data/<session>/<attempt>/part-N.parquet`).
+pub fn attempt_of(rel: &str) -> &str {
+    rel.split('/').nth(2).unwrap_or("")
+}
+
 /// Which frames to read of a table with a `frame` column (None: every row).
-type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
+pub type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
 
 fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     r: R,
@@ -464,11 +474,6 @@ impl Warehouse {
         !matches!(store::remote_url(root), Ok(None))
     }
 
-    /// Whether the warehouse is on an object store.
-    pub fn is_remote(&self) -> bool {
-        self.remote.is_some()
-    }
-
     /// Fails, naming `what`, on an object-store warehouse: for the work that needs local
     /// folders beside the tables (the stage lock, models, reports, snapshots).
     pub fn require_local(&self, what: &str) -> Result<()> {
@@ -512,7 +517,7 @@ impl Warehouse {
                             msg: e.to_string(),
                         })?
                 };
-                let session = rel.split('/').nth(1).unwrap_or("").to_string();
+                let session = session_of(&rel).to_string();
                 adds.push(Staged {
                     table: t,
                     rel_path: rel,
@@ -543,10 +548,10 @@ impl Warehouse {
         self.require_local("digesting files")?;
         let mut by: BTreeMap<String, Vec<(String, String)>> = BTreeMap::new();
         for rel in self.files(table, version)? {
-            let mut parts = rel.split('/');
-            let session = parts.nth(1).unwrap_or("").to_string();
             let name = rel.rsplit('/').next().unwrap_or("").to_string();
-            by.entry(session).or_default().push((name, rel));
+            by.entry(session_of(&rel).to_string())
+                .or_default()
+                .push((name, rel));
         }
         let mut out = BTreeMap::new();
         for (session, mut files) in by {
@@ -973,9 +978,19 @@ impl Warehouse {
         session: &str,
         version: Option<u64>,
     ) -> Result<Vec<RecordBatch>> {
+        self.read_session_at(table, session, version, None)
+    }
+
+    fn read_session_at(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+        frames: Frames<'_>,
+    ) -> Result<Vec<RecordBatch>> {
         let mut out = Vec::new();
         for rel in self.session_files(table, session, version)? {
-            out.extend(self.read_file(table, &rel)?);
+            out.extend(self.read_file_frames(table, &rel, frames)?);
         }
         Ok(out)
     }
@@ -985,19 +1000,15 @@ impl Warehouse {
     }
 
     /// The rows of one session's `frames` (a table with a `frame` column, in row groups of
-    /// whole frames), reading only the row groups that hold them; rows of other frames that
-    /// share those groups come too.
+    /// whole frames; every row when None), reading only the row groups that hold them; rows
+    /// of other frames that share those groups come too.
     pub fn read_session_frames(
         &self,
         table: Table,
         session: &str,
-        frames: &std::collections::BTreeSet<i32>,
+        frames: Frames<'_>,
     ) -> Result<Vec<RecordBatch>> {
-        let mut out = Vec::new();
-        for rel in self.session_files(table, session, None)? {
-            out.extend(self.read_file_frames(table, &rel, Some(frames))?);
-        }
-        Ok(out)
+        self.read_session_at(table, session, None, frames)
     }
 
     fn read_file_frames(
@@ -1030,7 +1041,7 @@ impl Warehouse {
             return Ok(batches);
         }
         // Put the partition column (the session id, from the path) back in front.
-        let session = rel.split('/').nth(1).unwrap_or("").to_string();
+        let session = session_of(rel).to_string();
         batches
             .into_iter()
             .map(|b| {

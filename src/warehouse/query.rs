@@ -74,7 +74,7 @@ fn scan(
     // One scan per session folder (data/<session>/...), with the session put back as a column.
     let mut by_session: BTreeMap<&str, Vec<PlRefPath>> = BTreeMap::new();
     for f in &files {
-        let session = f.split('/').nth(1).unwrap_or("");
+        let session = super::session_of(f);
         by_session.entry(session).or_default().push(path(f));
     }
     let order: Vec<Expr> = table
