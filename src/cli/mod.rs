@@ -51,7 +51,7 @@ enum Command {
     Annotate(annotate::Args),
     /// Build or update the 2D frame cache (frames_2d) of every annotated session.
     Cache(cache::Args),
-    /// Train the SOGM network (today its 2D front-end on past occupancy grids).
+    /// Train the SOGM network (KPConv back-end and 2D front-end; --grids-only for the 2D-only network).
     Train(train::Args),
     /// Measure a warehouse against simulator truth.
     Eval(annotate::EvalArgs),
@@ -99,6 +99,8 @@ enum BenchWhat {
     Sample(cache::BenchArgs),
     /// Milliseconds per spatiotemporal risk map on one core.
     Srm(risk::BenchArgs),
+    /// Training samples/s and inference ms per sample, against a PyTorch script of the same network.
+    Train(train::BenchArgs),
     /// The nightly job on N sessions plus a new one, against that session ingested and annotated alone.
     Nightly(nightly::BenchArgs),
 }
@@ -182,6 +184,7 @@ pub fn main() -> ExitCode {
             BenchWhat::Annotate(a) => annotate::bench(&ctx, a),
             BenchWhat::Sample(a) => cache::bench(&ctx, a),
             BenchWhat::Srm(a) => risk::bench(&ctx, a),
+            BenchWhat::Train(a) => train::bench(&ctx, a),
             BenchWhat::Nightly(a) => nightly::bench(&ctx, a),
         },
     };

@@ -48,6 +48,12 @@ pub struct Args {
     /// Learning rate (default: 1e-2 for sgd, 1e-3 for adam).
     #[arg(long)]
     lr: Option<f64>,
+    /// Weight of the future steps' loss against the t = 0 and merged maps' (reference 50).
+    #[arg(long, default_value_t = 50.0)]
+    prop_weight: f64,
+    /// Weight of the BCE at occupied dynamic cells (1: the reference).
+    #[arg(long, default_value_t = 1.0)]
+    dynamic_weight: f32,
     /// Fine-tune from this model folder's weights instead of a random start.
     #[arg(long)]
     init_from: Option<PathBuf>,
@@ -93,6 +99,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         mask,
         seed: a.seed,
         loss_3d: !a.no_3d_loss,
+        prop_weight: a.prop_weight,
+        dynamic_weight: a.dynamic_weight,
         optimizer,
         lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
             1e-3
@@ -106,9 +114,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     for e in &r.epochs {
         let val = e
             .val_ap_tot
-            .map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
+            .map_or(String::new(), |v| format!(", validation AP_tot {v:.2}"));
+        let now = e
+            .val_ap_now
+            .map_or(String::new(), |v| format!(", AP now {v:.1}"));
         eprintln!(
-            "train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}",
+            "train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}{now}",
             e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr
         );
     }
@@ -133,4 +144,306 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         )
     });
     Ok(Outcome::Ok)
+}
+
+/// Example: `sogm bench train --samples 8 --steps 10`
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Pipeline file whose [slam] and [sogm] sections describe the data.
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Architecture preset (n1-n2-n3).
+    #[arg(long, default_value = "2-2-1", value_parser = ["4-4-3", "3-2-2", "2-2-1"])]
+    arch: String,
+    /// Width preset.
+    #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
+    width: String,
+    /// Samples built from the first annotated session (spread over its frames).
+    #[arg(long, default_value_t = 8)]
+    samples: usize,
+    /// Timed training steps of `--batch` samples (after two untimed warm-up steps).
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    /// Skip the PyTorch reference (tests/python/train_reference.py).
+    #[arg(long)]
+    no_python: bool,
+}
+
+/// Training samples/s and inference ms per sample of the network, and of the PyTorch script of
+/// the same architecture (`tests/python/train_reference.py`) on the same samples, batches,
+/// threads and loss, in one run.
+pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
+    use crate::model::SogmNet;
+    use crate::model::kpfcnn::CloudTensors;
+    use burn::tensor::Device;
+    let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let (slam, sc) = (p.slam, p.sogm);
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let session = crate::annotate::annotated_sessions(&wh)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "no annotated session in {}: run `sogm run pipelines/default.toml` first",
+                ctx.warehouse.display()
+            )
+        })?;
+    let src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
+    let limits = crate::sogm::neighbour_limits(&wh, &src, &sc)?;
+    let valid = src.valid(&sc);
+    anyhow::ensure!(
+        valid.len() >= a.batch.max(1),
+        "session {session} has {} frames with {} s of future; the benchmark needs {}",
+        valid.len(),
+        sc.horizon_s,
+        a.batch.max(1)
+    );
+    let step = (valid.len() / a.samples.max(1)).max(1);
+    let samples: Vec<_> = valid
+        .iter()
+        .step_by(step)
+        .take(a.samples.max(a.batch))
+        .map(|&k| src.sample(k, &sc, 0, &limits, true))
+        .collect();
+    let model = crate::model::ModelConfig::preset(&a.arch, &a.width)
+        .ok_or_else(|| anyhow::anyhow!("unknown preset {} / {}", a.arch, a.width))?;
+    let cfg = TrainConfig {
+        model,
+        batch: a.batch.max(1),
+        ..TrainConfig::default()
+    };
+    let threads = rayon::current_num_threads();
+    let dir = std::env::temp_dir().join(format!("sogm-bench-train-{}", std::process::id()));
+    export_samples(&dir, &samples, &cfg, &sc, a.steps, threads)?;
+    let batches: Vec<&[crate::sogm::sample::SogmSample]> = samples.chunks(cfg.batch).collect();
+    let steps = cfg.model.steps;
+
+    // Training: forward, loss, backward and the SGD step, tensors built from the samples each
+    // step as `sogm train` does; two warm-up steps untimed.
+    let device = Device::default().autodiff();
+    device.seed(0);
+    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    let mut optim = crate::train::optimizer(&cfg);
+    let (mut timed, mut served, mut losses) = (0.0f64, 0usize, Vec::new());
+    // Seconds in the batch's gradients (tensors, forward, loss, backward) and the optimiser.
+    let mut split = [0.0f64; 2];
+    let bar = super::annotate::progress();
+    for i in 0..a.steps + 2 {
+        let chunk = batches[i % batches.len()];
+        let t = std::time::Instant::now();
+        let (grads, l) = crate::train::batch_gradients(&net, chunk, &cfg, i as u64, &device);
+        losses.push(l[0]);
+        let t1 = t.elapsed().as_secs_f64();
+        net = optim.step(cfg.lr, net, grads);
+        if i >= 2 {
+            split[0] += t1;
+            split[1] += t.elapsed().as_secs_f64() - t1;
+            timed += t.elapsed().as_secs_f64();
+            served += chunk.len();
+        }
+        bar("bench train: sogm", i as u64 + 1, a.steps as u64 + 2);
+    }
+    let train_sps = served as f64 / timed.max(1e-9);
+    // Inference: one sample at a time on the plain device (batch norm on running statistics).
+    let plain = Device::default();
+    let inf = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &plain);
+    let mut inf_ms = Vec::new();
+    for (i, s) in samples.iter().enumerate().take(samples.len().min(6)) {
+        let t = std::time::Instant::now();
+        let b = crate::train::batch(std::slice::from_ref(s), &plain);
+        let c = [CloudTensors::new(s, &plain)];
+        let o = inf.forward(b.input, &c, steps);
+        let _ = o.out.future.last().map(|x| x.clone().into_data());
+        if i > 0 {
+            inf_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let inf_ms = inf_ms.iter().sum::<f64>() / inf_ms.len().max(1) as f64;
+    let torch = if a.no_python {
+        None
+    } else {
+        python_reference(&dir)
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    let t_sps = torch
+        .as_ref()
+        .and_then(|v| v["train_samples_per_s"].as_f64());
+    let t_ms = torch
+        .as_ref()
+        .and_then(|v| v["infer_ms_per_sample"].as_f64());
+    let mean_points =
+        samples.iter().map(|s| s.points.len()).sum::<usize>() as f64 / samples.len() as f64;
+    let v = serde_json::json!({
+        "arch": a.arch, "width": a.width, "batch": cfg.batch, "threads": threads,
+        "samples": samples.len(), "mean_points": mean_points, "timed_steps": a.steps,
+        "sogm": {"parameters": burn::module::Module::num_params(&inf), "train_samples_per_s": train_sps,
+            "ms_per_step_gradients_optimiser": split.map(|x| x * 1e3 / a.steps.max(1) as f64), "infer_ms_per_sample": inf_ms, "losses": losses},
+        "torch": torch,
+        "train_ratio": t_sps.map(|t| train_sps / t),
+        "infer_ratio": t_ms.map(|t| t / inf_ms),
+    });
+    emit(ctx, &v, || {
+        let f = |x: Option<f64>, d: usize| x.map_or("n/a".into(), |x| format!("{x:.d$}"));
+        format!(
+            "| what ({} {} preset, batch {}, {} threads, {:.0} level-0 points per sample) | sogm (Burn) | PyTorch | sogm / PyTorch |\n|---|---|---|---|\n| training samples/s | {:.2} | {} | {} |\n| inference ms per sample | {:.0} | {} | {} |",
+            a.arch,
+            a.width,
+            cfg.batch,
+            threads,
+            mean_points,
+            train_sps,
+            f(t_sps, 2),
+            f(t_sps.map(|t| train_sps / t), 2),
+            inf_ms,
+            f(t_ms, 0),
+            f(t_ms.map(|t| t / inf_ms), 2),
+        )
+    });
+    Ok(Outcome::Ok)
+}
+
+/// Writes the samples for the PyTorch script: `manifest.json` (model settings, loss and
+/// optimiser settings, and per sample the arrays' names, types, shapes and byte offsets) and
+/// one little-endian `sample_<i>.bin` per sample.
+fn export_samples(
+    dir: &std::path::Path,
+    samples: &[crate::sogm::sample::SogmSample],
+    cfg: &TrainConfig,
+    sc: &crate::sogm::SogmConfig,
+    steps: usize,
+    threads: usize,
+) -> anyhow::Result<()> {
+    use burn::tensor::Device;
+    std::fs::create_dir_all(dir)?;
+    let device = Device::default();
+    let mut entries = Vec::new();
+    for (i, s) in samples.iter().enumerate() {
+        let mut bytes: Vec<u8> = Vec::new();
+        let mut arrays = Vec::new();
+        let mut put_f32 = |name: String, v: &[f32], shape: Vec<usize>, bytes: &mut Vec<u8>| {
+            arrays.push(serde_json::json!({"name": name, "dtype": "f32", "shape": shape, "offset": bytes.len()}));
+            for x in v {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        };
+        let b = crate::train::batch(std::slice::from_ref(s), &device);
+        let data = |t: burn::tensor::Tensor<4>| -> Vec<f32> {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .unwrap_or_default()
+        };
+        let g = s.grid;
+        let n0 = s.points.len();
+        put_f32(
+            "features".into(),
+            &s.features.concat(),
+            vec![n0, 3],
+            &mut bytes,
+        );
+        let mask: Vec<f32> = s
+            .labels
+            .iter()
+            .map(|&l| f32::from(u8::from(l >= 1)))
+            .collect();
+        put_f32("target_mask".into(), &mask, vec![n0], &mut bytes);
+        put_f32("gt0".into(), &data(b.gt0), vec![3, g, g], &mut bytes);
+        put_f32("merged".into(), &data(b.merged), vec![3, g, g], &mut bytes);
+        let fut: Vec<f32> = b.future.into_iter().flat_map(data).collect();
+        put_f32(
+            "future".into(),
+            &fut,
+            vec![fut.len() / (3 * g * g), 3, g, g],
+            &mut bytes,
+        );
+        for (l, lv) in s.pyramid.iter().enumerate() {
+            let mut p = lv.points.concat();
+            p.extend([1e6, 1e6, 1e6]);
+            put_f32(
+                format!("pts{l}"),
+                &p,
+                vec![lv.points.len() + 1, 3],
+                &mut bytes,
+            );
+        }
+        let mut put_i64 = |name: String, v: Vec<i64>, bytes: &mut Vec<u8>| {
+            arrays.push(serde_json::json!({"name": name, "dtype": "i64", "shape": [v.len()], "offset": bytes.len()}));
+            for x in v {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        };
+        let ints = |v: &[u32]| v.iter().map(|&x| i64::from(x)).collect::<Vec<i64>>();
+        let targets: Vec<i64> = s
+            .labels
+            .iter()
+            .map(|&l| (i64::from(l) - 1).max(0))
+            .collect();
+        put_i64("targets".into(), targets, &mut bytes);
+        put_i64("pools_2d".into(), ints(&s.pools_2d), &mut bytes);
+        for (l, lv) in s.pyramid.iter().enumerate() {
+            put_i64(format!("nb{l}"), ints(&lv.neighbors), &mut bytes);
+            if !lv.pools.is_empty() {
+                put_i64(format!("pools{l}"), ints(&lv.pools), &mut bytes);
+                put_i64(format!("up{l}"), ints(&lv.upsamples), &mut bytes);
+            }
+        }
+        let file = format!("sample_{i}.bin");
+        std::fs::write(dir.join(&file), &bytes)?;
+        entries.push(serde_json::json!({
+            "file": file,
+            "arrays": arrays,
+            "grid": g,
+            "max_2d_pools": s.pools_2d.len() / (g * g).max(1),
+            "levels": s.pyramid.iter().map(|l| serde_json::json!({"n": l.points.len(), "k": l.limit, "pool_k": l.pool_limit})).collect::<Vec<_>>(),
+        }));
+    }
+    let kernel: Vec<[f32; 3]> = crate::model::kpconv::kernel_points(15);
+    let m = serde_json::json!({
+        "model": cfg.model,
+        "pyramid_levels": sc.levels,
+        "first_dl": sc.first_dl_m,
+        "kernel_points_unit": kernel,
+        "conv_radius_cells": 2.5,
+        "kp_extent_cells": 1.2,
+        "batch": cfg.batch,
+        "steps": steps,
+        "threads": threads,
+        "lr": cfg.lr,
+        "momentum": cfg.momentum,
+        "weight_decay": cfg.weight_decay,
+        "grad_clip_value": cfg.grad_clip_value,
+        "prop_weight": cfg.prop_weight,
+        "neg_pos_ratio": cfg.neg_pos_ratio,
+        "loss_3d": cfg.loss_3d,
+        "samples": entries,
+    });
+    std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&m)?)?;
+    Ok(())
+}
+
+/// Runs the PyTorch script on the exported samples; None (with the reason on stderr) when
+/// python3 or torch is missing or the script fails.
+fn python_reference(dir: &std::path::Path) -> Option<serde_json::Value> {
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/train_reference.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .arg(dir)
+        .stderr(std::process::Stdio::inherit())
+        .output();
+    match out {
+        Ok(o) if o.status.success() => serde_json::from_slice(&o.stdout).ok(),
+        Ok(_) => {
+            eprintln!(
+                "bench train: the PyTorch reference failed (install it with `python3 -m pip install -r tests/python/bench-requirements.txt`)"
+            );
+            None
+        }
+        Err(e) => {
+            eprintln!("bench train: python3: {e}");
+            None
+        }
+    }
 }

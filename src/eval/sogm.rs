@@ -135,6 +135,9 @@ pub struct SogmEval {
     /// The model's 3D segmentation IoU per class on the level-0 points of the evaluated
     /// samples (uncertain points left out); absent for a network without the 3D back-end.
     pub iou_3d: Option<BTreeMap<String, f64>>,
+    /// Per network: AP (percent) of its t = 0 head's dynamic channel against the present
+    /// dynamic map. A network that does not see the present cannot foresee the future.
+    pub ap_now: BTreeMap<String, f64>,
 }
 
 fn score(c: &Counts) -> PredictorScore {
@@ -337,6 +340,7 @@ pub fn evaluate(
     let mut any_3d = false;
     let steps = sc.n_2d_layers;
     let mut frames = 0;
+    let mut now_counts: BTreeMap<String, Counts> = BTreeMap::new();
     for s in sessions {
         let src = SampleSource::load(wh, s, slam)
             .map_err(|e| super::EvalError::Nothing(e.to_string()))?;
@@ -374,6 +378,11 @@ pub fn evaluate(
                         }
                     }
                     let cells = sample.grid * sample.grid;
+                    let now_gt: Vec<bool> = now_map.iter().map(|&v| v > 0.5).collect();
+                    now_counts
+                        .entry(name.into())
+                        .or_insert_with(|| Counts::new(1))
+                        .add(&[probs[2 * cells..3 * cells].to_vec()], &[now_gt]);
                     // Layers 1.. are the future steps; channel 2 is the dynamic one.
                     let pred: Vec<Vec<f32>> = (1..=steps)
                         .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
@@ -420,6 +429,10 @@ pub fn evaluate(
         sessions: sessions.to_vec(),
         frames,
         predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect(),
+        ap_now: now_counts
+            .iter()
+            .map(|(k, c)| (k.clone(), c.ap()[0] * 100.0))
+            .collect(),
     })
 }
 

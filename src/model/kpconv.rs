@@ -3,9 +3,6 @@
 //! linear influence max(0, 1 - |neighbour - kernel point| / σ) and multiplied by that kernel
 //! point's weight matrix. The kernel points sit in a sphere of the conv radius, the first fixed
 //! at the centre, the others placed by a repulsion optimisation (deterministic, computed once).
-//!
-//! Not yet wired into the network: the KP-FCNN encoder and decoder around it are issue 6's
-//! remaining work.
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
@@ -118,11 +115,20 @@ impl KpConv {
     ) -> Tensor<2> {
         let [nq, _] = q.dims();
         let nk = self.n_kernel;
-        let rel = s.select(0, neighbors.clone()).reshape([nq, k, 3]) - q.reshape([nq, 1, 3]);
-        // [Nq, K, 1, 3] - [1, 1, nk, 3] -> distances [Nq, K, nk]
-        let d = (rel.reshape([nq, k, 1, 3]) - self.kernel.clone().reshape([1, 1, nk, 3]))
+        let rel = (s.select(0, neighbors.clone()).reshape([nq, k, 3]) - q.reshape([nq, 1, 3]))
+            .reshape([nq * k, 3]);
+        // Distances [Nq * K, nk] as |r|² - 2 r·p + |p|²: one [Nq K, 3] x [3, nk] product
+        // instead of a [Nq, K, nk, 3] broadcast (a third of the memory traffic of the step).
+        // Points carry no gradient, so the expansion's form does not matter to autodiff.
+        let r2 = rel.clone().powi_scalar(2).sum_dim(1); // [Nq K, 1]
+        let p2 = self
+            .kernel
+            .clone()
             .powi_scalar(2)
-            .sum_dim(3)
+            .sum_dim(1)
+            .reshape([1, nk]);
+        let d = (rel.matmul(self.kernel.clone().transpose()).mul_scalar(-2.0) + r2 + p2)
+            .clamp_min(0.0)
             .sqrt()
             .reshape([nq, k, nk]);
         let w = d
@@ -131,9 +137,20 @@ impl KpConv {
             .add_scalar(1.0)
             .clamp_min(0.0);
         let f = x.select(0, neighbors).reshape([nq, k, self.c_in]);
-        // [Nq, nk, K] x [Nq, K, c_in] -> [Nq, nk, c_in]
-        let wf = w.swap_dims(1, 2).matmul(f).reshape([nq, nk * self.c_in]);
-        self.weights.forward(wf)
+        // [Nq, c_in, K] x [Nq, K, nk] -> [Nq, c_in, nk]: the transposed operand is the features
+        // rather than the influences, c_in (3 to 16 on the dense levels) rows per point instead
+        // of 15. The weights, stored [nk * c_in, c_out] kernel point major, are reordered to
+        // match, a copy of a few thousand values.
+        let wf = f.swap_dims(1, 2).matmul(w).reshape([nq, self.c_in * nk]);
+        let [_, cout] = self.weights.weight.dims();
+        let wt = self
+            .weights
+            .weight
+            .val()
+            .reshape([nk, self.c_in, cout])
+            .swap_dims(0, 1)
+            .reshape([self.c_in * nk, cout]);
+        wf.matmul(wt)
     }
 }
 

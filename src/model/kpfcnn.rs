@@ -25,12 +25,11 @@ impl PointBn {
             bn: BatchNormConfig::new(c).with_momentum(momentum).init(device),
         }
     }
+    /// [N, C] -> [N, C]. Seen as [N, C, 1] the points are the batch axis, so burn's batch norm
+    /// takes per-channel statistics over the points with no transpose (copy) either way.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let [n, c] = x.dims();
-        self.bn
-            .forward(x.swap_dims(0, 1).reshape([1, c, n]))
-            .reshape([c, n])
-            .swap_dims(0, 1)
+        self.bn.forward(x.reshape([n, c, 1])).reshape([n, c])
     }
 }
 

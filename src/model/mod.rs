@@ -2,9 +2,15 @@
 //! 3.4): an initial 2D U-Net, heads for the t = 0 map and the time-merged map, and one
 //! propagation block per future step, each with its own head.
 //!
-//! What is here: the 2D part, fed with past occupancy grids rasterised from the input frames
-//! (the paper's comparison with 2D video prediction, `input_2d` of a sample). What is not yet:
-//! the KPConv 3D back-end and its projection to the grid (issue 6).
+//! `SogmNet` puts the KPConv back-end (`kpfcnn`, `kpconv`) in front: its level-0 point features
+//! are max-pooled into the grid and feed the U-Net (paper section III-B). Without the back-end
+//! the same front-end reads past occupancy grids (the paper's 2D video-prediction comparison).
+//!
+//! Departures from the reference, each an option: the 3D head's class probabilities can be
+//! projected beside the features (`project_classes`, on by default: at CPU scale the front-end
+//! otherwise does not learn to read the present from the raw features within the few thousand
+//! samples a run affords; BENCHMARKS.md has the runs), and narrow stride-1 convolutions run as
+//! one matrix product (`conv_as_gemm`, same result, faster on the CPU back-end).
 
 pub mod kpconv;
 pub mod kpfcnn;
@@ -38,11 +44,29 @@ pub struct ModelConfig {
     pub shared: bool,
     /// Input channels: past frames x (permanent, movable, dynamic).
     pub in_channels: usize,
-    /// Batch norm momentum (reference 0.02, PyTorch convention).
+    /// Batch norm momentum of the 3D back-end (reference 0.02, PyTorch convention: the running
+    /// statistics take this share of each batch).
     pub bn_momentum: f64,
+    /// Batch norm momentum of the 2D front-end: the reference's 2D blocks keep PyTorch's
+    /// default, 0.1, not the 3D value.
+    #[serde(default = "bn_2d")]
+    pub bn_momentum_2d: f64,
     /// Feed the 2D front-end with the KPConv back-end's projected features (the paper's 3D-2D
     /// network) instead of past occupancy grids (the 2D-only baseline).
     pub kpconv: bool,
+    /// Project the 3D head's class probabilities beside the features (4 more channels into the
+    /// 2D front-end). Not in the reference; see `SogmNet::forward` for why. Checkpoints written
+    /// before the option existed read as `false`.
+    #[serde(default = "no")]
+    pub project_classes: bool,
+}
+
+fn no() -> bool {
+    false
+}
+
+fn bn_2d() -> f64 {
+    0.1
 }
 
 impl Default for ModelConfig {
@@ -56,7 +80,9 @@ impl Default for ModelConfig {
             shared: false,
             in_channels: 9,
             bn_momentum: 0.02,
+            bn_momentum_2d: 0.1,
             kpconv: true,
+            project_classes: true,
         }
     }
 }
@@ -90,6 +116,7 @@ impl ModelConfig {
 struct ConvBn {
     conv: Conv2d,
     bn: BatchNorm,
+    stride: usize,
 }
 
 impl ConvBn {
@@ -115,11 +142,49 @@ impl ConvBn {
             bn: BatchNormConfig::new(cout)
                 .with_momentum(momentum)
                 .init(device),
+            stride,
         }
     }
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        let [cout, cin, k, _] = self.conv.weight.dims();
+        let stride = self.stride;
+        let y = if stride == 1 && (k == 1 || (k == 3 && cin <= GEMM_CONV_MAX_IN)) {
+            conv_as_gemm(x, self.conv.weight.val(), cout, cin, k)
+        } else {
+            self.conv.forward(x)
+        };
+        self.bn.forward(y)
     }
+}
+
+/// Input channels up to which a stride-1 3x3 convolution runs as one matrix product over the
+/// nine shifted copies of its input (see `conv_as_gemm`).
+const GEMM_CONV_MAX_IN: usize = 64;
+
+/// A stride-1 convolution (1x1, or 3x3 with one cell of zero padding) as a matrix product:
+/// [cout, k k cin] weights times the [k k cin, H W] stack of the input shifted by each kernel
+/// offset. The front-end's convolutions are narrow (4 to 16 channels on 95 x 95 grids), where
+/// burn-flex's direct small-channel kernel was half of a training step (`perf`, `sogm bench
+/// train`); here the work is one GEMM per batch and its gradient is that of slices and a
+/// product. Same weights and same result as `Conv2d` (unit test).
+/// `x`: [B, cin, H, W], `w`: [cout, cin, k, k] -> [B, cout, H, W].
+fn conv_as_gemm(x: Tensor<4>, w: Tensor<4>, cout: usize, cin: usize, k: usize) -> Tensor<4> {
+    let [b, _, h, wd] = x.dims();
+    let cols = if k == 1 {
+        x.reshape([b, cin, h * wd])
+    } else {
+        let xp = x.pad((1, 1, 1, 1), burn::tensor::ops::PadMode::Constant(0.0));
+        let mut shifted = Vec::with_capacity(k * k);
+        for dy in 0..k {
+            for dx in 0..k {
+                shifted.push(xp.clone().narrow(2, dy, h).narrow(3, dx, wd));
+            }
+        }
+        Tensor::cat(shifted, 1).reshape([b, k * k * cin, h * wd])
+    };
+    // Columns are ordered (dy, dx, channel): the weights are permuted to match.
+    let wm = w.permute([0, 2, 3, 1]).reshape([1, cout, k * k * cin]);
+    wm.matmul(cols).reshape([b, cout, h, wd])
 }
 
 /// Bottleneck ResNet block: 1x1 (c -> c/4), 3x3 (stride 1 or 2), 1x1 (-> out), with a
@@ -172,13 +237,13 @@ impl Unet2d {
                     .map(|k| {
                         let cin = if k == 0 && l > 0 { w(l - 1) } else { w(l) };
                         let stride = if k == 0 && l > 0 { 2 } else { 1 };
-                        Resnet2d::new(cin, w(l), stride, cfg.bn_momentum, device)
+                        Resnet2d::new(cin, w(l), stride, cfg.bn_momentum_2d, device)
                     })
                     .collect()
             })
             .collect();
         let up = (0..cfg.levels.saturating_sub(1))
-            .map(|l| ConvBn::new(w(l + 1) + w(l), w(l), 1, 1, cfg.bn_momentum, device))
+            .map(|l| ConvBn::new(w(l + 1) + w(l), w(l), 1, 1, cfg.bn_momentum_2d, device))
             .collect();
         Unet2d { down, up }
     }
@@ -236,14 +301,14 @@ impl Net2d {
         let head = || Conv2dConfig::new([w, 3], [1, 1]).init(device);
         let n_props = if cfg.shared { 1 } else { cfg.steps };
         Net2d {
-            input: ConvBn::new(cfg.in_channels, w, 1, 1, cfg.bn_momentum, device),
+            input: ConvBn::new(cfg.in_channels, w, 1, 1, cfg.bn_momentum_2d, device),
             unet: Unet2d::new(cfg, device),
             init_head: head(),
             merge_head: head(),
             props: (0..n_props)
                 .map(|_| {
                     (0..cfg.prop_resnets.max(1))
-                        .map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum, device))
+                        .map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device))
                         .collect()
                 })
                 .collect(),
@@ -280,6 +345,7 @@ impl Net2d {
 pub struct SogmNet {
     back: Option<kpfcnn::Kpfcnn>,
     front: Net2d,
+    project_classes: bool,
 }
 
 /// Outputs for a batch: the 2D outputs and, with the back-end, each sample's 3D logits.
@@ -298,13 +364,14 @@ impl SogmNet {
     ) -> SogmNet {
         let mut front_cfg = cfg.clone();
         if cfg.kpconv {
-            front_cfg.in_channels = cfg.width;
+            front_cfg.in_channels = cfg.width + if cfg.project_classes { 4 } else { 0 };
         }
         SogmNet {
             back: cfg.kpconv.then(|| {
                 kpfcnn::Kpfcnn::new(cfg.width, pyramid_levels, first_dl, cfg.bn_momentum, device)
             }),
             front: Net2d::new(&front_cfg, device),
+            project_classes: cfg.kpconv && cfg.project_classes,
         }
     }
 
@@ -326,13 +393,17 @@ impl SogmNet {
                 let mut logits_3d = Vec::with_capacity(clouds.len());
                 for c in clouds {
                     let (feats, logits) = back.forward(c);
+                    let feats = if self.project_classes {
+                        let probs = burn::tensor::activation::softmax(logits.clone(), 1);
+                        Tensor::cat(vec![feats, probs], 1)
+                    } else {
+                        feats
+                    };
                     maps.push(kpfcnn::Kpfcnn::project(feats, c));
                     logits_3d.push(logits);
                 }
-                NetOutput {
-                    out: self.front.forward(Tensor::cat(maps, 0), steps),
-                    logits_3d,
-                }
+                let out = self.front.forward(Tensor::cat(maps, 0), steps);
+                NetOutput { out, logits_3d }
             }
         }
     }
@@ -362,6 +433,61 @@ pub fn bce_logits_map(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
 mod tests {
     use super::*;
     use burn::tensor::TensorData;
+
+    /// The GEMM convolution equals burn's `Conv2d` with the same weights (1x1 and padded 3x3),
+    /// in value and in the gradients of input and weights.
+    #[test]
+    fn gemm_convolution_equals_conv2d_in_value_and_gradient() {
+        let device = Device::default().autodiff();
+        device.seed(3);
+        for (k, cin, cout) in [(1, 5, 3), (3, 4, 4), (3, 6, 2)] {
+            let pad = if k == 3 {
+                PaddingConfig2d::Explicit(1, 1, 1, 1)
+            } else {
+                PaddingConfig2d::Valid
+            };
+            let conv = Conv2dConfig::new([cin, cout], [k, k])
+                .with_padding(pad)
+                .with_bias(false)
+                .init(&device);
+            let x = Tensor::<4>::random(
+                [2, cin, 7, 9],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                &device,
+            )
+            .require_grad();
+            // A weighting of the outputs, so the gradient differs per output cell.
+            let r = Tensor::<4>::random(
+                [2, cout, 7, 9],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let want = conv.forward(x.clone());
+            let got = conv_as_gemm(x.clone(), conv.weight.val(), cout, cin, k);
+            let vals = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
+            let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
+                assert_eq!(a.len(), b.len(), "k={k} {what}");
+                let d = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                assert!(
+                    !a.is_empty() && d < 1e-4,
+                    "k={k} {what}: max difference {d}"
+                );
+            };
+            close(vals(got.clone()), vals(want.clone()), "value");
+            let gw = (want * r.clone()).sum().backward();
+            let gg = (got * r).sum().backward();
+            let grad = |t: &Tensor<4>, g: &burn::tensor::Gradients| {
+                t.grad(g).map(vals).unwrap_or_default()
+            };
+            close(grad(&x, &gg), grad(&x, &gw), "input gradient");
+            let w = conv.weight.val();
+            close(grad(&w, &gg), grad(&w, &gw), "weight gradient");
+        }
+    }
 
     /// BCE with logits: value against the textbook formula, gradient against finite differences.
     #[test]

@@ -9,12 +9,12 @@
 //! baseline).
 
 use crate::model::kpfcnn::{CloudTensors, cross_entropy_3d};
-use crate::model::{ModelConfig, SogmNet, bce_logits};
+use crate::model::{ModelConfig, SogmNet};
 use crate::sogm::sample::{BatchRule, Loader, SampleSource, SogmSample};
 use crate::sogm::{self, SogmConfig};
+use burn::optim::SgdConfig;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::momentum::MomentumConfig;
-use burn::optim::{GradientsParams, SgdConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -81,6 +81,11 @@ pub struct TrainConfig {
     pub mask: Mask,
     /// Random negatives per positive in the masks (reference neg_pos_ratio 1.0).
     pub neg_pos_ratio: f32,
+    /// Weight of the BCE at occupied cells of the dynamic channel, in every 2D loss (1: the
+    /// reference). People fill about ten of the 9,025 cells of a map, so with weight 1 a
+    /// network learns to keep its dynamic probabilities under the 0.01 the AP thresholds start
+    /// at long before it learns where people are.
+    pub dynamic_weight: f32,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
     /// Validation sessions by id; when set they replace `val_sessions`. The nightly job fixes
@@ -114,6 +119,7 @@ impl Default for TrainConfig {
             loss_3d: true,
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
+            dynamic_weight: 1.0,
             val_sessions: 1,
             val_session_ids: vec![],
             seed: 0,
@@ -134,6 +140,8 @@ pub struct EpochReport {
     pub lr: f64,
     /// Dynamic AP_tot of this epoch's checkpoint on the held-out sessions (none held out: None).
     pub val_ap_tot: Option<f64>,
+    /// AP of the t = 0 head against the present dynamic map on the same frames.
+    pub val_ap_now: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -225,7 +233,8 @@ pub fn loss(
             None => t,
         });
     }
-    let init = bce_logits(out.init, b.gt0.clone()) + bce_logits(out.merged, b.merged.clone());
+    let init = weighted_bce(out.init, b.gt0.clone(), cfg).mean()
+        + weighted_bce(out.merged, b.merged.clone(), cfg).mean();
     let mut prop: Option<Tensor<1>> = None;
     for (x, y) in out.future.into_iter().zip(&b.future) {
         let term = masked_bce(x, y.clone(), cfg, rng);
@@ -248,6 +257,80 @@ pub fn loss(
     (total, init, prop, ce)
 }
 
+/// The gradients of a batch and its mean losses (total, init, propagation, 3D): each sample's
+/// forward and backward run as their own rayon task and the gradients are summed, each loss
+/// weighted 1 / B, so that the two cores of a CPU work on a batch at once (burn's CPU back-end
+/// keeps the narrow tensors of this network on one thread per operation). Differences from one
+/// pass over the stacked batch: the 2D batch norms take statistics per sample (the 3D ones
+/// already did, per cloud) and each sample draws its own random negatives from a generator
+/// seeded by `seed` and its place in the batch, so the result does not depend on scheduling.
+pub fn batch_gradients(
+    net: &SogmNet,
+    samples: &[SogmSample],
+    cfg: &TrainConfig,
+    seed: u64,
+    device: &Device,
+) -> (burn::optim::GradientsParams, [f64; 4]) {
+    use rand::SeedableRng;
+    use rayon::prelude::*;
+    let n = samples.len().max(1) as f64;
+    let parts: Vec<(burn::optim::GradientsParams, [f64; 4])> = samples
+        .par_iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let b = batch(std::slice::from_ref(s), device);
+            let clouds: Vec<CloudTensors> = if cfg.model.kpconv {
+                vec![CloudTensors::new(s, device)]
+            } else {
+                vec![]
+            };
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                seed ^ (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            let (l, li, lp, l3) = loss(net, &b, &clouds, cfg, &mut rng);
+            let values = [
+                l.clone().into_scalar::<f64>() / n,
+                li.into_scalar::<f64>() / n,
+                lp.into_scalar::<f64>() / n,
+                l3.into_scalar::<f64>() / n,
+            ];
+            let grads = burn::optim::GradientsParams::from_grads(l.div_scalar(n).backward(), net);
+            (grads, values)
+        })
+        .collect();
+    let mut acc = burn::optim::GradientsAccumulator::new();
+    let mut total = [0.0; 4];
+    for (g, v) in parts {
+        acc.accumulate(net, g);
+        for k in 0..4 {
+            total[k] += v[k];
+        }
+    }
+    (acc.grads(), total)
+}
+
+/// Element-wise BCE with logits, `cfg.dynamic_weight` times at occupied dynamic cells.
+fn weighted_bce(x: Tensor<4>, y: Tensor<4>, cfg: &TrainConfig) -> Tensor<4> {
+    let map = crate::model::bce_logits_map(x, y.clone());
+    if (cfg.dynamic_weight - 1.0).abs() < f32::EPSILON {
+        return map;
+    }
+    let [b, c, h, w] = y.dims();
+    let device = y.device();
+    let dynamic = Tensor::<4>::from_data(
+        TensorData::new(
+            (0..c).map(|k| if k == 2 { 1.0f32 } else { 0.0 }).collect(),
+            [1, c, 1, 1],
+        ),
+        &device,
+    )
+    .expand([b, c, h, w]);
+    let weight = (y.greater_elem(0.01).float() * dynamic)
+        .mul_scalar(cfg.dynamic_weight - 1.0)
+        .add_scalar(1.0);
+    map * weight
+}
+
 /// BCE averaged over the mask: every pixel (None), pixels with ground truth (Gt) or with ground
 /// truth or a predicted probability over 0.03 (Active), plus random negatives about
 /// `neg_pos_ratio` times the positives (reference section 3.5; the GT-Mask's 1-pixel dilation is
@@ -259,7 +342,7 @@ fn masked_bce(
     rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Tensor<1> {
     if cfg.mask == Mask::None {
-        return bce_logits(x, y);
+        return weighted_bce(x, y, cfg).mean();
     }
     let [b, c, h, w] = x.dims();
     let device = x.device();
@@ -289,9 +372,34 @@ fn masked_bce(
         .bool_or(noise.greater_elem(thresh))
         .float()
         .repeat_dim(1, c);
-    (crate::model::bce_logits_map(x, y) * mask.clone())
+    (weighted_bce(x, y, cfg) * mask.clone())
         .sum()
         .div(mask.sum().add_scalar(1e-6))
+}
+
+/// The optimiser of `cfg`: SGD with momentum (no dampening, as PyTorch's default that the
+/// reference ran with; burn's own default damps by 0.1), or Adam; weight decay and clipping by
+/// value either way.
+pub fn optimizer(cfg: &TrainConfig) -> burn::optim::ModuleOptimizer {
+    let clip = Some(burn::grad_clipping::GradientClippingConfig::Value(
+        cfg.grad_clip_value,
+    ));
+    let decay = Some(WeightDecayConfig::new(cfg.weight_decay as f32));
+    match cfg.optimizer {
+        OptimizerKind::Sgd => SgdConfig::new()
+            .with_momentum(Some(
+                MomentumConfig::new()
+                    .with_momentum(cfg.momentum)
+                    .with_dampening(0.0),
+            ))
+            .with_weight_decay(decay)
+            .with_gradient_clipping(clip)
+            .init(),
+        OptimizerKind::Adam => burn::optim::AdamConfig::new()
+            .with_weight_decay(decay)
+            .with_grad_clipping(clip)
+            .init(),
+    }
 }
 
 /// Splits off the last `n` sessions for validation when more than `n` exist (otherwise none:
@@ -434,21 +542,7 @@ pub fn train(
     // A resumed run starts the optimiser afresh (SGD momentum at zero): burn keys optimiser
     // records by parameter ids drawn at random per process, which the safetensors weights do
     // not carry, so a saved record could not be matched to the reloaded parameters.
-    let clip = Some(burn::grad_clipping::GradientClippingConfig::Value(
-        cfg.grad_clip_value,
-    ));
-    let decay = Some(WeightDecayConfig::new(cfg.weight_decay as f32));
-    let mut optim = match cfg.optimizer {
-        OptimizerKind::Sgd => SgdConfig::new()
-            .with_momentum(Some(MomentumConfig::new().with_momentum(cfg.momentum)))
-            .with_weight_decay(decay)
-            .with_gradient_clipping(clip)
-            .init(),
-        OptimizerKind::Adam => burn::optim::AdamConfig::new()
-            .with_weight_decay(decay)
-            .with_grad_clipping(clip)
-            .init(),
-    };
+    let mut optim = optimizer(cfg);
     let mut reports = Vec::new();
     for epoch in start..cfg.epochs {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
@@ -477,23 +571,16 @@ pub fn train(
         };
         let mut pending: Vec<SogmSample> = Vec::new();
         let mut step = |pending: &mut Vec<SogmSample>, net: SogmNet| -> SogmNet {
-            let b = batch(pending, &device);
-            let clouds: Vec<CloudTensors> = if cfg.model.kpconv {
-                pending
-                    .iter()
-                    .map(|s| CloudTensors::new(s, &device))
-                    .collect()
-            } else {
-                vec![]
-            };
+            // Each step's random negatives come from a seed drawn in step order, so the run is
+            // reproducible however rayon schedules the samples.
+            let seed = rand::Rng::random::<u64>(&mut rng);
+            let (grads, [l, li, lp, l3]) = batch_gradients(&net, pending, cfg, seed, &device);
             served += pending.len();
             pending.clear();
-            let (l, li, lp, l3) = loss(&net, &b, &clouds, cfg, &mut rng);
-            sum += l.clone().into_scalar::<f64>();
-            sum_i += li.into_scalar::<f64>();
-            sum_p += lp.into_scalar::<f64>();
-            sum_3 += l3.into_scalar::<f64>();
-            let grads = GradientsParams::from_grads(l.backward(), &net);
+            sum += l;
+            sum_i += li;
+            sum_p += lp;
+            sum_3 += l3;
             steps += 1;
             progress(&format!("epoch {epoch}"), served as u64, n as u64);
             optim.step(lr, net, grads)
@@ -518,6 +605,7 @@ pub fn train(
             samples_per_s: served as f64 / secs.max(1e-9),
             lr,
             val_ap_tot: None,
+            val_ap_now: None,
         };
         // The state file (epochs done, last report, model settings), written beside and renamed
         // over so a kill never leaves half of it.
@@ -543,6 +631,7 @@ pub fn train(
             let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), None, &val)
                 .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
+            r.val_ap_now = ev.ap_now.get("model").copied();
             // The state file now carries the validation result too.
             write_state(&r)?;
         }

@@ -48,6 +48,15 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     assert!(
         ev.predictors["model"].ap_tot.is_finite() && ev.predictors["static"].ap_tot.is_finite()
     );
+    // The t = 0 head is scored against the present, for the network only (undefined when no
+    // evaluated frame has a dynamic cell now).
+    assert_eq!(ev.ap_now.keys().collect::<Vec<_>>(), ["model"]);
+    let now = ev.ap_now["model"];
+    assert!(
+        now.is_nan() || (0.0..=100.0).contains(&now),
+        "{:?}",
+        ev.ap_now
+    );
     // The 3D head is scored too: one IoU per class, each in [0, 1] where the class occurs.
     let iou = ev
         .iou_3d
