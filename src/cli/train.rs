@@ -6,9 +6,9 @@ use crate::train::{Mask, OptimizerKind, TrainConfig};
 use crate::warehouse::Warehouse;
 use std::path::PathBuf;
 
-/// Example: `sogm train --arch 2-2-1 --width cpu --epochs 3 --out models/first`
+/// The data and network settings `train` and `bench train` share.
 #[derive(clap::Args, Debug)]
-pub struct Args {
+pub struct NetArgs {
     /// Pipeline file whose [slam] and [sogm] sections describe the data.
     #[arg(long)]
     pipeline: Option<PathBuf>,
@@ -18,6 +18,25 @@ pub struct Args {
     /// Width preset: paper (100 channels) or cpu (16).
     #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
     width: String,
+}
+
+impl NetArgs {
+    fn model(&self) -> anyhow::Result<ModelConfig> {
+        ModelConfig::preset(&self.arch, &self.width).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})",
+                self.arch,
+                self.width
+            )
+        })
+    }
+}
+
+/// Example: `sogm train --arch 2-2-1 --width cpu --epochs 3 --out models/first`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    net: NetArgs,
     /// One set of propagation weights for every step.
     #[arg(long)]
     shared: bool,
@@ -66,15 +85,9 @@ pub struct Args {
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
-    let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let p = crate::pipeline::Pipeline::load_or_default(a.net.pipeline.as_deref())?;
     let (slam, sc) = (p.slam, p.sogm);
-    let mut model = ModelConfig::preset(&a.arch, &a.width).ok_or_else(|| {
-        anyhow::anyhow!(
-            "--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})",
-            a.arch,
-            a.width
-        )
-    })?;
+    let mut model = a.net.model()?;
     model.shared = a.shared;
     model.kpconv = !a.grids_only;
     let mask = match a.mask.as_str() {
@@ -149,15 +162,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
 /// Example: `sogm bench train --samples 8 --steps 10`
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
-    /// Pipeline file whose [slam] and [sogm] sections describe the data.
-    #[arg(long)]
-    pipeline: Option<PathBuf>,
-    /// Architecture preset (n1-n2-n3).
-    #[arg(long, default_value = "2-2-1", value_parser = ["4-4-3", "3-2-2", "2-2-1"])]
-    arch: String,
-    /// Width preset.
-    #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
-    width: String,
+    #[command(flatten)]
+    net: NetArgs,
     /// Samples built from the first annotated session (spread over its frames).
     #[arg(long, default_value_t = 8)]
     samples: usize,
@@ -178,7 +184,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     use crate::model::SogmNet;
     use crate::model::kpfcnn::CloudTensors;
     use burn::tensor::Device;
-    let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let p = crate::pipeline::Pipeline::load_or_default(a.net.pipeline.as_deref())?;
     let (slam, sc) = (p.slam, p.sogm);
     let wh = Warehouse::open(&ctx.warehouse)?;
     let session = crate::annotate::annotated_sessions(&wh)?
@@ -207,8 +213,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         .take(a.samples.max(a.batch))
         .map(|&k| src.sample(k, &sc, 0, &limits, true))
         .collect();
-    let model = crate::model::ModelConfig::preset(&a.arch, &a.width)
-        .ok_or_else(|| anyhow::anyhow!("unknown preset {} / {}", a.arch, a.width))?;
+    let model = a.net.model()?;
     let cfg = TrainConfig {
         model,
         batch: a.batch.max(1),
@@ -225,7 +230,9 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let device = Device::default().autodiff();
     device.seed(0);
     let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    crate::train::initialise(&net);
     let mut optim = crate::train::optimizer(&cfg);
+    let pool = crate::train::gradient_pool();
     let (mut timed, mut served, mut losses) = (0.0f64, 0usize, Vec::new());
     // Seconds in the batch's gradients (tensors, forward, loss, backward) and the optimiser.
     let mut split = [0.0f64; 2];
@@ -233,7 +240,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     for i in 0..a.steps + 2 {
         let chunk = batches[i % batches.len()];
         let t = std::time::Instant::now();
-        let (grads, l) = crate::train::batch_gradients(&net, chunk, &cfg, i as u64, &device);
+        let (grads, l) = crate::train::batch_gradients(&net, chunk, &cfg, i as u64, &device, &pool);
         losses.push(l[0]);
         let t1 = t.elapsed().as_secs_f64();
         net = optim.step(cfg.lr, net, grads);
@@ -276,7 +283,7 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let mean_points =
         samples.iter().map(|s| s.points.len()).sum::<usize>() as f64 / samples.len() as f64;
     let v = serde_json::json!({
-        "arch": a.arch, "width": a.width, "batch": cfg.batch, "threads": threads,
+        "arch": a.net.arch, "width": a.net.width, "batch": cfg.batch, "threads": threads,
         "samples": samples.len(), "mean_points": mean_points, "timed_steps": a.steps,
         "sogm": {"parameters": burn::module::Module::num_params(&inf), "train_samples_per_s": train_sps,
             "ms_per_step_gradients_optimiser": split.map(|x| x * 1e3 / a.steps.max(1) as f64), "infer_ms_per_sample": inf_ms, "losses": losses},
@@ -288,8 +295,8 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         let f = |x: Option<f64>, d: usize| x.map_or("n/a".into(), |x| format!("{x:.d$}"));
         format!(
             "| what ({} {} preset, batch {}, {} threads, {:.0} level-0 points per sample) | sogm (Burn) | PyTorch | sogm / PyTorch |\n|---|---|---|---|\n| training samples/s | {:.2} | {} | {} |\n| inference ms per sample | {:.0} | {} | {} |",
-            a.arch,
-            a.width,
+            a.net.arch,
+            a.net.width,
             cfg.batch,
             threads,
             mean_points,
