@@ -70,8 +70,8 @@ pub struct Args {
     /// Weight of the future steps' loss against the t = 0 and merged maps' (reference 50).
     #[arg(long, default_value_t = 50.0)]
     prop_weight: f64,
-    /// Weight of the BCE at occupied dynamic cells (1: the reference).
-    #[arg(long, default_value_t = 1.0)]
+    /// Weight of the BCE at occupied dynamic cells (the reference: 1).
+    #[arg(long, default_value_t = 20.0)]
     dynamic_weight: f32,
     /// Fine-tune from this model folder's weights instead of a random start.
     #[arg(long)]

@@ -81,10 +81,13 @@ pub struct TrainConfig {
     pub mask: Mask,
     /// Random negatives per positive in the masks (reference neg_pos_ratio 1.0).
     pub neg_pos_ratio: f32,
-    /// Weight of the BCE at occupied cells of the dynamic channel, in every 2D loss (1: the
-    /// reference). People fill about ten of the 9,025 cells of a map, so with weight 1 a
-    /// network learns to keep its dynamic probabilities under the 0.01 the AP thresholds start
-    /// at long before it learns where people are.
+    /// Weight of the BCE at occupied cells of the dynamic channel, in every 2D loss. Default 20;
+    /// the reference uses 1 (its later Simulator branch weighs the dynamic class 2x). People
+    /// fill about ten of the 9,025 cells of a map, and with weight 1 the 3D-2D network learnt
+    /// to keep every dynamic probability under 0.01, where the AP thresholds start, within a
+    /// CPU run's 1,800 samples (validation AP_tot 0.17, present AP 0.1%, although its 3D head
+    /// found the people: IoU 0.80); with 20 it beat the static baseline (AP_tot 2.58 against
+    /// 1.42, present AP 67%) after 1,500 (BENCHMARKS.md, "Training at CPU scale").
     pub dynamic_weight: f32,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
@@ -119,7 +122,7 @@ impl Default for TrainConfig {
             loss_3d: true,
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
-            dynamic_weight: 1.0,
+            dynamic_weight: 20.0,
             val_sessions: 1,
             val_session_ids: vec![],
             seed: 0,

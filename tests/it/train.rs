@@ -226,8 +226,10 @@ fn the_3d_2d_network_overfits_two_samples() {
         .iter()
         .map(|&k| src.sample(k, &sc, 0, &limits, false))
         .collect();
+    // The reference's loss, unweighted, whose floor is the targets' entropy.
     let cfg = TrainConfig {
         mask: train::Mask::None,
+        dynamic_weight: 1.0,
         ..TrainConfig::default()
     };
     assert_eq!(
