@@ -86,8 +86,9 @@ pub struct TrainConfig {
     /// fill about ten of the 9,025 cells of a map, and with weight 1 the 3D-2D network learnt
     /// to keep every dynamic probability under 0.01, where the AP thresholds start, within a
     /// CPU run's 1,800 samples (validation AP_tot 0.17, present AP 0.1%, although its 3D head
-    /// found the people: IoU 0.80); with 20 it beat the static baseline (AP_tot 2.58 against
-    /// 1.42, present AP 67%) after 1,500 (BENCHMARKS.md, "Training at CPU scale").
+    /// found the people: IoU 0.80); with 20 and seed 0 it beat the static baseline (AP_tot 2.58
+    /// against 1.42, present AP 67%) after 1,500, with seed 1 not yet (0.5; BENCHMARKS.md,
+    /// "Training at CPU scale").
     pub dynamic_weight: f32,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
