@@ -350,11 +350,7 @@ fn export_samples(
             vec![n0, 3],
             &mut bytes,
         );
-        let mask: Vec<f32> = s
-            .labels
-            .iter()
-            .map(|&l| f32::from(u8::from(l >= 1)))
-            .collect();
+        let (targets, mask) = crate::model::kpfcnn::class_targets(&s.labels);
         put_f32("target_mask".into(), &mask, vec![n0], &mut bytes);
         put_f32("gt0".into(), &data(b.gt0), vec![3, g, g], &mut bytes);
         put_f32("merged".into(), &data(b.merged), vec![3, g, g], &mut bytes);
@@ -366,8 +362,7 @@ fn export_samples(
             &mut bytes,
         );
         for (l, lv) in s.pyramid.iter().enumerate() {
-            let mut p = lv.points.concat();
-            p.extend([1e6, 1e6, 1e6]);
+            let p = crate::model::kpfcnn::padded_points(&lv.points);
             put_f32(
                 format!("pts{l}"),
                 &p,
@@ -382,11 +377,6 @@ fn export_samples(
             }
         };
         let ints = |v: &[u32]| v.iter().map(|&x| i64::from(x)).collect::<Vec<i64>>();
-        let targets: Vec<i64> = s
-            .labels
-            .iter()
-            .map(|&l| (i64::from(l) - 1).max(0))
-            .collect();
         put_i64("targets".into(), targets, &mut bytes);
         put_i64("pools_2d".into(), ints(&s.pools_2d), &mut bytes);
         for (l, lv) in s.pyramid.iter().enumerate() {
@@ -406,14 +396,15 @@ fn export_samples(
             "levels": s.pyramid.iter().map(|l| serde_json::json!({"n": l.points.len(), "k": l.limit, "pool_k": l.pool_limit})).collect::<Vec<_>>(),
         }));
     }
-    let kernel: Vec<[f32; 3]> = crate::model::kpconv::kernel_points(15);
+    use crate::model::kpfcnn::{CONV_RADIUS_CELLS, KP_EXTENT_CELLS, N_KERNEL};
+    let kernel: Vec<[f32; 3]> = crate::model::kpconv::kernel_points(N_KERNEL);
     let m = serde_json::json!({
         "model": cfg.model,
         "pyramid_levels": sc.levels,
         "first_dl": sc.first_dl_m,
         "kernel_points_unit": kernel,
-        "conv_radius_cells": 2.5,
-        "kp_extent_cells": 1.2,
+        "conv_radius_cells": CONV_RADIUS_CELLS,
+        "kp_extent_cells": KP_EXTENT_CELLS,
         "batch": cfg.batch,
         "steps": steps,
         "threads": threads,
@@ -423,6 +414,7 @@ fn export_samples(
         "grad_clip_value": cfg.grad_clip_value,
         "prop_weight": cfg.prop_weight,
         "neg_pos_ratio": cfg.neg_pos_ratio,
+        "dynamic_weight": cfg.dynamic_weight,
         "loss_3d": cfg.loss_3d,
         "samples": entries,
     });

@@ -366,6 +366,7 @@ pub fn evaluate(
                 .entry("true_future".into())
                 .or_insert_with(|| Counts::new(steps))
                 .add(&truth, &gt);
+            let now_gt = [now_map.iter().map(|&v| v > 0.5).collect::<Vec<bool>>()];
             for (name, net) in [("model", &net), ("2d_only", &net_2d)] {
                 if let Some(net) = net {
                     let (probs, classes) = net.predict_with_classes(&sample, steps);
@@ -378,11 +379,10 @@ pub fn evaluate(
                         }
                     }
                     let cells = sample.grid * sample.grid;
-                    let now_gt: Vec<bool> = now_map.iter().map(|&v| v > 0.5).collect();
                     now_counts
                         .entry(name.into())
                         .or_insert_with(|| Counts::new(1))
-                        .add(&[probs[2 * cells..3 * cells].to_vec()], &[now_gt]);
+                        .add(&[probs[2 * cells..3 * cells].to_vec()], &now_gt);
                     // Layers 1.. are the future steps; channel 2 is the dynamic one.
                     let pred: Vec<Vec<f32>> = (1..=steps)
                         .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())

@@ -11,7 +11,27 @@ use burn::tensor::activation::leaky_relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 const SLOPE: f64 = 0.1;
-const N_KERNEL: usize = 15;
+pub(crate) const N_KERNEL: usize = 15;
+/// Convolution radius and kernel-point influence extent, in cells of the level (reference
+/// `conv_radius`, `KP_extent`).
+pub(crate) const CONV_RADIUS_CELLS: f32 = 2.5;
+pub(crate) const KP_EXTENT_CELLS: f32 = 1.2;
+
+/// A level's points, flattened, with the far shadow row that padded neighbour lists point at.
+pub(crate) fn padded_points(points: &[[f32; 3]]) -> Vec<f32> {
+    let mut p: Vec<f32> = points.iter().flatten().copied().collect();
+    p.extend([1e6, 1e6, 1e6]);
+    p
+}
+
+/// Level-0 class targets 0..3 (ground, permanent, movable, dynamic) and their mask (0 for
+/// uncertain points, label 0).
+pub(crate) fn class_targets(labels: &[i8]) -> (Vec<i64>, Vec<f32>) {
+    labels
+        .iter()
+        .map(|&l| ((i64::from(l) - 1).max(0), if l >= 1 { 1.0 } else { 0.0 }))
+        .unzip()
+}
 
 /// Batch norm over point features [N, C].
 #[derive(Module, Debug)]
@@ -85,8 +105,7 @@ impl CloudTensors {
             .iter()
             .map(|l| {
                 let n = l.points.len();
-                let mut p: Vec<f32> = l.points.iter().flatten().copied().collect();
-                p.extend([1e6, 1e6, 1e6]);
+                let p = padded_points(&l.points);
                 let ints = |v: &[u32]| {
                     Tensor::<1, Int>::from_data(
                         TensorData::new(
@@ -108,12 +127,7 @@ impl CloudTensors {
             .collect();
         let n0 = s.points.len();
         let f: Vec<f32> = s.features.iter().flatten().copied().collect();
-        let targets: Vec<i64> = s.labels.iter().map(|l| (*l as i64 - 1).max(0)).collect();
-        let mask: Vec<f32> = s
-            .labels
-            .iter()
-            .map(|l| if *l >= 1 { 1.0 } else { 0.0 })
-            .collect();
+        let (targets, mask) = class_targets(&s.labels);
         let m = s.pools_2d.len() / (s.grid * s.grid).max(1);
         CloudTensors {
             levels,
@@ -165,7 +179,14 @@ impl Resnetb {
         let mid = (cout / 4).max(1);
         Resnetb {
             u1: Unary::new(cin, mid, true, m, device),
-            conv: KpConv::new(mid, mid, 2.5 * dl, 1.2 * dl, N_KERNEL, device),
+            conv: KpConv::new(
+                mid,
+                mid,
+                CONV_RADIUS_CELLS * dl,
+                KP_EXTENT_CELLS * dl,
+                N_KERNEL,
+                device,
+            ),
             bn: PointBn::new(mid, m, device),
             u2: Unary::new(mid, cout, false, m, device),
             shortcut: (cin != cout).then(|| Unary::new(cin, cout, false, m, device)),
@@ -247,7 +268,14 @@ impl Kpfcnn {
             })
             .collect();
         Kpfcnn {
-            simple: KpConv::new(3, half, 2.5 * first_dl, 1.2 * first_dl, N_KERNEL, device),
+            simple: KpConv::new(
+                3,
+                half,
+                CONV_RADIUS_CELLS * first_dl,
+                KP_EXTENT_CELLS * first_dl,
+                N_KERNEL,
+                device,
+            ),
             simple_bn: PointBn::new(half, m, device),
             strided,
             blocks,

@@ -147,8 +147,7 @@ impl ConvBn {
     }
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [cout, cin, k, _] = self.conv.weight.dims();
-        let stride = self.stride;
-        let y = if stride == 1 && (k == 1 || (k == 3 && cin <= GEMM_CONV_MAX_IN)) {
+        let y = if self.stride == 1 && (k == 1 || (k == 3 && cin <= GEMM_CONV_MAX_IN)) {
             conv_as_gemm(x, self.conv.weight.val(), cout, cin, k)
         } else {
             self.conv.forward(x)

@@ -82,11 +82,11 @@ class KpConv(nn.Module):
 
 
 class Resnetb(nn.Module):
-    def __init__(self, cin, cout, dl, strided, m, kernel):
+    def __init__(self, cin, cout, dl, strided, m, kernel, radius, extent):
         super().__init__()
         mid = max(cout // 4, 1)
         self.u1 = Unary(cin, mid, True, m)
-        self.conv = KpConv(mid, mid, 2.5 * dl, 1.2 * dl, kernel)
+        self.conv = KpConv(mid, mid, radius * dl, extent * dl, kernel)
         self.bn = PointBn(mid, m)
         self.u2 = Unary(mid, cout, False, m)
         self.shortcut = Unary(cin, cout, False, m) if cin != cout else None
@@ -107,24 +107,24 @@ class Resnetb(nn.Module):
 
 
 class Kpfcnn(nn.Module):
-    def __init__(self, width, levels, first_dl, m, kernel):
+    def __init__(self, width, levels, first_dl, m, kernel, radius, extent):
         super().__init__()
         w = lambda l: width << l
         half = max(width // 2, 1)
         dl = lambda l: first_dl * (1 << l)
         self.strided = nn.ModuleList(
-            Resnetb(half if l == 1 else w(l - 1), w(l - 1), dl(l - 1), True, m, kernel)
+            Resnetb(half if l == 1 else w(l - 1), w(l - 1), dl(l - 1), True, m, kernel, radius, extent)
             for l in range(1, levels)
         )
         self.blocks = nn.ModuleList(
-            Resnetb(w(l - 1), w(l), dl(l), False, m, kernel) for l in range(1, levels)
+            Resnetb(w(l - 1), w(l), dl(l), False, m, kernel, radius, extent) for l in range(1, levels)
         )
         skip = lambda l: half if l == 0 else w(l)
         self.decoder = nn.ModuleList(
             Unary(w(l) + skip(l - 1), width if l == 1 else w(l - 1), True, m)
             for l in reversed(range(1, levels))
         )
-        self.simple = KpConv(3, half, 2.5 * first_dl, 1.2 * first_dl, kernel)
+        self.simple = KpConv(3, half, radius * first_dl, extent * first_dl, kernel)
         self.simple_bn = PointBn(half, m)
         self.head = Unary(width, width, True, m)
         self.head_out = nn.Linear(width, 4)
@@ -236,7 +236,10 @@ class SogmNet(nn.Module):
         super().__init__()
         cfg = man["model"]
         self.project_classes = bool(cfg.get("project_classes", False))
-        self.back = Kpfcnn(cfg["width"], man["pyramid_levels"], man["first_dl"], cfg["bn_momentum"], man["kernel_points_unit"])
+        self.back = Kpfcnn(
+            cfg["width"], man["pyramid_levels"], man["first_dl"], cfg["bn_momentum"],
+            man["kernel_points_unit"], man["conv_radius_cells"], man["kp_extent_cells"],
+        )
         self.front = Net2d(cfg, cfg["width"] + (4 if self.project_classes else 0))
 
     def forward(self, clouds, steps):
@@ -254,7 +257,17 @@ def bce_map(x, y):
     return -(F.logsigmoid(x) * y + F.logsigmoid(-x) * (1.0 - y))
 
 
-def masked_bce(x, y, neg_pos_ratio):
+def weighted_bce(x, y, dynamic_weight):
+    """BCE, dynamic_weight times at occupied cells of the dynamic channel (channel 2)."""
+    m = bce_map(x, y)
+    if dynamic_weight == 1.0:
+        return m
+    dyn = torch.zeros(1, y.shape[1], 1, 1)
+    dyn[0, 2] = 1.0
+    return m * (1.0 + (dynamic_weight - 1.0) * (y > 0.01).float() * dyn)
+
+
+def masked_bce(x, y, neg_pos_ratio, dynamic_weight):
     b, c, h, w = x.shape
     gt_any = y.sum(1, keepdim=True) > 0.01
     pred = torch.sigmoid(x.detach()).sum(1, keepdim=True) > 0.03
@@ -262,7 +275,7 @@ def masked_bce(x, y, neg_pos_ratio):
     ratio = pos.float().sum().item() / (b * h * w)
     thresh = 0.0 if ratio >= 0.99 else min(1.0 - ratio * neg_pos_ratio / (1.0 - ratio), 0.99)
     mask = (pos | (torch.rand(b, 1, h, w) > thresh)).float().repeat(1, c, 1, 1)
-    return (bce_map(x, y) * mask).sum() / (mask.sum() + 1e-6)
+    return (weighted_bce(x, y, dynamic_weight) * mask).sum() / (mask.sum() + 1e-6)
 
 
 def loss(net, batch, man):
@@ -274,8 +287,9 @@ def loss(net, batch, man):
         m = c["target_mask"]
         ce = ce - (picked * m).sum() / (m.sum() + 1e-6)
     ce = ce / max(len(clouds), 1)
-    init_l = bce_map(init, batch["gt0"]).mean() + bce_map(merged, batch["merged"]).mean()
-    prop = sum(masked_bce(x, y, man["neg_pos_ratio"]) for x, y in zip(future, batch["future"])) / max(len(future), 1)
+    dw = man.get("dynamic_weight", 1.0)
+    init_l = weighted_bce(init, batch["gt0"], dw).mean() + weighted_bce(merged, batch["merged"], dw).mean()
+    prop = sum(masked_bce(x, y, man["neg_pos_ratio"], dw) for x, y in zip(future, batch["future"])) / max(len(future), 1)
     total = init_l + man["prop_weight"] * prop
     if man["loss_3d"]:
         total = total + ce
