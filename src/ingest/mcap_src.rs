@@ -66,27 +66,42 @@ fn note_record(rec: Record<'_>, st: &mut State, sink: &mut dyn Sink) -> Result<(
     Ok(())
 }
 
-fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, String> {
+/// Decompresses a chunk into `out` (cleared first): the header's uncompressed size (itself
+/// bounded) bounds the output, so a decompression bomb stops there.
+fn decompress(
+    zstd_ctx: &mut Option<zstd::bulk::Decompressor<'static>>,
+    compression: &str,
+    data: &[u8],
+    size: u64,
+    out: &mut Vec<u8>,
+) -> Result<(), String> {
     if size > MAX_RECORD {
         return Err(format!(
             "chunk claims {size} uncompressed bytes, over the {MAX_RECORD} limit"
         ));
     }
-    let mut out = Vec::with_capacity(size as usize);
+    out.clear();
+    out.reserve_exact(size as usize);
     match compression {
         "" => out.extend_from_slice(data),
         "zstd" => {
-            let mut d = zstd::stream::read::Decoder::new(data).map_err(|e| e.to_string())?;
-            (&mut d)
-                .take(size + 1)
-                .read_to_end(&mut out)
+            // One context for the whole file, and straight into `out`: no stream buffers.
+            let ctx = match zstd_ctx {
+                Some(c) => c,
+                None => {
+                    zstd_ctx.insert(zstd::bulk::Decompressor::new().map_err(|e| e.to_string())?)
+                }
+            };
+            // Writes into the reserved capacity only, so a frame larger than the header says
+            // fails here rather than allocating.
+            ctx.decompress_to_buffer(data, out)
                 .map_err(|e| format!("zstd: {e}"))?;
         }
         "lz4" => {
             let mut d = lz4_flex::frame::FrameDecoder::new(data);
             (&mut d)
                 .take(size + 1)
-                .read_to_end(&mut out)
+                .read_to_end(out)
                 .map_err(|e| format!("lz4: {e}"))?;
         }
         other => return Err(format!("unsupported chunk compression {other:?}")),
@@ -97,7 +112,7 @@ fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, Stri
             out.len()
         ));
     }
-    Ok(out)
+    Ok(())
 }
 
 /// Walks the records of `buf` (the inside of a chunk).
@@ -145,6 +160,8 @@ impl LogReader for McapReader {
         let mut pos: u64 = 8;
         let mut end = ReadEnd::default();
         let mut body = Vec::new();
+        let mut chunk = Vec::new();
+        let mut zstd_ctx = None;
         loop {
             let mut head = [0u8; 9];
             match read_full(file, &mut head) {
@@ -172,9 +189,12 @@ impl LogReader for McapReader {
                     &format!("record of {len} bytes at offset {pos} runs past the end of the file"),
                 );
             }
-            body.resize(len as usize, 0);
-            if file.read_exact(&mut body).is_err() {
-                return end.cut(pos, total, "record body cut short (truncated recording)");
+            // Read into reserved capacity: zero-filling the body first cost as much as a copy.
+            body.clear();
+            body.reserve_exact(len as usize);
+            match (&mut *file).take(len).read_to_end(&mut body) {
+                Ok(n) if n as u64 == len => {}
+                _ => return end.cut(pos, total, "record body cut short (truncated recording)"),
             }
             let rec = match mcap::parse_record(op, &body) {
                 Ok(r) => r,
@@ -188,11 +208,15 @@ impl LogReader for McapReader {
                 }
             };
             let res = match rec {
-                Record::Chunk { header, data } => {
-                    decompress(&header.compression, &data, header.uncompressed_size)
-                        .and_then(|buf| walk_chunk(&buf, &mut st, sink))
-                        .map_err(|e| format!("chunk at offset {pos}: {e}"))
-                }
+                Record::Chunk { header, data } => decompress(
+                    &mut zstd_ctx,
+                    &header.compression,
+                    &data,
+                    header.uncompressed_size,
+                    &mut chunk,
+                )
+                .and_then(|()| walk_chunk(&chunk, &mut st, sink))
+                .map_err(|e| format!("chunk at offset {pos}: {e}")),
                 // Summary and index records repeat what the data section said.
                 Record::DataEnd(_) => return end.finish(total),
                 other => {

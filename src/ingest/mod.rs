@@ -18,6 +18,7 @@ use crate::warehouse::{Warehouse, WarehouseError};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// Errors of ingest.
@@ -203,17 +204,31 @@ pub fn collect_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
     out
 }
 
-/// BLAKE3 of the file bytes, streamed.
+/// BLAKE3 of the file bytes, streamed in blocks of 16 MiB: each block is hashed on every core
+/// while the next is read (the ingest waits for the id, and a single-threaded hash left a core
+/// idle for a tenth of it).
 pub fn session_id(path: &Path) -> Result<String, IngestError> {
+    let io = |e| IngestError::Io {
+        path: path.display().to_string(),
+        source: e,
+    };
+    const BLOCK: u64 = 16 << 20;
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut read = |block: &mut Vec<u8>| {
+        block.clear();
+        std::io::Read::by_ref(&mut f).take(BLOCK).read_to_end(block)
+    };
     let mut h = blake3::Hasher::new();
-    let f = std::fs::File::open(path).map_err(|e| IngestError::Io {
-        path: path.display().to_string(),
-        source: e,
-    })?;
-    h.update_reader(f).map_err(|e| IngestError::Io {
-        path: path.display().to_string(),
-        source: e,
-    })?;
+    let (mut cur, mut next) = (
+        Vec::with_capacity(BLOCK as usize),
+        Vec::with_capacity(BLOCK as usize),
+    );
+    read(&mut cur).map_err(io)?;
+    while !cur.is_empty() {
+        let (_, r) = rayon::join(|| h.update_rayon(&cur), || read(&mut next));
+        r.map_err(io)?;
+        std::mem::swap(&mut cur, &mut next);
+    }
     Ok(h.finalize().to_hex().to_string())
 }
 

@@ -80,6 +80,40 @@ impl Reader {
     }
 }
 
+#[inline(always)]
+fn le32(p: &[u8], o: usize) -> f32 {
+    let mut b = [0u8; 4];
+    b.copy_from_slice(&p[o..o + 4]);
+    f32::from_le_bytes(b)
+}
+
+/// Where the points of a checked cloud lie in its data bytes.
+#[derive(Clone, Copy)]
+struct Layout<'a> {
+    data: &'a [u8],
+    rows: usize,
+    width: usize,
+    row_stride: usize,
+    point_step: usize,
+    /// Bytes each point needs: the point step, or the fields' extent when that is larger.
+    step: usize,
+}
+
+impl Layout<'_> {
+    /// One value per point, in row-major order.
+    fn column<T>(&self, get: impl Fn(&[u8]) -> T) -> Vec<T> {
+        let mut out = Vec::with_capacity(self.rows * self.width);
+        for row in 0..self.rows {
+            let base = row * self.row_stride;
+            out.extend((0..self.width).map(|col| {
+                let s = base + col * self.point_step;
+                get(&self.data[s..s + self.step])
+            }));
+        }
+        out
+    }
+}
+
 /// Decodes a PointCloud2 message view.
 pub fn decode(m: &View) -> Result<Cloud, CloudError> {
     let header = m.msg("header")?;
@@ -153,52 +187,72 @@ pub fn decode(m: &View) -> Result<Cloud, CloudError> {
             )));
         }
     }
+    // Time fields differ by driver: velodyne `time` (f32 s from the sweep start), ouster `t`
+    // (u32 ns), hesai `timestamp` (f64 absolute s).
+    let time_scale = ft
+        .as_ref()
+        .map(|(name, r)| match (name.as_str(), r.datatype) {
+            ("t", 5 | 6) => (1e-9, 0.0),
+            ("timestamp", 8) => (1.0, stamp_ns as f64 * 1e-9),
+            _ => (1.0, 0.0),
+        });
+    // An empty cloud may still claim billions of rows of zero width.
+    let rows = if n == 0 { 0 } else { height };
+    let layout = Layout {
+        data,
+        rows,
+        width,
+        row_stride: if height > 1 { row_step } else { 0 },
+        point_step,
+        step: point_step.max(max_end),
+    };
+    // Column by column, each a tight loop over the points; nearly every driver writes
+    // little-endian float32 coordinates and intensity, which read straight from the bytes.
+    let f32s = |r: Reader| -> Vec<f32> {
+        if r.datatype == 7 && !r.big {
+            layout.column(|p| le32(p, r.offset))
+        } else {
+            layout.column(|p| r.read(p) as f32)
+        }
+    };
     let mut c = Cloud {
         stamp_ns,
         frame_id,
-        x: Vec::with_capacity(n),
-        y: Vec::with_capacity(n),
-        z: Vec::with_capacity(n),
-        intensity: fi.map(|_| Vec::with_capacity(n)),
-        ring: fr.map(|_| Vec::with_capacity(n)),
-        time: ft.as_ref().map(|_| Vec::with_capacity(n)),
+        // Checked as stored: a finite float64 beyond f32's range would become infinite.
+        x: f32s(fx),
+        y: f32s(fy),
+        z: f32s(fz),
+        intensity: fi.map(f32s),
+        ring: fr.map(|r| layout.column(|p| r.read(p) as i16)),
+        time: ft
+            .as_ref()
+            .zip(time_scale)
+            .map(|((_, r), (scale, origin))| {
+                layout.column(|p| (r.read(p) * scale - origin) as f32)
+            }),
         dropped: 0,
     };
-    // Time fields differ by driver: velodyne `time` (f32 s from the sweep start), ouster `t`
-    // (u32 ns), hesai `timestamp` (f64 absolute s).
-    let time_of = |name: &str, r: &Reader, p: &[u8]| -> f32 {
-        let v = r.read(p);
-        match (name, r.datatype) {
-            ("t", 5 | 6) => (v * 1e-9) as f32,
-            ("timestamp", 8) => (v - stamp_ns as f64 * 1e-9) as f32,
-            _ => v as f32,
+    let keep: Vec<bool> = (0..c.x.len())
+        .map(|i| c.x[i].is_finite() && c.y[i].is_finite() && c.z[i].is_finite())
+        .collect();
+    let kept = keep.iter().filter(|k| **k).count();
+    if kept < keep.len() {
+        c.dropped = keep.len() - kept;
+        fn retain<T>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut k = keep.iter();
+            v.retain(|_| *k.next().unwrap_or(&false));
         }
-    };
-    // An empty cloud may still claim billions of rows of zero width.
-    let rows = if n == 0 { 0 } else { height };
-    for row in 0..rows {
-        let base = row * if height > 1 { row_step } else { 0 };
-        for col in 0..width {
-            let s = base + col * point_step;
-            let p = &data[s..s + point_step.max(max_end)];
-            // Checked as stored: a finite float64 beyond f32's range would become infinite.
-            let (x, y, z) = (fx.read(p) as f32, fy.read(p) as f32, fz.read(p) as f32);
-            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-                c.dropped += 1;
-                continue;
-            }
-            c.x.push(x);
-            c.y.push(y);
-            c.z.push(z);
-            if let (Some(v), Some(r)) = (c.intensity.as_mut(), fi) {
-                v.push(r.read(p) as f32);
-            }
-            if let (Some(v), Some(r)) = (c.ring.as_mut(), fr) {
-                v.push(r.read(p) as i16);
-            }
-            if let (Some(v), Some((name, r))) = (c.time.as_mut(), ft.as_ref()) {
-                v.push(time_of(name, r, p));
-            }
+        retain(&mut c.x, &keep);
+        retain(&mut c.y, &keep);
+        retain(&mut c.z, &keep);
+        if let Some(v) = c.intensity.as_mut() {
+            retain(v, &keep);
+        }
+        if let Some(v) = c.ring.as_mut() {
+            retain(v, &keep);
+        }
+        if let Some(v) = c.time.as_mut() {
+            retain(v, &keep);
         }
     }
     Ok(c)

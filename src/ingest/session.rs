@@ -7,14 +7,16 @@ use super::{Format, IngestError, IngestOptions, InputReport, MessageEntry, Sink,
 use crate::ros::decode::{self, View, Wire};
 use crate::ros::msgdef::{Schema, normalize_type_name};
 use crate::warehouse::{Staged, Table, Warehouse};
-use arrow::array::{Array, StringArray};
+use arrow::array::{Array, RecordBatch, StringArray};
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::path::Path;
 use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender};
 
 /// Frames per staged lidar_points file, and per row group within it.
 const FRAMES_PER_FILE: usize = 100;
 const FRAMES_PER_GROUP: usize = 10;
+const GROUPS_PER_FILE: usize = FRAMES_PER_FILE / FRAMES_PER_GROUP;
 
 /// Topic statistics, merged by topic name (a bag may have several connections per topic).
 pub struct Catalogue {
@@ -130,6 +132,8 @@ struct LidarStream {
     frames: tables::Frames,
     pending: VecDeque<Frame>,
     ready: Vec<Frame>,
+    /// The file being written: its part number and the row groups sent to it.
+    file: Option<(usize, usize)>,
     staged: Vec<Staged>,
     points: i64,
     dropped: i64,
@@ -151,6 +155,85 @@ pub struct SessionBuilder<'w> {
     dropped_messages: i64,
     notes: BTreeSet<String>,
     write_error: Option<IngestError>,
+    /// Lidar files go to the writer thread (`write_lidar`); `None` once the read is over.
+    lidar_writer: Option<SyncSender<WriteJob>>,
+}
+
+/// One row group of a lidar_points file for the writer thread: Parquet encoding and
+/// compression are half of an ingest's work, so they run on the second core while the reader
+/// decodes the next frames.
+struct WriteJob {
+    topic: String,
+    /// The file (part number) the group belongs to.
+    part: usize,
+    /// Frame index of the group's first frame.
+    first: i32,
+    frames: Vec<Frame>,
+    /// The file's last group: close it.
+    last: bool,
+}
+
+type Written = Vec<(String, Result<Staged, crate::warehouse::WarehouseError>)>;
+
+/// The writer thread: writes each group into its file as it arrives; what it staged (or the
+/// first error) per topic comes back when the reader hangs up. Files left open then (a read
+/// that failed) are removed.
+fn write_lidar(wh: &Warehouse, session: &str, attempt: &str, jobs: Receiver<WriteJob>) -> Written {
+    let mut out = Vec::new();
+    let mut open: HashMap<usize, crate::warehouse::StageWriter<'_>> = HashMap::new();
+    let mut failed = false;
+    for job in jobs {
+        // After a failure the files are discarded anyway: keep draining so the reader never
+        // blocks on a send.
+        if failed {
+            continue;
+        }
+        let r = (|| {
+            let w = match open.entry(job.part) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(wh.open_stage(Table::LidarPoints, session, attempt, job.part)?)
+                }
+            };
+            w.write_group(frame_batches(job.frames, job.first))?;
+            match job.last {
+                true => open.remove(&job.part).map(|w| w.finish()).transpose(),
+                false => Ok(None),
+            }
+        })();
+        match r {
+            Ok(Some(staged)) => out.push((job.topic, Ok(staged))),
+            Ok(None) => {}
+            Err(e) => {
+                failed = true;
+                out.push((job.topic, Err(e)));
+            }
+        }
+    }
+    out
+}
+
+/// One batch per frame of a row group starting at frame index `first`: the Parquet writer
+/// encodes each as it comes, so no frame is copied into a row-group-sized array first.
+fn frame_batches(frames: Vec<Frame>, first: i32) -> Vec<RecordBatch> {
+    frames
+        .into_iter()
+        .enumerate()
+        .map(|(k, f)| {
+            let c = f.cloud;
+            tables::FramePoints {
+                frame: first + k as i32,
+                x: c.x,
+                y: c.y,
+                z: c.z,
+                intensity: c.intensity,
+                ring: c.ring,
+                time: c.time,
+                truth: f.truth,
+            }
+            .batch()
+        })
+        .collect()
 }
 
 fn kind_of(ty: &str, topic: &str) -> Option<Kind> {
@@ -168,7 +251,12 @@ fn kind_of(ty: &str, topic: &str) -> Option<Kind> {
 }
 
 impl<'w> SessionBuilder<'w> {
-    fn new(wh: &'w Warehouse, session: &str, attempt: String) -> Self {
+    fn new(
+        wh: &'w Warehouse,
+        session: &str,
+        attempt: String,
+        lidar_writer: SyncSender<WriteJob>,
+    ) -> Self {
         SessionBuilder {
             wh,
             session: session.to_string(),
@@ -184,6 +272,7 @@ impl<'w> SessionBuilder<'w> {
             dropped_messages: 0,
             notes: BTreeSet::new(),
             write_error: None,
+            lidar_writer: Some(lidar_writer),
         }
     }
 
@@ -236,6 +325,7 @@ impl<'w> SessionBuilder<'w> {
                         frames: tables::Frames::default(),
                         pending: VecDeque::new(),
                         ready: Vec::new(),
+                        file: None,
                         staged: Vec::new(),
                         points: 0,
                         dropped: 0,
@@ -251,8 +341,8 @@ impl<'w> SessionBuilder<'w> {
                         stream.ready.push(f);
                     }
                 }
-                if stream.ready.len() >= FRAMES_PER_FILE {
-                    self.flush_lidar(topic);
+                if stream.ready.len() >= FRAMES_PER_GROUP {
+                    self.flush_lidar(topic, false);
                 }
             }
             Kind::Truth => {
@@ -266,12 +356,12 @@ impl<'w> SessionBuilder<'w> {
                     .iter()
                     .map(|b| *b as i8)
                     .collect();
-                let object: Vec<i32> = match m.get("object_id").map_err(e)? {
-                    decode::Value::Array(v) => {
-                        v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect()
-                    }
-                    _ => Vec::new(),
-                };
+                let object: Vec<i32> = m
+                    .ints("object_id")
+                    .map_err(e)?
+                    .iter()
+                    .map(|&x| x as i32)
+                    .collect();
                 if class.len() != object.len() {
                     return Err(format!(
                         "truth with {} classes and {} object ids",
@@ -383,12 +473,7 @@ impl<'w> SessionBuilder<'w> {
                     .msg("header")
                     .and_then(|h| h.stamp_ns("stamp"))
                     .map_err(e)?;
-                let ids: Vec<i32> = match m.get("id").map_err(e)? {
-                    decode::Value::Array(v) => {
-                        v.iter().map(|x| x.as_u64().unwrap_or(0) as i32).collect()
-                    }
-                    _ => Vec::new(),
-                };
+                let ids: Vec<i32> = m.ints("id").map_err(e)?.iter().map(|&x| x as i32).collect();
                 let f = |n: &str| {
                     m.floats(n)
                         .map(|v| v.iter().map(|x| *x as f32).collect::<Vec<f32>>())
@@ -415,67 +500,54 @@ impl<'w> SessionBuilder<'w> {
         Ok(())
     }
 
-    /// Stages the ready frames of one lidar topic as one file, row groups of 10 frames.
-    fn flush_lidar(&mut self, topic: &str) {
-        let Some(stream) = self.lidar.get_mut(topic) else {
-            return;
-        };
-        if stream.ready.is_empty() {
-            return;
-        }
-        let ready = std::mem::take(&mut stream.ready);
-        let first = stream.frames.frame.len() as i32;
-        for (k, f) in ready.iter().enumerate() {
-            stream.frames.frame.push(first + k as i32);
-            stream.frames.stamp_ns.push(f.cloud.stamp_ns);
-            stream.frames.log_time_ns.push(f.log_time);
-            stream.frames.frame_id.push(f.cloud.frame_id.clone());
-            stream.frames.point_count.push(f.cloud.x.len() as i32);
-            stream.frames.points_dropped.push(f.cloud.dropped as i32);
-            stream.points += f.cloud.x.len() as i64;
-            stream.dropped += f.cloud.dropped as i64;
-        }
-        let mut groups = ready
-            .chunks(FRAMES_PER_GROUP)
-            .enumerate()
-            .map(|(g, chunk)| {
-                let mut p = tables::Points::default();
-                for (k, f) in chunk.iter().enumerate() {
-                    let idx = first + (g * FRAMES_PER_GROUP + k) as i32;
-                    let c = &f.cloud;
-                    let n = c.x.len();
-                    p.frame.append_value_n(idx, n);
-                    p.x.append_slice(&c.x);
-                    p.y.append_slice(&c.y);
-                    p.z.append_slice(&c.z);
-                    match &c.intensity {
-                        Some(v) => p.intensity.append_slice(v),
-                        None => p.intensity.append_nulls(n),
-                    }
-                    match &c.ring {
-                        Some(v) => p.ring.append_slice(v),
-                        None => p.ring.append_nulls(n),
-                    }
-                    match &c.time {
-                        Some(v) => p.time.append_slice(v),
-                        None => p.time.append_nulls(n),
-                    }
-                    match &f.truth {
-                        Some((cl, ob)) => {
-                            p.class.append_slice(cl);
-                            p.object.append_slice(ob);
-                        }
-                        None => {
-                            p.class.append_nulls(n);
-                            p.object.append_nulls(n);
-                        }
-                    }
+    /// Hands the ready frames of one lidar topic to the writer thread, a row group at a time:
+    /// full groups only while reading, everything `at_end`.
+    fn flush_lidar(&mut self, topic: &str, at_end: bool) {
+        loop {
+            let Some(stream) = self.lidar.get_mut(topic) else {
+                return;
+            };
+            let take = stream.ready.len().min(FRAMES_PER_GROUP);
+            if take == 0 || (take < FRAMES_PER_GROUP && !at_end) {
+                return;
+            }
+            let frames: Vec<Frame> = stream.ready.drain(..take).collect();
+            let first = stream.frames.frame.len() as i32;
+            for (k, f) in frames.iter().enumerate() {
+                stream.frames.frame.push(first + k as i32);
+                stream.frames.stamp_ns.push(f.cloud.stamp_ns);
+                stream.frames.log_time_ns.push(f.log_time);
+                stream.frames.frame_id.push(f.cloud.frame_id.clone());
+                stream.frames.point_count.push(f.cloud.x.len() as i32);
+                stream.frames.points_dropped.push(f.cloud.dropped as i32);
+                stream.points += f.cloud.x.len() as i64;
+                stream.dropped += f.cloud.dropped as i64;
+            }
+            if self.write_error.is_some() {
+                continue;
+            }
+            let (part, groups) = match stream.file {
+                Some(f) => f,
+                None => {
+                    self.part += 1;
+                    (self.part - 1, 0)
                 }
-                p.batch()
-            });
-        if let Some(s) = self.stage(Table::LidarPoints, &mut groups) {
-            if let Some(stream) = self.lidar.get_mut(topic) {
-                stream.staged.push(s);
+            };
+            let last = groups + 1 == GROUPS_PER_FILE || (at_end && stream.ready.is_empty());
+            stream.file = (!last).then_some((part, groups + 1));
+            let job = WriteJob {
+                topic: topic.to_string(),
+                part,
+                first,
+                frames,
+                last,
+            };
+            let sent = self.lidar_writer.as_ref().map(|w| w.send(job).is_ok());
+            if sent != Some(true) {
+                self.write_error = Some(IngestError::Unreadable {
+                    path: self.session.clone(),
+                    msg: "the lidar_points writer stopped".into(),
+                });
             }
         }
     }
@@ -609,8 +681,53 @@ pub fn ingest_one(
         .len();
     remove_orphans(wh, session)?;
     let attempt = format!("a{}", wh.attempts(Table::LidarPoints, session)?.len());
-    let mut b = SessionBuilder::new(wh, session, attempt.clone());
-    let end = format.reader().read(path, total, &mut b);
+    // Reading and decoding on this thread, lidar_points encoding on a second one, handed over
+    // a row group (10 frames) at a time through a channel of two.
+    let (end, mut b) = std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel(2);
+        let writer = std::thread::Builder::new()
+            .name("lidar-writer".into())
+            .spawn_scoped(scope, || write_lidar(wh, session, &attempt, rx))
+            .map_err(|e| IngestError::Io {
+                path: path.display().to_string(),
+                source: e,
+            })?;
+        let mut b = SessionBuilder::new(wh, session, attempt.clone(), tx);
+        let end = format.reader().read(path, total, &mut b);
+        if !end.fatal {
+            // Everything still buffered is complete now.
+            let topics: Vec<String> = b.lidar.keys().cloned().collect();
+            for t in &topics {
+                if let Some(s) = b.lidar.get_mut(t) {
+                    let rest: Vec<Frame> = s.pending.drain(..).collect();
+                    s.ready.extend(rest);
+                }
+                b.flush_lidar(t, true);
+            }
+        }
+        b.lidar_writer = None;
+        match writer.join() {
+            Ok(files) => {
+                for (topic, r) in files {
+                    match r {
+                        Ok(f) => {
+                            if let Some(s) = b.lidar.get_mut(&topic) {
+                                s.staged.push(f);
+                            }
+                        }
+                        Err(e) => b.write_error = Some(e.into()),
+                    }
+                }
+            }
+            Err(_) => {
+                b.write_error = Some(IngestError::Unreadable {
+                    path: path.display().to_string(),
+                    msg: "the lidar_points writer thread panicked".into(),
+                })
+            }
+        }
+        Ok::<_, IngestError>((end, b))
+    })?;
     let discard = |wh: &Warehouse| {
         for t in Table::INGEST {
             wh.discard(t, &format!("data/{session}/{attempt}"));
@@ -622,15 +739,6 @@ pub fn ingest_one(
             path: pstr,
             msg: end.errors.join("; "),
         });
-    }
-    // Everything still buffered is complete now.
-    let topics: Vec<String> = b.lidar.keys().cloned().collect();
-    for t in &topics {
-        if let Some(s) = b.lidar.get_mut(t) {
-            let rest: Vec<Frame> = s.pending.drain(..).collect();
-            s.ready.extend(rest);
-        }
-        b.flush_lidar(t);
     }
     // PointCloud2 topics are the lidar; a log without one falls back to its LaserScan topics
     // (a planar lidar), and the choice and its errors work the same for either.

@@ -3,9 +3,10 @@
 
 use crate::warehouse::Table;
 use arrow::array::{
-    ArrayRef, BooleanArray, Float32Array, Float32Builder, Float64Array, Int8Array, Int8Builder,
-    Int16Builder, Int32Array, Int32Builder, Int64Array, RecordBatch, StringArray,
+    ArrayRef, BooleanArray, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array,
+    Int64Array, RecordBatch, StringArray,
 };
+use arrow::datatypes::DataType;
 use std::sync::Arc;
 
 fn batch(table: Table, cols: Vec<ArrayRef>) -> RecordBatch {
@@ -59,37 +60,48 @@ impl Frames {
     }
 }
 
-/// Points of a run of consecutive frames, appended column by column (no per-point Options).
-#[derive(Default)]
-pub struct Points {
-    pub frame: Int32Builder,
-    pub x: Float32Builder,
-    pub y: Float32Builder,
-    pub z: Float32Builder,
-    pub intensity: Float32Builder,
-    pub ring: Int16Builder,
-    pub time: Float32Builder,
-    pub class: Int8Builder,
-    pub object: Int32Builder,
+/// The points of one frame, columnar, moved into Arrow arrays without a copy.
+pub struct FramePoints {
+    pub frame: i32,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+    pub intensity: Option<Vec<f32>>,
+    pub ring: Option<Vec<i16>>,
+    pub time: Option<Vec<f32>>,
+    /// Simulator truth: class and object id per point.
+    pub truth: Option<(Vec<i8>, Vec<i32>)>,
 }
 
-impl Points {
-    pub fn len(&self) -> usize {
-        arrow::array::ArrayBuilder::len(&self.x)
-    }
+impl FramePoints {
     /// The batch of the file columns; `session_id` is the table's partition column and is not
     /// stored in the files.
-    pub fn batch(&mut self) -> RecordBatch {
+    pub fn batch(self) -> RecordBatch {
+        let n = self.x.len();
+        let nulls = |t: &DataType| arrow::array::new_null_array(t, n);
+        let (class, object): (ArrayRef, ArrayRef) = match self.truth {
+            Some((c, o)) => (Arc::new(Int8Array::from(c)), Arc::new(Int32Array::from(o))),
+            None => (nulls(&DataType::Int8), nulls(&DataType::Int32)),
+        };
         let cols: Vec<ArrayRef> = vec![
-            Arc::new(self.frame.finish()),
-            Arc::new(self.x.finish()),
-            Arc::new(self.y.finish()),
-            Arc::new(self.z.finish()),
-            Arc::new(self.intensity.finish()),
-            Arc::new(self.ring.finish()),
-            Arc::new(self.time.finish()),
-            Arc::new(self.class.finish()),
-            Arc::new(self.object.finish()),
+            Arc::new(Int32Array::from(vec![self.frame; n])),
+            Arc::new(Float32Array::from(self.x)),
+            Arc::new(Float32Array::from(self.y)),
+            Arc::new(Float32Array::from(self.z)),
+            self.intensity.map_or_else(
+                || nulls(&DataType::Float32),
+                |v| Arc::new(Float32Array::from(v)) as ArrayRef,
+            ),
+            self.ring.map_or_else(
+                || nulls(&DataType::Int16),
+                |v| Arc::new(Int16Array::from(v)) as ArrayRef,
+            ),
+            self.time.map_or_else(
+                || nulls(&DataType::Float32),
+                |v| Arc::new(Float32Array::from(v)) as ArrayRef,
+            ),
+            class,
+            object,
         ];
         batch(Table::LidarPoints, cols)
     }
@@ -310,16 +322,16 @@ mod tests {
             notes: None,
             sogm_version: "0".into(),
         };
-        let mut p = Points::default();
-        p.frame.append_value(0);
-        p.x.append_value(1.0);
-        p.y.append_value(1.0);
-        p.z.append_value(1.0);
-        p.intensity.append_null();
-        p.ring.append_value(1);
-        p.time.append_null();
-        p.class.append_null();
-        p.object.append_null();
+        let p = FramePoints {
+            frame: 0,
+            x: vec![1.0],
+            y: vec![1.0],
+            z: vec![1.0],
+            intensity: None,
+            ring: Some(vec![1]),
+            time: None,
+            truth: None,
+        };
         let batches = [
             (Table::Sessions, row.batch()),
             (Table::Topics, topics_batch("s", &[TopicRow::default()])),

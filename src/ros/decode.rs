@@ -46,6 +46,9 @@ pub enum Value<'a> {
     Bytes(&'a [u8]),
     /// Float arrays kept flat (covariances, ranges).
     Floats(Vec<f64>),
+    /// Integer arrays of 16 to 64 bits (uint64 beyond `i64::MAX` stays an `Array`), kept flat:
+    /// per-point arrays of simulator truth run to tens of thousands of elements a message.
+    Ints(Vec<i64>),
     Array(Vec<Value<'a>>),
     /// Fields in schema order; `.1` indexes into `Schema::types`.
     Msg(Vec<Value<'a>>, usize),
@@ -173,6 +176,12 @@ impl<'s, 'v, 'a> View<'s, 'v, 'a> {
     pub fn floats(&self, name: &str) -> Result<&'v [f64], DecodeError> {
         match self.get(name)? {
             Value::Floats(b) => Ok(b),
+            _ => Err(self.err(name)),
+        }
+    }
+    pub fn ints(&self, name: &str) -> Result<&'v [i64], DecodeError> {
+        match self.get(name)? {
+            Value::Ints(b) => Ok(b),
             _ => Err(self.err(name)),
         }
     }
@@ -324,12 +333,20 @@ impl<'a> Reader<'a> {
             out.push(match f.ty {
                 FieldType::Prim(Prim::U8 | Prim::I8) => Value::Bytes(self.take(n, &f.name)?),
                 FieldType::Prim(p @ (Prim::F32 | Prim::F64)) => {
-                    let mut v = Vec::with_capacity(n.min(self.buf.len()));
-                    for _ in 0..n {
-                        v.push(self.prim(p, &f.name)?.as_f64().unwrap_or(0.0));
-                    }
-                    Value::Floats(v)
+                    Value::Floats(self.numbers(p, n, &f.name, |b| match b.len() {
+                        4 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+                        _ => f64::from_le_bytes(b.try_into().unwrap_or([0; 8])),
+                    })?)
                 }
+                FieldType::Prim(
+                    p @ (Prim::I16 | Prim::U16 | Prim::I32 | Prim::U32 | Prim::I64),
+                ) => Value::Ints(self.numbers(p, n, &f.name, |b| match p {
+                    Prim::I16 => i16::from_le_bytes([b[0], b[1]]) as i64,
+                    Prim::U16 => u16::from_le_bytes([b[0], b[1]]) as i64,
+                    Prim::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
+                    Prim::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
+                    _ => i64::from_le_bytes(b.try_into().unwrap_or([0; 8])),
+                })?),
                 _ => {
                     let mut v = Vec::with_capacity(n.min(1024));
                     for _ in 0..n {
@@ -340,6 +357,46 @@ impl<'a> Reader<'a> {
             });
         }
         Ok(Value::Msg(out, ty))
+    }
+
+    /// `n` fixed-size numbers in one pass: CDR aligns the first element only (the size of each
+    /// is its alignment), and `get` sees each element's bytes little-endian.
+    fn numbers<T>(
+        &mut self,
+        p: Prim,
+        n: usize,
+        what: &str,
+        get: impl Fn(&[u8]) -> T,
+    ) -> Result<Vec<T>, DecodeError> {
+        let size = p.size();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        self.align(size);
+        let bytes = n
+            .checked_mul(size)
+            .ok_or_else(|| DecodeError::OversizedLength {
+                what: what.into(),
+                n: n as u64,
+                at: self.pos,
+                left: self.buf.len() - self.pos,
+            })?;
+        let raw = self.take(bytes, what)?;
+        let big = self.big;
+        Ok(raw
+            .chunks_exact(size)
+            .map(|c| {
+                if big {
+                    let mut b = [0u8; 8];
+                    for (d, s) in b[..size].iter_mut().zip(c.iter().rev()) {
+                        *d = *s;
+                    }
+                    get(&b[..size])
+                } else {
+                    get(c)
+                }
+            })
+            .collect())
     }
 
     fn one(
@@ -430,6 +487,54 @@ mod tests {
         let m = decode(&s, Wire::Cdr, &bytes).expect("decode");
         assert_eq!(m.root().u64("nanosec").expect("ns"), 9);
         assert_eq!(m.root().get("sec").expect("s").as_i64(), Some(7));
+    }
+
+    /// ActorStates in CDR of either endianness: uint32 and float32 arrays decode in bulk to the
+    /// same values, with the padding before each array honoured.
+    #[test]
+    fn numeric_arrays_decode_in_either_endianness() {
+        let s = schema("sogm_msgs/ActorStates");
+        for big in [false, true] {
+            let mut b: Vec<u8> = vec![0x00, if big { 0x00 } else { 0x01 }, 0, 0];
+            let u32b = |b: &mut Vec<u8>, v: u32| {
+                while (b.len() - 4) % 4 != 0 {
+                    b.push(0);
+                }
+                b.extend(if big {
+                    v.to_be_bytes()
+                } else {
+                    v.to_le_bytes()
+                });
+            };
+            u32b(&mut b, 5); // stamp sec
+            u32b(&mut b, 6); // nanosec
+            u32b(&mut b, 2); // frame_id "m" + NUL
+            b.extend(b"m\0");
+            u32b(&mut b, 3); // id
+            for v in [7u32, 8, 4_000_000_000] {
+                u32b(&mut b, v);
+            }
+            for base in [1.5f32, -2.0, 0.25, 3.0] {
+                u32b(&mut b, 3);
+                for k in 0..3 {
+                    u32b(&mut b, (base * (k + 1) as f32).to_bits());
+                }
+            }
+            u32b(&mut b, 3); // behaviour
+            b.extend([1u8, 2, 3]);
+            let m = decode(&s, Wire::Cdr, &b).expect("decode");
+            let r = m.root();
+            assert_eq!(
+                r.ints("id").expect("id"),
+                &[7, 8, 4_000_000_000],
+                "big {big}"
+            );
+            assert_eq!(r.floats("x").expect("x"), &[1.5, 3.0, 4.5]);
+            assert_eq!(r.floats("vy").expect("vy"), &[3.0, 6.0, 9.0]);
+            assert_eq!(r.bytes("behaviour").expect("b"), &[1, 2, 3]);
+            // A cut array is an error, not a short read.
+            assert!(decode(&s, Wire::Cdr, &b[..b.len() - 20]).is_err());
+        }
     }
 
     #[test]
