@@ -2,7 +2,8 @@
 //! loss, 3.6 optimiser): BCE with logits on the t = 0 and merged maps, plus 50 x the mean over
 //! the future steps of the masked BCE (masks: none, GT-Mask, Active-Mask); SGD with momentum
 //! 0.98, lr 1e-2 decayed by 0.1^(1/120) per epoch, weight decay 1e-3, gradient clipping by value
-//! at 100. A checkpoint is written atomically after every epoch and a killed run resumes from it.
+//! at 100. A checkpoint (weights, and the optimiser's momentum in `optimizer.bpk`) is written
+//! after every epoch and a killed run resumes from it where an uninterrupted run would be.
 //!
 //! The network is the KPConv back-end projected into the 2D front-end (`model::SogmNet`), or,
 //! with `model.kpconv = false`, the front-end alone on past occupancy grids (the 2D-only
@@ -272,6 +273,40 @@ pub fn initialise(net: &SogmNet) {
         }
     }
     burn::module::Module::visit(net, &mut Touch);
+}
+
+/// Gives every parameter an id derived from its path in the module (`encoder.0.conv.weight`),
+/// so ids are the same in every process that builds the same network. burn draws them at random
+/// and keys the optimiser's state by them: with stable ids, the momentum saved at a checkpoint
+/// finds its parameters again when a killed run resumes. Initialises the parameters on the way,
+/// in module order, as `initialise` does.
+pub fn with_stable_ids(net: SogmNet) -> SogmNet {
+    struct Ids {
+        path: Vec<String>,
+    }
+    impl burn::module::ModuleMapper for Ids {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn map_float<const D: usize>(
+            &mut self,
+            p: burn::module::Param<Tensor<D>>,
+        ) -> burn::module::Param<Tensor<D>> {
+            let h = blake3::hash(self.path.join(".").as_bytes());
+            let mut id = [0u8; 8];
+            id.copy_from_slice(&h.as_bytes()[..8]);
+            let (_, value, mapper) = p.consume();
+            burn::module::Param::from_mapped_value(
+                burn::module::ParamId::from(u64::from_le_bytes(id)),
+                value,
+                mapper,
+            )
+        }
+    }
+    burn::module::Module::map(net, &mut Ids { path: Vec::new() })
 }
 
 /// Threads that compute a batch's per-sample gradients (`batch_gradients`): one per core.
@@ -589,11 +624,22 @@ pub fn train(
             )
         })?;
     }
-    // A resumed run starts the optimiser afresh (SGD momentum at zero): burn keys optimiser
-    // records by parameter ids drawn at random per process, which the safetensors weights do
-    // not carry, so a saved record could not be matched to the reloaded parameters.
-    initialise(&net);
+    let net = with_stable_ids(net);
+    let mut net = net;
     let mut optim = optimizer(cfg);
+    // The optimiser's state (SGD momentum) is saved beside each checkpoint and restored on
+    // resume; a fine-tune (`init_from`) starts it afresh, as does a checkpoint written before
+    // it was saved.
+    let optim_path = dir.join("optimizer.bpk");
+    if resumed.is_some() && optim_path.exists() {
+        let record = burn::optim::OptimizerRecord::load(&optim_path).map_err(|e| {
+            werr(
+                &optim_path,
+                format!("{e:?}: delete it to restart the optimiser"),
+            )
+        })?;
+        optim = optim.load_record(record);
+    }
     let pool = gradient_pool();
     let mut reports = Vec::new();
     for epoch in start..cfg.epochs {
@@ -675,7 +721,15 @@ pub fn train(
             let mut store = SafetensorsStore::from_file(&tmp);
             net.save_into(&mut store)
                 .map_err(|e| werr(&tmp, format!("{e:?}")))?;
+            let otmp = dir.join("optimizer.bpk.partial");
+            optim
+                .to_record()
+                .save(&otmp)
+                .map_err(|e| werr(&otmp, format!("{e:?}")))?;
+            // The state file goes last: until it says the epoch is done, a resume redoes the
+            // epoch (from the new weights, should a kill fall between these renames).
             std::fs::rename(&tmp, &ckpt).map_err(|e| werr(&ckpt, e.to_string()))?;
+            std::fs::rename(&otmp, &optim_path).map_err(|e| werr(&optim_path, e.to_string()))?;
             write_state(&r)?;
         }
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).

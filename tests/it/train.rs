@@ -1,5 +1,6 @@
 //! Training end to end on a short simulated session: the loss goes down, a checkpoint is written
-//! every epoch, a second run resumes from it, and the same seed gives the same losses.
+//! every epoch, a second run resumes from it exactly where an uninterrupted run would be, and
+//! the same seed gives the same losses.
 
 use crate::util::{annotated_warehouse, short_config};
 use sogm::annotate;
@@ -71,15 +72,14 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         iou.values().any(|v| *v > 0.3),
         "18 training samples already separate some class: {iou:?}"
     );
-    // Same seed, fresh folder: the same first-epoch loss.
+    // Same seed, fresh folder, four epochs without a stop: the same first-epoch loss, and the
+    // same fourth epoch as the resumed run (the optimiser's momentum was restored with the
+    // weights; restarting it at zero changes the loss in the third digit).
     let again = train::train(
         &wh,
         &slam,
         &sc,
-        &TrainConfig {
-            epochs: 1,
-            ..cfg.clone()
-        },
+        &more,
         &dir.path().join("again"),
         &|_, _, _| {},
     )
@@ -89,6 +89,12 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         "{} vs {}",
         again.epochs[0].loss,
         r.epochs[0].loss
+    );
+    assert!(
+        (again.epochs[3].loss - r2.epochs[0].loss).abs() < 1e-9 * r2.epochs[0].loss.abs(),
+        "uninterrupted {} vs resumed {}",
+        again.epochs[3].loss,
+        r2.epochs[0].loss
     );
     // Fine-tuning starts from the trained weights: its first epoch is below a fresh start's.
     let tune = TrainConfig {
