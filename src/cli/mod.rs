@@ -29,8 +29,9 @@ pub struct Cli {
     /// Print one JSON object with the result on stdout.
     #[arg(long, global = true)]
     json: bool,
-    /// Warehouse root folder, or s3://bucket/prefix for the per-session stage on an object store
-    /// (credentials and endpoint from the AWS_* environment variables).
+    /// Warehouse root folder, or s3://bucket/prefix, az://container/prefix or gs://bucket/prefix
+    /// for the per-session stage on an object store (credentials from each cloud's standard
+    /// environment variables: AWS_*, AZURE_STORAGE_*, GOOGLE_SERVICE_ACCOUNT*).
     #[arg(long, global = true, default_value = "warehouse")]
     warehouse: PathBuf,
     #[command(subcommand)]

@@ -67,7 +67,7 @@ pub enum WarehouseError {
     #[error("warehouse {location}: {msg}")]
     Location { location: String, msg: String },
     #[error(
-        "warehouse {location} is on an object store, where {what} is not supported; run it on a local warehouse (copy the tables with `aws s3 sync`), or use the object store for the per-session stage (`sogm ingest --shard I/N`, `sogm run --shard I/N`)"
+        "warehouse {location} is on an object store, where {what} is not supported; run it on a local warehouse (copy the tables down, e.g. with `aws s3 sync` or `azcopy`), or use the object store for the per-session stage (`sogm ingest --shard I/N`, `sogm run --shard I/N`)"
     )]
     LocalOnly { location: String, what: String },
     #[error("object store {path}")]
@@ -547,7 +547,7 @@ fn runtime(root: &Path) -> Result<tokio::runtime::Runtime> {
 
 impl Warehouse {
     /// Opens (creating its tables when missing) the warehouse in the folder `root`, or on the
-    /// object store `root` names (`s3://bucket/prefix`).
+    /// object store `root` names (`s3://`, `az://` or `gs://` URLs).
     pub fn open(root: &Path) -> Result<Warehouse> {
         let (root, remote) = match store::remote_url(root)? {
             Some(url) => (root.to_path_buf(), Some(store::Remote::open(url)?)),

@@ -1,13 +1,19 @@
-//! Warehouses on an object store (`s3://bucket/prefix`): the tables' Parquet files and Delta logs
-//! live in the bucket, written and read through `object_store` (the crate deltalake itself
-//! reads with), so that the workers of a sharded ingest (`--shard I/N`) on many machines commit
-//! into one warehouse. Delta's commit protocol needs a put that fails when the object exists;
-//! S3 gives it with `If-None-Match` (object_store's default for S3), so no lock table is needed.
+//! Warehouses on an object store (`s3://bucket/prefix`, `az://container/prefix`,
+//! `gs://bucket/prefix`): the tables' Parquet files and Delta logs live in the bucket, written and
+//! read through `object_store` (the crate deltalake itself reads with), so that the workers of a
+//! sharded ingest (`--shard I/N`) on many machines commit into one warehouse. Delta's commit
+//! protocol needs a put that fails when the object exists: object_store sends S3's
+//! `If-None-Match`, Azure's `If-None-Match: *` and GCS's `ifGenerationMatch=0`, so no lock table
+//! is needed.
 //!
-//! Credentials, region and endpoint come from the standard `AWS_*` environment variables
-//! (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`, `AWS_ENDPOINT_URL`, and
-//! `AWS_ALLOW_HTTP=true` for a local S3-compatible server). GCS and Azure URLs are recognised
-//! and refused with the reason: their object_store back-ends are not compiled in.
+//! Credentials and endpoints come from each cloud's standard environment variables:
+//! - S3: `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`, `AWS_ENDPOINT_URL`, and
+//!   `AWS_ALLOW_HTTP=true` for a local S3-compatible server;
+//! - Azure: `AZURE_STORAGE_ACCOUNT_NAME` with `AZURE_STORAGE_ACCOUNT_KEY` (or a SAS token, or a
+//!   service principal's `AZURE_CLIENT_ID` / `AZURE_CLIENT_SECRET` / `AZURE_TENANT_ID`);
+//!   `AZURE_STORAGE_USE_EMULATOR=true` and `AZURITE_BLOB_STORAGE_URL` for Azurite;
+//! - GCS: `GOOGLE_SERVICE_ACCOUNT` (a key file) or `GOOGLE_SERVICE_ACCOUNT_KEY` (its JSON), or
+//!   the machine's application-default credentials.
 
 use super::{Result, WarehouseError};
 use deltalake::DeltaResult;
@@ -17,6 +23,8 @@ use deltalake::logstore::{
 };
 use object_store::ObjectStore;
 use object_store::aws::AmazonS3Builder;
+use object_store::azure::MicrosoftAzureBuilder;
+use object_store::gcp::GoogleCloudStorageBuilder;
 use object_store::path::Path as StorePath;
 use std::path::Path;
 use std::sync::{Arc, Once};
@@ -43,22 +51,22 @@ pub(crate) fn remote_url(root: &Path) -> Result<Option<Url>> {
         location: s.to_string(),
         msg,
     };
-    match scheme {
-        "s3" | "s3a" => {}
-        "gs" | "az" | "abfs" | "abfss" | "adl" => {
-            return Err(bad(format!(
-                "{scheme}:// warehouses need object_store's gcp/azure back-ends, which this build does not include; use s3:// (any S3-compatible store) or a local folder"
-            )));
-        }
+    let kind = match scheme {
+        "s3" | "s3a" => Cloud::S3,
+        "az" | "abfs" | "abfss" => Cloud::Azure,
+        "gs" => Cloud::Gcs,
         _ => {
             return Err(bad(format!(
-                "unknown scheme {scheme}://; a warehouse is a local folder or s3://bucket/prefix"
+                "unknown scheme {scheme}://; a warehouse is a local folder, s3://bucket/prefix, az://container/prefix or gs://bucket/prefix"
             )));
         }
-    }
+    };
     let mut url = Url::parse(s).map_err(|e| bad(e.to_string()))?;
     if url.host_str().is_none_or(str::is_empty) {
-        return Err(bad("no bucket: expected s3://bucket/prefix".into()));
+        return Err(bad(format!(
+            "no bucket: expected {scheme}://{}/prefix",
+            kind.bucket_word()
+        )));
     }
     if !url.path().ends_with('/') {
         url.set_path(&format!("{}/", url.path()));
@@ -66,20 +74,75 @@ pub(crate) fn remote_url(root: &Path) -> Result<Option<Url>> {
     Ok(Some(url))
 }
 
-fn s3_store(url: &Url) -> object_store::Result<Arc<dyn ObjectStore>> {
-    Ok(Arc::new(
-        AmazonS3Builder::from_env().with_url(url.as_str()).build()?,
-    ))
+/// The object stores a warehouse URL can name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Cloud {
+    S3,
+    Azure,
+    Gcs,
+}
+
+impl Cloud {
+    fn of(url: &Url) -> Cloud {
+        match url.scheme() {
+            "az" | "abfs" | "abfss" => Cloud::Azure,
+            "gs" => Cloud::Gcs,
+            _ => Cloud::S3,
+        }
+    }
+    fn bucket_word(self) -> &'static str {
+        match self {
+            Cloud::Azure => "container",
+            _ => "bucket",
+        }
+    }
+    /// Where its credentials and endpoint come from, for error messages.
+    fn env_hint(self) -> &'static str {
+        match self {
+            Cloud::S3 => "credentials and endpoint come from the AWS_* environment variables",
+            Cloud::Azure => {
+                "credentials come from the AZURE_STORAGE_* environment variables (AZURE_STORAGE_USE_EMULATOR=true for Azurite)"
+            }
+            Cloud::Gcs => {
+                "credentials come from GOOGLE_SERVICE_ACCOUNT or GOOGLE_SERVICE_ACCOUNT_KEY, or the application-default credentials"
+            }
+        }
+    }
+    const SCHEMES: [(&'static str, Cloud); 6] = [
+        ("s3://", Cloud::S3),
+        ("s3a://", Cloud::S3),
+        ("az://", Cloud::Azure),
+        ("abfs://", Cloud::Azure),
+        ("abfss://", Cloud::Azure),
+        ("gs://", Cloud::Gcs),
+    ];
+}
+
+fn cloud_store(url: &Url) -> object_store::Result<Arc<dyn ObjectStore>> {
+    Ok(match Cloud::of(url) {
+        Cloud::S3 => Arc::new(AmazonS3Builder::from_env().with_url(url.as_str()).build()?),
+        Cloud::Azure => Arc::new(
+            MicrosoftAzureBuilder::from_env()
+                .with_url(url.as_str())
+                .build()?,
+        ),
+        Cloud::Gcs => Arc::new(
+            GoogleCloudStorageBuilder::from_env()
+                .with_url(url.as_str())
+                .build()?,
+        ),
+    })
 }
 
 impl Remote {
     pub fn open(url: Url) -> Result<Remote> {
         register();
+        let hint = Cloud::of(&url).env_hint();
         let err = |e: object_store::Error| WarehouseError::Location {
             location: url.to_string(),
-            msg: format!("{e} (credentials and endpoint come from AWS_* environment variables)"),
+            msg: format!("{e} ({hint})"),
         };
-        let store = s3_store(&url).map_err(err)?;
+        let store = cloud_store(&url).map_err(err)?;
         let prefix = StorePath::from_url_path(url.path()).map_err(|e| err(e.into()))?;
         Ok(Remote { url, store, prefix })
     }
@@ -101,29 +164,29 @@ impl Remote {
     }
 }
 
-/// Teaches deltalake to open `s3://` tables with our S3 store and its default log store (whose
-/// commits are conditional puts), once per process.
+/// Teaches deltalake to open tables of these schemes with our stores and its default log store
+/// (whose commits are conditional puts), once per process.
 fn register() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
-        for scheme in ["s3://", "s3a://"] {
+        for (scheme, _) in Cloud::SCHEMES {
             if let Ok(u) = Url::parse(scheme) {
-                object_store_factories().insert(u.clone(), Arc::new(S3Stores));
+                object_store_factories().insert(u.clone(), Arc::new(CloudStores));
                 logstore_factories().insert(u, Arc::new(PlainLogs));
             }
         }
     });
 }
 
-struct S3Stores;
+struct CloudStores;
 
-impl ObjectStoreFactory for S3Stores {
+impl ObjectStoreFactory for CloudStores {
     fn parse_url_opts(
         &self,
         url: &Url,
         _config: &StorageConfig,
     ) -> DeltaResult<(ObjectStoreRef, StorePath)> {
-        let store = s3_store(url)?;
+        let store = cloud_store(url)?;
         let path = StorePath::from_url_path(url.path()).map_err(object_store::Error::from)?;
         Ok((store, path))
     }
@@ -153,7 +216,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn warehouse_locations_are_folders_or_s3_urls() {
+    fn warehouse_locations_are_folders_or_object_store_urls() {
         assert!(
             remote_url(Path::new("warehouse"))
                 .expect("folder")
@@ -178,7 +241,12 @@ mod tests {
                 .as_ref(),
             "a/wh/lidar_points/data/abc/a0/part-00000.parquet"
         );
-        for bad in ["gs://b/wh", "ftp://b/wh", "s3:///wh"] {
+        for (good, scheme) in [("az://c/wh", "az"), ("gs://b/x/wh/", "gs")] {
+            let u = remote_url(Path::new(good)).expect(good).expect("url");
+            assert_eq!(u.scheme(), scheme);
+            assert!(u.path().ends_with("wh/"), "{u}");
+        }
+        for bad in ["ftp://b/wh", "s3:///wh", "gs:///wh"] {
             let e = remote_url(Path::new(bad)).expect_err(bad).to_string();
             assert!(e.contains(bad.trim_end_matches('/')), "{e}");
         }

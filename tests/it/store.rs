@@ -1,6 +1,7 @@
 //! Warehouses on an object store: sharded ingest into an `s3://` warehouse on a local
-//! S3-compatible server (moto, from PyPI, started here on 127.0.0.1), read back by the Python
-//! `deltalake` package, against the same logs ingested by one process into a local folder.
+//! S3-compatible server (moto, from PyPI) and into an `az://` warehouse on Azurite (Azure's blob
+//! emulator, from npm), each started here on 127.0.0.1, read back by the Python `deltalake`
+//! package, against the same logs ingested by one process into a local folder.
 
 use crate::util::{self, sogm};
 use serde_json::Value;
@@ -8,20 +9,31 @@ use std::io::BufRead;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-/// A moto S3 server with one bucket, stopped when dropped.
-struct S3 {
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Cloud {
+    S3,
+    Azure,
+}
+
+/// A local object store with one bucket (container), stopped when dropped.
+struct Store {
+    cloud: Cloud,
     child: Child,
     endpoint: String,
 }
 
-impl S3 {
-    fn start(bucket: &str) -> S3 {
+impl Store {
+    fn start(cloud: Cloud, bucket: &str) -> Store {
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .expect("a free port")
             .port();
+        let script = match cloud {
+            Cloud::S3 => "s3_server.py",
+            Cloud::Azure => "azure_server.py",
+        };
         let mut child = Command::new("python3")
-            .arg(util::repo().join("tests/python/s3_server.py"))
+            .arg(util::repo().join("tests/python").join(script))
             .arg(port.to_string())
             .arg(bucket)
             .stdin(Stdio::piped())
@@ -33,11 +45,14 @@ impl S3 {
         let stdout = child.stdout.take().expect("stdout");
         std::io::BufReader::new(stdout)
             .read_line(&mut line)
-            .expect("s3_server.py output");
+            .expect("server script output");
         let v: Value = serde_json::from_str(&line).unwrap_or_else(|_| {
-            panic!("s3_server.py did not start (moto[server] installed?): {line:?}")
+            panic!(
+                "{script} did not start (moto[server] and azure-storage-blob from tests/python/requirements.txt, Azurite from `npm ci --prefix tests/node`): {line:?}"
+            )
         });
-        S3 {
+        Store {
+            cloud,
             child,
             endpoint: v["endpoint"].as_str().expect("endpoint").to_string(),
         }
@@ -45,13 +60,19 @@ impl S3 {
 
     /// What sogm and deltalake read to reach the server.
     fn env(&self) -> Vec<(&'static str, String)> {
-        vec![
-            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
-            ("AWS_ALLOW_HTTP", "true".into()),
-            ("AWS_ACCESS_KEY_ID", "test".into()),
-            ("AWS_SECRET_ACCESS_KEY", "test".into()),
-            ("AWS_REGION", "us-east-1".into()),
-        ]
+        match self.cloud {
+            Cloud::S3 => vec![
+                ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+                ("AWS_ALLOW_HTTP", "true".into()),
+                ("AWS_ACCESS_KEY_ID", "test".into()),
+                ("AWS_SECRET_ACCESS_KEY", "test".into()),
+                ("AWS_REGION", "us-east-1".into()),
+            ],
+            Cloud::Azure => vec![
+                ("AZURE_STORAGE_USE_EMULATOR", "true".into()),
+                ("AZURITE_BLOB_STORAGE_URL", self.endpoint.clone()),
+            ],
+        }
     }
 
     fn sogm(&self, wh: &str, args: &[&str]) -> Command {
@@ -61,7 +82,7 @@ impl S3 {
     }
 }
 
-impl Drop for S3 {
+impl Drop for Store {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
@@ -79,7 +100,18 @@ fn json_of(out: &std::process::Output, what: &str) -> Value {
 
 #[test]
 fn sharded_ingest_into_an_s3_warehouse_writes_the_tables_one_local_process_writes() {
-    let s3 = S3::start("sogm-test");
+    sharded_ingest(Cloud::S3, "s3://sogm-test/fleet");
+}
+
+#[test]
+fn sharded_ingest_into_an_azure_warehouse_writes_the_tables_one_local_process_writes() {
+    sharded_ingest(Cloud::Azure, "az://sogm-test/fleet");
+}
+
+/// Two workers ingest their shares of four logs into `wh` (bucket `sogm-test`) at the same
+/// time; the bucket then holds what one local process writes.
+fn sharded_ingest(cloud: Cloud, wh: &str) {
+    let s3 = Store::start(cloud, "sogm-test");
     let dir = tempfile::tempdir().expect("tmp");
     let inbox = dir.path().join("inbox");
     std::fs::create_dir_all(&inbox).expect("inbox");
@@ -96,7 +128,6 @@ fn sharded_ingest_into_an_s3_warehouse_writes_the_tables_one_local_process_write
     sogm(&one, &["ingest", i]);
 
     // Two workers, side by side, each committing its share into the bucket.
-    let wh = "s3://sogm-test/fleet";
     let children: Vec<Child> = ["0/2", "1/2"]
         .iter()
         .map(|sh| {
@@ -175,15 +206,9 @@ fn sharded_ingest_into_an_s3_warehouse_writes_the_tables_one_local_process_write
 
     // Copied down (as `aws s3 sync` would), the bucket's warehouse is a local one that the
     // whole-warehouse stages and queries take as it is.
-    let copy = dir.path().join("copy");
-    let got = util::python_env(
-        "s3_download.py",
-        &["sogm-test", "fleet", copy.to_str().expect("utf8")],
-        &s3.env(),
-    );
-    assert!(got["objects"].as_u64().unwrap_or(0) > 20, "{got}");
-    let q = "SELECT session_id, count(*) AS n, sum(ring) AS r FROM lidar_points GROUP BY session_id ORDER BY session_id";
-    assert_eq!(sogm(&copy, &["query", q]), sogm(&one, &["query", q]));
+    if cloud == Cloud::S3 {
+        copied_down(&s3, &one, dir.path());
+    }
 
     // What keeps folders beside the tables is refused with the reason.
     let out = s3.sogm(wh, &["annotate"]).output().expect("annotate");
@@ -195,4 +220,17 @@ fn sharded_ingest_into_an_s3_warehouse_writes_the_tables_one_local_process_write
         .expect("run");
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+}
+
+/// The bucket `sogm-test/fleet` copied to a folder answers queries as the local warehouse `one`.
+fn copied_down(s3: &Store, one: &Path, dir: &Path) {
+    let copy = dir.join("copy");
+    let got = util::python_env(
+        "s3_download.py",
+        &["sogm-test", "fleet", copy.to_str().expect("utf8")],
+        &s3.env(),
+    );
+    assert!(got["objects"].as_u64().unwrap_or(0) > 20, "{got}");
+    let q = "SELECT session_id, count(*) AS n, sum(ring) AS r FROM lidar_points GROUP BY session_id ORDER BY session_id";
+    assert_eq!(sogm(&copy, &["query", q]), sogm(one, &["query", q]));
 }
