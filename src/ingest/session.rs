@@ -220,15 +220,9 @@ fn frame_batches(frames: Vec<Frame>, first: i32) -> Vec<RecordBatch> {
         .into_iter()
         .enumerate()
         .map(|(k, f)| {
-            let c = f.cloud;
             tables::FramePoints {
                 frame: first + k as i32,
-                x: c.x,
-                y: c.y,
-                z: c.z,
-                intensity: c.intensity,
-                ring: c.ring,
-                time: c.time,
+                cloud: f.cloud,
                 truth: f.truth,
             }
             .batch()

@@ -1,6 +1,7 @@
 //! Row buffers of the ingest tables and their conversion to Arrow batches in the column order of
 //! `schemas/`. Unsigned wire types are stored signed (Delta has no unsigned integers).
 
+use super::pointcloud::Cloud;
 use crate::warehouse::Table;
 use arrow::array::{
     ArrayRef, BooleanArray, Float32Array, Float64Array, Int8Array, Int16Array, Int32Array,
@@ -60,15 +61,10 @@ impl Frames {
     }
 }
 
-/// The points of one frame, columnar, moved into Arrow arrays without a copy.
+/// The points of one frame, moved into Arrow arrays without a copy.
 pub struct FramePoints {
     pub frame: i32,
-    pub x: Vec<f32>,
-    pub y: Vec<f32>,
-    pub z: Vec<f32>,
-    pub intensity: Option<Vec<f32>>,
-    pub ring: Option<Vec<i16>>,
-    pub time: Option<Vec<f32>>,
+    pub cloud: Cloud,
     /// Simulator truth: class and object id per point.
     pub truth: Option<(Vec<i8>, Vec<i32>)>,
 }
@@ -77,7 +73,8 @@ impl FramePoints {
     /// The batch of the file columns; `session_id` is the table's partition column and is not
     /// stored in the files.
     pub fn batch(self) -> RecordBatch {
-        let n = self.x.len();
+        let c = self.cloud;
+        let n = c.x.len();
         let nulls = |t: &DataType| arrow::array::new_null_array(t, n);
         let (class, object): (ArrayRef, ArrayRef) = match self.truth {
             Some((c, o)) => (Arc::new(Int8Array::from(c)), Arc::new(Int32Array::from(o))),
@@ -85,18 +82,18 @@ impl FramePoints {
         };
         let cols: Vec<ArrayRef> = vec![
             Arc::new(Int32Array::from(vec![self.frame; n])),
-            Arc::new(Float32Array::from(self.x)),
-            Arc::new(Float32Array::from(self.y)),
-            Arc::new(Float32Array::from(self.z)),
-            self.intensity.map_or_else(
+            Arc::new(Float32Array::from(c.x)),
+            Arc::new(Float32Array::from(c.y)),
+            Arc::new(Float32Array::from(c.z)),
+            c.intensity.map_or_else(
                 || nulls(&DataType::Float32),
                 |v| Arc::new(Float32Array::from(v)) as ArrayRef,
             ),
-            self.ring.map_or_else(
+            c.ring.map_or_else(
                 || nulls(&DataType::Int16),
                 |v| Arc::new(Int16Array::from(v)) as ArrayRef,
             ),
-            self.time.map_or_else(
+            c.time.map_or_else(
                 || nulls(&DataType::Float32),
                 |v| Arc::new(Float32Array::from(v)) as ArrayRef,
             ),
@@ -324,12 +321,13 @@ mod tests {
         };
         let p = FramePoints {
             frame: 0,
-            x: vec![1.0],
-            y: vec![1.0],
-            z: vec![1.0],
-            intensity: None,
-            ring: Some(vec![1]),
-            time: None,
+            cloud: Cloud {
+                x: vec![1.0],
+                y: vec![1.0],
+                z: vec![1.0],
+                ring: Some(vec![1]),
+                ..Cloud::default()
+            },
             truth: None,
         };
         let batches = [

@@ -1234,12 +1234,13 @@ mod tests {
         let points = |frame: i32, n: usize| {
             crate::ingest::tables::FramePoints {
                 frame,
-                x: vec![1.0; n],
-                y: vec![2.0; n],
-                z: vec![3.0; n],
-                intensity: None,
-                ring: Some(vec![4; n]),
-                time: None,
+                cloud: crate::ingest::pointcloud::Cloud {
+                    x: vec![1.0; n],
+                    y: vec![2.0; n],
+                    z: vec![3.0; n],
+                    ring: Some(vec![4; n]),
+                    ..Default::default()
+                },
                 truth: None,
             }
             .batch()
