@@ -73,6 +73,9 @@ pub struct Args {
     /// Weight of the BCE at occupied dynamic cells (the reference: 1).
     #[arg(long, default_value_t = 20.0)]
     dynamic_weight: f32,
+    /// Validate every this many epochs (and after the last).
+    #[arg(long, default_value_t = 1)]
+    val_every: usize,
     /// Fine-tune from this model folder's weights instead of a random start.
     #[arg(long)]
     init_from: Option<PathBuf>,
@@ -114,6 +117,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         loss_3d: !a.no_3d_loss,
         prop_weight: a.prop_weight,
         dynamic_weight: a.dynamic_weight,
+        val_every: a.val_every.max(1),
         optimizer,
         lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
             1e-3
@@ -149,6 +153,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         "snapshot": cfg.snapshot,
         "checkpoint": r.checkpoint,
         "resumed_from_epoch": r.resumed_from_epoch,
+        "optimizer_restored": r.optimizer_restored,
     });
     emit(ctx, &v, || {
         format!(

@@ -87,12 +87,15 @@ pub struct TrainConfig {
     /// fill about ten of the 9,025 cells of a map, and with weight 1 the 3D-2D network learnt
     /// to keep every dynamic probability under 0.01, where the AP thresholds start, within a
     /// CPU run's 1,800 samples (validation AP_tot 0.17, present AP 0.1%, although its 3D head
-    /// found the people: IoU 0.80); with 20 and seed 0 it beat the static baseline (AP_tot 2.58
-    /// against 1.42, present AP 67%) after 1,500, with seed 1 not yet (0.5; BENCHMARKS.md,
-    /// "Training at CPU scale").
+    /// found the people: IoU 0.80); with 20 it beat the static baseline with each of three seeds
+    /// (AP_tot 2.58 after 1,500 samples with seed 0, 2.42 and 2.38 after 3,000 with seeds 1 and
+    /// 2, against 1.42; BENCHMARKS.md, "Training at CPU scale").
     pub dynamic_weight: f32,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
+    /// Validate every this many epochs, and always after the last (default 1: every epoch).
+    /// Scoring the held-out session costs about a third of a CPU epoch of 60 samples.
+    pub val_every: usize,
     /// Validation sessions by id; when set they replace `val_sessions`. The nightly job fixes
     /// them so that a fine-tuned model and its parent are scored on the same sessions while new
     /// ones keep arriving at the end.
@@ -126,6 +129,7 @@ impl Default for TrainConfig {
             neg_pos_ratio: 1.0,
             dynamic_weight: 20.0,
             val_sessions: 1,
+            val_every: 1,
             val_session_ids: vec![],
             seed: 0,
             snapshot: None,
@@ -154,6 +158,10 @@ pub struct TrainReport {
     pub epochs: Vec<EpochReport>,
     pub checkpoint: String,
     pub resumed_from_epoch: Option<usize>,
+    /// On resume: whether the optimiser's momentum was restored from `optimizer.bpk` (false for
+    /// a checkpoint written before it was saved, where the run then differs from an
+    /// uninterrupted one).
+    pub optimizer_restored: Option<bool>,
     pub samples: usize,
     /// The held-out sessions validated on after each epoch.
     pub val_sessions: Vec<String>,
@@ -631,7 +639,16 @@ pub fn train(
     // resume; a fine-tune (`init_from`) starts it afresh, as does a checkpoint written before
     // it was saved.
     let optim_path = dir.join("optimizer.bpk");
-    if resumed.is_some() && optim_path.exists() {
+    let optimizer_restored = resumed.map(|_| optim_path.exists());
+    if optimizer_restored == Some(false) {
+        eprintln!(
+            "train: warning: {} is missing, so SGD momentum restarts from zero at epoch {}; \
+             the run will differ from an uninterrupted one",
+            optim_path.display(),
+            start + 1
+        );
+    }
+    if optimizer_restored == Some(true) {
         let record = burn::optim::OptimizerRecord::load(&optim_path).map_err(|e| {
             werr(
                 &optim_path,
@@ -734,7 +751,8 @@ pub fn train(
         }
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
         let mut r = r;
-        if !val.is_empty() {
+        let last = epoch + 1 == cfg.epochs;
+        if !val.is_empty() && ((epoch + 1) % cfg.val_every.max(1) == 0 || last) {
             let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), None, &val)
                 .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
@@ -748,6 +766,7 @@ pub fn train(
         epochs: reports,
         checkpoint: ckpt.display().to_string(),
         resumed_from_epoch: resumed,
+        optimizer_restored,
         samples: all.len(),
         val_sessions: val,
     })

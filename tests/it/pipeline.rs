@@ -27,7 +27,7 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
     let world = util::repo().join("pipelines/worlds/office.toml");
     let text = format!(
         "name = \"t\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 10\nduration_s = 7.0\nseed = 3\nsessions = 2\n\
-         [train]\nepochs = 1\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n",
+         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n",
         dir.path().join("logs"),
         world
     );
@@ -94,10 +94,12 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         .expect("model folder")
         .to_string();
     let eval = stage(&third, "eval").clone();
+    // `val_every = 2`: the first epoch is not validated, the last always is.
+    let epochs = &train["result"]["train"]["epochs"];
+    assert!(epochs[0]["val_ap_tot"].is_null(), "{epochs}");
     assert_eq!(
-        train["result"]["train"]["epochs"][0]["val_ap_tot"],
-        eval["result"]["predictors"]["model"]["ap_tot"],
-        "validation after the epoch scores the model as eval does: {eval}"
+        epochs[1]["val_ap_tot"], eval["result"]["predictors"]["model"]["ap_tot"],
+        "validation after the last epoch scores the model as eval does: {eval}"
     );
     assert!(
         wh.join("models").join(&model).join("lineage.json").exists(),
@@ -421,7 +423,7 @@ fn the_nightly_job_fine_tunes_the_champion_and_promotes_only_on_a_gain() {
     std::fs::write(
         &pipeline,
         "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
-         [train]\nepochs = 1\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
+         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
     )
     .expect("write pipeline");
     let p = pipeline.to_str().expect("utf8");

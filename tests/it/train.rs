@@ -39,6 +39,8 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     };
     let r2 = train::train(&wh, &slam, &sc, &more, &out, &|_, _, _| {}).expect("resume");
     assert_eq!(r2.resumed_from_epoch, Some(3));
+    assert_eq!(r2.optimizer_restored, Some(true));
+    assert_eq!(r.optimizer_restored, None, "a fresh run restores nothing");
     assert_eq!(r2.epochs.len(), 1);
     // Evaluation reads the checkpoint: the true future scores 100, every score is finite.
     let sessions = annotate::annotated_sessions(&wh).expect("sessions");
