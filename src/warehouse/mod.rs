@@ -365,8 +365,14 @@ fn writer_props(table: Table) -> WriterProperties {
                 .set_column_encoding(col.clone(), Encoding::BYTE_STREAM_SPLIT);
             // Reads select points by session and frame, never by coordinate: min/max of every
             // coordinate page was a twentieth of an ingest's time for statistics nobody reads.
+            // LZ4 of the split byte streams instead of zstd: zstd was two fifths of the Parquet
+            // writer's time, the bottleneck of an ingest; LZ4 made the two-minute benchmark
+            // ingest 15% faster and its reads no slower, for a table 5% larger (456 against 435
+            // MB; plain pages with LZ4 were 603 MB). BENCHMARKS.md, "Ingest".
             if table == Table::LidarPoints {
-                b = b.set_column_statistics_enabled(col, EnabledStatistics::None);
+                b = b
+                    .set_column_compression(col.clone(), Compression::LZ4_RAW)
+                    .set_column_statistics_enabled(col, EnabledStatistics::None);
             }
         }
     }
