@@ -193,13 +193,35 @@ pub fn main() -> ExitCode {
         Ok(Outcome::Ok) => ExitCode::SUCCESS,
         Ok(Outcome::DataLoss) => ExitCode::from(3),
         Err(e) => {
-            if ctx.json {
-                println!("{}", serde_json::json!({ "error": format!("{e:#}") }));
+            let mut msg = error_text(&e);
+            if let Some(hint) = crate::warehouse::Warehouse::credentials_hint(&ctx.warehouse) {
+                msg.push_str(&format!(" (warehouse {}: {hint})", ctx.warehouse.display()));
             }
-            eprintln!("error: {e:#}");
+            if ctx.json {
+                println!("{}", serde_json::json!({ "error": msg }));
+            }
+            eprintln!("error: {msg}");
             ExitCode::from(1)
         }
     }
+}
+
+/// An error and its causes joined by ": ", leaving out a cause whose text the message already
+/// holds (object_store and deltalake repeat their sources' texts in their own, so a failed
+/// request read four times over).
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
 
 pub(crate) fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
@@ -211,4 +233,29 @@ pub(crate) fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     }
     pb.set_message(what.to_string());
     pb
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_text;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("request failed: {0}")]
+    struct Outer(#[source] Inner);
+    #[derive(Debug, thiserror::Error)]
+    #[error("403 Forbidden")]
+    struct Inner;
+
+    #[test]
+    fn error_text_names_every_cause_once() {
+        // The outer error repeats its source's text, as object_store's do.
+        let e = anyhow::Error::new(Outer(Inner)).context("table sessions");
+        assert_eq!(
+            error_text(&e),
+            "table sessions: request failed: 403 Forbidden"
+        );
+        // A cause that says something new is kept.
+        let e = anyhow::Error::new(Inner).context("reading sessions");
+        assert_eq!(error_text(&e), "reading sessions: 403 Forbidden");
+    }
 }

@@ -588,6 +588,11 @@ impl Warehouse {
         !matches!(store::remote_url(root), Ok(None))
     }
 
+    /// Where an object-store warehouse's credentials come from; None for a local folder.
+    pub fn credentials_hint(root: &Path) -> Option<&'static str> {
+        store::credentials_hint(root)
+    }
+
     /// Fails, naming `what`, on an object-store warehouse: for the work that needs local
     /// folders beside the tables (the stage lock, models, reports, snapshots).
     pub fn require_local(&self, what: &str) -> Result<()> {

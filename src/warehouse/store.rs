@@ -39,6 +39,15 @@ pub(crate) struct Remote {
     pub prefix: StorePath,
 }
 
+/// For an object-store warehouse, where its credentials and endpoint come from (appended to a
+/// failed command's error: the store's own errors do not say).
+pub(crate) fn credentials_hint(root: &Path) -> Option<&'static str> {
+    match remote_url(root) {
+        Ok(Some(url)) => Some(Cloud::of(&url).env_hint()),
+        _ => None,
+    }
+}
+
 /// The URL a `--warehouse` value names, or None for a local folder.
 pub(crate) fn remote_url(root: &Path) -> Result<Option<Url>> {
     let Some(s) = root.to_str() else {
