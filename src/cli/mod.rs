@@ -194,7 +194,10 @@ pub fn main() -> ExitCode {
         Ok(Outcome::DataLoss) => ExitCode::from(3),
         Err(e) => {
             let mut msg = error_text(&e);
-            if let Some(hint) = crate::warehouse::Warehouse::credentials_hint(&ctx.warehouse) {
+            // Opening the store already names the hint; table operations' errors do not.
+            if let Some(hint) = crate::warehouse::Warehouse::credentials_hint(&ctx.warehouse)
+                .filter(|h| !msg.contains(h))
+            {
                 msg.push_str(&format!(" (warehouse {}: {hint})", ctx.warehouse.display()));
             }
             if ctx.json {

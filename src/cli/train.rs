@@ -117,7 +117,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         loss_3d: !a.no_3d_loss,
         prop_weight: a.prop_weight,
         dynamic_weight: a.dynamic_weight,
-        val_every: a.val_every.max(1),
+        val_every: a.val_every,
         optimizer,
         lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
             1e-3
