@@ -9,6 +9,7 @@
 
 pub mod bag;
 pub mod db3;
+pub mod mapped;
 pub mod mcap_src;
 pub mod pointcloud;
 pub mod session;
@@ -18,7 +19,6 @@ use crate::warehouse::{Warehouse, WarehouseError};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// Errors of ingest.
@@ -204,30 +204,31 @@ pub fn collect_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
     out
 }
 
-/// BLAKE3 of the file bytes, streamed in blocks of 16 MiB: each block is hashed on every core
-/// while the next is read (the ingest waits for the id, and a single-threaded hash left a core
-/// idle for a tenth of it).
+/// BLAKE3 of the file bytes, hashed on every core (the ingest waits for the id) from mapped
+/// windows (see `mapped`).
 pub fn session_id(path: &Path) -> Result<String, IngestError> {
     let io = |e| IngestError::Io {
         path: path.display().to_string(),
         source: e,
     };
-    const BLOCK: u64 = 16 << 20;
     let mut f = std::fs::File::open(path).map_err(io)?;
-    let mut read = |block: &mut Vec<u8>| {
-        block.clear();
-        std::io::Read::by_ref(&mut f).take(BLOCK).read_to_end(block)
-    };
+    let len = f.metadata().map_err(io)?.len();
     let mut h = blake3::Hasher::new();
-    let (mut cur, mut next) = (
-        Vec::with_capacity(BLOCK as usize),
-        Vec::with_capacity(BLOCK as usize),
-    );
-    read(&mut cur).map_err(io)?;
-    while !cur.is_empty() {
-        let (_, r) = rayon::join(|| h.update_rayon(&cur), || read(&mut next));
-        r.map_err(io)?;
-        std::mem::swap(&mut cur, &mut next);
+    let mut off = 0;
+    if let Some(mut windows) = mapped::Windows::new(&f, len) {
+        while off < len {
+            let n = (len - off).min(mapped::WINDOW);
+            let Some(bytes) = windows.range(off, n) else {
+                break;
+            };
+            h.update_rayon(bytes);
+            off += n;
+        }
+    }
+    // Whatever could not be mapped (a pipe, say) is read.
+    if off < len || len == 0 {
+        std::io::Seek::seek(&mut f, std::io::SeekFrom::Start(off)).map_err(io)?;
+        h.update_reader(&mut f).map_err(io)?;
     }
     Ok(h.finalize().to_hex().to_string())
 }

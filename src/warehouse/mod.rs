@@ -730,8 +730,17 @@ impl Warehouse {
         match f.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
+                // The holder writes its name just after it takes the lock: a read in between
+                // finds the file empty, so look again for a moment before naming no one.
                 let mut holder = String::new();
-                let _ = f.read_to_string(&mut holder);
+                for _ in 0..20 {
+                    holder.clear();
+                    let _ = f.rewind().and_then(|()| f.read_to_string(&mut holder));
+                    if !holder.trim().is_empty() {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
                 eprintln!(
                     "waiting for {} to finish: it holds {}",
                     if holder.trim().is_empty() {
