@@ -82,6 +82,10 @@ pub(super) struct Stages<'a> {
     /// and that digest once computed (hashing the logs is most of a run that skips everything).
     logs: Vec<PathBuf>,
     digest: std::cell::OnceCell<String>,
+    /// Models trained by this invocation, with their final validation (the sessions and the
+    /// result): the eval stage that follows on the same sessions takes it instead of
+    /// evaluating the same checkpoint on the same tables again.
+    validated: BTreeMap<String, (Vec<String>, crate::eval::sogm::SogmEval)>,
 }
 
 pub(super) enum Done<T> {
@@ -264,6 +268,7 @@ impl<'a> Stages<'a> {
             report: vec![],
             logs: vec![],
             digest: Default::default(),
+            validated: BTreeMap::new(),
         })
     }
 }
@@ -683,6 +688,7 @@ pub(super) fn train_model(
     let wh = st.wh;
     let (data, train_s, val_s) = (ds.versions, ds.train, ds.val);
     let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
+    let mut validated = None;
     let done = st.stage("train", params, data.clone(), |rec| {
         let name = rec.key[..16].to_string();
         let dir = wh.root().join("models").join(&name);
@@ -696,7 +702,11 @@ pub(super) fn train_model(
                 Ok(None)
             }
             Err(e) => Err(e.into()),
-            Ok(tr) => {
+            Ok(mut tr) => {
+                // A snapshot's training reads its pinned tables, the eval stage the current ones.
+                if let Some(ev) = tr.final_validation.take().filter(|_| train.snapshot.is_none()) {
+                    validated = Some((name.clone(), (tr.val_sessions.clone(), ev)));
+                }
                 for e in &tr.epochs {
                     let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
                     eprintln!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s);
@@ -708,6 +718,9 @@ pub(super) fn train_model(
             }
         }
     })?;
+    if let Some((name, v)) = validated {
+        st.validated.insert(name, v);
+    }
     Ok(match &done {
         Done::Ran(Some(_)) => st
             .history
@@ -744,9 +757,29 @@ fn eval_model_at(
     let mut eval_in = data.clone();
     eval_in.insert("model".into(), model.to_string());
     let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
-    let done = st.stage("eval", params, eval_in, |_| {
-        let ev = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, Some(model_dir), None, val_s)?;
-        Ok(ev)
+    // The train stage of this run validated this very checkpoint with the same settings, on
+    // the same tables (nothing is written between the two stages): the same result.
+    let validated = st
+        .validated
+        .remove(model)
+        .filter(|(sessions, _)| sessions.as_slice() == val_s)
+        .map(|(_, ev)| ev);
+    // (The record's detail stays the eval result itself: a later skip returns it.)
+    let done = st.stage("eval", params, eval_in, |_| match validated {
+        Some(ev) => {
+            eprintln!(
+                "eval: {model}: the train stage's final validation, same checkpoint and sessions"
+            );
+            Ok(ev)
+        }
+        None => Ok(crate::eval::sogm::evaluate(
+            wh,
+            &p.slam,
+            &p.sogm,
+            Some(model_dir),
+            None,
+            val_s,
+        )?),
     })?;
     let detail = match &done {
         Done::Ran(ev) => serde_json::to_value(ev)?,

@@ -13,7 +13,7 @@ use crate::sogm::{self, SogmConfig};
 use crate::warehouse::Warehouse;
 use burn::tensor::Device;
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 const THRESHOLDS: usize = 100;
 
@@ -342,11 +342,17 @@ pub fn evaluate(
     let mut frames = 0;
     let mut now_counts: BTreeMap<String, Counts> = BTreeMap::new();
     for s in sessions {
-        let src = SampleSource::load(wh, s, slam)
-            .map_err(|e| super::EvalError::Nothing(e.to_string()))?;
-        let limits = sogm::neighbour_limits(wh, &src, sc)
-            .map_err(|e| super::EvalError::Nothing(e.to_string()))?;
-        for &k in src.valid(sc).iter().step_by(10) {
+        let nothing = |e: sogm::SogmError| super::EvalError::Nothing(e.to_string());
+        // Every 10th valid frame is scored: read the points of only the frames they need.
+        let skeleton = SampleSource::skeleton(wh, s, slam).map_err(nothing)?;
+        let scored: Vec<usize> = skeleton.valid(sc).into_iter().step_by(10).collect();
+        let mut keys: BTreeSet<usize> = scored.iter().copied().collect();
+        if !sogm::limits_cached(wh, s, sc) {
+            keys.extend(skeleton.calibration_keys(sc, sogm::CALIBRATION_SAMPLES));
+        }
+        let src = skeleton.with_points(wh, slam, sc, &keys).map_err(nothing)?;
+        let limits = sogm::neighbour_limits(wh, &src, sc).map_err(nothing)?;
+        for &k in &scored {
             let sample = src.sample(k, sc, 0, &limits, false);
             let (gt, now_map) = future_gt(&sample);
             frames += 1;

@@ -127,16 +127,19 @@ pub fn labelled_frames(
     session: &str,
     slam_cfg: &SlamConfig,
 ) -> Result<Vec<LabelledFrame>, SogmError> {
-    labelled_frames_of(wh, session, slam_cfg, None)
+    labelled_frames_of(wh, session, slam_cfg, None, false)
 }
 
 /// `labelled_frames` of the frames `only` (all when None), reading only the row groups of the
-/// lidar points and labels that hold them.
+/// lidar points and labels that hold them; the other frames are left out, or with
+/// `placeholders` kept without points (training and evaluation cut samples from a few frames
+/// of each session: reading every point first was a sixth of a nightly run).
 fn labelled_frames_of(
     wh: &Warehouse,
     session: &str,
     slam_cfg: &SlamConfig,
     only: Option<&BTreeSet<i32>>,
+    placeholders: bool,
 ) -> Result<Vec<LabelledFrame>, SogmError> {
     let input = SessionInput::load_frames(wh, session, slam_cfg, Isometry3::identity(), only)?;
     let mut poses: BTreeMap<i32, Isometry3<f64>> = BTreeMap::new();
@@ -188,7 +191,17 @@ fn labelled_frames_of(
     let mut out = Vec::with_capacity(desk.len());
     for (k, pts) in desk.into_iter().enumerate() {
         let frame = input.frames[k].index;
+        let pose = pose_list[k];
         if only.is_some_and(|o| !o.contains(&frame)) {
+            if placeholders {
+                out.push(LabelledFrame {
+                    frame,
+                    stamp_ns: input.frames[k].stamp_ns,
+                    pose,
+                    pts: Vec::new(),
+                    labels: Vec::new(),
+                });
+            }
             continue;
         }
         let lab = labels.remove(&frame).unwrap_or_default();
@@ -199,7 +212,6 @@ fn labelled_frames_of(
                 pts.len()
             )));
         }
-        let pose = pose_list[k];
         out.push(LabelledFrame {
             frame,
             stamp_ns: input.frames[k].stamp_ns,
@@ -494,7 +506,7 @@ fn cache_session(
         .collect();
     let only = (!old.is_empty()).then_some(&stale);
     // Without a cache yet every frame is stale, and all of them are read.
-    let fresh = labelled_frames_of(wh, s, slam_cfg, only)?;
+    let fresh = labelled_frames_of(wh, s, slam_cfg, only, false)?;
     let plane = ground_plane(wh, s, cfg)?;
     let mut flat: BTreeMap<i32, Frame2d> = fresh
         .par_iter()
@@ -561,35 +573,51 @@ fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {
 /// Neighbour limits for a warehouse's annotated sessions: calibrated once (the configured
 /// quantile over up to 50 samples of the first session) and cached in
 /// `<warehouse>/calibration/` under a hash of the sessions and settings.
+fn limits_key(session: &str, cfg: &SogmConfig) -> String {
+    let text = format!(
+        "{}|{}|{}|{}|{}|{}",
+        session,
+        cfg.first_dl_m,
+        cfg.conv_radius,
+        cfg.levels,
+        cfg.neighbour_quantile,
+        cfg.in_radius_m
+    );
+    blake3::hash(text.as_bytes()).to_hex()[..16].to_string()
+}
+
+/// Samples of a session that calibrate its neighbour limits.
+pub const CALIBRATION_SAMPLES: usize = 50;
+
+fn limits_path(wh: &Warehouse, key: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = wh.root().join("calibration");
+    let path = dir.join(format!("neighbour-limits-{key}.json"));
+    (dir, path)
+}
+
+fn read_limits(path: &std::path::Path, cfg: &SogmConfig) -> Option<pyramid::Limits> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let l = serde_json::from_str::<pyramid::Limits>(&text).ok()?;
+    (l.neighbors.len() == cfg.levels).then_some(l)
+}
+
+/// Whether `neighbour_limits` of `session` is already calibrated (else it reads the points of
+/// the frames `SampleSource::calibration_keys` names).
+pub fn limits_cached(wh: &Warehouse, session: &str, cfg: &SogmConfig) -> bool {
+    read_limits(&limits_path(wh, &limits_key(session, cfg)).1, cfg).is_some()
+}
+
 pub fn neighbour_limits(
     wh: &Warehouse,
     source: &sample::SampleSource,
     cfg: &SogmConfig,
 ) -> Result<pyramid::Limits, SogmError> {
-    let key = {
-        let mut h = blake3::Hasher::new();
-        let text = format!(
-            "{}|{}|{}|{}|{}|{}",
-            source.session,
-            cfg.first_dl_m,
-            cfg.conv_radius,
-            cfg.levels,
-            cfg.neighbour_quantile,
-            cfg.in_radius_m
-        );
-        h.update(text.as_bytes());
-        h.finalize().to_hex()[..16].to_string()
-    };
-    let dir = wh.root().join("calibration");
-    let path = dir.join(format!("neighbour-limits-{key}.json"));
-    if let Ok(text) = std::fs::read_to_string(&path) {
-        if let Ok(l) = serde_json::from_str::<pyramid::Limits>(&text) {
-            if l.neighbors.len() == cfg.levels {
-                return Ok(l);
-            }
-        }
+    let key = limits_key(&source.session, cfg);
+    let (dir, path) = limits_path(wh, &key);
+    if let Some(l) = read_limits(&path, cfg) {
+        return Ok(l);
     }
-    let l = source.calibrate(cfg, 50);
+    let l = source.calibrate(cfg, CALIBRATION_SAMPLES);
     let werr = |e: std::io::Error| SogmError::Usage(format!("writing {}: {e}", path.display()));
     std::fs::create_dir_all(&dir).map_err(werr)?;
     let tmp = path.with_extension("json.partial");

@@ -18,6 +18,7 @@ use crate::warehouse::Warehouse;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
+use std::collections::BTreeSet;
 
 /// Everything the network needs for one current frame.
 pub struct SogmSample {
@@ -161,6 +162,8 @@ pub struct SampleSource {
     /// Each frame's points reduced to map-aligned input cells, built on first use: a sample
     /// then merges three frames' cells instead of hashing every raw point of three frames.
     cells: Vec<std::sync::OnceLock<FrameCells>>,
+    /// Which frames hold their points: all, except in a source cut down by `with_points`.
+    loaded: Vec<bool>,
 }
 
 /// One frame's points in map-aligned cells of the input subsampling: sums, counts, label votes.
@@ -215,8 +218,57 @@ impl SampleSource {
         session: &str,
         slam_cfg: &SlamConfig,
     ) -> Result<SampleSource, SogmError> {
-        let frames = super::labelled_frames(wh, session, slam_cfg)?;
-        let frames_2d = super::read_frames_2d(wh, session)?;
+        Self::load_frames(wh, session, slam_cfg, None, None)
+    }
+
+    /// The session's frames without their points (stamps, poses and the 2D cache only): enough
+    /// to choose samples (`valid`, `calibration_keys`) before `with_points` reads what they need.
+    pub fn skeleton(
+        wh: &Warehouse,
+        session: &str,
+        slam_cfg: &SlamConfig,
+    ) -> Result<SampleSource, SogmError> {
+        Self::load_frames(wh, session, slam_cfg, Some(&BTreeSet::new()), None)
+    }
+
+    /// This session again, with the points of the frames that the samples `keys` read (see
+    /// `input_frames`); cutting any other sample from it is a bug and panics.
+    pub fn with_points(
+        self,
+        wh: &Warehouse,
+        slam_cfg: &SlamConfig,
+        cfg: &SogmConfig,
+        keys: &BTreeSet<usize>,
+    ) -> Result<SampleSource, SogmError> {
+        let mut wanted = BTreeSet::new();
+        for &k in keys {
+            for j in Self::input_frames(k, cfg) {
+                if let Some(f) = self.frames.get(j) {
+                    wanted.insert(f.frame);
+                }
+            }
+        }
+        Self::load_frames(
+            wh,
+            &self.session,
+            slam_cfg,
+            Some(&wanted),
+            Some(self.frames_2d),
+        )
+    }
+
+    fn load_frames(
+        wh: &Warehouse,
+        session: &str,
+        slam_cfg: &SlamConfig,
+        only: Option<&BTreeSet<i32>>,
+        frames_2d: Option<Vec<Frame2d>>,
+    ) -> Result<SampleSource, SogmError> {
+        let frames = super::labelled_frames_of(wh, session, slam_cfg, only, true)?;
+        let frames_2d = match frames_2d {
+            Some(f) => f,
+            None => super::read_frames_2d(wh, session)?,
+        };
         if frames_2d.len() != frames.len() {
             return Err(SogmError::Session {
                 session: session.into(),
@@ -227,7 +279,18 @@ impl SampleSource {
                 ),
             });
         }
-        Ok(SampleSource::new(session.into(), frames, frames_2d))
+        let loaded = frames
+            .iter()
+            .map(|f| only.is_none_or(|o| o.contains(&f.frame)))
+            .collect();
+        let mut src = SampleSource::new(session.into(), frames, frames_2d);
+        src.loaded = loaded;
+        Ok(src)
+    }
+
+    /// The frames whose points the sample of frame `k` reads: it and the `n_frames - 1` before.
+    pub fn input_frames(k: usize, cfg: &SogmConfig) -> std::ops::RangeInclusive<usize> {
+        k.saturating_sub(cfg.n_frames.saturating_sub(1))..=k
     }
 
     pub fn new(
@@ -236,11 +299,13 @@ impl SampleSource {
         frames_2d: Vec<Frame2d>,
     ) -> SampleSource {
         let cells = frames.iter().map(|_| std::sync::OnceLock::new()).collect();
+        let loaded = vec![true; frames.len()];
         SampleSource {
             session,
             frames,
             frames_2d,
             cells,
+            loaded,
         }
     }
 
@@ -270,6 +335,11 @@ impl SampleSource {
         let mut scratch;
         for age in 0..cfg.n_frames.min(k + 1) {
             let j = k - age;
+            assert!(
+                self.loaded[j],
+                "session {}: frame {j} was not read (SampleSource::with_points missed sample {k})",
+                self.session
+            );
             let mut fc =
                 self.cells[j].get_or_init(|| FrameCells::new(&self.frames[j], cfg.first_dl_m));
             if fc.dl != cfg.first_dl_m {
@@ -479,12 +549,17 @@ impl SampleSource {
     }
 
     /// Neighbour limits: the configured quantile of neighbourhood sizes over up to `n` samples.
-    pub fn calibrate(&self, cfg: &SogmConfig, n: usize) -> Limits {
+    /// The samples `calibrate` cuts: `n` valid frames spread over the session.
+    pub fn calibration_keys(&self, cfg: &SogmConfig, n: usize) -> Vec<usize> {
         let valid = self.valid(cfg);
         let step = (valid.len() / n.max(1)).max(1);
-        let per: Vec<(Vec<Vec<usize>>, Vec<Vec<usize>>)> = valid
+        valid.into_iter().step_by(step).collect()
+    }
+
+    pub fn calibrate(&self, cfg: &SogmConfig, n: usize) -> Limits {
+        let per: Vec<(Vec<Vec<usize>>, Vec<Vec<usize>>)> = self
+            .calibration_keys(cfg, n)
             .par_iter()
-            .step_by(step)
             .map(|&k| {
                 let (pts, _, _) = self.cloud(k, cfg);
                 pyramid::sizes(&pts, cfg.first_dl_m, cfg.conv_radius, cfg.levels)

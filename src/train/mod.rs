@@ -19,7 +19,9 @@ use burn::optim::momentum::MomentumConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
 use std::sync::Arc;
 
 #[derive(Debug, thiserror::Error)]
@@ -165,6 +167,11 @@ pub struct TrainReport {
     pub samples: usize,
     /// The held-out sessions validated on after each epoch.
     pub val_sessions: Vec<String>,
+    /// The last epoch's validation in full: the final checkpoint evaluated on `val_sessions`,
+    /// which the eval stage right after would compute again (not serialised: the eval stage
+    /// records it).
+    #[serde(skip)]
+    pub final_validation: Option<crate::eval::sogm::SogmEval>,
 }
 
 /// A batch of samples as tensors: input [B, C, G, G], t = 0 GT [B, 3, G, G], merged GT, and the
@@ -534,6 +541,21 @@ pub fn split(
 }
 
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
+/// The samples (source, frame) of `epoch` in the order they are served, and the generator
+/// that then draws the epoch's step seeds.
+fn epoch_order(
+    all: &[(usize, usize)],
+    cfg: &TrainConfig,
+    epoch: usize,
+) -> (Vec<(usize, usize)>, rand_chacha::ChaCha8Rng) {
+    let mut rng =
+        rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9));
+    let mut order = all.to_vec();
+    order.shuffle(&mut rng);
+    let n = (cfg.steps_per_epoch * cfg.batch).min(order.len().max(cfg.batch));
+    (order.into_iter().cycle().take(n).collect(), rng)
+}
+
 pub fn train(
     wh: &crate::warehouse::Warehouse,
     slam_cfg: &crate::slam::SlamConfig,
@@ -568,13 +590,15 @@ pub fn train(
         ));
     }
     let (sessions, val) = split(&all_sessions, cfg)?;
-    let sources: Vec<SampleSource> = sessions
-        .iter()
-        .map(|s| SampleSource::load(wh, s, slam_cfg))
+    // Sessions are read twice: first without points, to draw every epoch's samples, then with
+    // the points of only the frames those samples read (a fine-tune touches a few frames of
+    // each session), two sessions at a time (Parquet decoding is single-threaded).
+    let skeletons: Vec<SampleSource> = sessions
+        .par_iter()
+        .map(|s| SampleSource::skeleton(wh, s, slam_cfg))
         .collect::<Result<_, _>>()?;
-    let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let mut all: Vec<(usize, usize)> = Vec::new();
-    for (i, s) in sources.iter().enumerate() {
+    for (i, s) in skeletons.iter().enumerate() {
         all.extend(
             s.valid(sc)
                 .into_iter()
@@ -591,6 +615,23 @@ pub fn train(
             sc.horizon_s
         )));
     }
+    let mut keys: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); skeletons.len()];
+    for epoch in 0..cfg.epochs {
+        for (i, k) in epoch_order(&all, cfg, epoch).0 {
+            keys[i].insert(k);
+        }
+    }
+    // The neighbour limits are calibrated on the first session, unless already known.
+    if !sogm::limits_cached(wh, &skeletons[0].session, sc) {
+        let first = skeletons[0].calibration_keys(sc, sogm::CALIBRATION_SAMPLES);
+        keys[0].extend(first);
+    }
+    let sources: Vec<SampleSource> = skeletons
+        .into_par_iter()
+        .zip(keys.par_iter())
+        .map(|(s, keys)| s.with_points(wh, slam_cfg, sc, keys))
+        .collect::<Result<_, _>>()?;
+    let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let sources = Arc::new(sources);
     let device = Device::default().autodiff();
     // Parameter initialisation draws from the backend's generator: seed it.
@@ -659,14 +700,10 @@ pub fn train(
     }
     let pool = gradient_pool();
     let mut reports = Vec::new();
+    let mut final_validation = None;
     for epoch in start..cfg.epochs {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-            cfg.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9),
-        );
-        let mut order = all.clone();
-        order.shuffle(&mut rng);
-        let n = (cfg.steps_per_epoch * cfg.batch).min(order.len().max(cfg.batch));
-        let order: Vec<(usize, usize)> = order.into_iter().cycle().take(n).collect();
+        let (order, mut rng) = epoch_order(&all, cfg, epoch);
+        let n = order.len();
         let loader = Loader::new(
             sources.clone(),
             order,
@@ -757,6 +794,9 @@ pub fn train(
                 .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
             r.val_ap_now = ev.ap_now.get("model").copied();
+            if last {
+                final_validation = Some(ev);
+            }
             // The state file now carries the validation result too.
             write_state(&r)?;
         }
@@ -769,6 +809,7 @@ pub fn train(
         optimizer_restored,
         samples: all.len(),
         val_sessions: val,
+        final_validation,
     })
 }
 

@@ -278,3 +278,50 @@ fn the_3d_2d_network_overfits_two_samples() {
         excess.len()
     );
 }
+
+/// Training and evaluation read the points of only the frames their samples need: a source
+/// cut down that way gives the very samples of a fully read one, and refuses any other.
+#[test]
+fn a_source_read_for_some_samples_cuts_them_as_the_full_source_does() {
+    use std::collections::BTreeSet;
+    let sc = SogmConfig::default();
+    let (_dir, wh, full) = sample_source(43, &sc);
+    let slam = SlamConfig::default();
+    let limits = cache::neighbour_limits(&wh, &full, &sc).expect("limits");
+    let valid = full.valid(&sc);
+    assert!(valid.len() > 20, "{} valid frames", valid.len());
+    let keys: BTreeSet<usize> = [valid[0], valid[7], valid[valid.len() - 1]].into();
+    let skeleton =
+        sogm::sogm::sample::SampleSource::skeleton(&wh, &full.session, &slam).expect("skeleton");
+    assert_eq!(
+        skeleton.valid(&sc),
+        valid,
+        "the skeleton draws the same samples"
+    );
+    assert!(skeleton.frames.iter().all(|f| f.pts.is_empty()));
+    let part = skeleton.with_points(&wh, &slam, &sc, &keys).expect("part");
+    let read = part.frames.iter().filter(|f| !f.pts.is_empty()).count();
+    assert!(read <= 3 * sc.n_frames && read > 0, "{read} frames read");
+    for &k in &keys {
+        for augment in [false, true] {
+            let (a, b) = (
+                full.sample(k, &sc, 3, &limits, augment),
+                part.sample(k, &sc, 3, &limits, augment),
+            );
+            assert_eq!(a.points, b.points, "frame {k}");
+            assert_eq!((&a.labels, &a.features), (&b.labels, &b.features));
+            assert_eq!(
+                (&a.sogm, &a.input_2d, &a.pools_2d),
+                (&b.sogm, &b.input_2d, &b.pools_2d)
+            );
+        }
+    }
+    let other = valid[3];
+    let cut = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        part.sample(other, &sc, 0, &limits, false)
+    }));
+    assert!(
+        cut.is_err(),
+        "a sample whose frames were not read is refused"
+    );
+}
