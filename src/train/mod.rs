@@ -540,7 +540,6 @@ pub fn split(
     Ok((train, val))
 }
 
-/// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
 /// The samples (source, frame) of `epoch` in the order they are served, and the generator
 /// that then draws the epoch's step seeds.
 fn epoch_order(
@@ -556,6 +555,7 @@ fn epoch_order(
     (order.into_iter().cycle().take(n).collect(), rng)
 }
 
+/// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
 pub fn train(
     wh: &crate::warehouse::Warehouse,
     slam_cfg: &crate::slam::SlamConfig,
