@@ -211,7 +211,10 @@ impl LogReader for McapReader {
             Ok(f) => f,
             Err(e) => return ReadEnd::fatal(0, &format!("cannot open: {e}")),
         };
-        let bytes = match super::mapped::Windows::new(&file, total) {
+        // Only bytes the file holds now are mapped: a log cut since `total` was measured then
+        // reads as cut short instead of faulting.
+        let now = file.metadata().map_or(total, |m| m.len().min(total));
+        let bytes = match super::mapped::Windows::new(&file, now) {
             Some(w) => Bytes::Mapped(w),
             None => Bytes::reading(&file),
         };
