@@ -347,9 +347,7 @@ pub fn evaluate(
         let skeleton = SampleSource::skeleton(wh, s, slam).map_err(nothing)?;
         let scored: Vec<usize> = skeleton.valid(sc).into_iter().step_by(10).collect();
         let mut keys: BTreeSet<usize> = scored.iter().copied().collect();
-        if !sogm::limits_cached(wh, s, sc) {
-            keys.extend(skeleton.calibration_keys(sc, sogm::CALIBRATION_SAMPLES));
-        }
+        keys.extend(sogm::calibration_keys(wh, &skeleton, sc));
         let src = skeleton.with_points(wh, slam, sc, &keys).map_err(nothing)?;
         let limits = sogm::neighbour_limits(wh, &src, sc).map_err(nothing)?;
         for &k in &scored {

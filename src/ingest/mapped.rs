@@ -12,7 +12,7 @@ pub const WINDOW: u64 = 16 << 20;
 /// Maps `len` bytes of `file` at `offset`, read-only and populated in one call; `None` when
 /// the file cannot be mapped (the callers then read it).
 #[allow(unsafe_code)]
-pub fn map(file: &File, offset: u64, len: u64) -> Option<memmap2::Mmap> {
+fn map(file: &File, offset: u64, len: u64) -> Option<memmap2::Mmap> {
     let len = usize::try_from(len).ok()?;
     // SAFETY: the map is read-only, owned by its caller, and only ever read as bytes (hashed,
     // decompressed, parsed with bounds checks), so no invariant rests on its contents. If

@@ -570,9 +570,6 @@ fn frames_2d_batches(frames: &[Frame2d], run: i64) -> Vec<RecordBatch> {
     out
 }
 
-/// Neighbour limits for a warehouse's annotated sessions: calibrated once (the configured
-/// quantile over up to 50 samples of the first session) and cached in
-/// `<warehouse>/calibration/` under a hash of the sessions and settings.
 fn limits_key(session: &str, cfg: &SogmConfig) -> String {
     let text = format!(
         "{}|{}|{}|{}|{}|{}",
@@ -587,7 +584,7 @@ fn limits_key(session: &str, cfg: &SogmConfig) -> String {
 }
 
 /// Samples of a session that calibrate its neighbour limits.
-pub const CALIBRATION_SAMPLES: usize = 50;
+const CALIBRATION_SAMPLES: usize = 50;
 
 fn limits_path(wh: &Warehouse, key: &str) -> (std::path::PathBuf, std::path::PathBuf) {
     let dir = wh.root().join("calibration");
@@ -601,12 +598,23 @@ fn read_limits(path: &std::path::Path, cfg: &SogmConfig) -> Option<pyramid::Limi
     (l.neighbors.len() == cfg.levels).then_some(l)
 }
 
-/// Whether `neighbour_limits` of `session` is already calibrated (else it reads the points of
-/// the frames `SampleSource::calibration_keys` names).
-pub fn limits_cached(wh: &Warehouse, session: &str, cfg: &SogmConfig) -> bool {
-    read_limits(&limits_path(wh, &limits_key(session, cfg)).1, cfg).is_some()
+/// The samples whose frames `neighbour_limits` reads from `source` (a skeleton, see
+/// `SampleSource::with_points`): none once the session is calibrated.
+pub fn calibration_keys(
+    wh: &Warehouse,
+    source: &sample::SampleSource,
+    cfg: &SogmConfig,
+) -> Vec<usize> {
+    let (_, path) = limits_path(wh, &limits_key(&source.session, cfg));
+    match read_limits(&path, cfg) {
+        Some(_) => Vec::new(),
+        None => source.calibration_keys(cfg, CALIBRATION_SAMPLES),
+    }
 }
 
+/// Neighbour limits for a warehouse's annotated sessions: calibrated once (the configured
+/// quantile over up to 50 samples of the first session) and cached in
+/// `<warehouse>/calibration/` under a hash of the sessions and settings.
 pub fn neighbour_limits(
     wh: &Warehouse,
     source: &sample::SampleSource,

@@ -548,7 +548,6 @@ impl SampleSource {
         }
     }
 
-    /// Neighbour limits: the configured quantile of neighbourhood sizes over up to `n` samples.
     /// The samples `calibrate` cuts: `n` valid frames spread over the session.
     pub fn calibration_keys(&self, cfg: &SogmConfig, n: usize) -> Vec<usize> {
         let valid = self.valid(cfg);
@@ -556,6 +555,7 @@ impl SampleSource {
         valid.into_iter().step_by(step).collect()
     }
 
+    /// Neighbour limits: the configured quantile of neighbourhood sizes over up to `n` samples.
     pub fn calibrate(&self, cfg: &SogmConfig, n: usize) -> Limits {
         let per: Vec<(Vec<Vec<usize>>, Vec<Vec<usize>>)> = self
             .calibration_keys(cfg, n)

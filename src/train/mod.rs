@@ -621,11 +621,8 @@ pub fn train(
             keys[i].insert(k);
         }
     }
-    // The neighbour limits are calibrated on the first session, unless already known.
-    if !sogm::limits_cached(wh, &skeletons[0].session, sc) {
-        let first = skeletons[0].calibration_keys(sc, sogm::CALIBRATION_SAMPLES);
-        keys[0].extend(first);
-    }
+    // The neighbour limits are calibrated on the first session.
+    keys[0].extend(sogm::calibration_keys(wh, &skeletons[0], sc));
     let sources: Vec<SampleSource> = skeletons
         .into_par_iter()
         .zip(keys.par_iter())
