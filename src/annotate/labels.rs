@@ -2,9 +2,9 @@
 //! and their back-projection to frame points (step 4).
 
 use super::AnnotateConfig;
-use crate::slam::map::Grid;
 #[cfg(test)]
 use crate::slam::map::d2;
+use crate::slam::map::{Grid, Reach};
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use std::collections::HashSet;
@@ -228,9 +228,12 @@ pub(crate) fn relabel_after_removal(
     }
     let margin = cfg.still_margin_m;
     let rgrid = Grid::build(margin, &removed.pts);
+    // Removals are few and a day map is millions of points: most are turned away by one lookup.
+    let rreach = Reach::new(margin, &removed.pts);
     let near_removed = |i: usize| {
-        removed.ids.contains(&d.perm_id[i])
-            || rgrid.nearest(&removed.pts, d.pts[i], margin).is_some()
+        (d.perm_id[i] >= 0 && removed.ids.contains(&d.perm_id[i]))
+            || (rreach.may_reach(d.pts[i])
+                && rgrid.nearest(&removed.pts, d.pts[i], margin).is_some())
     };
     // Points that stopped being candidates are all near a removed point (their candidate test
     // found one there before); points that never were cannot be near a point still labelled
@@ -247,11 +250,14 @@ pub(crate) fn relabel_after_removal(
         .map(|i| d.pts[i])
         .collect();
     let ngrid = Grid::build(margin, &non);
+    let nreach = Reach::new(margin, &non);
     let changed: Vec<u32> = (0..d.pts.len())
         .into_par_iter()
         .filter(|&i| {
             lab[i] == PERMANENT
-                && ((near[i] && lost[i]) || ngrid.nearest(&non, d.pts[i], margin).is_some())
+                && ((near[i] && lost[i])
+                    || (nreach.may_reach(d.pts[i])
+                        && ngrid.nearest(&non, d.pts[i], margin).is_some()))
         })
         .map(|i| i as u32)
         .collect();

@@ -150,18 +150,15 @@ pub(crate) fn read_point_index(wh: &Warehouse, st: &mut DayState) -> Result<(), 
             column::<Int8Array>(t, &b, "label")?,
             column::<Int32Array>(t, &b, "map_point")?,
         );
-        for i in 0..b.num_rows() {
-            st.point_frame.push(fr.value(i));
-            pl.push(lab.value(i));
-            let j = mp.value(i);
-            if j >= st.pts.len() as i32 {
-                return Err(AnnotateError::Corrupt {
-                    table: "labels".into(),
-                    msg: format!("session {session}: map point {j} beyond its day map"),
-                });
-            }
-            st.point_map.push(j);
+        if let Some(&j) = mp.values().iter().find(|&&j| j >= st.pts.len() as i32) {
+            return Err(AnnotateError::Corrupt {
+                table: "labels".into(),
+                msg: format!("session {session}: map point {j} beyond its day map"),
+            });
         }
+        st.point_frame.extend_from_slice(fr.values());
+        pl.extend_from_slice(lab.values());
+        st.point_map.extend_from_slice(mp.values());
     }
     st.point_labels = Some(pl);
     Ok(())

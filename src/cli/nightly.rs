@@ -134,11 +134,17 @@ pub(super) fn finish(
     };
     let reason = match (a, b) {
         _ if champion.is_none() => "first model".to_string(),
-        (Some(a), Some(b)) if better => format!("AP_tot {a:.2} beats the champion's {b:.2}"),
-        (Some(a), Some(b)) => format!(
-            "AP_tot {a:.2} does not beat the champion's {b:.2} by more than {}",
-            cfg.min_gain
-        ),
+        (Some(a), Some(b)) if better => {
+            let (a, b) = distinct(a, b);
+            format!("AP_tot {a} beats the champion's {b}")
+        }
+        (Some(a), Some(b)) => {
+            let (a, b) = distinct(a, b);
+            format!(
+                "AP_tot {a} does not beat the champion's {b} by more than {}",
+                cfg.min_gain
+            )
+        }
         _ => "no AP_tot to compare (no person in the validation frames?)".to_string(),
     };
     let mut inputs = data.clone();
@@ -421,6 +427,16 @@ pub(crate) fn bench(ctx: &super::Ctx, a: BenchArgs) -> anyhow::Result<super::Out
     Ok(super::Outcome::Ok)
 }
 
+/// Two scores with as many decimals (2 to 6) as it takes to tell them apart, so that a decision
+/// never reads "0.00 beats 0.00".
+fn distinct(a: f64, b: f64) -> (String, String) {
+    let mut d = 2;
+    while d < 6 && format!("{a:.d$}") == format!("{b:.d$}") {
+        d += 1;
+    }
+    (format!("{a:.d$}"), format!("{b:.d$}"))
+}
+
 fn stage_field(run: &Value, key: &str) -> Value {
     run["stages"]
         .as_array()
@@ -429,4 +445,20 @@ fn stage_field(run: &Value, key: &str) -> Value {
         .find(|s| s["stage"] == "nightly")
         .map(|s| s[key].clone())
         .unwrap_or(Value::Null)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn scores_that_round_alike_get_more_decimals() {
+        assert_eq!(super::distinct(2.861, 1.42), ("2.86".into(), "1.42".into()));
+        assert_eq!(
+            super::distinct(0.0041, 0.0012),
+            ("0.004".into(), "0.001".into())
+        );
+        assert_eq!(
+            super::distinct(0.5, 0.5),
+            ("0.500000".into(), "0.500000".into())
+        );
+    }
 }

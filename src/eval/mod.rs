@@ -155,13 +155,13 @@ pub fn labels(
         per_session.push((s.clone(), lo, est.len()));
         // Labels against truth, row by row.
         let lab: Vec<i8> = wh
-            .read_session(Table::Labels, s, None)?
+            .read_session_columns(Table::Labels, s, None, &["label"])?
             .iter()
             .map(|b| column::<Int8Array>(Table::Labels, b, "label").map(|a| a.values().to_vec()))
             .collect::<Result<Vec<_>, _>>()?
             .concat();
         let mut row = 0usize;
-        for b in wh.read_session(Table::LidarPoints, s, None)? {
+        for b in wh.read_session_columns(Table::LidarPoints, s, None, &["frame", "truth_class"])? {
             let tc = column::<Int8Array>(Table::LidarPoints, &b, "truth_class")?;
             let _ = column::<Int32Array>(Table::LidarPoints, &b, "frame")?;
             for i in 0..b.num_rows() {

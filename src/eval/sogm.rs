@@ -12,6 +12,7 @@ use crate::sogm::sample::{SampleSource, SogmSample};
 use crate::sogm::{self, SogmConfig};
 use crate::warehouse::Warehouse;
 use burn::tensor::Device;
+use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -106,6 +107,24 @@ impl Counts {
                 ]
             })
             .collect()
+    }
+
+    /// Adds the counts of other frames (same number of steps).
+    pub fn merge(&mut self, other: &Counts) {
+        for (a, b) in [
+            (&mut self.tp, &other.tp),
+            (&mut self.fp, &other.fp),
+            (&mut self.fn_, &other.fn_),
+        ] {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+        for (x, y) in self.se.iter_mut().zip(&other.se) {
+            *x += y;
+        }
+        self.frames += other.frames;
+        self.pixels = self.pixels.max(other.pixels);
     }
 
     pub fn mse(&self) -> f64 {
@@ -322,6 +341,96 @@ impl Predictor {
     }
 }
 
+/// The scores of some evaluated frames: pooled counts per predictor, the present-map counts
+/// per network, and the 3D head's confusion (rows: label ground, permanent, movable, dynamic;
+/// columns: its class).
+#[derive(Default)]
+struct FrameScores {
+    frames: usize,
+    counts: BTreeMap<String, Counts>,
+    now_counts: BTreeMap<String, Counts>,
+    confusion: [[u64; 4]; 4],
+    any_3d: bool,
+}
+
+impl FrameScores {
+    fn add(&mut self, name: &str, steps: usize, pred: &[Vec<f32>], gt: &[Vec<bool>]) {
+        self.counts
+            .entry(name.into())
+            .or_insert_with(|| Counts::new(steps))
+            .add(pred, gt);
+    }
+
+    fn merge(&mut self, other: FrameScores) {
+        self.frames += other.frames;
+        for (into, from) in [
+            (&mut self.counts, other.counts),
+            (&mut self.now_counts, other.now_counts),
+        ] {
+            for (name, c) in from {
+                match into.get_mut(&name) {
+                    Some(acc) => acc.merge(&c),
+                    None => {
+                        into.insert(name, c);
+                    }
+                }
+            }
+        }
+        for (row, o) in self.confusion.iter_mut().zip(other.confusion) {
+            for (x, y) in row.iter_mut().zip(o) {
+                *x += y;
+            }
+        }
+        self.any_3d |= other.any_3d;
+    }
+}
+
+/// Scores one validation sample: the baselines (static, constant velocity `cv`, true future)
+/// and the networks given, `model` then `2d_only`.
+fn score_frame(
+    sample: &SogmSample,
+    cv: Vec<Vec<f32>>,
+    nets: [&Option<Predictor>; 2],
+    steps: usize,
+) -> FrameScores {
+    let mut out = FrameScores {
+        frames: 1,
+        ..FrameScores::default()
+    };
+    let (gt, now_map) = future_gt(sample);
+    out.add("static", steps, &vec![now_map.clone(); steps], &gt);
+    out.add("constant_velocity", steps, &cv, &gt);
+    let truth: Vec<Vec<f32>> = gt
+        .iter()
+        .map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect())
+        .collect();
+    out.add("true_future", steps, &truth, &gt);
+    let now_gt = [now_map.iter().map(|&v| v > 0.5).collect::<Vec<bool>>()];
+    for (name, net) in ["model", "2d_only"].into_iter().zip(nets) {
+        let Some(net) = net else { continue };
+        let (probs, classes) = net.predict_with_classes(sample, steps);
+        if let (Some(classes), "model") = (classes, name) {
+            for (&c, &l) in classes.iter().zip(&sample.labels) {
+                if (1..=4).contains(&l) {
+                    out.confusion[(l - 1) as usize][(c as usize).min(3)] += 1;
+                    out.any_3d = true;
+                }
+            }
+        }
+        let cells = sample.grid * sample.grid;
+        out.now_counts
+            .entry(name.into())
+            .or_insert_with(|| Counts::new(1))
+            .add(&[probs[2 * cells..3 * cells].to_vec()], &now_gt);
+        // Layers 1.. are the future steps; channel 2 is the dynamic one.
+        let pred: Vec<Vec<f32>> = (1..=steps)
+            .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
+            .collect();
+        out.add(name, steps, &pred, &gt);
+    }
+    out
+}
+
 /// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
 pub fn evaluate(
     wh: &Warehouse,
@@ -334,13 +443,8 @@ pub fn evaluate(
     let net = model_dir.map(|d| Predictor::load(d, sc)).transpose()?;
     // The paper's comparison with 2D video prediction: the same front-end on past grids.
     let net_2d = baseline_2d.map(|d| Predictor::load(d, sc)).transpose()?;
-    let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
-    // Rows: label (ground, permanent, movable, dynamic); columns: the 3D head's class.
-    let mut confusion = [[0u64; 4]; 4];
-    let mut any_3d = false;
+    let mut all = FrameScores::default();
     let steps = sc.n_2d_layers;
-    let mut frames = 0;
-    let mut now_counts: BTreeMap<String, Counts> = BTreeMap::new();
     for s in sessions {
         let nothing = |e: sogm::SogmError| super::EvalError::Nothing(e.to_string());
         // Every 10th valid frame is scored: read the points of only the frames they need.
@@ -350,55 +454,33 @@ pub fn evaluate(
         keys.extend(sogm::calibration_keys(wh, &skeleton, sc));
         let src = skeleton.with_points(wh, slam, sc, &keys).map_err(nothing)?;
         let limits = sogm::neighbour_limits(wh, &src, sc).map_err(nothing)?;
-        for &k in &scored {
-            let sample = src.sample(k, sc, 0, &limits, false);
-            let (gt, now_map) = future_gt(&sample);
-            frames += 1;
-            counts
-                .entry("static".into())
-                .or_insert_with(|| Counts::new(steps))
-                .add(&vec![now_map.clone(); steps], &gt);
-            counts
-                .entry("constant_velocity".into())
-                .or_insert_with(|| Counts::new(steps))
-                .add(&constant_velocity(&src, k, &sample, sc), &gt);
-            let truth: Vec<Vec<f32>> = gt
-                .iter()
-                .map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect())
+        // One frame per thread: burn's CPU back-end runs this network's narrow tensors on one
+        // thread per operation, so frames side by side are what keeps every core busy. Each
+        // frame is scored on its own and the scores are added in frame order, so the result
+        // does not depend on scheduling. (A few frames at a time: each frame's counts are
+        // most of a megabyte.)
+        for chunk in scored.chunks(8) {
+            let per_frame: Vec<FrameScores> = chunk
+                .par_iter()
+                .with_max_len(1)
+                .map(|&k| {
+                    let sample = src.sample(k, sc, 0, &limits, false);
+                    let cv = constant_velocity(&src, k, &sample, sc);
+                    score_frame(&sample, cv, [&net, &net_2d], steps)
+                })
                 .collect();
-            counts
-                .entry("true_future".into())
-                .or_insert_with(|| Counts::new(steps))
-                .add(&truth, &gt);
-            let now_gt = [now_map.iter().map(|&v| v > 0.5).collect::<Vec<bool>>()];
-            for (name, net) in [("model", &net), ("2d_only", &net_2d)] {
-                if let Some(net) = net {
-                    let (probs, classes) = net.predict_with_classes(&sample, steps);
-                    if let (Some(classes), "model") = (classes, name) {
-                        for (&c, &l) in classes.iter().zip(&sample.labels) {
-                            if (1..=4).contains(&l) {
-                                confusion[(l - 1) as usize][(c as usize).min(3)] += 1;
-                                any_3d = true;
-                            }
-                        }
-                    }
-                    let cells = sample.grid * sample.grid;
-                    now_counts
-                        .entry(name.into())
-                        .or_insert_with(|| Counts::new(1))
-                        .add(&[probs[2 * cells..3 * cells].to_vec()], &now_gt);
-                    // Layers 1.. are the future steps; channel 2 is the dynamic one.
-                    let pred: Vec<Vec<f32>> = (1..=steps)
-                        .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
-                        .collect();
-                    counts
-                        .entry(name.into())
-                        .or_insert_with(|| Counts::new(steps))
-                        .add(&pred, &gt);
-                }
+            for f in per_frame {
+                all.merge(f);
             }
         }
     }
+    let FrameScores {
+        frames,
+        counts,
+        now_counts,
+        confusion,
+        any_3d,
+    } = all;
     if frames == 0 {
         return Err(super::EvalError::Nothing(
             "no validation frame with a full horizon".into(),

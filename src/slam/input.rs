@@ -113,7 +113,8 @@ impl SessionInput {
         let order: Vec<i32> = frames.iter().map(|f| f.index).collect();
         let pos = |idx: i32| order.binary_search(&idx).ok();
         let mut any_time = false;
-        for b in wh.read_session_frames(Table::LidarPoints, session, only)? {
+        let cols = ["frame", "x", "y", "z", "time_offset_s"];
+        for b in wh.read_session_columns(Table::LidarPoints, session, only, &cols)? {
             let t = Table::LidarPoints;
             let fr = column::<Int32Array>(t, &b, "frame")?;
             let (x, y, z) = (
@@ -122,16 +123,18 @@ impl SessionInput {
                 column::<Float32Array>(t, &b, "z")?,
             );
             let tm = column::<Float32Array>(t, &b, "time_offset_s")?;
-            for i in 0..b.num_rows() {
-                if only.is_some_and(|o| !o.contains(&fr.value(i))) {
+            let (x, y, z) = (x.values(), y.values(), z.values());
+            for (index, rows) in crate::warehouse::runs(fr.values()) {
+                if only.is_some_and(|o| !o.contains(&index)) {
                     continue;
                 }
-                let Some(k) = pos(fr.value(i)) else { continue };
+                let Some(k) = pos(index) else { continue };
                 let f = &mut frames[k];
-                f.pts.push([x.value(i), y.value(i), z.value(i)]);
-                let tau = if tm.is_null(i) { 0.0 } else { tm.value(i) };
-                any_time |= tau != 0.0;
-                f.time.push(tau);
+                f.pts.extend(rows.clone().map(|i| [x[i], y[i], z[i]]));
+                let times = rows.map(|i| if tm.is_null(i) { 0.0 } else { tm.value(i) });
+                let before = f.time.len();
+                f.time.extend(times);
+                any_time |= f.time[before..].iter().any(|&tau| tau != 0.0);
             }
         }
         // Per-point times that are not offsets within a sweep (absolute stamps) cannot deskew.

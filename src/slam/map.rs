@@ -61,6 +61,37 @@ fn block_of(c: [i32; 3]) -> ([i32; 3], usize) {
     (b, (l[0] * 9 + l[1] * 3 + l[2]) as usize)
 }
 
+/// The cells within one cell of some point: one lookup tells that a query has no point within
+/// one cell size, where `Grid::nearest` looks up 27 cells. (A point within one cell size of a
+/// query lies in the query's cell or a neighbour of it.)
+pub(crate) struct Reach {
+    inv: f32,
+    cells: KeyMap<()>,
+}
+
+impl Reach {
+    pub fn new(cell_m: f32, pts: &[[f32; 3]]) -> Reach {
+        let inv = 1.0 / cell_m;
+        let mut cells = KeyMap::default();
+        for p in pts {
+            let c = cell(*p, inv);
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        cells.insert(pack([c[0] + dx, c[1] + dy, c[2] + dz]), ());
+                    }
+                }
+            }
+        }
+        Reach { inv, cells }
+    }
+    /// False when no point is within one cell size of `q`.
+    #[inline]
+    pub fn may_reach(&self, q: [f32; 3]) -> bool {
+        !self.cells.is_empty() && self.cells.contains_key(&pack(cell(q, self.inv)))
+    }
+}
+
 /// Points bucketed in cubic cells for radius and nearest-neighbour queries. Built at once
 /// (`build`: one flat index array, no allocation per cell) or grown point by point (`new` +
 /// `insert`, for the SLAM map's ICP targets).
@@ -367,6 +398,31 @@ impl PointMap {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn reach_turns_away_only_queries_with_nothing_near() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut pt = || {
+            [
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-1.0..1.0),
+            ]
+        };
+        let pts: Vec<[f32; 3]> = (0..200).map(|_| pt()).collect();
+        let queries: Vec<[f32; 3]> = (0..20000).map(|_| pt()).collect();
+        let (r, reach) = (0.1, Reach::new(0.1, &pts));
+        let mut turned_away = 0;
+        for q in queries {
+            let near = pts.iter().any(|p| d2(*p, q) <= r * r);
+            if !reach.may_reach(q) {
+                assert!(!near, "{q:?} has a point within {r}");
+                turned_away += 1;
+            }
+        }
+        assert!(turned_away > 15000, "only {turned_away} turned away");
+        assert!(!Reach::new(0.1, &[]).may_reach([0.0; 3]));
+    }
 
     #[test]
     fn grid_nearest_matches_brute_force() {

@@ -176,15 +176,17 @@ fn labelled_frames_of(
     // Labels are stored frame by frame in lidar-point order.
     let t = Table::Labels;
     let mut labels: BTreeMap<i32, Vec<i8>> = BTreeMap::new();
-    for b in &wh.read_session_frames(t, session, only)? {
+    for b in &wh.read_session_columns(t, session, only, &["frame", "label"])? {
         let (fr, lab) = (
             column::<Int32Array>(t, b, "frame")?,
             column::<Int8Array>(t, b, "label")?,
         );
-        for i in 0..b.num_rows() {
-            let f = fr.value(i);
+        for (f, rows) in crate::warehouse::runs(fr.values()) {
             if only.is_none_or(|o| o.contains(&f)) {
-                labels.entry(f).or_default().push(lab.value(i));
+                labels
+                    .entry(f)
+                    .or_default()
+                    .extend_from_slice(&lab.values()[rows]);
             }
         }
     }
@@ -311,7 +313,7 @@ pub(crate) fn labels_digest(l: &[i8]) -> i64 {
 fn frame_digests(wh: &Warehouse, session: &str) -> Result<BTreeMap<i32, i64>, SogmError> {
     let t = Table::Labels;
     let (mut frames, mut labels): (Vec<i32>, Vec<i8>) = (Vec::new(), Vec::new());
-    for b in wh.read_session(t, session, None)? {
+    for b in wh.read_session_columns(t, session, None, &["frame", "label"])? {
         frames.extend_from_slice(column::<Int32Array>(t, &b, "frame")?.values());
         labels.extend_from_slice(column::<Int8Array>(t, &b, "label")?.values());
     }

@@ -334,7 +334,12 @@ fn writer_props(table: Table) -> WriterProperties {
     for f in table.file_schema().fields() {
         // Point indices are nearly all distinct: a dictionary only costs time before Parquet
         // falls back to plain pages.
-        if matches!(f.name().as_str(), "map_point" | "point" | "perm_id") {
+        // The labels table (frame, label, map point per lidar point) is rewritten whenever a
+        // session is relabelled: without dictionaries its frame and label columns (long runs,
+        // five values) write in two thirds of the time for a file 2% larger (18.8 M rows: 0.55
+        // against 0.84 s, 47.1 against 46.2 MB), zstd taking up the runs.
+        if matches!(f.name().as_str(), "map_point" | "point" | "perm_id") || table == Table::Labels
+        {
             let col = parquet::schema::types::ColumnPath::from(f.name().as_str());
             b = b.set_column_dictionary_enabled(col, false);
         }
@@ -506,11 +511,17 @@ pub type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
 fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     r: R,
     frames: Frames<'_>,
+    columns: Option<&[&str]>,
     rerr: &dyn Fn(String) -> WarehouseError,
 ) -> Result<Vec<RecordBatch>> {
     let mut b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
         .map_err(|e| rerr(e.to_string()))?
         .with_batch_size(64 * 1024);
+    if let Some(names) = columns {
+        let mask =
+            parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
+        b = b.with_projection(mask);
+    }
     if let Some(frames) = frames {
         // Row groups hold whole frames in order (lidar_points, labels): those whose frame
         // range holds none of the wanted frames are skipped without being decoded.
@@ -1115,7 +1126,8 @@ impl Warehouse {
             .collect())
     }
 
-    /// Reads the rows of one session. Every table keeps a session's rows in files under
+    /// Reads the rows of one session, in the table's file schema (without the session id
+    /// column of partitioned tables). Every table keeps a session's rows in files under
     /// `data/<session>/`, so this never scans other sessions.
     pub fn read_session(
         &self,
@@ -1135,32 +1147,44 @@ impl Warehouse {
     ) -> Result<Vec<RecordBatch>> {
         let mut out = Vec::new();
         for rel in self.session_files(table, session, version)? {
-            out.extend(self.read_file_frames(table, &rel, frames)?);
+            out.extend(self.read_file_frames(table, &rel, frames, None, false)?);
         }
         Ok(out)
     }
 
-    pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
-        self.read_file_frames(table, rel, None)
-    }
-
-    /// The rows of one session's `frames` (a table with a `frame` column, in row groups of
-    /// whole frames; every row when None), reading only the row groups that hold them; rows
-    /// of other frames that share those groups come too.
-    pub fn read_session_frames(
+    /// The `columns` of one session's rows, and with `frames` only of those frames (a table
+    /// with a `frame` column, in row groups of whole frames), reading only the row groups that
+    /// hold them; rows of other frames that share those groups come too. Decoding a column
+    /// costs: the readers of lidar points want half of them.
+    pub fn read_session_columns(
         &self,
         table: Table,
         session: &str,
         frames: Frames<'_>,
+        columns: &[&str],
     ) -> Result<Vec<RecordBatch>> {
-        self.read_session_at(table, session, None, frames)
+        let mut out = Vec::new();
+        for rel in self.session_files(table, session, None)? {
+            out.extend(self.read_file_frames(table, &rel, frames, Some(columns), false)?);
+        }
+        Ok(out)
     }
 
+    /// The rows of one data file, in the table's schema (the partition column put back).
+    pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
+        self.read_file_frames(table, rel, None, None, true)
+    }
+
+    /// The rows of one data file; with `partition` in the table's schema, else in its file
+    /// schema (no session id column: per-session readers named the session, and a column of
+    /// 18 million copies of it was most of what reading a long session's points cost).
     fn read_file_frames(
         &self,
         table: Table,
         rel: &str,
         frames: Frames<'_>,
+        columns: Option<&[&str]>,
+        partition: bool,
     ) -> Result<Vec<RecordBatch>> {
         let rerr = |msg: String| WarehouseError::Read {
             path: self.file_location(table, rel),
@@ -1170,7 +1194,7 @@ impl Warehouse {
             None => {
                 let file = std::fs::File::open(self.table_dir(table).join(rel))
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(file, frames, &rerr)?
+                read_parquet(file, frames, columns, &rerr)?
             }
             Some(r) => {
                 let bytes = self
@@ -1179,10 +1203,10 @@ impl Warehouse {
                         r.store.get(&r.path(table.name(), rel)).await?.bytes().await
                     })
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(bytes, frames, &rerr)?
+                read_parquet(bytes, frames, columns, &rerr)?
             }
         };
-        if table.partition_columns().is_empty() {
+        if table.partition_columns().is_empty() || !partition {
             return Ok(batches);
         }
         // Put the partition column (the session id, from the path) back in front.
@@ -1199,6 +1223,22 @@ impl Warehouse {
             })
             .collect()
     }
+}
+
+/// The runs of equal values of `v`, in order, as (value, rows). Point tables hold each frame's
+/// rows together, so per-frame lookups are made once per run rather than once per point.
+pub(crate) fn runs(v: &[i32]) -> impl Iterator<Item = (i32, std::ops::Range<usize>)> + '_ {
+    let mut lo = 0;
+    std::iter::from_fn(move || {
+        let first = *v.get(lo)?;
+        let len = v[lo..]
+            .iter()
+            .position(|&x| x != first)
+            .unwrap_or(v.len() - lo);
+        let r = lo..lo + len;
+        lo += len;
+        Some((first, r))
+    })
 }
 
 /// A typed column of a batch read from `table`.
@@ -1222,6 +1262,13 @@ pub fn column<'a, T: arrow::array::Array + 'static>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_split_at_every_change_of_value() {
+        let got: Vec<(i32, std::ops::Range<usize>)> = runs(&[3, 3, 1, 1, 1, 3, 7]).collect();
+        assert_eq!(got, vec![(3, 0..2), (1, 2..5), (3, 5..6), (7, 6..7)]);
+        assert_eq!(runs(&[]).count(), 0);
+    }
 
     #[test]
     fn every_declared_schema_parses_with_known_types() {
