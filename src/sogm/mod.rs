@@ -317,17 +317,9 @@ fn frame_digests(wh: &Warehouse, session: &str) -> Result<BTreeMap<i32, i64>, So
         frames.extend_from_slice(column::<Int32Array>(t, &b, "frame")?.values());
         labels.extend_from_slice(column::<Int8Array>(t, &b, "label")?.values());
     }
-    let mut out = BTreeMap::new();
-    let mut lo = 0;
-    while lo < frames.len() {
-        let mut hi = lo;
-        while hi < frames.len() && frames[hi] == frames[lo] {
-            hi += 1;
-        }
-        out.insert(frames[lo], labels_digest(&labels[lo..hi]));
-        lo = hi;
-    }
-    Ok(out)
+    Ok(crate::warehouse::runs(&frames)
+        .map(|(f, rows)| (f, labels_digest(&labels[rows])))
+        .collect())
 }
 
 /// Reads a session's 2D cache.

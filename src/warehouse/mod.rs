@@ -1135,7 +1135,7 @@ impl Warehouse {
         session: &str,
         version: Option<u64>,
     ) -> Result<Vec<RecordBatch>> {
-        self.read_session_at(table, session, version, None)
+        self.read_session_at(table, session, version, None, None)
     }
 
     fn read_session_at(
@@ -1144,10 +1144,11 @@ impl Warehouse {
         session: &str,
         version: Option<u64>,
         frames: Frames<'_>,
+        columns: Option<&[&str]>,
     ) -> Result<Vec<RecordBatch>> {
         let mut out = Vec::new();
         for rel in self.session_files(table, session, version)? {
-            out.extend(self.read_file_frames(table, &rel, frames, None, false)?);
+            out.extend(self.read_file_frames(table, &rel, frames, columns, false)?);
         }
         Ok(out)
     }
@@ -1163,11 +1164,7 @@ impl Warehouse {
         frames: Frames<'_>,
         columns: &[&str],
     ) -> Result<Vec<RecordBatch>> {
-        let mut out = Vec::new();
-        for rel in self.session_files(table, session, None)? {
-            out.extend(self.read_file_frames(table, &rel, frames, Some(columns), false)?);
-        }
-        Ok(out)
+        self.read_session_at(table, session, None, frames, Some(columns))
     }
 
     /// The rows of one data file, in the table's schema (the partition column put back).
