@@ -205,6 +205,28 @@ impl DayState {
     }
 }
 
+/// The permanent map a robot driving `session` would have had: the points of the latest
+/// permanent map (the version the last annotation run recorded) that earlier sessions built,
+/// none of `session`'s own. Empty before any run, and for the mapping session itself, whose
+/// map was derived from its own frames. The latest version may miss points that `session`
+/// itself saw through (its refinement): that can only help a baseline using it.
+pub fn permanent_map_before(
+    wh: &Warehouse,
+    session: &str,
+) -> Result<Vec<[f32; 3]>, AnnotateError> {
+    let Some(last) = tables::last_run(wh)? else {
+        return Ok(vec![]);
+    };
+    let p = tables::read_permanent(wh, last.permanent_version)?;
+    Ok(p
+        .pts
+        .into_iter()
+        .zip(p.session)
+        .filter(|(_, s)| s != session)
+        .map(|(x, _)| x)
+        .collect())
+}
+
 /// Sessions of the warehouse with lidar frames, by start time.
 pub(crate) fn lidar_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> {
     use crate::warehouse::column;

@@ -139,7 +139,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             session,
         } => {
             let p = Pipeline::load_or_default(pipeline.as_deref())?;
-            let (slam, sc) = (p.slam, p.sogm);
+            let (slam, sc, tracker) = (p.slam, p.sogm, p.tracker);
             let wh = Warehouse::open(&ctx.warehouse)?;
             let all = crate::annotate::annotated_sessions(&wh)?;
             let chosen: Vec<String> = if session.is_empty() {
@@ -175,6 +175,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
                 model.as_deref(),
                 base_2d.as_deref(),
                 &chosen,
+                &crate::eval::sogm::EvalOptions::full(&tracker),
             )?;
             // The model's scores at the top, every other predictor under "baselines".
             let mut v = serde_json::to_value(&r)?;

@@ -286,6 +286,9 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
                 .get("model")
                 .ok_or_else(|| anyhow::anyhow!("run {} names no model", rec.run_id))?;
             let dir = wh.root().join("models").join(model);
+            // Runs recorded before the tracker had settings used its defaults.
+            let tracker: crate::eval::tracker::TrackerConfig =
+                serde_json::from_value(p["tracker"].clone()).unwrap_or_default();
             let ev = crate::eval::sogm::evaluate(
                 &pinned,
                 &slam,
@@ -293,6 +296,7 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
                 Some(&dir),
                 None,
                 &strings(&p["val_sessions"]),
+                &crate::eval::sogm::EvalOptions::full(&tracker),
             )?;
             let now = serde_json::to_value(&ev)?;
             let d = max_diff(&now["predictors"], &rec.detail["predictors"]);

@@ -291,7 +291,8 @@ pub struct NavigateArgs {
     /// Behaviours to run: bouncer, wanderer, flow (all by default).
     #[arg(long, value_delimiter = ',')]
     behaviours: Vec<String>,
-    /// Planners to compare: static, constant_velocity, sogm, oracle (all by default).
+    /// Planners to compare: static, constant_velocity, sogm, oracle, and the references
+    /// static_truth and constant_velocity_truth (all by default).
     #[arg(long, value_delimiter = ',')]
     planners: Vec<String>,
     /// Fixed prediction delay in milliseconds (default: each prediction's measured time).
@@ -341,17 +342,24 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
             })
             .collect::<anyhow::Result<_>>()?
     };
+    const PLANNERS: [&str; 6] = [
+        "static",
+        "constant_velocity",
+        "sogm",
+        "static_truth",
+        "constant_velocity_truth",
+        "oracle",
+    ];
     let wanted: Vec<String> = if a.planners.is_empty() {
-        ["static", "constant_velocity", "sogm", "oracle"]
-            .map(String::from)
-            .to_vec()
+        PLANNERS.map(String::from).to_vec()
     } else {
         a.planners.clone()
     };
     for w in &wanted {
         anyhow::ensure!(
-            ["static", "constant_velocity", "sogm", "oracle"].contains(&w.as_str()),
-            "--planners takes static, constant_velocity, sogm and oracle (got {w:?})"
+            PLANNERS.contains(&w.as_str()),
+            "--planners takes {} (got {w:?})",
+            PLANNERS.join(", ")
         );
     }
     // The network, and the KPConv neighbour limits of the warehouse it was trained on.
@@ -379,6 +387,8 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
         match w.as_str() {
             "static" => predictors.push(Predictor::Static),
             "constant_velocity" => predictors.push(Predictor::ConstantVelocity),
+            "static_truth" => predictors.push(Predictor::StaticTruth),
+            "constant_velocity_truth" => predictors.push(Predictor::ConstantVelocityTruth),
             "oracle" => predictors.push(Predictor::Oracle),
             _ => {
                 if let Some((n, l)) = &net {
@@ -387,17 +397,15 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
             }
         }
     }
+    let n_pred = predictors.len();
     let jobs: Vec<(Behaviour, u64, usize)> = behaviours
         .iter()
         .enumerate()
         .flat_map(|(bi, &b)| {
-            (0..cfg.episodes)
-                .flat_map(move |e| (0..4).map(move |pi| (b, cfg.seed + (bi * 1000 + e) as u64, pi)))
+            (0..cfg.episodes).flat_map(move |e| {
+                (0..n_pred).map(move |pi| (b, cfg.seed + (bi * 1000 + e) as u64, pi))
+            })
         })
-        .collect();
-    let jobs: Vec<(Behaviour, u64, usize)> = jobs
-        .into_iter()
-        .filter(|j| j.2 < predictors.len())
         .collect();
     let pb = super::bar(jobs.len() as u64, "navigate");
     // Episodes run in parallel; each is deterministic on its own (with --delay-ms).
@@ -405,7 +413,16 @@ pub(crate) fn navigate(ctx: &Ctx, a: NavigateArgs) -> anyhow::Result<Outcome> {
     let episodes: Vec<crate::risk::navigate::Episode> = jobs
         .par_iter()
         .map(|&(b, seed, pi)| {
-            let r = episode(&world, b, seed, &predictors[pi], &cfg, &p.sogm, &p.risk);
+            let r = episode(
+                &world,
+                b,
+                seed,
+                &predictors[pi],
+                &cfg,
+                &p.sogm,
+                &p.risk,
+                &p.tracker,
+            );
             pb.inc(1);
             r
         })

@@ -756,7 +756,8 @@ fn eval_model_at(
     let (data, val_s) = (ds.versions, ds.val);
     let mut eval_in = data.clone();
     eval_in.insert("model".into(), model.to_string());
-    let params = json!({ "sogm": p.sogm, "slam": p.slam, "val_sessions": val_s });
+    let params =
+        json!({ "sogm": p.sogm, "slam": p.slam, "tracker": p.tracker, "val_sessions": val_s });
     // The train stage of this run validated this very checkpoint with the same settings, on
     // the same tables (nothing is written between the two stages): the same result.
     let validated = st
@@ -765,11 +766,16 @@ fn eval_model_at(
         .filter(|(sessions, _)| sessions.as_slice() == val_s)
         .map(|(_, ev)| ev);
     // (The record's detail stays the eval result itself: a later skip returns it.)
+    let full = crate::eval::sogm::EvalOptions::full(&p.tracker);
     let done = st.stage("eval", params, eval_in, |_| match validated {
-        Some(ev) => {
+        Some(mut ev) => {
             eprintln!(
-                "eval: {model}: the train stage's final validation, same checkpoint and sessions"
+                "eval: {model}: the train stage's final validation, same checkpoint and sessions; \
+                 scoring the baselines beside it"
             );
+            let base =
+                crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, None, None, val_s, &full)?;
+            ev.add_baselines(base);
             Ok(ev)
         }
         None => Ok(crate::eval::sogm::evaluate(
@@ -779,6 +785,7 @@ fn eval_model_at(
             Some(model_dir),
             None,
             val_s,
+            &full,
         )?),
     })?;
     let detail = match &done {

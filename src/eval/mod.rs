@@ -11,6 +11,7 @@
 pub mod panels;
 pub mod report;
 pub mod sogm;
+pub mod tracker;
 
 use crate::annotate::labels::NAMES;
 use crate::slam::SlamConfig;

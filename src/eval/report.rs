@@ -39,6 +39,8 @@ fn colour(name: &str) -> RGBColor {
         "2d_only" => RGBColor(30, 120, 220),
         "constant_velocity" => RGBColor(240, 140, 20),
         "static" => RGBColor(110, 110, 110),
+        "constant_velocity_annotated" | "constant_velocity_truth" => RGBColor(250, 200, 120),
+        "static_annotated" | "static_truth" => RGBColor(180, 180, 180),
         "true_future" | "oracle" => RGBColor(150, 60, 200),
         _ => RGBColor(0, 0, 0),
     }
@@ -259,9 +261,16 @@ pub fn write_ablation(
         t.rows.push(row_of(name.clone(), &model(e)));
     }
     if let Some((_, e)) = rows.first() {
-        for b in ["constant_velocity", "static"] {
-            t.rows
-                .push(row_of(format!("baseline: {b}"), &e["predictors"][b]));
+        for b in [
+            "constant_velocity",
+            "static",
+            "constant_velocity_annotated",
+            "static_annotated",
+        ] {
+            if e["predictors"][b].is_object() {
+                t.rows
+                    .push(row_of(format!("baseline: {b}"), &e["predictors"][b]));
+            }
         }
     }
     md.push_str(&t.markdown());
@@ -382,6 +391,27 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
     };
     let base = "base [train]";
     let mut out = Vec::new();
+    // Every network row above the online static baseline: a network that has learnt anything
+    // of the present beats repeating it.
+    if let Some(st) = ap(base, "static") {
+        let nets: Vec<(String, f64)> = rows
+            .iter()
+            .map(|(n, e)| (n.clone(), num(&e["predictors"]["model"]["ap_tot"])))
+            .filter(|r| r.1.is_finite())
+            .collect();
+        if !nets.is_empty() {
+            let (low, lv) = nets
+                .iter()
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .cloned()
+                .unwrap_or_default();
+            out.push((
+                "every network row above static (AP_tot)".into(),
+                Verdict::above(lv, st),
+                format!("lowest {low} {lv:.2} vs {st:.2}"),
+            ));
+        }
+    }
     let chain = [
         ("3D-2D", ap(base, "model")),
         ("2D-only", ap("2D-only (past grids)", "model")),
@@ -468,9 +498,17 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
         .to_vec(),
         rows: vec![],
     };
-    let predictors = ["model", "constant_velocity", "static"];
+    let predictors = [
+        "model",
+        "constant_velocity",
+        "static",
+        "constant_velocity_annotated",
+    ];
     for (name, e) in rows {
-        for p in predictors {
+        for p in predictors
+            .into_iter()
+            .filter(|p| e["predictors"][*p].is_object())
+        {
             let mut row = vec![name.clone()];
             row.extend(row_of(p.replace('_', " "), &e["predictors"][p]));
             row.push(e["frames"].to_string());
@@ -481,6 +519,7 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
     for (name, e) in rows {
         let series: Vec<(String, Vec<(f64, f64)>)> = predictors
             .iter()
+            .filter(|p| e["predictors"][**p].is_object())
             .map(|p| (p.to_string(), ap_series(&e["predictors"][*p])))
             .collect();
         let file = format!("ap_{name}.png");
@@ -611,12 +650,15 @@ pub fn write(
             path: eval.display().to_string(),
             msg: "no \"predictors\": write it with `sogm eval sogm --json`".into(),
         })?;
-    // The paper's row order: learned models first, then the baselines, the bound last.
+    // The paper's row order: learned models first, then the online baselines, then the
+    // references that see the future, the bound last.
     let order = [
         "model",
         "2d_only",
         "constant_velocity",
         "static",
+        "constant_velocity_annotated",
+        "static_annotated",
         "true_future",
     ];
     let mut names: Vec<&String> = preds.keys().collect();
@@ -626,8 +668,11 @@ pub fn write(
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>sogm report</title>\n<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.3em .6em;text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>\n<h1>sogm report</h1>\n",
     );
     let sessions = ev["sessions"].as_array().map_or(0, |a| a.len());
+    let visible = ev["visible_share"]
+        .as_f64()
+        .map_or(String::new(), |v| format!(" ({:.0}% of the cells)", 100.0 * v));
     let intro = format!(
-        "SOGM prediction on {} frame(s) of {} validation session(s): the dynamic channel only, average precision from 100 thresholds pooled over frames and pixels, AP at 1 s and 2 s (step indices 9 and 19), AP_tot the mean over the 30 steps, MSE in units of 1e-4 (reference section 4).",
+        "SOGM prediction on {} frame(s) of {} validation session(s): the dynamic channel only, average precision from 100 thresholds pooled over frames and pixels, AP at 1 s and 2 s (step indices 9 and 19), AP_tot the mean over the 30 steps, MSE in units of 1e-4 (reference section 4; it is the Brier score of the dynamic channel times 10^4). Beside them: the soft IoU (mean over the steps), AP_tot over the cells the sweep at t sees{visible} and over those it cannot, and the expected calibration error of the probabilities over ten bins. All in %.",
         ev["frames"], sessions
     );
     let _ = write!(
@@ -639,16 +684,53 @@ pub fn write(
         "<h2>SOGM prediction (paper Table I layout)</h2>\n<p>{intro}</p>\n"
     );
     let table = Table {
-        head: ["predictor", "AP 1 s", "AP 2 s", "AP_tot", "MSE (1e-4)"]
-            .map(String::from)
-            .to_vec(),
+        head: [
+            "predictor",
+            "AP 1 s",
+            "AP 2 s",
+            "AP_tot",
+            "MSE (1e-4)",
+            "soft IoU",
+            "AP_tot visible",
+            "AP_tot occluded",
+            "ECE",
+        ]
+        .map(String::from)
+        .to_vec(),
         rows: names
             .iter()
-            .map(|n| row_of(n.to_string(), &preds[n.as_str()]))
+            .map(|n| {
+                let p = &preds[n.as_str()];
+                let mut r = row_of(n.to_string(), p);
+                r.extend(
+                    ["soft_iou", "ap_tot_visible", "ap_tot_occluded", "ece"]
+                        .map(|k| fmt1(num(&p[k]))),
+                );
+                r
+            })
             .collect(),
     };
     md.push_str(&table.markdown());
     html.push_str(&table.html());
+    // What each row is; the references read the annotation's labels, which ray tracing
+    // derived from the whole session, future frames included.
+    let mut legend = String::new();
+    let mut legend_html = String::from("<ul>\n");
+    for n in &names {
+        let d = ev["descriptions"][n.as_str()]
+            .as_str()
+            .filter(|d| !d.is_empty())
+            .unwrap_or_else(|| super::sogm::describe(n));
+        if !d.is_empty() {
+            let _ = writeln!(legend, "- `{n}`: {d}");
+            let _ = writeln!(legend_html, "<li><code>{n}</code>: {d}</li>");
+        }
+    }
+    legend_html.push_str("</ul>\n");
+    if !legend.is_empty() {
+        let _ = write!(md, "\n{legend}");
+        html.push_str(&legend_html);
+    }
     if let Some(iou) = ev["iou_3d"].as_object() {
         let parts: Vec<String> = iou
             .iter()
@@ -706,10 +788,69 @@ pub fn write(
         )?;
         pngs.push(png);
     }
-    let figs = "![AP against the horizon](ap_vs_time.png)\n\n![Precision-recall at 1 s](pr_1s.png) ![Precision-recall at 2 s](pr_2s.png)\n\n";
+    // Soft IoU against the horizon, and the reliability diagram (observed frequency against
+    // mean prediction per bin; the diagonal is perfect calibration).
+    let iou_series: Vec<(String, Vec<(f64, f64)>)> = shown
+        .iter()
+        .map(|n| {
+            let pts = preds[n.as_str()]["soft_iou_per_step"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .enumerate()
+                        .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            (n.to_string(), pts)
+        })
+        .collect();
+    let iou_png = out.join("soft_iou_vs_time.png");
+    let top = iou_series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .filter(|v| v.is_finite())
+        .fold(1.0f64, f64::max)
+        * 1.1;
+    line_chart(
+        &iou_png,
+        "Soft IoU of the dynamic channel against the horizon",
+        "time ahead (s)",
+        "soft IoU (%)",
+        0.0..3.05,
+        0.0..top,
+        &iou_series,
+    )?;
+    pngs.push(iou_png);
+    let mut cal_series: Vec<(String, Vec<(f64, f64)>)> =
+        vec![("perfect".into(), vec![(0.0, 0.0), (1.0, 1.0)])];
+    cal_series.extend(shown.iter().map(|n| {
+        let pts = preds[n.as_str()]["reliability"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .filter(|b| num(&b[2]) > 0.0)
+                    .map(|b| (num(&b[0]), num(&b[1])))
+                    .collect()
+            })
+            .unwrap_or_default();
+        (n.to_string(), pts)
+    }));
+    let cal_png = out.join("calibration.png");
+    line_chart(
+        &cal_png,
+        "Calibration of the dynamic probabilities",
+        "mean predicted probability",
+        "observed frequency",
+        0.0..1.0,
+        0.0..1.02,
+        &cal_series,
+    )?;
+    pngs.push(cal_png);
+    let figs = "![AP against the horizon](ap_vs_time.png)\n\n![Precision-recall at 1 s](pr_1s.png) ![Precision-recall at 2 s](pr_2s.png)\n\n![Soft IoU against the horizon](soft_iou_vs_time.png) ![Calibration](calibration.png)\n\n";
     md.push('\n');
     md.push_str(figs);
-    html.push_str("<p><img src=\"ap_vs_time.png\"></p><p><img src=\"pr_1s.png\"> <img src=\"pr_2s.png\"></p>\n");
+    html.push_str("<p><img src=\"ap_vs_time.png\"></p><p><img src=\"pr_1s.png\"> <img src=\"pr_2s.png\"></p><p><img src=\"soft_iou_vs_time.png\"> <img src=\"calibration.png\"></p>\n");
     if !pictures.is_empty() {
         let what = "Predictions against the truth (left: future steps merged, predicted probability in red, true future cells from cyan at t0 to green at 3 s; right: the layer at 2.5 s with the true contour in black; static cells grey):";
         let _ = write!(md, "{what}\n\n");
@@ -843,8 +984,8 @@ pub fn write(
                 .unwrap_or_default();
             eps.sort();
             if !eps.is_empty() {
-                md.push_str("\nEpisodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):\n\n");
-                html.push_str("<p>Episodes (paths: static blue, constant velocity orange, SOGM green, oracle purple; contacts red; start and goal gold):</p>\n");
+                md.push_str("\nEpisodes (paths: static blue, constant velocity orange, SOGM green, oracle purple, the truth-fed references paler; contacts red; start and goal gold):\n\n");
+                html.push_str("<p>Episodes (paths: static blue, constant velocity orange, SOGM green, oracle purple, the truth-fed references paler; contacts red; start and goal gold):</p>\n");
                 // Two of each behaviour (names are episode-<behaviour>-<seed>.png).
                 let behaviour = |p: &PathBuf| {
                     p.file_name()
@@ -925,6 +1066,7 @@ mod tests {
             .collect();
         use Verdict::{Fails, Holds, TooClose};
         let expect = [
+            ("every network row above static (AP_tot)", Holds),
             ("3D-2D above 2D-only (AP_tot)", Holds),
             ("2D-only above constant velocity (AP_tot)", Holds),
             ("constant velocity above static (AP_tot)", Holds),
@@ -942,7 +1084,7 @@ mod tests {
             row("No Mask", 0.02, 9.0, 1.8, 0.0, 0.0),
         ];
         let got: Vec<Verdict> = orderings(&flat).into_iter().map(|c| c.1).collect();
-        assert_eq!(got, [TooClose, Fails, Holds, Holds, TooClose]);
+        assert_eq!(got, [Fails, TooClose, Fails, Holds, Holds, TooClose]);
         // Unscored (NaN) or missing rows leave their checks out.
         let few = vec![row("base [train]", f64::NAN, 10.0, 5.0, f64::NAN, 1.0)];
         let got: Vec<String> = orderings(&few).into_iter().map(|c| c.0).collect();

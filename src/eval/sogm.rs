@@ -7,82 +7,125 @@
 //! AP at 1 s and 2 s use step indices 9 and 19 (t = 1.0 s and 2.0 s); the reference code's
 //! indices 10 and 20 are t = 1.1 s and 2.1 s. AP_tot is the mean over the 30 steps.
 
+use super::tracker::{self, TrackerConfig};
 use crate::model::{ModelConfig, SogmNet};
-use crate::sogm::sample::{SampleSource, SogmSample};
-use crate::sogm::{self, SogmConfig};
+use crate::sogm::sample::{GridFrame, SampleSource, SogmSample};
+use crate::sogm::{self, LabelledFrame, SogmConfig};
 use crate::warehouse::Warehouse;
 use burn::tensor::Device;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 
 const THRESHOLDS: usize = 100;
+/// Bins of the calibration measurements (expected calibration error, reliability diagram).
+const CAL_BINS: usize = 10;
 
-/// TP / FP / FN per step and threshold.
+/// Pooled counts of one predictor over frames: per step, how many positive and negative pixels
+/// first pass each threshold (TP / FP / FN follow by cumulative sums), the squared error, the
+/// sums of the soft IoU, and per probability bin the pixels, predictions and outcomes.
 #[derive(Clone)]
 pub struct Counts {
     steps: usize,
-    tp: Vec<u64>,
-    fp: Vec<u64>,
-    fn_: Vec<u64>,
+    /// [step][first threshold index passed, 0..=THRESHOLDS (THRESHOLDS: none)]
+    pos: Vec<u64>,
+    neg: Vec<u64>,
     se: Vec<f64>,
+    /// Soft IoU sums per step: Σ p t, Σ p, Σ t.
+    pt: Vec<f64>,
+    p: Vec<f64>,
+    t: Vec<f64>,
+    /// Per probability bin: pixels, Σ p, Σ t.
+    cal: [[f64; 3]; CAL_BINS],
+    /// Pixel-steps counted (every pixel of every step without a mask).
+    counted: u64,
     frames: usize,
-    pixels: usize,
 }
 
 impl Counts {
     pub fn new(steps: usize) -> Counts {
         Counts {
             steps,
-            tp: vec![0; steps * THRESHOLDS],
-            fp: vec![0; steps * THRESHOLDS],
-            fn_: vec![0; steps * THRESHOLDS],
+            pos: vec![0; steps * (THRESHOLDS + 1)],
+            neg: vec![0; steps * (THRESHOLDS + 1)],
             se: vec![0.0; steps],
+            pt: vec![0.0; steps],
+            p: vec![0.0; steps],
+            t: vec![0.0; steps],
+            cal: [[0.0; 3]; CAL_BINS],
+            counted: 0,
             frames: 0,
-            pixels: 0,
         }
     }
+
     /// `pred[t][pixel]` probabilities and `gt[t][pixel]` booleans of one frame.
     pub fn add(&mut self, pred: &[Vec<f32>], gt: &[Vec<bool>]) {
+        self.add_where(pred, gt, None);
+    }
+
+    /// `add`, counting only the pixels where `keep` is true (the same pixels at every step).
+    pub fn add_where(&mut self, pred: &[Vec<f32>], gt: &[Vec<bool>], keep: Option<&[bool]>) {
+        let w = THRESHOLDS + 1;
         for t in 0..self.steps {
-            for (x, &g) in pred[t].iter().zip(&gt[t]) {
+            let (pos, neg) = (
+                &mut self.pos[t * w..(t + 1) * w],
+                &mut self.neg[t * w..(t + 1) * w],
+            );
+            let (mut se, mut pt, mut ps, mut ts) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+            for (i, (&x, &g)) in pred[t].iter().zip(&gt[t]).enumerate() {
+                if keep.is_some_and(|k| !k[i]) {
+                    continue;
+                }
                 // Thresholds 1 - k/100: x > thr for k > (1 - x) * 100.
                 let first = (((1.0 - x) * THRESHOLDS as f32).floor() as i64 + 1)
                     .clamp(0, THRESHOLDS as i64) as usize;
-                let base = t * THRESHOLDS;
+                let y = if g { 1.0 } else { 0.0 };
                 if g {
-                    for k in 0..first {
-                        self.fn_[base + k] += 1;
-                    }
-                    for k in first..THRESHOLDS {
-                        self.tp[base + k] += 1;
-                    }
+                    pos[first] += 1;
                 } else {
-                    for k in first..THRESHOLDS {
-                        self.fp[base + k] += 1;
-                    }
+                    neg[first] += 1;
                 }
-                self.se[t] += ((x - if g { 1.0 } else { 0.0 }) as f64).powi(2);
+                let xf = x as f64;
+                se += (xf - y).powi(2);
+                pt += xf * y;
+                ps += xf;
+                ts += y;
+                let b = ((x * CAL_BINS as f32).floor().max(0.0) as usize).min(CAL_BINS - 1);
+                self.cal[b][0] += 1.0;
+                self.cal[b][1] += xf;
+                self.cal[b][2] += y;
+                self.counted += 1;
             }
-            self.pixels = pred[t].len();
+            self.se[t] += se;
+            self.pt[t] += pt;
+            self.p[t] += ps;
+            self.t[t] += ts;
         }
         self.frames += 1;
     }
+
+    /// (TP, FP, FN) of step `t` at threshold index `k`: threshold 1 - k / 100, the reference's
+    /// 1.00, 0.99 ... 0.01 for k = 0 ... 99.
+    fn tfp(&self, t: usize, k: usize) -> (f64, f64, f64) {
+        let w = THRESHOLDS + 1;
+        let (pos, neg) = (&self.pos[t * w..(t + 1) * w], &self.neg[t * w..(t + 1) * w]);
+        let tp: u64 = pos[..=k].iter().sum();
+        let fp: u64 = neg[..=k].iter().sum();
+        let all: u64 = pos.iter().sum();
+        (tp as f64, fp as f64, (all - tp) as f64)
+    }
+
     /// AP per step; NaN at a step with no positive pixel in any evaluated frame.
     pub fn ap(&self) -> Vec<f64> {
         (0..self.steps)
             .map(|t| {
-                let base = t * THRESHOLDS;
-                if self.tp[base + THRESHOLDS - 1] + self.fn_[base + THRESHOLDS - 1] == 0 {
+                let (tp, _, fn_) = self.tfp(t, THRESHOLDS - 1);
+                if tp + fn_ == 0.0 {
                     return f64::NAN;
                 }
                 let (mut ap, mut r_prev) = (0.0, 0.0);
                 for k in 0..THRESHOLDS {
-                    let (tp, fp, fn_) = (
-                        self.tp[base + k] as f64,
-                        self.fp[base + k] as f64,
-                        self.fn_[base + k] as f64,
-                    );
+                    let (tp, fp, fn_) = self.tfp(t, k);
                     let p = if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 };
                     let r = if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 };
                     ap += (r - r_prev) * p;
@@ -92,6 +135,7 @@ impl Counts {
             })
             .collect()
     }
+
     /// `[recall, precision]` per threshold of one step, strictest first.
     pub fn pr(&self, t: usize) -> Vec<[f64; 2]> {
         if t >= self.steps {
@@ -99,8 +143,7 @@ impl Counts {
         }
         (0..THRESHOLDS)
             .map(|k| {
-                let i = t * THRESHOLDS + k;
-                let (tp, fp, fn_) = (self.tp[i] as f64, self.fp[i] as f64, self.fn_[i] as f64);
+                let (tp, fp, fn_) = self.tfp(t, k);
                 [
                     if tp + fn_ > 0.0 { tp / (tp + fn_) } else { 0.0 },
                     if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 },
@@ -111,29 +154,105 @@ impl Counts {
 
     /// Adds the counts of other frames (same number of steps).
     pub fn merge(&mut self, other: &Counts) {
+        for (a, b) in [(&mut self.pos, &other.pos), (&mut self.neg, &other.neg)] {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
         for (a, b) in [
-            (&mut self.tp, &other.tp),
-            (&mut self.fp, &other.fp),
-            (&mut self.fn_, &other.fn_),
+            (&mut self.se, &other.se),
+            (&mut self.pt, &other.pt),
+            (&mut self.p, &other.p),
+            (&mut self.t, &other.t),
         ] {
             for (x, y) in a.iter_mut().zip(b) {
                 *x += y;
             }
         }
-        for (x, y) in self.se.iter_mut().zip(&other.se) {
-            *x += y;
+        for (a, b) in self.cal.iter_mut().zip(&other.cal) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
         }
+        self.counted += other.counted;
         self.frames += other.frames;
-        self.pixels = self.pixels.max(other.pixels);
     }
 
+    /// Mean squared error over every counted pixel and step: the Brier score of the dynamic
+    /// channel, the ground truth being 0 or 1.
     pub fn mse(&self) -> f64 {
-        self.se.iter().sum::<f64>()
-            / (self.frames.max(1) * self.steps.max(1) * self.pixels.max(1)) as f64
+        self.se.iter().sum::<f64>() / self.counted.max(1) as f64
+    }
+
+    /// Soft IoU per step (Waymo occupancy-flow metrics: Σ p t / (Σ p + Σ t - Σ p t)); NaN where
+    /// neither prediction nor truth has any mass.
+    pub fn soft_iou(&self) -> Vec<f64> {
+        (0..self.steps)
+            .map(|t| {
+                let den = self.p[t] + self.t[t] - self.pt[t];
+                if den > 0.0 { self.pt[t] / den } else { f64::NAN }
+            })
+            .collect()
+    }
+
+    /// Per probability bin: mean prediction, observed frequency and pixels.
+    pub fn reliability(&self) -> Vec<[f64; 3]> {
+        self.cal
+            .iter()
+            .map(|[n, p, t]| {
+                if *n > 0.0 {
+                    [p / n, t / n, *n]
+                } else {
+                    [f64::NAN, f64::NAN, 0.0]
+                }
+            })
+            .collect()
+    }
+
+    /// Expected calibration error over the bins: Σ_b (n_b / N) |mean p_b - frequency_b|.
+    pub fn ece(&self) -> f64 {
+        let n: f64 = self.cal.iter().map(|c| c[0]).sum();
+        if n == 0.0 {
+            return f64::NAN;
+        }
+        self.cal
+            .iter()
+            .filter(|c| c[0] > 0.0)
+            .map(|c| c[0] / n * (c[1] / c[0] - c[2] / c[0]).abs())
+            .sum()
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// Counts of one predictor on every pixel, and on the pixels visible and occluded at t.
+#[derive(Clone)]
+struct Scored {
+    all: Counts,
+    visible: Counts,
+    occluded: Counts,
+}
+
+impl Scored {
+    fn new(steps: usize) -> Scored {
+        Scored {
+            all: Counts::new(steps),
+            visible: Counts::new(steps),
+            occluded: Counts::new(steps),
+        }
+    }
+    fn add(&mut self, pred: &[Vec<f32>], gt: &[Vec<bool>], visible: &[bool]) {
+        self.all.add(pred, gt);
+        self.visible.add_where(pred, gt, Some(visible));
+        let hidden: Vec<bool> = visible.iter().map(|v| !v).collect();
+        self.occluded.add_where(pred, gt, Some(&hidden));
+    }
+    fn merge(&mut self, o: &Scored) {
+        self.all.merge(&o.all);
+        self.visible.merge(&o.visible);
+        self.occluded.merge(&o.occluded);
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PredictorScore {
     pub ap_1s: f64,
     pub ap_2s: f64,
@@ -144,9 +263,67 @@ pub struct PredictorScore {
     /// to 0.00 (the reference's 100 thresholds; undefined precision as 1).
     pub pr_1s: Vec<[f64; 2]>,
     pub pr_2s: Vec<[f64; 2]>,
+    /// Soft IoU (percent) of the dynamic channel: mean over the steps, at 1 s and 2 s, per step.
+    #[serde(default)]
+    pub soft_iou: f64,
+    #[serde(default)]
+    pub soft_iou_1s: f64,
+    #[serde(default)]
+    pub soft_iou_2s: f64,
+    #[serde(default)]
+    pub soft_iou_per_step: Vec<f64>,
+    /// AP_tot and AP at 1 s (percent) over the cells the current sweep sees, and over those it
+    /// cannot see (behind an obstacle or a person at t): what is foreseen of the unseen.
+    #[serde(default)]
+    pub ap_tot_visible: f64,
+    #[serde(default)]
+    pub ap_tot_occluded: f64,
+    #[serde(default)]
+    pub ap_1s_visible: f64,
+    #[serde(default)]
+    pub ap_1s_occluded: f64,
+    /// Calibration of the probabilities, which the risk maps read as they are: expected
+    /// calibration error over ten bins (percent) and the Brier score (the mean squared error).
+    #[serde(default)]
+    pub ece: f64,
+    #[serde(default)]
+    pub brier: f64,
+    /// Per probability bin [0, 0.1) ... [0.9, 1]: mean prediction, observed frequency, pixels.
+    #[serde(default)]
+    pub reliability: Vec<[f64; 3]>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// What each predictor of `SogmEval::predictors` is, for the reports; the ones that read the
+/// annotation's labels say so, since those labels were derived from the whole session.
+pub fn describe(name: &str) -> &'static str {
+    match name {
+        "model" => "the trained network, on the raw sweeps up to t",
+        "2d_only" => "the 2D front-end alone on past grids of labelled points",
+        "static" => "online: the people the tracker sees at t, kept in place",
+        "constant_velocity" => {
+            "online: people found in the sweeps up to t (permanent map and background \
+             differencing, clustering) and moved with a constant-velocity Kalman filter"
+        }
+        "static_annotated" => {
+            "reference that sees the future: the annotation's dynamic points at t, kept in place"
+        }
+        "constant_velocity_annotated" => {
+            "reference that sees the future: the same tracker on the annotation's dynamic points"
+        }
+        "true_future" => "reference: the ground truth itself (AP 100)",
+        _ => "",
+    }
+}
+
+/// Whether a predictor reads what the annotation derived from the whole session.
+pub fn sees_future(name: &str) -> bool {
+    matches!(
+        name,
+        "static_annotated" | "constant_velocity_annotated" | "true_future" | "2d_only"
+    )
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SogmEval {
     pub sessions: Vec<String>,
     pub frames: usize,
@@ -157,26 +334,79 @@ pub struct SogmEval {
     /// Per network: AP (percent) of its t = 0 head's dynamic channel against the present
     /// dynamic map. A network that does not see the present cannot foresee the future.
     pub ap_now: BTreeMap<String, f64>,
+    /// Share of the scored cells the current sweep sees (the rest are occluded at t).
+    #[serde(default)]
+    pub visible_share: f64,
+    /// Predictor name -> what it is (`describe`).
+    #[serde(default)]
+    pub descriptions: BTreeMap<String, String>,
 }
 
-fn score(c: &Counts) -> PredictorScore {
-    let ap = c.ap();
-    let at = |i: usize| ap.get(i).copied().unwrap_or(f64::NAN) * 100.0;
-    // Steps without any positive pixel have no AP and are left out of the mean.
-    let defined: Vec<f64> = ap.iter().copied().filter(|a| a.is_finite()).collect();
-    let ap_tot = if defined.is_empty() {
-        f64::NAN
-    } else {
-        100.0 * defined.iter().sum::<f64>() / defined.len() as f64
+impl SogmEval {
+    /// Takes the baselines of `other`, an evaluation of the same frames without a network.
+    pub fn add_baselines(&mut self, other: SogmEval) {
+        for (k, v) in other.predictors {
+            self.predictors.entry(k).or_insert(v);
+        }
+        for (k, v) in other.descriptions {
+            self.descriptions.entry(k).or_insert(v);
+        }
+        self.visible_share = other.visible_share;
+    }
+}
+
+/// What `evaluate` scores beside the networks.
+#[derive(Debug, Clone, Default)]
+pub struct EvalOptions {
+    /// Score the baselines too (online tracker, annotated references, true future); a training
+    /// run's intermediate validations only need the network.
+    pub baselines: bool,
+    pub tracker: TrackerConfig,
+}
+
+impl EvalOptions {
+    pub fn full(tracker: &TrackerConfig) -> EvalOptions {
+        EvalOptions {
+            baselines: true,
+            tracker: tracker.clone(),
+        }
+    }
+}
+
+fn score(sc: &Scored) -> PredictorScore {
+    let mean_pct = |v: &[f64]| {
+        let d: Vec<f64> = v.iter().copied().filter(|a| a.is_finite()).collect();
+        if d.is_empty() {
+            f64::NAN
+        } else {
+            100.0 * d.iter().sum::<f64>() / d.len() as f64
+        }
     };
+    let at = |v: &[f64], i: usize| v.get(i).copied().unwrap_or(f64::NAN) * 100.0;
+    let c = &sc.all;
+    let ap = c.ap();
+    let (ap_vis, ap_occ) = (sc.visible.ap(), sc.occluded.ap());
+    let iou = c.soft_iou();
     PredictorScore {
-        ap_1s: at(9),
-        ap_2s: at(19),
-        ap_tot,
+        ap_1s: at(&ap, 9),
+        ap_2s: at(&ap, 19),
+        // Steps without any positive pixel have no AP and are left out of the mean.
+        ap_tot: mean_pct(&ap),
         mse: c.mse() * 1e4,
-        ap_per_step: ap,
         pr_1s: c.pr(9),
         pr_2s: c.pr(19),
+        soft_iou: mean_pct(&iou),
+        soft_iou_1s: at(&iou, 9),
+        soft_iou_2s: at(&iou, 19),
+        ap_tot_visible: mean_pct(&ap_vis),
+        ap_tot_occluded: mean_pct(&ap_occ),
+        ap_1s_visible: at(&ap_vis, 9),
+        ap_1s_occluded: at(&ap_occ, 9),
+        ece: c.ece() * 100.0,
+        brier: c.mse(),
+        reliability: c.reliability(),
+        ap_per_step: ap,
+        soft_iou_per_step: iou,
     }
 }
 
@@ -203,69 +433,67 @@ fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {
     (gt, now_map)
 }
 
-/// The velocity of every dynamic point of a frame: toward it from its nearest dynamic point of
-/// the frame `dt` seconds before, within 0.4 m (else zero). Points are `[x, y, _]`.
-pub(crate) fn point_velocities(now: &[[f32; 3]], before: &[[f32; 3]], dt: f32) -> Vec<[f32; 2]> {
-    let grid = crate::slam::map::Grid::build(0.4, before);
-    now.iter()
-        .map(|p| match grid.nearest(before, *p, 0.4) {
-            Some((j, _)) => [
-                (p[0] - before[j as usize][0]) / dt,
-                (p[1] - before[j as usize][1]) / dt,
-            ],
-            None => [0.0, 0.0],
-        })
-        .collect()
-}
-
-/// Constant-velocity baseline: every dynamic 2D point of the current frame moves with the
-/// velocity to it from its nearest dynamic point of the previous frame (within 0.4 m, else it
-/// stays), and the moved points are rasterised per future step like the ground truth
-/// (counts clipped at 10 and scaled). No learning.
-fn constant_velocity(
-    src: &SampleSource,
-    k: usize,
-    sample: &SogmSample,
-    sc: &SogmConfig,
-) -> Vec<Vec<f32>> {
-    use crate::annotate::labels::DYNAMIC;
-    let grid_frame = crate::sogm::sample::GridFrame::new(
+/// The sample's grid, laid on the map.
+fn grid_of(sample: &SogmSample, sc: &SogmConfig) -> GridFrame {
+    GridFrame::new(
         sc,
         [sample.origin[0] as f32, sample.origin[1] as f32],
         sample.rotation,
         sample.scale,
-    );
-    let cells = grid_frame.size() * grid_frame.size();
-    let steps = sc.n_2d_layers;
-    let dt_step = sc.horizon_s / steps as f32;
-    let mut out = vec![vec![0f32; cells]; steps];
-    let (Some(cur), Some(prev)) = (
-        src.frames_2d.get(k),
-        k.checked_sub(1).and_then(|i| src.frames_2d.get(i)),
-    ) else {
-        return out;
-    };
-    let dt = ((cur.stamp_ns - prev.stamp_ns) as f32 * 1e-9).max(1e-3);
-    let dyn_pts = |f: &crate::sogm::Frame2d| -> Vec<[f32; 3]> {
-        f.xy.iter()
-            .zip(&f.label)
-            .filter(|(_, l)| **l == DYNAMIC)
-            .map(|(p, _)| [p[0], p[1], 0.0])
-            .collect()
-    };
-    let (now, before) = (dyn_pts(cur), dyn_pts(prev));
-    for (p, v) in now.iter().zip(point_velocities(&now, &before, dt)) {
-        for (t, grid_t) in out.iter_mut().enumerate() {
-            let tt = (t + 1) as f32 * dt_step;
-            grid_frame.for_cells([p[0] + v[0] * tt, p[1] + v[1] * tt], |c| grid_t[c] += 1.0);
-        }
+    )
+}
+
+/// Points rasterised like the ground truth's dynamic channel: each counts in the cells of its
+/// membership disk, counts clipped at `dynamic_clip` and scaled to [0, 1].
+fn rasterise(points: &[[f32; 2]], grid: &GridFrame, sc: &SogmConfig) -> Vec<f32> {
+    let mut out = vec![0f32; grid.size() * grid.size()];
+    for p in points {
+        grid.for_cells(*p, |c| out[c] += 1.0);
     }
-    for grid_t in &mut out {
-        for v in grid_t.iter_mut() {
-            *v = v.clamp(0.0, sc.dynamic_clip) / sc.dynamic_clip;
-        }
+    for v in &mut out {
+        *v = v.clamp(0.0, sc.dynamic_clip) / sc.dynamic_clip;
     }
     out
+}
+
+/// Which cells of the sample's grid the sweep at t sees: a cell is occluded when, in its
+/// direction from the sensor, something in the band 0.2 to 2 m above the floor was hit more
+/// than one cell nearer (its azimuth and the two next to it, in 0.5 degree bins). The floor is
+/// read off the sweep as the tracker does.
+fn visibility(frame: &LabelledFrame, grid: &GridFrame) -> Vec<bool> {
+    const BINS: usize = 720;
+    let o = frame.pose.translation.vector;
+    let sensor = [o.x as f32, o.y as f32, o.z as f32];
+    let floor = sensor[2] + tracker::floor_below(&frame.pts, sensor).unwrap_or(-0.6);
+    let bin = |dx: f32, dy: f32| {
+        let a = dy.atan2(dx) + std::f32::consts::PI;
+        ((a / std::f32::consts::TAU * BINS as f32) as usize).min(BINS - 1)
+    };
+    let mut near = vec![f32::INFINITY; BINS];
+    for p in &frame.pts {
+        let h = p[2] - floor;
+        if !(0.2..=2.0).contains(&h) {
+            continue;
+        }
+        let (dx, dy) = (p[0] - sensor[0], p[1] - sensor[1]);
+        let r = (dx * dx + dy * dy).sqrt();
+        if r < 0.3 {
+            continue;
+        }
+        let b = bin(dx, dy);
+        near[b] = near[b].min(r);
+    }
+    let margin = grid.dl();
+    let g = grid.size();
+    (0..g * g)
+        .map(|c| {
+            let q = grid.centre(c / g, c % g);
+            let (dx, dy) = (q[0] - sensor[0], q[1] - sensor[1]);
+            let r = (dx * dx + dy * dy).sqrt();
+            let b = bin(dx, dy);
+            (0..3).any(|k| r <= near[(b + BINS - 1 + k) % BINS] + margin)
+        })
+        .collect()
 }
 
 /// A trained network loaded for inference (CPU device, no autodiff).
@@ -347,32 +575,37 @@ impl Predictor {
 #[derive(Default)]
 struct FrameScores {
     frames: usize,
-    counts: BTreeMap<String, Counts>,
+    counts: BTreeMap<String, Scored>,
     now_counts: BTreeMap<String, Counts>,
     confusion: [[u64; 4]; 4],
     any_3d: bool,
+    visible_cells: u64,
+    cells: u64,
 }
 
 impl FrameScores {
-    fn add(&mut self, name: &str, steps: usize, pred: &[Vec<f32>], gt: &[Vec<bool>]) {
+    fn add(&mut self, name: &str, pred: &[Vec<f32>], gt: &[Vec<bool>], visible: &[bool]) {
         self.counts
             .entry(name.into())
-            .or_insert_with(|| Counts::new(steps))
-            .add(pred, gt);
+            .or_insert_with(|| Scored::new(gt.len()))
+            .add(pred, gt, visible);
     }
 
     fn merge(&mut self, other: FrameScores) {
         self.frames += other.frames;
-        for (into, from) in [
-            (&mut self.counts, other.counts),
-            (&mut self.now_counts, other.now_counts),
-        ] {
-            for (name, c) in from {
-                match into.get_mut(&name) {
-                    Some(acc) => acc.merge(&c),
-                    None => {
-                        into.insert(name, c);
-                    }
+        for (name, c) in other.counts {
+            match self.counts.get_mut(&name) {
+                Some(acc) => acc.merge(&c),
+                None => {
+                    self.counts.insert(name, c);
+                }
+            }
+        }
+        for (name, c) in other.now_counts {
+            match self.now_counts.get_mut(&name) {
+                Some(acc) => acc.merge(&c),
+                None => {
+                    self.now_counts.insert(name, c);
                 }
             }
         }
@@ -382,29 +615,104 @@ impl FrameScores {
             }
         }
         self.any_3d |= other.any_3d;
+        self.visible_cells += other.visible_cells;
+        self.cells += other.cells;
     }
 }
 
-/// Scores one validation sample: the baselines (static, constant velocity `cv`, true future)
-/// and the networks given, `model` then `2d_only`.
+/// What the tracking baselines foresaw at one scored frame: online, and on the annotation's
+/// dynamic points.
+struct Tracked {
+    online: tracker::Foreseen,
+    annotated: tracker::Foreseen,
+}
+
+/// Runs both trackers over `frames` (and their 2D cache `frames_2d`, for the annotated
+/// reference) up to the last of `scored`, one sweep at a time, and keeps what they foresee at
+/// each scored frame: (online, annotated). Each prediction reads the sweeps up to its frame
+/// and nothing later (the e2e test cuts a session after a frame and compares).
+pub fn track_session(
+    frames: &[LabelledFrame],
+    frames_2d: &[sogm::Frame2d],
+    permanent: &[[f32; 3]],
+    scored: &[usize],
+    sc: &SogmConfig,
+    tc: &TrackerConfig,
+) -> BTreeMap<usize, (tracker::Foreseen, tracker::Foreseen)> {
+    use crate::annotate::labels::DYNAMIC;
+    let mut out = BTreeMap::new();
+    let Some(&last) = scored.iter().max() else {
+        return out;
+    };
+    let want: BTreeSet<usize> = scored.iter().copied().collect();
+    let mut det = tracker::Detector::new(tc, permanent, None);
+    let mut online = tracker::Tracker::new(tc, true);
+    let mut annotated = tracker::Tracker::new(tc, false);
+    let dt = (sc.horizon_s / sc.n_2d_layers.max(1) as f32) as f64;
+    for j in 0..=last.min(frames.len().min(frames_2d.len()).saturating_sub(1)) {
+        let f = &frames[j];
+        let t = f.stamp_ns as f64 * 1e-9;
+        let o = f.pose.translation.vector;
+        let cands = det.candidates(&f.pts, [o.x as f32, o.y as f32, o.z as f32]);
+        online.step(t, &tracker::clusters(&cands, tc));
+        let dynamic: Vec<[f32; 2]> = frames_2d[j]
+            .xy
+            .iter()
+            .zip(&frames_2d[j].label)
+            .filter(|(_, l)| **l == DYNAMIC)
+            .map(|(p, _)| *p)
+            .collect();
+        annotated.step(t, &tracker::clusters(&dynamic, tc));
+        if want.contains(&j) {
+            out.insert(
+                j,
+                (
+                    tracker::foresee(&online, sc.n_2d_layers, dt),
+                    tracker::foresee(&annotated, sc.n_2d_layers, dt),
+                ),
+            );
+        }
+    }
+    out
+}
+
+/// Scores one validation sample: the baselines (when `tracked` is given: online static and
+/// constant velocity, their annotated references, the true future) and the networks given,
+/// `model` then `2d_only`.
 fn score_frame(
     sample: &SogmSample,
-    cv: Vec<Vec<f32>>,
+    frame: &LabelledFrame,
+    tracked: Option<&Tracked>,
     nets: [&Option<Predictor>; 2],
-    steps: usize,
+    sc: &SogmConfig,
 ) -> FrameScores {
+    let steps = sc.n_2d_layers;
     let mut out = FrameScores {
         frames: 1,
         ..FrameScores::default()
     };
+    let grid = grid_of(sample, sc);
+    let visible = visibility(frame, &grid);
+    out.cells = visible.len() as u64;
+    out.visible_cells = visible.iter().filter(|v| **v).count() as u64;
     let (gt, now_map) = future_gt(sample);
-    out.add("static", steps, &vec![now_map.clone(); steps], &gt);
-    out.add("constant_velocity", steps, &cv, &gt);
-    let truth: Vec<Vec<f32>> = gt
-        .iter()
-        .map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect())
-        .collect();
-    out.add("true_future", steps, &truth, &gt);
+    if let Some(tr) = tracked {
+        out.add("static_annotated", &vec![now_map.clone(); steps], &gt, &visible);
+        for (name, f) in [
+            ("constant_velocity", &tr.online),
+            ("constant_velocity_annotated", &tr.annotated),
+        ] {
+            let pred: Vec<Vec<f32>> = f.future.iter().map(|p| rasterise(p, &grid, sc)).collect();
+            out.add(name, &pred, &gt, &visible);
+        }
+        let present = rasterise(&tr.online.present, &grid, sc);
+        out.add("static", &vec![present; steps], &gt, &visible);
+        let truth: Vec<Vec<f32>> = gt
+            .iter()
+            .map(|g| g.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect())
+            .collect();
+        out.add("true_future", &truth, &gt, &visible);
+    }
     let now_gt = [now_map.iter().map(|&v| v > 0.5).collect::<Vec<bool>>()];
     for (name, net) in ["model", "2d_only"].into_iter().zip(nets) {
         let Some(net) = net else { continue };
@@ -426,12 +734,13 @@ fn score_frame(
         let pred: Vec<Vec<f32>> = (1..=steps)
             .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
             .collect();
-        out.add(name, steps, &pred, &gt);
+        out.add(name, &pred, &gt, &visible);
     }
     out
 }
 
-/// Evaluates a checkpoint folder (`sogm train --out`) and the baselines on `sessions`.
+/// Evaluates a checkpoint folder (`sogm train --out`) and, with `opts.baselines`, the
+/// baselines on `sessions`.
 pub fn evaluate(
     wh: &Warehouse,
     slam: &crate::slam::SlamConfig,
@@ -439,34 +748,55 @@ pub fn evaluate(
     model_dir: Option<&std::path::Path>,
     baseline_2d: Option<&std::path::Path>,
     sessions: &[String],
+    opts: &EvalOptions,
 ) -> Result<SogmEval, super::EvalError> {
     let net = model_dir.map(|d| Predictor::load(d, sc)).transpose()?;
     // The paper's comparison with 2D video prediction: the same front-end on past grids.
     let net_2d = baseline_2d.map(|d| Predictor::load(d, sc)).transpose()?;
     let mut all = FrameScores::default();
-    let steps = sc.n_2d_layers;
     for s in sessions {
         let nothing = |e: sogm::SogmError| super::EvalError::Nothing(e.to_string());
-        // Every 10th valid frame is scored: read the points of only the frames they need.
+        // Every 10th valid frame is scored: read the points of only the frames they need (and,
+        // for the trackers, of every frame up to the last scored one).
         let skeleton = SampleSource::skeleton(wh, s, slam).map_err(nothing)?;
         let scored: Vec<usize> = skeleton.valid(sc).into_iter().step_by(10).collect();
         let mut keys: BTreeSet<usize> = scored.iter().copied().collect();
+        if opts.baselines {
+            keys.extend(0..=scored.last().copied().unwrap_or(0));
+        }
         keys.extend(sogm::calibration_keys(wh, &skeleton, sc));
         let src = skeleton.with_points(wh, slam, sc, &keys).map_err(nothing)?;
         let limits = sogm::neighbour_limits(wh, &src, sc).map_err(nothing)?;
+        let mut tracked: BTreeMap<usize, Tracked> = if opts.baselines {
+            let permanent = crate::annotate::permanent_map_before(wh, s)?;
+            track_session(
+                &src.frames,
+                &src.frames_2d,
+                &permanent,
+                &scored,
+                sc,
+                &opts.tracker,
+            )
+                .into_iter()
+                .map(|(k, (online, annotated))| (k, Tracked { online, annotated }))
+                .collect()
+        } else {
+            BTreeMap::new()
+        };
         // One frame per thread: burn's CPU back-end runs this network's narrow tensors on one
         // thread per operation, so frames side by side are what keeps every core busy. Each
         // frame is scored on its own and the scores are added in frame order, so the result
         // does not depend on scheduling. (A few frames at a time: each frame's counts are
-        // most of a megabyte.)
+        // a few hundred kilobytes.)
         for chunk in scored.chunks(8) {
-            let per_frame: Vec<FrameScores> = chunk
+            let jobs: Vec<(usize, Option<Tracked>)> =
+                chunk.iter().map(|&k| (k, tracked.remove(&k))).collect();
+            let per_frame: Vec<FrameScores> = jobs
                 .par_iter()
                 .with_max_len(1)
-                .map(|&k| {
-                    let sample = src.sample(k, sc, 0, &limits, false);
-                    let cv = constant_velocity(&src, k, &sample, sc);
-                    score_frame(&sample, cv, [&net, &net_2d], steps)
+                .map(|(k, tr)| {
+                    let sample = src.sample(*k, sc, 0, &limits, false);
+                    score_frame(&sample, &src.frames[*k], tr.as_ref(), [&net, &net_2d], sc)
                 })
                 .collect();
             for f in per_frame {
@@ -480,6 +810,8 @@ pub fn evaluate(
         now_counts,
         confusion,
         any_3d,
+        visible_cells,
+        cells,
     } = all;
     if frames == 0 {
         return Err(super::EvalError::Nothing(
@@ -514,11 +846,16 @@ pub fn evaluate(
         iou_3d,
         sessions: sessions.to_vec(),
         frames,
+        descriptions: counts
+            .keys()
+            .map(|k| (k.clone(), describe(k).to_string()))
+            .collect(),
         predictors: counts.iter().map(|(k, c)| (k.clone(), score(c))).collect(),
         ap_now: now_counts
             .iter()
             .map(|(k, c)| (k.clone(), c.ap()[0] * 100.0))
             .collect(),
+        visible_share: visible_cells as f64 / cells.max(1) as f64,
     })
 }
 
@@ -563,7 +900,7 @@ mod tests {
         );
         assert!(none.ap().iter().all(|a| a.is_nan()));
         assert!((none.mse() - 0.04 / 4.0).abs() < 1e-9);
-        let sc = score(&none);
+        let sc = score(&whole(&none));
         assert!(sc.ap_tot.is_nan());
         // Every pixel positive: any prediction above 0.01 is a true positive, so AP = 1 as soon
         // as all predictions pass the loosest threshold, and stays below 1 otherwise.
@@ -583,7 +920,43 @@ mod tests {
             &[vec![0.9, 0.1], vec![0.5, 0.5]],
             &[vec![true, false], vec![false, false]],
         );
-        let sc = score(&mixed);
+        let sc = score(&whole(&mixed));
         assert!((sc.ap_tot - 100.0).abs() < 1e-9, "{}", sc.ap_tot);
+    }
+
+    /// Counts of every pixel as visible.
+    fn whole(c: &Counts) -> Scored {
+        Scored {
+            all: c.clone(),
+            visible: c.clone(),
+            occluded: Counts::new(c.steps),
+        }
+    }
+
+    #[test]
+    fn soft_iou_calibration_and_masks() {
+        let gt = vec![vec![true, true, false, false]];
+        let mut c = Counts::new(1);
+        c.add(&[vec![1.0, 0.5, 0.5, 0.0]], &gt);
+        // Σ p t = 1.5, Σ p = 2, Σ t = 2: 1.5 / 2.5.
+        assert!((c.soft_iou()[0] - 0.6).abs() < 1e-12);
+        // Bins: p = 1.0 (bin 9, hit), 0.5 twice (bin 5: one hit of two), 0.0 (bin 0, miss):
+        // |1 - 1| 1/4 + |0.5 - 0.5| 2/4 + |0 - 0| 1/4 = 0.
+        assert!(c.ece().abs() < 1e-12);
+        let mut over = Counts::new(1);
+        over.add(&[vec![0.95, 0.95, 0.95, 0.95]], &gt);
+        // One bin, mean 0.95 against a frequency of 0.5.
+        assert!((over.ece() - 0.45).abs() < 1e-6, "{}", over.ece());
+        assert!((over.mse() - (0.0025 * 2.0 + 0.9025 * 2.0) / 4.0).abs() < 1e-6);
+        // Only the kept pixels count: the two positives alone, both found.
+        let mut kept = Counts::new(1);
+        kept.add_where(&[vec![0.9, 0.8, 0.99, 0.99]], &gt, Some(&[true, true, false, false]));
+        assert!((kept.ap()[0] - 1.0).abs() < 1e-12);
+        let mut every = Counts::new(1);
+        every.add(&[vec![0.9, 0.8, 0.99, 0.99]], &gt);
+        assert!(every.ap()[0] < 0.6);
+        let r = kept.reliability();
+        assert_eq!(r.len(), 10);
+        assert_eq!(r[8][2] + r[9][2], 2.0);
     }
 }

@@ -75,6 +75,9 @@ pub struct Pipeline {
     pub sogm: crate::sogm::SogmConfig,
     #[serde(default)]
     pub train: crate::train::TrainConfig,
+    /// The online tracking baseline of `sogm eval sogm` and `sogm navigate`.
+    #[serde(default)]
+    pub tracker: crate::eval::tracker::TrackerConfig,
     #[serde(default)]
     pub risk: crate::risk::RiskConfig,
     #[serde(default)]
@@ -322,6 +325,7 @@ impl Default for Pipeline {
             annotate: Default::default(),
             sogm: Default::default(),
             train: Default::default(),
+            tracker: Default::default(),
             risk: Default::default(),
             navigate: Default::default(),
             ablation: vec![],

@@ -11,12 +11,17 @@
 //! The static part of every map is the same for every predictor (the current sweep's walls and
 //! furniture, from the simulator's point classes), so the planners differ only in how they
 //! foresee people:
-//! - `static`: people stay where the sweep saw them (the t = 0 map repeated);
-//! - `constant_velocity`: the sweep's person points move with the velocity from the previous
-//!   sweep (as the evaluation baseline, `eval::sogm`);
+//! - `static`: the people the online tracker (`eval::tracker`, as in the evaluation) finds in
+//!   the sweeps so far stay where the sweep saw them;
+//! - `constant_velocity`: the same tracker's people move with their filtered velocities;
 //! - `sogm`: a trained network on the last three sweeps;
-//! - `oracle`: the people's true future (a copy of the crowd run ahead with the robot held in
-//!   place), the upper bound.
+//! - references that read what a robot does not have: `static_truth` and
+//!   `constant_velocity_truth` take the person points from the simulator's point classes (the
+//!   tracker then only follows them), and `oracle` the people's true future (a copy of the
+//!   crowd run ahead with the robot held in place), the upper bound.
+//!
+//! The tracker's permanent map is the world's structure and fixed furniture: what the map of
+//! earlier sessions in this building holds; the furniture drawn for the episode is not in it.
 
 use super::planner::{Base, Planner, PlannerConfig};
 use super::{RiskBuilder, RiskConfig, RiskMap, Sogm};
@@ -76,8 +81,12 @@ pub enum NavigateError {
 
 /// How a planner foresees people.
 pub enum Predictor<'a> {
+    /// The online tracker's people, kept in place or moved.
     Static,
     ConstantVelocity,
+    /// The same from the simulator's person points (references).
+    StaticTruth,
+    ConstantVelocityTruth,
     /// A trained network, with the KPConv neighbour limits of its warehouse.
     Sogm(
         &'a crate::eval::sogm::Predictor,
@@ -91,6 +100,8 @@ impl Predictor<'_> {
         match self {
             Predictor::Static => "static",
             Predictor::ConstantVelocity => "constant_velocity",
+            Predictor::StaticTruth => "static_truth",
+            Predictor::ConstantVelocityTruth => "constant_velocity_truth",
             Predictor::Sogm(..) => "sogm",
             Predictor::Oracle => "oracle",
         }
@@ -222,6 +233,77 @@ impl Sogm {
     }
 }
 
+/// Points on the world's structure and fixed furniture every 5 cm, 1 m up: the permanent map
+/// of earlier sessions in this building, for the tracker's map differencing.
+fn prior_map(world: &World, layout: &crate::sim::world::Layout) -> Vec<[f32; 3]> {
+    let fixed = world.fixed_furniture_ids();
+    let step = 0.05;
+    let mut out = Vec::new();
+    for s in layout
+        .solids
+        .iter()
+        .filter(|s| world.structure.iter().any(|w| w.id == s.id) || fixed.contains(&s.id))
+    {
+        let (c, r) = s.foot.bound();
+        let n = (r / step).ceil() as i64;
+        for i in -n..=n {
+            for j in -n..=n {
+                let p = [c[0] + i as f64 * step, c[1] + j as f64 * step];
+                if s.foot.distance(p).0 <= step {
+                    out.push([p[0] as f32, p[1] as f32, 1.0]);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A planner's tracker and its input: the online one finds people in the sweep, the truth one
+/// reads the simulator's person points.
+struct Tracking {
+    detector: Option<crate::eval::tracker::Detector>,
+    tracker: crate::eval::tracker::Tracker,
+    cfg: crate::eval::tracker::TrackerConfig,
+}
+
+impl Tracking {
+    fn new(
+        predictor: &Predictor,
+        world: &World,
+        layout: &crate::sim::world::Layout,
+        cfg: &crate::eval::tracker::TrackerConfig,
+    ) -> Option<Tracking> {
+        let online = match predictor {
+            Predictor::Static | Predictor::ConstantVelocity => true,
+            Predictor::StaticTruth | Predictor::ConstantVelocityTruth => false,
+            _ => return None,
+        };
+        Some(Tracking {
+            detector: online.then(|| {
+                crate::eval::tracker::Detector::new(cfg, &prior_map(world, layout), Some(0.0))
+            }),
+            tracker: crate::eval::tracker::Tracker::new(cfg, online),
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// One sweep in; the people foreseen at every layer (layer 0: the present).
+    fn step(&mut self, sw: &Sweep, now: f64, layers: usize, dt: f64) -> Vec<Vec<[f32; 2]>> {
+        use crate::eval::tracker::clusters;
+        let points = match &mut self.detector {
+            Some(d) => {
+                let o = sw.frame.pose.translation.vector;
+                d.candidates(&sw.frame.pts, [o.x as f32, o.y as f32, o.z as f32])
+            }
+            None => sw.people.clone(),
+        };
+        self.tracker.step(now, &clusters(&points, &self.cfg));
+        (0..layers)
+            .map(|l| self.tracker.points_at(l as f64 * dt, l == 0))
+            .collect()
+    }
+}
+
 /// Runs one episode with one predictor.
 #[allow(clippy::too_many_arguments)]
 pub fn episode(
@@ -232,6 +314,7 @@ pub fn episode(
     cfg: &NavigateConfig,
     sc: &SogmConfig,
     risk_cfg: &RiskConfig,
+    tracker_cfg: &crate::eval::tracker::TrackerConfig,
 ) -> Result<Episode, NavigateError> {
     let ep_err = |msg: String| NavigateError::Episode { seed, msg };
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -285,7 +368,7 @@ pub fn episode(
     let replan_every = 5;
     let (mut history, mut flats): (Vec<crate::sogm::LabelledFrame>, Vec<crate::sogm::Frame2d>) =
         (Vec::new(), Vec::new());
-    let mut prev_people: Option<(Vec<[f32; 2]>, f64)> = None;
+    let mut tracking = Tracking::new(predictor, world, &layout, tracker_cfg);
     let mut maps: Vec<(f64, RiskMap)> = Vec::new();
     let mut current: Option<RiskMap> = None;
     let mut plan = planner.plan(&base, 0.0, None);
@@ -314,7 +397,7 @@ pub fn episode(
                 sw.frame.pose.translation.vector[0],
                 sw.frame.pose.translation.vector[1],
             ];
-            let (people, statics) = (sw.people.clone(), std::mem::take(&mut sw.statics));
+            let statics = std::mem::take(&mut sw.statics);
             let mut sogm = Sogm::around(
                 centre,
                 now,
@@ -328,38 +411,22 @@ pub fn episode(
             }
             let layers = sogm.layers;
             match predictor {
-                Predictor::Static => {
-                    for p in &people {
+                Predictor::Static
+                | Predictor::StaticTruth
+                | Predictor::ConstantVelocity
+                | Predictor::ConstantVelocityTruth => {
+                    let moving = matches!(
+                        predictor,
+                        Predictor::ConstantVelocity | Predictor::ConstantVelocityTruth
+                    );
+                    let dt = sogm.dt_s as f64;
+                    if let Some(tr) = tracking.as_mut() {
+                        let foreseen = tr.step(&sw, now, layers, dt);
                         for l in 0..layers {
-                            sogm.splat(l, 2, [p[0] as f64, p[1] as f64], member, 1.0);
-                        }
-                    }
-                }
-                Predictor::ConstantVelocity => {
-                    // The evaluation baseline's velocities (eval::sogm), on the last two sweeps.
-                    let lift = |v: &[[f32; 2]]| {
-                        v.iter()
-                            .map(|p| [p[0], p[1], 0.0])
-                            .collect::<Vec<[f32; 3]>>()
-                    };
-                    let vels = match &prev_people {
-                        Some((pp, t_prev)) => crate::eval::sogm::point_velocities(
-                            &lift(&people),
-                            &lift(pp),
-                            (now - t_prev).max(1e-3) as f32,
-                        ),
-                        None => vec![[0.0, 0.0]; people.len()],
-                    };
-                    for (p, vel) in people.iter().zip(vels) {
-                        for l in 0..layers {
-                            let tt = l as f32 * sogm.dt_s;
-                            sogm.splat(
-                                l,
-                                2,
-                                [(p[0] + vel[0] * tt) as f64, (p[1] + vel[1] * tt) as f64],
-                                member,
-                                1.0,
-                            );
+                            let at = if moving { &foreseen[l] } else { &foreseen[0] };
+                            for p in at {
+                                sogm.splat(l, 2, [p[0] as f64, p[1] as f64], member, 1.0);
+                            }
                         }
                     }
                 }
@@ -415,7 +482,6 @@ pub fn episode(
             pred_ms += elapsed * 1e3;
             let delay = cfg.prediction_delay_s.unwrap_or(elapsed);
             maps.push((now + delay, map));
-            prev_people = Some((people, now));
             // The newest map whose prediction is ready.
             while maps.first().is_some_and(|(ready, _)| *ready <= now + 1e-9) {
                 current = Some(maps.remove(0).1);
@@ -532,6 +598,8 @@ fn colour(planner: &str) -> [u8; 3] {
     match planner {
         "static" => [70, 110, 200],
         "constant_velocity" => [240, 140, 20],
+        "static_truth" => [150, 180, 230],
+        "constant_velocity_truth" => [250, 200, 120],
         "sogm" => [20, 170, 60],
         _ => [150, 60, 200],
     }

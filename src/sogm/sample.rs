@@ -111,6 +111,21 @@ impl GridFrame {
         self.ticks.len()
     }
 
+    /// Cell side in the map (m).
+    pub fn dl(&self) -> f32 {
+        self.dl / self.scale
+    }
+
+    /// The map-frame centre of cell (i, j): `for_cells` undone.
+    pub fn centre(&self, i: usize, j: usize) -> [f32; 2] {
+        let (x, y) = (self.ticks[i], self.ticks[j]);
+        let (dx, dy) = (self.cos * x + self.sin * y, -self.sin * x + self.cos * y);
+        [
+            self.origin[0] + dx / self.scale,
+            self.origin[1] + dy / self.scale,
+        ]
+    }
+
     /// Calls `f` with the index (i * size + j) of every cell `p` (map frame) counts in.
     #[inline]
     pub fn for_cells(&self, p: [f32; 2], mut f: impl FnMut(usize)) {

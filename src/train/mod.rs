@@ -787,8 +787,17 @@ pub fn train(
         let mut r = r;
         let last = epoch + 1 == cfg.epochs;
         if !val.is_empty() && ((epoch + 1) % cfg.val_every.max(1) == 0 || last) {
-            let ev = crate::eval::sogm::evaluate(wh, slam_cfg, sc, Some(dir), None, &val)
-                .map_err(|e| TrainError::Validation(e.to_string()))?;
+            // The network alone: the eval stage adds the baselines it needs.
+            let ev = crate::eval::sogm::evaluate(
+                wh,
+                slam_cfg,
+                sc,
+                Some(dir),
+                None,
+                &val,
+                &crate::eval::sogm::EvalOptions::default(),
+            )
+            .map_err(|e| TrainError::Validation(e.to_string()))?;
             r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
             r.val_ap_now = ev.ap_now.get("model").copied();
             if last {

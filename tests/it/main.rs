@@ -1,6 +1,7 @@
 //! End-to-end tests: one binary, one module per stage.
 
 mod annotate;
+mod eval;
 mod ingest;
 mod pipeline;
 mod risk;

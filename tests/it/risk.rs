@@ -15,7 +15,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
         "--behaviours",
         "bouncer,flow",
         "--planners",
-        "static,constant_velocity,oracle",
+        "static,constant_velocity,constant_velocity_truth,oracle",
         "--actors",
         "12",
         "--max-time",
@@ -26,7 +26,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
     let (code, first, err) = sogm_status(&wh, &args);
     assert_eq!(code, 0, "{err}");
     let rows = first["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 6, "3 planners x 2 behaviours: {rows:?}");
+    assert_eq!(rows.len(), 8, "4 planners x 2 behaviours: {rows:?}");
     for r in rows {
         assert_eq!(r["episodes"], 1);
         let path = r["mean_path_length_m"].as_f64().expect("path");
@@ -61,7 +61,7 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
     let (code, _, err) = sogm_status(&wh, &["navigate", "--planners", "teb"]);
     assert_eq!(code, 1);
     assert!(
-        err.contains("static, constant_velocity, sogm and oracle"),
+        err.contains("static, constant_velocity, sogm, static_truth, constant_velocity_truth, oracle"),
         "{err}"
     );
 }
@@ -163,7 +163,14 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
     let (code, ev, err) = sogm_status(&root, &["eval", "sogm", "--model", m, "--baseline-2d", m]);
     assert_eq!(code, 0, "{err}");
     assert!(ev["ap_tot"].is_number() || ev["ap_tot"].is_null());
-    for b in ["static", "constant_velocity", "2d_only", "true_future"] {
+    for b in [
+        "static",
+        "constant_velocity",
+        "static_annotated",
+        "constant_velocity_annotated",
+        "2d_only",
+        "true_future",
+    ] {
         assert!(
             ev["baselines"][b]["ap_per_step"]
                 .as_array()
@@ -216,9 +223,21 @@ fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
         "{md}"
     );
     assert!(
-        md.contains("| true_future | 100.0 | 100.0 | 100.0 | 0.0 |"),
+        md.contains(
+            "| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) | soft IoU | AP_tot visible | AP_tot occluded | ECE |"
+        ),
         "{md}"
     );
+    // The truth is perfect by every measure: AP and soft IoU 100, no error, calibrated.
+    assert!(
+        md.contains("| true_future | 100.0 | 100.0 | 100.0 | 0.0 | 100.0 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("- `constant_velocity_annotated`: reference that sees the future"),
+        "{md}"
+    );
+    assert!(md_has_picture(&out, "calibration.png") && md_has_picture(&out, "soft_iou_vs_time.png"));
     assert!(md.contains("| sogm | wanderer | 1 |"), "{md}");
     for png in rep["pngs"]
         .as_array()

@@ -44,8 +44,9 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     assert_eq!(r2.epochs.len(), 1);
     // Evaluation reads the checkpoint: the true future scores 100, every score is finite.
     let sessions = annotate::annotated_sessions(&wh).expect("sessions");
-    let ev =
-        sogm::eval::sogm::evaluate(&wh, &slam, &sc, Some(&out), None, &sessions).expect("eval");
+    let opts = sogm::eval::sogm::EvalOptions::full(&Default::default());
+    let ev = sogm::eval::sogm::evaluate(&wh, &slam, &sc, Some(&out), None, &sessions, &opts)
+        .expect("eval");
     assert!(ev.frames > 0);
     assert!((ev.predictors["true_future"].ap_tot - 100.0).abs() < 1e-9);
     assert!(

@@ -1,0 +1,69 @@
+//! The online baselines of `sogm eval sogm`: what they foresee at a frame depends on the sweeps
+//! up to that frame only.
+
+use crate::util::{annotated_warehouse, short_config};
+use sogm::annotate;
+use sogm::eval::sogm::track_session;
+use sogm::eval::tracker::TrackerConfig;
+use sogm::slam::SlamConfig;
+use sogm::sogm::sample::SampleSource;
+use sogm::sogm::{self as cache, SogmConfig};
+
+#[test]
+fn online_baselines_read_nothing_after_their_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cfg = sogm::sim::SimConfig {
+        actors: 25,
+        ..short_config(21, 10.0)
+    };
+    let (_, wh) = annotated_warehouse(&cfg, dir.path());
+    let (slam, sc, tc) = (
+        SlamConfig::default(),
+        SogmConfig::default(),
+        TrackerConfig::default(),
+    );
+    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    // The only session maps the world: no earlier session left it a permanent map.
+    let permanent = annotate::permanent_map_before(&wh, &session).expect("permanent map");
+    assert!(permanent.is_empty());
+    let mut src = SampleSource::load(&wh, &session, &slam).expect("source");
+    let n = src.frames.len();
+    let scored: Vec<usize> = (20..n).step_by(20).collect();
+    let full = track_session(&src.frames, &src.frames_2d, &permanent, &scored, &sc, &tc);
+    assert_eq!(full.len(), scored.len());
+    let mut people = 0;
+    for &k in &scored {
+        // The session cut after frame k: the same prediction at k.
+        let cut = track_session(
+            &src.frames[..=k],
+            &src.frames_2d[..=k],
+            &permanent,
+            &[k],
+            &sc,
+            &tc,
+        );
+        assert_eq!(cut[&k].0, full[&k].0, "online prediction at frame {k}");
+        assert_eq!(cut[&k].1, full[&k].1, "annotated reference at frame {k}");
+        people += full[&k].0.future[9].len().min(1);
+    }
+    assert!(
+        people * 2 >= scored.len(),
+        "the online tracker foresees someone at 1 s in most scored frames ({people} of {})",
+        scored.len()
+    );
+    // The frames after the first scored one moved 3 m away: the first prediction stays, a
+    // later one changes.
+    let k = scored[0];
+    for f in &mut src.frames[k + 1..] {
+        for p in &mut f.pts {
+            p[0] += 3.0;
+        }
+    }
+    let moved = track_session(&src.frames, &src.frames_2d, &permanent, &scored, &sc, &tc);
+    assert_eq!(moved[&k].0, full[&k].0);
+    assert!(
+        scored[1..].iter().any(|j| moved[j].0 != full[j].0),
+        "later frames do matter to later predictions"
+    );
+}
