@@ -9,7 +9,8 @@
 //!                                             ├─slam+annotate──▶ poses, map_points,
 //!                                             │                  permanent_map, labels
 //!                                             ├─sogm (cache)──▶ frames_2d; samples in memory
-//!                                             └─train/eval/risk            (planned)
+//!                                             └─train/eval/risk (track: the online
+//!                                               people tracker of the baselines)
 //! ```
 //!
 //! Stages talk through warehouse tables only (`warehouse`), each a Delta Lake table of Parquet
@@ -26,5 +27,6 @@ pub mod ros;
 pub mod sim;
 pub mod slam;
 pub mod sogm;
+pub mod track;
 pub mod train;
 pub mod warehouse;

@@ -250,6 +250,23 @@ enum PlotWhat {
     },
     /// PNG of one training sample's SOGM: static channels grey, dynamic steps cyan to green.
     Sample(super::cache::PlotSampleArgs),
+    /// Learning curves of model folders (their `epochs.jsonl`) in one PNG: validation AP_tot
+    /// against samples seen or training seconds, with horizontal reference lines.
+    Curves {
+        /// A run: `NAME=MODEL_DIR` (repeat to compare).
+        #[arg(long = "run", required = true)]
+        runs: Vec<String>,
+        /// A reference level: `NAME=AP_TOT` (e.g. constant_velocity=22.3).
+        #[arg(long = "line")]
+        lines: Vec<String>,
+        /// The x axis: samples or seconds.
+        #[arg(long, default_value = "samples", value_parser = ["samples", "seconds"])]
+        x: String,
+        #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
+        #[arg(long, default_value = "Validation AP_tot")]
+        title: String,
+    },
 }
 
 pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
@@ -267,6 +284,63 @@ pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
             Ok(Outcome::Ok)
         }
         PlotWhat::Sample(a) => super::cache::plot_sample(ctx, a),
+        PlotWhat::Curves {
+            runs,
+            lines,
+            x,
+            out,
+            title,
+        } => {
+            let split = |s: &str, what: &str| {
+                s.split_once('=')
+                    .map(|(a, b)| (a.to_string(), b.to_string()))
+                    .ok_or_else(|| anyhow::anyhow!("{what} {s:?}: expected NAME=VALUE"))
+            };
+            let mut series = Vec::new();
+            let mut rows = Vec::new();
+            for r in &runs {
+                let (name, dir) = split(r, "--run")?;
+                let curve = crate::train::learning_curve(std::path::Path::new(&dir));
+                anyhow::ensure!(
+                    !curve.is_empty(),
+                    "--run {r}: no epochs.jsonl in {dir} (a model folder of `sogm train --out`)"
+                );
+                let pts: Vec<(f64, f64)> = curve
+                    .iter()
+                    .filter_map(|e| {
+                        let at = if x == "seconds" {
+                            e.train_seconds
+                        } else {
+                            e.samples_seen as f64
+                        };
+                        e.val_ap_tot.map(|v| (at, v))
+                    })
+                    .collect();
+                rows.push(serde_json::json!({ "name": name, "points": pts }));
+                series.push((name, pts));
+            }
+            let right = series
+                .iter()
+                .flat_map(|s| s.1.iter().map(|p| p.0))
+                .fold(1.0f64, f64::max);
+            for l in &lines {
+                let (name, v) = split(l, "--line")?;
+                let v: f64 = v
+                    .parse()
+                    .map_err(|_| anyhow::anyhow!("--line {l}: {v:?} is not a number"))?;
+                series.push((name, vec![(0.0, v), (right, v)]));
+            }
+            let x_desc = if x == "seconds" {
+                "training seconds (2 cores)"
+            } else {
+                "samples seen"
+            };
+            crate::eval::report::curve_png(&out, &title, x_desc, &series)?;
+            emit(ctx, &serde_json::json!({ "png": out, "runs": rows }), || {
+                format!("wrote {}", out.display())
+            });
+            Ok(Outcome::Ok)
+        }
     }
 }
 

@@ -287,7 +287,7 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
                 .ok_or_else(|| anyhow::anyhow!("run {} names no model", rec.run_id))?;
             let dir = wh.root().join("models").join(model);
             // Runs recorded before the tracker had settings used its defaults.
-            let tracker: crate::eval::tracker::TrackerConfig =
+            let tracker: crate::track::TrackerConfig =
                 serde_json::from_value(p["tracker"].clone()).unwrap_or_default();
             let ev = crate::eval::sogm::evaluate(
                 &pinned,

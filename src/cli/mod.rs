@@ -8,6 +8,7 @@ mod cache;
 mod ingest;
 mod lineage;
 mod nightly;
+mod pretrain;
 mod query;
 mod replay;
 mod risk;

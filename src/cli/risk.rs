@@ -33,27 +33,35 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = Pipeline::load_or_default(a.pipeline.as_deref())?;
     let (slam, sc) = (p.slam, p.sogm);
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let session = super::cache::session_id(&wh, a.session.as_deref(), true)?;
-    let src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
-    let k = super::cache::frame_index(&src, &sc, a.frame)?;
-    let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
-    let sample = src.sample(k, &sc, 0, &limits, false);
-    let stamp = src.frames[k].stamp_ns;
     let model = a
         .model
         .as_deref()
         .map(|m| super::annotate::resolve_model(&ctx.warehouse, m))
         .transpose()?;
-    let (sogm, source) = match &model {
-        Some(dir) => {
-            let net = crate::eval::sogm::Predictor::load(dir, &sc)?;
+    let net = model
+        .as_deref()
+        .map(|dir| crate::eval::sogm::Predictor::load(dir, &sc))
+        .transpose()?;
+    // Samples with the history grids the network reads.
+    let sc = net.as_ref().map_or(sc.clone(), |n| n.samples(&sc));
+    let session = super::cache::session_id(&wh, a.session.as_deref(), true)?;
+    let mut src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
+    if sc.tracker_frames > 0 {
+        src.set_permanent(sogm::tracker_mask(&wh, &session)?);
+    }
+    let k = super::cache::frame_index(&src, &sc, a.frame)?;
+    let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
+    let sample = src.sample(k, &sc, 0, &limits, false);
+    let stamp = src.frames[k].stamp_ns;
+    let (sogm, source) = match (&model, &net) {
+        (Some(dir), Some(net)) => {
             let id = crate::pipeline::registry::weights_id(dir)?;
             (
                 Sogm::predicted(&sample, &sc, stamp, net.predict(&sample, sc.n_2d_layers)),
                 id,
             )
         }
-        None => (Sogm::truth(&sample, &sc, stamp), "true_future".to_string()),
+        _ => (Sogm::truth(&sample, &sc, stamp), "true_future".to_string()),
     };
     let builder = RiskBuilder::new(&p.risk, sc.dl_2d_m)?;
     let t = std::time::Instant::now();

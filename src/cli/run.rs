@@ -202,6 +202,15 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             ctx.warehouse.display()
         );
     }
+    // A pretraining run keeps its own sessions and models apart from the main job's.
+    let root = match &p.pretrain {
+        Some(pre) => ctx.warehouse.join("pretrain").join(&pre.name),
+        None => ctx.warehouse.clone(),
+    };
+    let ctx = &Ctx {
+        json: ctx.json,
+        warehouse: root,
+    };
     let mut done = execute(&p, &a, &ctx.warehouse)?;
     // The behaviour comparison: one sub-pipeline per crowd behaviour, each in its own
     // warehouse under <warehouse>/behaviours/<behaviour>/ (its own sessions, map and model).
@@ -232,11 +241,25 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         eprintln!("behaviour report: {}", w.display());
         done.report.push(json!({ "stage": "behaviour_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "behaviour": n, "model": e["predictors"]["model"]["ap_tot"], "constant_velocity": e["predictors"]["constant_velocity"]["ap_tot"], "static": e["predictors"]["static"]["ap_tot"] })).collect::<Vec<_>>() }));
     }
+    let mut heldout_rows = Vec::new();
     if let (Some(h), None) = (&p.heldout, a.shard) {
         let (d, table) = heldout(h, &p, &a, &ctx.warehouse, &done.models)?;
         done.lossy |= d.lossy;
         done.report.push(json!({ "stage": "heldout", "status": "written", "world": h.name(), "warehouse": ctx.warehouse.join("heldout").join(h.name()), "stages": d.report }));
+        heldout_rows = d.rows;
         done.report.push(table);
+    }
+    if let (Some(pre), None, Some((model, ev))) = (&p.pretrain, a.shard, &done.main) {
+        let shipped = super::pretrain::ship(
+            &a.pipeline,
+            &p,
+            pre,
+            &ctx.warehouse.join("models").join(model),
+            ev,
+            &heldout_rows,
+        )?;
+        eprintln!("pretrain: shipped {}", shipped.display());
+        done.report.push(json!({ "stage": "ship", "status": "written", "folder": shipped }));
     }
     finish(ctx, &p, &done.report, done.lossy)
 }
@@ -249,6 +272,8 @@ struct Executed {
     main: Option<(String, serde_json::Value)>,
     /// Every model trained: (row name, model folder under `models/`).
     models: Vec<(String, String)>,
+    /// The held-out world's evaluations: (row name, eval result).
+    rows: Vec<(String, serde_json::Value)>,
 }
 
 /// What the data stages leave for the model stages: what arrived, the table versions a sample
@@ -436,6 +461,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
             lossy,
             main: None,
             models: vec![],
+            rows: vec![],
         });
     };
     if let Some(n) = &p.nightly {
@@ -446,6 +472,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
             lossy,
             main: None,
             models: vec![],
+            rows: vec![],
         });
     }
     // Split as `train::train` does; with no session held out, the last (at least one) training
@@ -498,6 +525,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
         lossy,
         main,
         models,
+        rows: vec![],
     })
 }
 
@@ -583,6 +611,7 @@ fn heldout(
             lossy,
             main: None,
             models: vec![],
+            rows,
         },
         entry,
     ))
@@ -687,9 +716,16 @@ pub(super) fn train_model(
 ) -> anyhow::Result<Option<String>> {
     let wh = st.wh;
     let (data, train_s, val_s) = (ds.versions, ds.train, ds.val);
+    let (train, pretrained) = super::pretrain::resolve(train)?;
+    let train = &train;
     let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
     let mut validated = None;
-    let done = st.stage("train", params, data.clone(), |rec| {
+    let mut inputs = data.clone();
+    // A new shipped model is a new starting point: it is an input of the stage.
+    if let Some(id) = pretrained {
+        inputs.insert("pretrained".into(), id);
+    }
+    let done = st.stage("train", params, inputs, |rec| {
         let name = rec.key[..16].to_string();
         let dir = wh.root().join("models").join(&name);
         match crate::train::train(wh, &p.slam, &p.sogm, train, &dir, &super::annotate::progress()) {

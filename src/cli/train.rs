@@ -18,17 +18,50 @@ pub struct NetArgs {
     /// Width preset: paper (100 channels) or cpu (16).
     #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
     width: String,
+    /// First-level channels, replacing the width preset's.
+    #[arg(long)]
+    channels: Option<usize>,
+    /// How the future is produced: blocks (the paper's propagation blocks) or flow (the present
+    /// carried by a predicted velocity).
+    #[arg(long, default_value = "blocks", value_parser = ["blocks", "flow"])]
+    propagation: String,
+    /// Unlabelled history grids of past sweeps for the 2D front-end (0: the paper's input).
+    #[arg(long, default_value_t = 0)]
+    history: usize,
+    /// Give the flow head the cost volume of the history grids (needs --history 3 or more).
+    #[arg(long)]
+    cost_volume: bool,
+    /// Read the online tracker's velocities (see `[train.model] tracker_input`).
+    #[arg(long)]
+    tracker_input: bool,
 }
 
 impl NetArgs {
     fn model(&self) -> anyhow::Result<ModelConfig> {
-        ModelConfig::preset(&self.arch, &self.width).ok_or_else(|| {
+        let mut m = ModelConfig::preset(&self.arch, &self.width).ok_or_else(|| {
             anyhow::anyhow!(
                 "--arch must be 4-4-3, 3-2-2 or 2-2-1 and --width paper or cpu (got {} and {})",
                 self.arch,
                 self.width
             )
-        })
+        })?;
+        if let Some(c) = self.channels {
+            anyhow::ensure!(c >= 4, "--channels must be at least 4 (got {c})");
+            m.width = c;
+        }
+        m.propagation = if self.propagation == "flow" {
+            crate::model::Propagation::Flow
+        } else {
+            crate::model::Propagation::Blocks
+        };
+        m.history_frames = self.history;
+        anyhow::ensure!(
+            !self.cost_volume || (self.history >= 3 && self.propagation == "flow"),
+            "--cost-volume needs --propagation flow and --history 3 or more"
+        );
+        m.cost_volume = self.cost_volume;
+        m.tracker_input = self.tracker_input;
+        Ok(m)
     }
 }
 
@@ -73,6 +106,9 @@ pub struct Args {
     /// Weight of the BCE at occupied dynamic cells (the reference: 1).
     #[arg(long, default_value_t = 20.0)]
     dynamic_weight: f32,
+    /// Weight of the flow head's velocity loss (see `[train] velocity_weight`).
+    #[arg(long, default_value_t = 1.0)]
+    velocity_weight: f64,
     /// Validate every this many epochs (and after the last).
     #[arg(long, default_value_t = 1)]
     val_every: usize,
@@ -117,6 +153,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         loss_3d: !a.no_3d_loss,
         prop_weight: a.prop_weight,
         dynamic_weight: a.dynamic_weight,
+        velocity_weight: a.velocity_weight,
         val_every: a.val_every,
         optimizer,
         lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
@@ -190,7 +227,8 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     use crate::model::kpfcnn::CloudTensors;
     use burn::tensor::Device;
     let p = crate::pipeline::Pipeline::load_or_default(a.net.pipeline.as_deref())?;
-    let (slam, sc) = (p.slam, p.sogm);
+    let model = a.net.model()?;
+    let (slam, sc) = (p.slam, p.sogm.for_model(&model));
     let wh = Warehouse::open(&ctx.warehouse)?;
     let session = crate::annotate::annotated_sessions(&wh)?
         .into_iter()
@@ -201,7 +239,10 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
                 ctx.warehouse.display()
             )
         })?;
-    let src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
+    let mut src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
+    if sc.tracker_frames > 0 {
+        src.set_permanent(crate::sogm::tracker_mask(&wh, &session)?);
+    }
     let limits = crate::sogm::neighbour_limits(&wh, &src, &sc)?;
     let valid = src.valid(&sc);
     anyhow::ensure!(
@@ -218,7 +259,6 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
         .take(a.samples.max(a.batch))
         .map(|&k| src.sample(k, &sc, 0, &limits, true))
         .collect();
-    let model = a.net.model()?;
     let cfg = TrainConfig {
         model,
         batch: a.batch.max(1),
@@ -234,7 +274,8 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     // step as `sogm train` does; two warm-up steps untimed.
     let device = Device::default().autodiff();
     device.seed(0);
-    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    let geo = crate::model::Geometry::of(&sc);
+    let mut net = SogmNet::new(&cfg.model, &geo, &device);
     crate::train::initialise(&net);
     let mut optim = crate::train::optimizer(&cfg);
     let pool = crate::train::gradient_pool();
@@ -260,13 +301,13 @@ pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
     let train_sps = served as f64 / timed.max(1e-9);
     // Inference: one sample at a time on the plain device (batch norm on running statistics).
     let plain = Device::default();
-    let inf = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &plain);
+    let inf = SogmNet::new(&cfg.model, &geo, &plain);
     let mut inf_ms = Vec::new();
     for (i, s) in samples.iter().enumerate().take(samples.len().min(6)) {
         let t = std::time::Instant::now();
         let b = crate::train::batch(std::slice::from_ref(s), &plain);
         let c = [CloudTensors::new(s, &plain)];
-        let o = inf.forward(b.input, &c, steps);
+        let o = inf.forward(b.input, b.history, b.tracked, &c, steps);
         let _ = o.out.future.last().map(|x| x.clone().into_data());
         if i > 0 {
             inf_ms.push(t.elapsed().as_secs_f64() * 1e3);

@@ -11,7 +11,6 @@
 pub mod panels;
 pub mod report;
 pub mod sogm;
-pub mod tracker;
 
 use crate::annotate::labels::NAMES;
 use crate::slam::SlamConfig;

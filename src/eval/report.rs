@@ -312,6 +312,31 @@ fn write_markdown(out: &Path, md: &str) -> Result<PathBuf, ReportError> {
     Ok(path)
 }
 
+/// A learning curve (validation AP_tot against `x_desc`: samples seen or seconds) as PNG.
+pub fn curve_png(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), ReportError> {
+    let fin = |f: fn(&(f64, f64)) -> f64| {
+        series
+            .iter()
+            .flat_map(|s| s.1.iter().map(f))
+            .filter(|v| v.is_finite())
+            .fold(1.0f64, f64::max)
+    };
+    line_chart(
+        path,
+        title,
+        x_desc,
+        "validation AP_tot (%)",
+        0.0..fin(|p| p.0) * 1.02,
+        0.0..fin(|p| p.1) * 1.1,
+        series,
+    )
+}
+
 /// A predictor's AP (%) per future step as (seconds ahead, AP) points.
 fn ap_series(score: &Value) -> Vec<(f64, f64)> {
     score["ap_per_step"]
@@ -553,8 +578,12 @@ pub fn write_predictions(
         msg: e.to_string(),
     })?;
     let net = super::sogm::Predictor::load(model_dir, sc).map_err(|e| bad(e.to_string()))?;
-    let src = crate::sogm::sample::SampleSource::load(wh, session, slam)
+    let sc = &net.samples(sc);
+    let mut src = crate::sogm::sample::SampleSource::load(wh, session, slam)
         .map_err(|e| bad(e.to_string()))?;
+    if sc.tracker_frames > 0 {
+        src.set_permanent(crate::sogm::tracker_mask(wh, session).map_err(|e| bad(e.to_string()))?);
+    }
     let limits = crate::sogm::neighbour_limits(wh, &src, sc).map_err(|e| bad(e.to_string()))?;
     let valid = src.valid(sc);
     if valid.is_empty() {

@@ -7,12 +7,12 @@
 //! AP at 1 s and 2 s use step indices 9 and 19 (t = 1.0 s and 2.0 s); the reference code's
 //! indices 10 and 20 are t = 1.1 s and 2.1 s. AP_tot is the mean over the 30 steps.
 
-use super::tracker::{self, TrackerConfig};
+use crate::track::{self as tracker, TrackerConfig};
 use crate::model::{ModelConfig, SogmNet};
 use crate::sogm::sample::{GridFrame, SampleSource, SogmSample};
 use crate::sogm::{self, LabelledFrame, SogmConfig};
 use crate::warehouse::Warehouse;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -464,7 +464,7 @@ fn visibility(frame: &LabelledFrame, grid: &GridFrame) -> Vec<bool> {
     const BINS: usize = 720;
     let o = frame.pose.translation.vector;
     let sensor = [o.x as f32, o.y as f32, o.z as f32];
-    let floor = sensor[2] + tracker::floor_below(&frame.pts, sensor).unwrap_or(-0.6);
+    let floor = sensor[2] + crate::slam::floor_below(&frame.pts, sensor).unwrap_or(-0.6);
     let bin = |dx: f32, dy: f32| {
         let a = dy.atan2(dx) + std::f32::consts::PI;
         ((a / std::f32::consts::TAU * BINS as f32) as usize).min(BINS - 1)
@@ -500,6 +500,7 @@ fn visibility(frame: &LabelledFrame, grid: &GridFrame) -> Vec<bool> {
 pub struct Predictor {
     net: SogmNet,
     device: Device,
+    pub config: ModelConfig,
 }
 
 impl Predictor {
@@ -514,11 +515,20 @@ impl Predictor {
         let cfg: ModelConfig = serde_json::from_value(v["model"].clone())
             .map_err(|e| bad(format!("model settings: {e}")))?;
         let device = Device::default();
-        let mut net = SogmNet::new(&cfg, sc.levels, sc.first_dl_m, &device);
+        let mut net = SogmNet::new(&cfg, &crate::model::Geometry::of(sc), &device);
         let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
         net.load_from(&mut store)
             .map_err(|e| bad(format!("{e:?}")))?;
-        Ok(Predictor { net, device })
+        Ok(Predictor {
+            net,
+            device,
+            config: cfg,
+        })
+    }
+
+    /// `sc` with the samples this network reads (its history grids).
+    pub fn samples(&self, sc: &SogmConfig) -> SogmConfig {
+        sc.for_model(&self.config)
     }
 
     /// Occupancy probabilities `[1 + steps][3][grid][grid]`: layer 0 from the t = 0 head, then
@@ -543,7 +553,17 @@ impl Predictor {
         } else {
             vec![]
         };
-        let both = self.net.forward(b.input, &clouds, steps);
+        // Samples built for a network with more history carry more grids, newest first; ones
+        // with fewer (built without `samples`) read as frames before the session's start.
+        let need = self.config.history_frames.max(1);
+        let [bn, have, g, _] = b.history.dims();
+        let history = if have >= need {
+            b.history.narrow(1, 0, need)
+        } else {
+            let pad = Tensor::<4>::zeros([bn, need - have, g, g], &self.device);
+            Tensor::cat(vec![b.history, pad], 1)
+        };
+        let both = self.net.forward(b.input, history, b.tracked, &clouds, steps);
         let classes = both.logits_3d.into_iter().next().map(|l| {
             l.argmax(1)
                 .into_data()
@@ -753,6 +773,14 @@ pub fn evaluate(
     let net = model_dir.map(|d| Predictor::load(d, sc)).transpose()?;
     // The paper's comparison with 2D video prediction: the same front-end on past grids.
     let net_2d = baseline_2d.map(|d| Predictor::load(d, sc)).transpose()?;
+    // Samples with the history grids and tracker input the networks read.
+    let mut wants = sc.clone();
+    for n in [&net, &net_2d].into_iter().flatten() {
+        let s = n.samples(sc);
+        wants.history_frames = wants.history_frames.max(s.history_frames);
+        wants.tracker_frames = wants.tracker_frames.max(s.tracker_frames);
+    }
+    let sc = &wants;
     let mut all = FrameScores::default();
     for s in sessions {
         let nothing = |e: sogm::SogmError| super::EvalError::Nothing(e.to_string());

@@ -12,6 +12,7 @@
 //! samples a run affords; BENCHMARKS.md has the runs), and narrow stride-1 convolutions run as
 //! one matrix product (`conv_as_gemm`, same result, faster on the CPU back-end).
 
+pub mod flow;
 pub mod kpconv;
 pub mod kpfcnn;
 
@@ -59,6 +60,60 @@ pub struct ModelConfig {
     /// before the option existed read as `false`.
     #[serde(default = "no")]
     pub project_classes: bool,
+    /// How the future is produced: the paper's propagation blocks, or the present carried by a
+    /// predicted velocity (`flow`).
+    #[serde(default)]
+    pub propagation: Propagation,
+    /// Unlabelled history grids read by the 2D front-end (`SogmConfig::history_frames`; 0:
+    /// none, the paper's input).
+    #[serde(default)]
+    pub history_frames: usize,
+    /// Motion evidence for the flow head (`flow::cost_volume`): the current history grid
+    /// correlated with the next two at every displacement within reach, the cost volume of
+    /// optical-flow networks. Needs `history_frames` of at least 3.
+    #[serde(default)]
+    pub cost_volume: bool,
+    /// Read the online tracker (`track`, run over the last 1.5 s of sweeps before each sample):
+    /// its people's velocities, cells and points as four more input channels, and, in the flow
+    /// head, its velocity as the prior the learnt velocity corrects and its points as a second
+    /// present to carry forward. At CPU scale the network does
+    /// not learn to read velocities off 0.2 s of sweeps (BENCHMARKS.md, "Learning the future on
+    /// a CPU"); with this it learns the rest: who is there, how far the spread grows, where
+    /// people turn.
+    #[serde(default)]
+    pub tracker_input: bool,
+}
+
+/// The future steps' generator.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Propagation {
+    /// One stack of ResNet blocks and a head per step, applied in sequence (paper III-C).
+    #[default]
+    Blocks,
+    /// The t = 0 map splatted along a predicted velocity and spread per step (`flow`).
+    Flow,
+}
+
+/// Where the network's grids sit: the KPConv pyramid's depth and first cell, the SOGM cell and
+/// the time between future steps.
+#[derive(Debug, Clone, Copy)]
+pub struct Geometry {
+    pub pyramid_levels: usize,
+    pub first_dl: f32,
+    pub cell_m: f32,
+    pub step_s: f32,
+}
+
+impl Geometry {
+    pub fn of(sc: &crate::sogm::SogmConfig) -> Geometry {
+        Geometry {
+            pyramid_levels: sc.levels,
+            first_dl: sc.first_dl_m,
+            cell_m: sc.dl_2d_m,
+            step_s: sc.horizon_s / sc.n_2d_layers.max(1) as f32,
+        }
+    }
 }
 
 fn no() -> bool {
@@ -83,6 +138,10 @@ impl Default for ModelConfig {
             bn_momentum_2d: 0.1,
             kpconv: true,
             project_classes: true,
+            propagation: Propagation::Blocks,
+            history_frames: 0,
+            cost_volume: false,
+            tracker_input: false,
         }
     }
 }
@@ -282,6 +341,8 @@ pub struct Net2d {
     merge_head: Conv2d,
     props: Vec<Vec<Resnet2d>>,
     heads: Vec<Conv2d>,
+    flow: Option<flow::FlowHead>,
+    motion: Option<flow::MotionEncoder>,
 }
 
 /// Outputs of a forward pass (logits).
@@ -292,13 +353,25 @@ pub struct Output {
     pub merged: Tensor<4>,
     /// steps x [B, 3, H, W]
     pub future: Vec<Tensor<4>>,
+    /// With the flow head: the velocity field [B, 2, H, W] (m/s along the grid's axes).
+    pub velocity: Option<Tensor<4>>,
 }
 
 impl Net2d {
-    pub fn new(cfg: &ModelConfig, device: &Device) -> Net2d {
+    pub fn new(cfg: &ModelConfig, geo: &Geometry, device: &Device) -> Net2d {
         let w = cfg.width;
         let head = || Conv2dConfig::new([w, 3], [1, 1]).init(device);
-        let n_props = if cfg.shared { 1 } else { cfg.steps };
+        let motion = (cfg.propagation == Propagation::Flow && cfg.cost_volume)
+            .then(|| flow::MotionEncoder::new(flow::COST_CHANNELS, w, cfg.bn_momentum_2d, device));
+        let flow = (cfg.propagation == Propagation::Flow).then(|| {
+            let cin = w + if motion.is_some() { w } else { 0 };
+            flow::FlowHead::new(cin, cfg.steps, geo.step_s, geo.cell_m, device)
+        });
+        let n_props = match (flow.is_some(), cfg.shared) {
+            (true, _) => 0,
+            (false, true) => 1,
+            (false, false) => cfg.steps,
+        };
         Net2d {
             input: ConvBn::new(cfg.in_channels, w, 1, 1, cfg.bn_momentum_2d, device),
             unet: Unet2d::new(cfg, device),
@@ -312,16 +385,38 @@ impl Net2d {
                 })
                 .collect(),
             heads: (0..n_props).map(|_| head()).collect(),
+            flow,
+            motion,
         }
     }
 
     /// `x`: [B, in_channels, H, W] -> logits; `steps` future maps (the props are applied in
-    /// sequence, the last one repeated when weights are shared).
-    pub fn forward(&self, x: Tensor<4>, steps: usize) -> Output {
+    /// sequence, the last one repeated when weights are shared). `history`: the history grids,
+    /// which the flow head's motion encoder reads when there is one.
+    pub fn forward(
+        &self,
+        x: Tensor<4>,
+        history: Option<Tensor<4>>,
+        tracked: Option<Tensor<4>>,
+        steps: usize,
+    ) -> Output {
         let x = leaky_relu(self.input.forward(x), SLOPE);
         let mut x = self.unet.forward(x);
         let init = self.init_head.forward(x.clone());
         let merged = self.merge_head.forward(x.clone());
+        if let Some(flow) = &self.flow {
+            let feats = match (&self.motion, history) {
+                (Some(m), Some(h)) => Tensor::cat(vec![x, m.forward(flow::cost_volume(h))], 1),
+                _ => x,
+            };
+            let (future, velocity) = flow.forward(feats, init.clone(), tracked, steps);
+            return Output {
+                init,
+                merged,
+                future,
+                velocity: Some(velocity),
+            };
+        }
         let mut future = Vec::with_capacity(steps);
         for s in 0..steps {
             let k = s.min(self.props.len() - 1);
@@ -334,6 +429,7 @@ impl Net2d {
             init,
             merged,
             future,
+            velocity: None,
         }
     }
 }
@@ -345,6 +441,8 @@ pub struct SogmNet {
     back: Option<kpfcnn::Kpfcnn>,
     front: Net2d,
     project_classes: bool,
+    history: bool,
+    tracker: bool,
 }
 
 /// Outputs for a batch: the 2D outputs and, with the back-end, each sample's 3D logits.
@@ -354,37 +452,56 @@ pub struct NetOutput {
 }
 
 impl SogmNet {
-    /// `pyramid_levels` and `first_dl` describe the samples' KPConv pyramid.
-    pub fn new(
-        cfg: &ModelConfig,
-        pyramid_levels: usize,
-        first_dl: f32,
-        device: &Device,
-    ) -> SogmNet {
+    pub fn new(cfg: &ModelConfig, geo: &Geometry, device: &Device) -> SogmNet {
         let mut front_cfg = cfg.clone();
         if cfg.kpconv {
             front_cfg.in_channels = cfg.width + if cfg.project_classes { 4 } else { 0 };
         }
+        front_cfg.in_channels += cfg.history_frames + if cfg.tracker_input { 4 } else { 0 };
         SogmNet {
             back: cfg.kpconv.then(|| {
-                kpfcnn::Kpfcnn::new(cfg.width, pyramid_levels, first_dl, cfg.bn_momentum, device)
+                kpfcnn::Kpfcnn::new(
+                    cfg.width,
+                    geo.pyramid_levels,
+                    geo.first_dl,
+                    cfg.bn_momentum,
+                    device,
+                )
             }),
-            front: Net2d::new(&front_cfg, device),
+            front: Net2d::new(&front_cfg, geo, device),
             project_classes: cfg.kpconv && cfg.project_classes,
+            history: cfg.history_frames > 0,
+            tracker: cfg.tracker_input,
         }
     }
 
-    /// `grids`: [B, in_channels, G, G] past grids (used without the back-end); `clouds`: the
-    /// samples' 3D inputs (used with it). `steps` future maps.
+    /// `grids`: [B, in_channels, G, G] past grids (used without the back-end); `history`:
+    /// [B, history_frames, G, G] unlabelled history grids and `tracked` [B, 4, G, G] the online
+    /// tracker's velocities, cells and points (each used when the network reads it); `clouds`: the
+    /// samples' 3D inputs (used with the back-end). `steps` future maps.
     pub fn forward(
         &self,
         grids: Tensor<4>,
+        history: Tensor<4>,
+        tracked: Tensor<4>,
         clouds: &[kpfcnn::CloudTensors],
         steps: usize,
     ) -> NetOutput {
+        let with_history = |x: Tensor<4>| {
+            let mut parts = vec![x];
+            if self.history {
+                parts.push(history.clone());
+            }
+            if self.tracker {
+                parts.push(tracked.clone());
+            }
+            Tensor::cat(parts, 1)
+        };
+        let hist = self.history.then(|| history.clone());
+        let tr = self.tracker.then(|| tracked.clone());
         match &self.back {
             None => NetOutput {
-                out: self.front.forward(grids, steps),
+                out: self.front.forward(with_history(grids), hist, tr, steps),
                 logits_3d: vec![],
             },
             Some(back) => {
@@ -401,7 +518,7 @@ impl SogmNet {
                     maps.push(kpfcnn::Kpfcnn::project(feats, c));
                     logits_3d.push(logits);
                 }
-                let out = self.front.forward(Tensor::cat(maps, 0), steps);
+                let out = self.front.forward(with_history(Tensor::cat(maps, 0)), hist, tr, steps);
                 NetOutput { out, logits_3d }
             }
         }

@@ -77,7 +77,7 @@ pub struct Pipeline {
     pub train: crate::train::TrainConfig,
     /// The online tracking baseline of `sogm eval sogm` and `sogm navigate`.
     #[serde(default)]
-    pub tracker: crate::eval::tracker::TrackerConfig,
+    pub tracker: crate::track::TrackerConfig,
     #[serde(default)]
     pub risk: crate::risk::RiskConfig,
     #[serde(default)]
@@ -98,6 +98,26 @@ pub struct Pipeline {
     /// Evaluation on a world no model was trained in (`pipelines/ablation.toml`).
     #[serde(default)]
     pub heldout: Option<HeldOutWorld>,
+    /// Present in `pipelines/pretrain.toml`: the run lives in its own warehouse
+    /// (`<warehouse>/pretrain/<name>/`) and its model is shipped to `<dir>/<name>/`.
+    #[serde(default)]
+    pub pretrain: Option<PretrainConfig>,
+}
+
+/// `[pretrain]`: a long training run whose model ships with the repository, for the main and
+/// nightly jobs to fine-tune from (`[train] pretrained`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// The shipped model's folder name.
+    pub name: String,
+    /// Where shipped models live (relative to the repository root).
+    #[serde(default = "default_pretrained_dir")]
+    pub dir: PathBuf,
+}
+
+fn default_pretrained_dir() -> PathBuf {
+    PathBuf::from("pretrained")
 }
 
 /// A world's name for folders and reports: its file's stem.
@@ -333,6 +353,7 @@ impl Default for Pipeline {
             nightly: None,
             behaviours: None,
             heldout: None,
+            pretrain: None,
         }
     }
 }
@@ -350,6 +371,7 @@ impl Pipeline {
             behaviours: None,
             heldout: None,
             nightly: None,
+            pretrain: None,
             ..self.clone()
         }
     }
@@ -384,6 +406,18 @@ impl Pipeline {
             rebase(&mut h.world);
         }
         rebase(&mut p.navigate.world);
+        p.train.pretrained = p
+            .train
+            .pretrained
+            .take()
+            .filter(|d| !d.as_os_str().is_empty())
+            .map(|mut d| {
+                rebase(&mut d);
+                d
+            });
+        if let Some(pre) = p.pretrain.as_mut() {
+            rebase(&mut pre.dir);
+        }
         Ok(p)
     }
 }

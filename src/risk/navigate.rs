@@ -261,9 +261,9 @@ fn prior_map(world: &World, layout: &crate::sim::world::Layout) -> Vec<[f32; 3]>
 /// A planner's tracker and its input: the online one finds people in the sweep, the truth one
 /// reads the simulator's person points.
 struct Tracking {
-    detector: Option<crate::eval::tracker::Detector>,
-    tracker: crate::eval::tracker::Tracker,
-    cfg: crate::eval::tracker::TrackerConfig,
+    detector: Option<crate::track::Detector>,
+    tracker: crate::track::Tracker,
+    cfg: crate::track::TrackerConfig,
 }
 
 impl Tracking {
@@ -271,7 +271,7 @@ impl Tracking {
         predictor: &Predictor,
         world: &World,
         layout: &crate::sim::world::Layout,
-        cfg: &crate::eval::tracker::TrackerConfig,
+        cfg: &crate::track::TrackerConfig,
     ) -> Option<Tracking> {
         let online = match predictor {
             Predictor::Static | Predictor::ConstantVelocity => true,
@@ -280,16 +280,16 @@ impl Tracking {
         };
         Some(Tracking {
             detector: online.then(|| {
-                crate::eval::tracker::Detector::new(cfg, &prior_map(world, layout), Some(0.0))
+                crate::track::Detector::new(cfg, &prior_map(world, layout), Some(0.0))
             }),
-            tracker: crate::eval::tracker::Tracker::new(cfg, online),
+            tracker: crate::track::Tracker::new(cfg, online),
             cfg: cfg.clone(),
         })
     }
 
     /// One sweep in; the people foreseen at every layer (layer 0: the present).
     fn step(&mut self, sw: &Sweep, now: f64, layers: usize, dt: f64) -> Vec<Vec<[f32; 2]>> {
-        use crate::eval::tracker::clusters;
+        use crate::track::clusters;
         let points = match &mut self.detector {
             Some(d) => {
                 let o = sw.frame.pose.translation.vector;
@@ -314,7 +314,7 @@ pub fn episode(
     cfg: &NavigateConfig,
     sc: &SogmConfig,
     risk_cfg: &RiskConfig,
-    tracker_cfg: &crate::eval::tracker::TrackerConfig,
+    tracker_cfg: &crate::track::TrackerConfig,
 ) -> Result<Episode, NavigateError> {
     let ep_err = |msg: String| NavigateError::Episode { seed, msg };
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -369,6 +369,12 @@ pub fn episode(
     let (mut history, mut flats): (Vec<crate::sogm::LabelledFrame>, Vec<crate::sogm::Frame2d>) =
         (Vec::new(), Vec::new());
     let mut tracking = Tracking::new(predictor, world, &layout, tracker_cfg);
+    // A network that reads the tracker masks the same permanent map.
+    let prior_mask = std::sync::Arc::new(crate::track::PermanentMask::new(
+        &crate::track::TrackerConfig::default(),
+        &prior_map(world, &layout),
+        Some(0.0),
+    ));
     let mut maps: Vec<(f64, RiskMap)> = Vec::new();
     let mut current: Option<RiskMap> = None;
     let mut plan = planner.plan(&base, 0.0, None);
@@ -452,19 +458,23 @@ pub fn episode(
                     }
                 }
                 Predictor::Sogm(net, limits) => {
+                    // The sweeps the network reads: its three 3D frames and its history grids.
+                    let sc = &net.samples(sc);
+                    let keep = crate::sogm::sample::SampleSource::frames_back(sc) + 1;
                     history.push(sw.frame);
                     flats.push(sw.flat);
-                    if history.len() > sc.n_frames {
+                    if history.len() > keep {
                         history.remove(0);
                         flats.remove(0);
                     }
-                    if history.len() == sc.n_frames {
-                        let src = crate::sogm::sample::SampleSource::new(
+                    if history.len() >= sc.n_frames {
+                        let mut src = crate::sogm::sample::SampleSource::new(
                             "navigate".into(),
                             std::mem::take(&mut history),
                             std::mem::take(&mut flats),
                         );
-                        let sample = src.sample(sc.n_frames - 1, sc, 0, limits, false);
+                        src.set_permanent(prior_mask.clone());
+                        let sample = src.sample(src.frames.len() - 1, sc, 0, limits, false);
                         (history, flats) = (src.frames, src.frames_2d);
                         let probs = net.predict(&sample, sc.n_2d_layers);
                         let cells = sogm.grid * sogm.grid;

@@ -346,3 +346,24 @@ pub(crate) fn deskew_with_poses(
         })
         .collect()
 }
+
+/// The floor height below the sensor in one sweep (negative, m): the fullest 2 cm height bin
+/// of the points 1 to 8 m away and at least 0.2 m below the sensor (a robot on a flat floor
+/// sees most of its returns there on the floor). None without such points.
+pub fn floor_below(pts: &[[f32; 3]], sensor: [f32; 3]) -> Option<f32> {
+    const BIN: f32 = 0.02;
+    let mut hist: std::collections::HashMap<i32, u32> = std::collections::HashMap::new();
+    for p in pts.iter().step_by(4) {
+        let (dx, dy, dz) = (p[0] - sensor[0], p[1] - sensor[1], p[2] - sensor[2]);
+        let r2 = dx * dx + dy * dy;
+        if !(1.0..=64.0).contains(&r2) || dz > -0.2 {
+            continue;
+        }
+        *hist.entry(map::ffloor(dz / BIN)).or_default() += 1;
+    }
+    hist.into_iter()
+        .max_by_key(|(b, n)| (*n, std::cmp::Reverse(*b)))
+        .map(|(b, _)| (b as f32 + 0.5) * BIN)
+}
+
+

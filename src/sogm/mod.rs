@@ -72,6 +72,18 @@ pub struct SogmConfig {
     pub neighbour_quantile: f32,
     /// Level-0 points kept per 2D cell for the 3D-to-2D projection (max_2D_pools).
     pub max_2d_pools: usize,
+    /// History grids (not in the reference): this many past sweeps, `history_stride` frames
+    /// apart and the current one first, rasterised without labels (every point 0.2 to 2 m over
+    /// the floor the sweep itself shows), as extra input channels of the 2D front-end. Three 3D
+    /// frames span 0.2 s, too short to read a walker's velocity better than a tracker that
+    /// integrates a second; the grids give the network that second. 0: none (the paper). Set
+    /// from the model's settings (`model.history_frames`) by training and evaluation.
+    pub history_frames: usize,
+    pub history_stride: usize,
+    /// Sweeps over which the online tracker (`track`, the constant-velocity baseline's) runs
+    /// afresh for a sample whose network reads it (`model.tracker_input`): the current one and
+    /// the ones before, 1.5 s by default. 0: no tracker input. Set from the model's settings.
+    pub tracker_frames: usize,
     pub seed: u64,
 }
 
@@ -97,9 +109,41 @@ impl Default for SogmConfig {
             conv_radius: 2.5,
             neighbour_quantile: 0.9,
             max_2d_pools: 20,
+            history_frames: 0,
+            history_stride: 2,
+            tracker_frames: 0,
             seed: 0,
         }
     }
+}
+
+/// Sweeps the tracker input of a sample covers (`SogmConfig::tracker_frames`): 1.5 s, enough
+/// for the background mask (10 sweeps) and the Kalman filter to settle.
+pub const TRACKER_FRAMES: usize = 15;
+
+impl SogmConfig {
+    /// These settings with the samples a network of `model` reads (its history grids).
+    pub fn for_model(&self, model: &crate::model::ModelConfig) -> SogmConfig {
+        SogmConfig {
+            history_frames: model.history_frames,
+            tracker_frames: if model.tracker_input { TRACKER_FRAMES } else { 0 },
+            ..self.clone()
+        }
+    }
+}
+
+/// The permanent map a robot driving `session` would have had (`annotate::
+/// permanent_map_before`), as the online tracker's detector masks it.
+pub fn tracker_mask(
+    wh: &Warehouse,
+    session: &str,
+) -> Result<Arc<crate::track::PermanentMask>, SogmError> {
+    let pts = crate::annotate::permanent_map_before(wh, session)?;
+    Ok(Arc::new(crate::track::PermanentMask::new(
+        &crate::track::TrackerConfig::default(),
+        &pts,
+        None,
+    )))
 }
 
 /// A lidar frame with its labels, in the map frame (deskewed with the SLAM trajectory).

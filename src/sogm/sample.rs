@@ -42,6 +42,19 @@ pub struct SogmSample {
     /// (oldest first) and class, counts clipped at 10 and scaled (input of the 2D-only network;
     /// nothing from the future).
     pub input_2d: Vec<f32>,
+    /// [history_frames x grid x grid]: the unlabelled history grids (`SogmConfig::
+    /// history_frames`), the current sweep first, counts clipped at 10 and scaled.
+    pub history_2d: Vec<f32>,
+    /// [3 x grid x grid]: the velocity (m/s along the grid's axes) of the people at t, where a
+    /// person is, and 1 there (0 elsewhere): a training target of the flow head, read off the
+    /// annotation's dynamic points over the frames around t (`SampleSource::motion`).
+    pub velocity_2d: Vec<f32>,
+    /// [4 x grid x grid] when `SogmConfig::tracker_frames` > 0: what the online tracker
+    /// (`track::people_after`) run over the last sweeps says at t: the velocity (m/s along the
+    /// grid's axes) of each person it follows on its cells and the cells next to them, 1 there,
+    /// and the people's points rasterised as the ground truth is (counts clipped at 10 and
+    /// scaled). Nothing from after t.
+    pub tracked_2d: Vec<f32>,
     pub grid: usize,
     pub stamps: Vec<f32>,
     /// Seconds spent on the cloud, the SOGM, the pyramid and the 2D pools (for the benchmark).
@@ -179,7 +192,21 @@ pub struct SampleSource {
     cells: Vec<std::sync::OnceLock<FrameCells>>,
     /// Which frames hold their points: all, except in a source cut down by `with_points`.
     loaded: Vec<bool>,
+    /// Per frame, the people of the annotation with their velocities, built on first use.
+    motion: std::sync::OnceLock<Vec<Vec<Motion>>>,
+    /// The permanent map of earlier sessions as the tracker input's detector masks it.
+    permanent: std::sync::Arc<crate::track::PermanentMask>,
 }
+
+/// One person of the annotation at a frame: its 2D points and its velocity.
+#[derive(Debug, Clone)]
+pub struct Motion {
+    pub velocity: [f32; 2],
+    pub points: Vec<[f32; 2]>,
+}
+
+/// Frames on each side of t over which a person's velocity target is measured (0.3 s).
+const MOTION_FRAMES: usize = 3;
 
 /// One frame's points in map-aligned cells of the input subsampling: sums, counts, label votes.
 ///
@@ -263,13 +290,17 @@ impl SampleSource {
                 }
             }
         }
-        Self::load_frames(
+        let mut src = Self::load_frames(
             wh,
             &self.session,
             slam_cfg,
             Some(&wanted),
             Some(self.frames_2d),
-        )
+        )?;
+        if cfg.tracker_frames > 0 {
+            src.set_permanent(super::tracker_mask(wh, &src.session)?);
+        }
+        Ok(src)
     }
 
     fn load_frames(
@@ -303,9 +334,18 @@ impl SampleSource {
         Ok(src)
     }
 
-    /// The frames whose points the sample of frame `k` reads: it and the `n_frames - 1` before.
+    /// The frames whose points the sample of frame `k` reads: it and the `n_frames - 1` before,
+    /// and those its history grids reach back to.
     pub fn input_frames(k: usize, cfg: &SogmConfig) -> std::ops::RangeInclusive<usize> {
-        k.saturating_sub(cfg.n_frames.saturating_sub(1))..=k
+        k.saturating_sub(Self::frames_back(cfg))..=k
+    }
+
+    /// How many frames before the current one a sample reads.
+    pub fn frames_back(cfg: &SogmConfig) -> usize {
+        cfg.n_frames
+            .saturating_sub(1)
+            .max(cfg.history_frames.saturating_sub(1) * cfg.history_stride)
+            .max(cfg.tracker_frames.saturating_sub(1))
     }
 
     pub fn new(
@@ -321,7 +361,72 @@ impl SampleSource {
             frames_2d,
             cells,
             loaded,
+            motion: std::sync::OnceLock::new(),
+            permanent: Default::default(),
         }
+    }
+
+    /// The permanent map the tracker input's detector masks (`annotate::permanent_map_before`
+    /// of this session; none by default).
+    pub fn set_permanent(&mut self, mask: std::sync::Arc<crate::track::PermanentMask>) {
+        self.permanent = mask;
+    }
+
+    /// The annotation's people at every frame with their velocities: the tracker of the
+    /// `constant_velocity_annotated` reference run over the cache's dynamic points, each
+    /// track's velocity at t its centroid's displacement from MOTION_FRAMES before t to as many
+    /// after (as far as the track reaches). It reads frames after t: a training target only.
+    pub fn motion(&self) -> &[Vec<Motion>] {
+        self.motion.get_or_init(|| {
+            use crate::annotate::labels::DYNAMIC;
+            let cfg = crate::track::TrackerConfig::default();
+            let mut tr = crate::track::Tracker::new(&cfg, false);
+            let mut seen = Vec::with_capacity(self.frames_2d.len());
+            for f in &self.frames_2d {
+                let pts: Vec<[f32; 2]> = f
+                    .xy
+                    .iter()
+                    .zip(&f.label)
+                    .filter(|(_, l)| **l == DYNAMIC)
+                    .map(|(p, _)| *p)
+                    .collect();
+                tr.step(
+                    f.stamp_ns as f64 * 1e-9,
+                    &crate::track::clusters(&pts, &cfg),
+                );
+                seen.push(tr.seen());
+            }
+            let at = |k: usize, id: u32| {
+                seen.get(k)
+                    .and_then(|s: &Vec<(u32, [f64; 2], Vec<[f32; 2]>)>| {
+                        s.iter().find(|x| x.0 == id)
+                    })
+                    .map(|x| (x.1, self.frames_2d[k].stamp_ns))
+            };
+            (0..seen.len())
+                .map(|k| {
+                    seen[k]
+                        .iter()
+                        .filter_map(|(id, _, pts)| {
+                            let ends = |range: &mut dyn Iterator<Item = usize>| {
+                                range.filter_map(|j| at(j, *id)).last()
+                            };
+                            let before = ends(&mut (k.saturating_sub(MOTION_FRAMES)..=k).rev());
+                            let after = ends(&mut (k..=k + MOTION_FRAMES));
+                            let ((c0, t0), (c1, t1)) = (before?, after?);
+                            let dt = (t1 - t0) as f64 * 1e-9;
+                            (dt > 0.05).then(|| Motion {
+                                velocity: [
+                                    ((c1[0] - c0[0]) / dt) as f32,
+                                    ((c1[1] - c0[1]) / dt) as f32,
+                                ],
+                                points: pts.clone(),
+                            })
+                        })
+                        .collect()
+                })
+                .collect()
+        })
     }
 
     /// Frames with the past frames and the whole horizon available (the reference's samples
@@ -495,6 +600,138 @@ impl SampleSource {
         out
     }
 
+    /// The history grids of frame `k` (`SogmConfig::history_frames`): every point of each
+    /// sweep in the band 0.2 to 2 m above the floor that sweep shows, in its grid cells, with
+    /// no label; frames before the session's start are empty.
+    fn history_grids(&self, k: usize, cfg: &SogmConfig, grid: &GridFrame) -> Vec<f32> {
+        let cells = grid.size() * grid.size();
+        let mut out = vec![0f32; cfg.history_frames * cells];
+        for h in 0..cfg.history_frames {
+            let Some(j) = k.checked_sub(h * cfg.history_stride) else {
+                continue;
+            };
+            assert!(
+                self.loaded[j],
+                "session {}: frame {j} was not read (SampleSource::with_points missed sample {k})",
+                self.session
+            );
+            let f = &self.frames[j];
+            let o = f.pose.translation.vector;
+            let sensor = [o.x as f32, o.y as f32, o.z as f32];
+            let floor = sensor[2]
+                + crate::slam::floor_below(&f.pts, sensor).unwrap_or(-0.6);
+            let layer = &mut out[h * cells..(h + 1) * cells];
+            for p in &f.pts {
+                let z = p[2] - floor;
+                if (0.2..2.0).contains(&z) {
+                    grid.for_cells([p[0], p[1]], |c| layer[c] += 1.0);
+                }
+            }
+        }
+        for v in &mut out {
+            *v = v.clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
+        }
+        out
+    }
+
+    /// The velocity targets of frame `k` on `grid` (see `SogmSample::velocity_2d`), rotated and
+    /// scaled with it.
+    fn velocity_grid(&self, k: usize, grid: &GridFrame, theta: f32, scale: f32) -> Vec<f32> {
+        let cells = grid.size() * grid.size();
+        let mut out = vec![0f32; 3 * cells];
+        let (c, s) = (theta.cos(), theta.sin());
+        for m in self.motion().get(k).into_iter().flatten() {
+            let v = [
+                scale * (c * m.velocity[0] - s * m.velocity[1]),
+                scale * (s * m.velocity[0] + c * m.velocity[1]),
+            ];
+            for p in &m.points {
+                grid.for_cells(*p, |cell| {
+                    out[cell] = v[0];
+                    out[cells + cell] = v[1];
+                    out[2 * cells + cell] = 1.0;
+                });
+            }
+        }
+        out
+    }
+
+    /// The tracker input of frame `k` on `grid` (see `SogmSample::tracked_2d`), rotated and
+    /// scaled with it; empty without `tracker_frames`.
+    fn tracked_grid(
+        &self,
+        k: usize,
+        cfg: &SogmConfig,
+        grid: &GridFrame,
+        theta: f32,
+        scale: f32,
+    ) -> Vec<f32> {
+        if cfg.tracker_frames == 0 {
+            return vec![];
+        }
+        let first = k.saturating_sub(cfg.tracker_frames - 1);
+        let sweeps = (first..=k).map(|j| {
+            assert!(
+                self.loaded[j],
+                "session {}: frame {j} was not read (SampleSource::with_points missed sample {k})",
+                self.session
+            );
+            let f = &self.frames[j];
+            let o = f.pose.translation.vector;
+            (
+                f.stamp_ns as f64 * 1e-9,
+                [o.x as f32, o.y as f32, o.z as f32],
+                f.pts.as_slice(),
+            )
+        });
+        let people = crate::track::people_after(
+            &crate::track::TrackerConfig::default(),
+            self.permanent.clone(),
+            sweeps,
+        );
+        let g = grid.size();
+        let cells = g * g;
+        let mut out = vec![0f32; 4 * cells];
+        let (c, s) = (theta.cos(), theta.sin());
+        for person in &people {
+            for p in &person.points {
+                grid.for_cells(*p, |cell| out[3 * cells + cell] += 1.0);
+            }
+            let v = [
+                scale * (c * person.velocity[0] - s * person.velocity[1]),
+                scale * (s * person.velocity[0] + c * person.velocity[1]),
+            ];
+            let mut mine = vec![false; cells];
+            for p in &person.points {
+                grid.for_cells(*p, |cell| mine[cell] = true);
+            }
+            // The cells next to the person's carry its velocity too: the network's own
+            // estimate of where the person is need not match the tracker's to the cell.
+            for cell in 0..cells {
+                let (i, j) = ((cell / g) as i64, (cell % g) as i64);
+                let near = (-1..=1).any(|di| {
+                    (-1..=1).any(|dj| {
+                        let (a, b) = (i + di, j + dj);
+                        a >= 0
+                            && b >= 0
+                            && (a as usize) < g
+                            && (b as usize) < g
+                            && mine[a as usize * g + b as usize]
+                    })
+                });
+                if near && out[2 * cells + cell] == 0.0 {
+                    out[cell] = v[0];
+                    out[cells + cell] = v[1];
+                    out[2 * cells + cell] = 1.0;
+                }
+            }
+        }
+        for v in &mut out[3 * cells..] {
+            *v = v.clamp(0.0, cfg.dynamic_clip) / cfg.dynamic_clip;
+        }
+        out
+    }
+
     /// Builds the sample of frame `k` for `epoch`.
     pub fn sample(
         &self,
@@ -539,6 +776,9 @@ impl SampleSource {
         let frame_grid = GridFrame::new(cfg, [o.x as f32, o.y as f32], theta, scale);
         let (sogm, grid, stamps) = self.sogm(k, cfg, &frame_grid);
         let input_2d = self.past_grids(k, cfg, &frame_grid);
+        let history_2d = self.history_grids(k, cfg, &frame_grid);
+        let velocity_2d = self.velocity_grid(k, &frame_grid, theta, scale);
+        let tracked_2d = self.tracked_grid(k, cfg, &frame_grid, theta, scale);
         let t_sogm = clock.elapsed().as_secs_f64();
         let levels = pyramid::build(pts.clone(), cfg.first_dl_m, cfg.conv_radius, limits);
         let t_pyr = clock.elapsed().as_secs_f64();
@@ -557,6 +797,9 @@ impl SampleSource {
             pools_2d,
             sogm,
             input_2d,
+            history_2d,
+            velocity_2d,
+            tracked_2d,
             grid,
             stamps,
             timings: [t_cloud, t_sogm - t_cloud, t_pyr - t_sogm, t_pools - t_pyr],

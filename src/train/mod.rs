@@ -93,6 +93,11 @@ pub struct TrainConfig {
     /// (AP_tot 2.58 after 1,500 samples with seed 0, 2.42 and 2.38 after 3,000 with seeds 1 and
     /// 2, against 1.42; BENCHMARKS.md, "Training at CPU scale").
     pub dynamic_weight: f32,
+    /// Weight of the flow head's velocity loss against the annotation's people (squared error
+    /// in (m/s)^2 where a person is at t; `sogm::sample::SampleSource::motion`). The future's
+    /// loss alone teaches the velocity only through the splat's bilinear weights, a gradient
+    /// of a cell or so; this tells it the answer. 0 turns it off; unused by the paper's blocks.
+    pub velocity_weight: f64,
     /// The last this many annotated sessions are held out for validation (when more exist).
     pub val_sessions: usize,
     /// Validate every this many epochs, and always after the last (default 1: every epoch).
@@ -109,6 +114,11 @@ pub struct TrainConfig {
     /// Fine-tune: start from this model folder's weights (with a fresh optimiser) instead of a
     /// random initialisation. Ignored when resuming a checkpoint of the run itself.
     pub init_from: Option<std::path::PathBuf>,
+    /// A shipped model (`pretrained/<name>/`, made by `sogm run pipelines/pretrain.toml`) that
+    /// `sogm run` fine-tunes from when the folder holds one and `init_from` is unset; its
+    /// architecture then replaces `model`. Relative to the repository root; ignored when absent
+    /// (the run trains from scratch and says so). `pretrained = ""` turns it off.
+    pub pretrained: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -130,17 +140,19 @@ impl Default for TrainConfig {
             mask: Mask::Active,
             neg_pos_ratio: 1.0,
             dynamic_weight: 20.0,
+            velocity_weight: 1.0,
             val_sessions: 1,
             val_every: 1,
             val_session_ids: vec![],
             seed: 0,
             snapshot: None,
             init_from: None,
+            pretrained: None,
         }
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpochReport {
     pub epoch: usize,
     pub loss: f64,
@@ -149,6 +161,12 @@ pub struct EpochReport {
     pub loss_3d: f64,
     pub samples_per_s: f64,
     pub lr: f64,
+    /// Samples trained on up to the end of this epoch, and the wall seconds of those training
+    /// steps (validation left out), both counted across resumes: the learning curve's axes.
+    #[serde(default)]
+    pub samples_seen: usize,
+    #[serde(default)]
+    pub train_seconds: f64,
     /// Dynamic AP_tot of this epoch's checkpoint on the held-out sessions (none held out: None).
     pub val_ap_tot: Option<f64>,
     /// AP of the t = 0 head against the present dynamic map on the same frames.
@@ -174,14 +192,23 @@ pub struct TrainReport {
     pub final_validation: Option<crate::eval::sogm::SogmEval>,
 }
 
-/// A batch of samples as tensors: input [B, C, G, G], t = 0 GT [B, 3, G, G], merged GT, and the
-/// future GT per step [B, 3, G, G].
+/// A batch of samples as tensors: input [B, C, G, G], history grids [B, H, G, G] (one empty
+/// channel without them), t = 0 GT [B, 3, G, G], merged GT, and the future GT per step
+/// [B, 3, G, G].
 pub struct Batch {
     pub input: Tensor<4>,
+    pub history: Tensor<4>,
+    /// The people's velocity targets and where they apply [B, 3, G, G] (`velocity_2d`).
+    pub velocity: Tensor<4>,
+    /// The online tracker's input [B, 4, G, G] (`tracked_2d`; zeros without it).
+    pub tracked: Tensor<4>,
     pub gt0: Tensor<4>,
     pub merged: Tensor<4>,
     pub future: Vec<Tensor<4>>,
 }
+
+/// Channels of the tracker input (`SogmSample::tracked_2d`).
+const TRACKED: usize = 4;
 
 /// Stacks samples into tensors (channel-first).
 pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
@@ -224,11 +251,52 @@ pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
     }
     let t =
         |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, g, g]), device);
+    let h = samples[0].history_2d.len() / cells;
+    let history = if h == 0 {
+        t(vec![0.0; b * cells], 1)
+    } else {
+        t(
+            samples
+                .iter()
+                .flat_map(|s| s.history_2d.iter().copied())
+                .collect(),
+            h,
+        )
+    };
     let future = (now + 1..n_st)
         .map(|st| t(samples.iter().flat_map(|s| grid_at(s, st)).collect(), 3))
         .collect();
+    let velocity = t(
+        samples
+            .iter()
+            .flat_map(|s| {
+                if s.velocity_2d.len() == 3 * cells {
+                    s.velocity_2d.clone()
+                } else {
+                    vec![0.0; 3 * cells]
+                }
+            })
+            .collect(),
+        3,
+    );
+    let tracked = t(
+        samples
+            .iter()
+            .flat_map(|s| {
+                if s.tracked_2d.len() == TRACKED * cells {
+                    s.tracked_2d.clone()
+                } else {
+                    vec![0.0; TRACKED * cells]
+                }
+            })
+            .collect(),
+        TRACKED,
+    );
     Batch {
         input: t(input, cin),
+        history,
+        velocity,
+        tracked,
         gt0: t(gt0, 3),
         merged: t(merged, 3),
         future,
@@ -243,7 +311,13 @@ pub fn loss(
     cfg: &TrainConfig,
     rng: &mut rand_chacha::ChaCha8Rng,
 ) -> (Tensor<1>, Tensor<1>, Tensor<1>, Tensor<1>) {
-    let o = net.forward(b.input.clone(), clouds, b.future.len());
+    let o = net.forward(
+        b.input.clone(),
+        b.history.clone(),
+        b.tracked.clone(),
+        clouds,
+        b.future.len(),
+    );
     let out = o.out;
     let mut ce: Option<Tensor<1>> = None;
     for (l, c) in o.logits_3d.into_iter().zip(clouds) {
@@ -273,6 +347,15 @@ pub fn loss(
     let mut total = init.clone() + prop.clone().mul_scalar(cfg.prop_weight);
     if cfg.loss_3d && net.has_back_end() {
         total = total + ce.clone();
+    }
+    // The flow head's velocity against the annotation's people (squared error in (m/s)^2,
+    // where a person is at t).
+    if let (Some(v), true) = (out.velocity, cfg.velocity_weight > 0.0) {
+        let target = b.velocity.clone().narrow(1, 0, 2);
+        let mask = b.velocity.clone().narrow(1, 2, 1);
+        let n = mask.clone().sum().add_scalar(1e-6);
+        let err = ((v - target).powi_scalar(2) * mask).sum().div(n);
+        total = total + err.mul_scalar(cfg.velocity_weight);
     }
     (total, init, prop, ce)
 }
@@ -502,6 +585,59 @@ pub fn optimizer(cfg: &TrainConfig) -> burn::optim::ModuleOptimizer {
     }
 }
 
+/// `epochs.jsonl` in a model folder: one epoch report per line, across resumes (a resume drops
+/// the lines of the epochs it redoes), so a run's whole learning curve stays beside it.
+struct Curve {
+    path: std::path::PathBuf,
+}
+
+impl Curve {
+    fn open(dir: &std::path::Path, start: usize) -> Result<Curve, TrainError> {
+        let path = dir.join("epochs.jsonl");
+        let err = |e: std::io::Error| TrainError::Checkpoint {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        };
+        let kept: Vec<String> = match std::fs::read_to_string(&path) {
+            Ok(text) => text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<EpochReport>(l).is_ok_and(|e| e.epoch < start)
+                })
+                .map(String::from)
+                .collect(),
+            Err(_) => vec![],
+        };
+        let tmp = dir.join("epochs.jsonl.partial");
+        let body: String = kept.iter().map(|l| format!("{l}\n")).collect();
+        std::fs::write(&tmp, body).map_err(err)?;
+        std::fs::rename(&tmp, &path).map_err(err)?;
+        Ok(Curve { path })
+    }
+
+    fn append(&mut self, r: &EpochReport) -> Result<(), TrainError> {
+        use std::io::Write;
+        let err = |e: String| TrainError::Checkpoint {
+            path: self.path.display().to_string(),
+            msg: e,
+        };
+        let line = serde_json::to_string(r).map_err(|e| err(e.to_string()))?;
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(&self.path)
+            .map_err(|e| err(e.to_string()))?;
+        writeln!(f, "{line}").map_err(|e| err(e.to_string()))
+    }
+}
+
+/// A model folder's learning curve (`epochs.jsonl`), oldest epoch first.
+pub fn learning_curve(dir: &std::path::Path) -> Vec<EpochReport> {
+    std::fs::read_to_string(dir.join("epochs.jsonl"))
+        .map(|t| t.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+        .unwrap_or_default()
+}
+
 /// Splits off the last `n` sessions for validation when more than `n` exist (otherwise none:
 /// every session trains). Returns the held-out ones; `sessions` keeps the training ones.
 pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
@@ -564,6 +700,8 @@ pub fn train(
     dir: &std::path::Path,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<TrainReport, TrainError> {
+    // The samples carry the history grids the network reads.
+    let sc = &sc.for_model(&cfg.model);
     let snap = cfg
         .snapshot
         .as_deref()
@@ -633,7 +771,7 @@ pub fn train(
     let device = Device::default().autodiff();
     // Parameter initialisation draws from the backend's generator: seed it.
     device.seed(cfg.seed);
-    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    let mut net = SogmNet::new(&cfg.model, &crate::model::Geometry::of(sc), &device);
     let werr = |path: &std::path::Path, msg: String| TrainError::Checkpoint {
         path: path.display().to_string(),
         msg,
@@ -643,6 +781,7 @@ pub fn train(
     let state = dir.join("checkpoint.json");
     let mut start = 0usize;
     let mut resumed = None;
+    let (mut seen, mut trained_s) = (0usize, 0.0f64);
     if ckpt.exists() && state.exists() {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let mut store = SafetensorsStore::from_file(&ckpt);
@@ -653,6 +792,8 @@ pub fn train(
             serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
         start = v["epochs_done"].as_u64().unwrap_or(0) as usize;
         resumed = Some(start);
+        seen = v["last"]["samples_seen"].as_u64().unwrap_or(0) as usize;
+        trained_s = v["last"]["train_seconds"].as_f64().unwrap_or(0.0);
     } else if let Some(parent) = &cfg.init_from {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let from = parent.join("checkpoint.safetensors");
@@ -697,6 +838,7 @@ pub fn train(
     }
     let pool = gradient_pool();
     let mut reports = Vec::new();
+    let mut curve = Curve::open(dir, start)?;
     let mut final_validation = None;
     for epoch in start..cfg.epochs {
         let (order, mut rng) = epoch_order(&all, cfg, epoch);
@@ -746,7 +888,11 @@ pub fn train(
             net = step(&mut pending, net);
         }
         let secs = t0.elapsed().as_secs_f64();
+        seen += served;
+        trained_s += secs;
         let r = EpochReport {
+            samples_seen: seen,
+            train_seconds: trained_s,
             epoch,
             loss: sum / steps.max(1) as f64,
             loss_init: sum_i / steps.max(1) as f64,
@@ -806,6 +952,7 @@ pub fn train(
             // The state file now carries the validation result too.
             write_state(&r)?;
         }
+        curve.append(&r)?;
         reports.push(r);
     }
     Ok(TrainReport {

@@ -4,7 +4,7 @@
 use crate::util::{annotated_warehouse, short_config};
 use sogm::annotate;
 use sogm::eval::sogm::track_session;
-use sogm::eval::tracker::TrackerConfig;
+use sogm::track::TrackerConfig;
 use sogm::slam::SlamConfig;
 use sogm::sogm::sample::SampleSource;
 use sogm::sogm::{self as cache, SogmConfig};

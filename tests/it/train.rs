@@ -247,7 +247,7 @@ fn the_3d_2d_network_overfits_two_samples() {
     );
     let device = burn::tensor::Device::default().autodiff();
     device.seed(7);
-    let mut net = SogmNet::new(&cfg.model, sc.levels, sc.first_dl_m, &device);
+    let mut net = SogmNet::new(&cfg.model, &sogm::model::Geometry::of(&sc), &device);
     let b = train::batch(&samples, &device);
     let clouds: Vec<CloudTensors> = samples
         .iter()

@@ -1,4 +1,4 @@
-//! The online baselines: people found and tracked from what a robot has at time t, and the
+//! The online people tracker: people found and tracked from what a robot has at time t, and the
 //! constant-velocity prediction a practitioner would build on them.
 //!
 //! The reference code has no prediction baseline (reference-implementation.md section 4); the
@@ -102,43 +102,18 @@ fn cell2(p: [f32; 2], inv: f32) -> (i32, i32) {
     )
 }
 
-/// The floor height below the sensor in one sweep (negative, m): the fullest 2 cm height bin
-/// of the points 1 to 8 m away and at least 0.2 m below the sensor (a robot on a flat floor
-/// sees most of its returns there on the floor). None without such points.
-pub fn floor_below(pts: &[[f32; 3]], sensor: [f32; 3]) -> Option<f32> {
-    const BIN: f32 = 0.02;
-    let mut hist: HashMap<i32, u32> = HashMap::new();
-    for p in pts.iter().step_by(4) {
-        let (dx, dy, dz) = (p[0] - sensor[0], p[1] - sensor[1], p[2] - sensor[2]);
-        let r2 = dx * dx + dy * dy;
-        if !(1.0..=64.0).contains(&r2) || dz > -0.2 {
-            continue;
-        }
-        *hist.entry(crate::slam::map::ffloor(dz / BIN)).or_default() += 1;
-    }
-    hist.into_iter()
-        .max_by_key(|(b, n)| (*n, std::cmp::Reverse(*b)))
-        .map(|(b, _)| (b as f32 + 0.5) * BIN)
+/// The mask cells over a permanent map (grown by `map_dilation`), built once and shared by
+/// every detector that runs against that map.
+#[derive(Debug, Default)]
+pub struct PermanentMask {
+    cells: std::collections::HashSet<(i32, i32)>,
 }
 
-/// Turns sweeps into candidate person points, from the sweeps so far and the permanent map.
-pub struct Detector {
-    cfg: TrackerConfig,
-    inv: f32,
-    /// Mask cells over the permanent map (grown by `map_dilation`).
-    permanent: std::collections::HashSet<(i32, i32)>,
-    /// Occupied mask cells of the last `background_sweeps` sweeps, and per cell in how many.
-    recent: std::collections::VecDeque<Vec<(i32, i32)>>,
-    occupied: HashMap<(i32, i32), u32>,
-    /// Running estimate of the floor height below the sensor (m, negative).
-    floor_below_sensor: Option<f32>,
-}
-
-impl Detector {
+impl PermanentMask {
     /// `permanent`: map-frame points of the permanent map of earlier sessions (empty when none);
     /// only those in the height band over `floor_z` mask anything (None: the map's floor is its
     /// fullest 2 cm height bin, the floor being its largest level surface).
-    pub fn new(cfg: &TrackerConfig, permanent: &[[f32; 3]], floor_z: Option<f32>) -> Detector {
+    pub fn new(cfg: &TrackerConfig, permanent: &[[f32; 3]], floor_z: Option<f32>) -> PermanentMask {
         let inv = 1.0 / cfg.mask_cell_m;
         let floor_z = floor_z.or_else(|| {
             let mut hist: HashMap<i32, u32> = HashMap::new();
@@ -165,10 +140,37 @@ impl Detector {
                 }
             }
         }
+        PermanentMask { cells }
+    }
+}
+
+/// Turns sweeps into candidate person points, from the sweeps so far and the permanent map.
+pub struct Detector {
+    cfg: TrackerConfig,
+    inv: f32,
+    permanent: std::sync::Arc<PermanentMask>,
+    /// Occupied mask cells of the last `background_sweeps` sweeps, and per cell in how many.
+    recent: std::collections::VecDeque<Vec<(i32, i32)>>,
+    occupied: HashMap<(i32, i32), u32>,
+    /// Running estimate of the floor height below the sensor (m, negative).
+    floor_below_sensor: Option<f32>,
+}
+
+impl Detector {
+    /// A detector over the permanent map `permanent` (see `PermanentMask::new`).
+    pub fn new(cfg: &TrackerConfig, permanent: &[[f32; 3]], floor_z: Option<f32>) -> Detector {
+        Detector::with_mask(
+            cfg,
+            std::sync::Arc::new(PermanentMask::new(cfg, permanent, floor_z)),
+        )
+    }
+
+    /// A detector over a mask built before.
+    pub fn with_mask(cfg: &TrackerConfig, permanent: std::sync::Arc<PermanentMask>) -> Detector {
         Detector {
             cfg: cfg.clone(),
-            inv,
-            permanent: cells,
+            inv: 1.0 / cfg.mask_cell_m,
+            permanent,
             recent: Default::default(),
             occupied: HashMap::new(),
             floor_below_sensor: None,
@@ -177,7 +179,7 @@ impl Detector {
 
     /// The floor height below the sensor, smoothed over sweeps (`floor_below`).
     fn floor(&mut self, pts: &[[f32; 3]], sensor: [f32; 3]) -> f32 {
-        let f = match (self.floor_below_sensor, floor_below(pts, sensor)) {
+        let f = match (self.floor_below_sensor, crate::slam::floor_below(pts, sensor)) {
             (Some(prev), Some(now)) => 0.8 * prev + 0.2 * now,
             (None, Some(now)) => now,
             (Some(prev), None) => prev,
@@ -204,7 +206,7 @@ impl Detector {
             let xy = [p[0], p[1]];
             let c = cell2(xy, self.inv);
             seen_cells.insert(c);
-            if self.permanent.contains(&c) {
+            if self.permanent.cells.contains(&c) {
                 continue;
             }
             if full && self.occupied.get(&c).copied().unwrap_or(0) >= need.max(1) {
@@ -468,6 +470,43 @@ impl Tracker {
         self.tracks.retain(|t| t.misses <= max);
     }
 
+    /// The tracks matched in the last sweep: id, filtered centroid and the detection's points.
+    pub fn seen(&self) -> Vec<(u32, [f64; 2], Vec<[f32; 2]>)> {
+        self.tracks
+            .iter()
+            .filter(|t| t.misses == 0)
+            .map(|t| {
+                let c = [t.x[0], t.x[1]];
+                let pts = t
+                    .shape
+                    .iter()
+                    .map(|d| [(c[0] + d[0] as f64) as f32, (c[1] + d[1] as f64) as f32])
+                    .collect();
+                (t.id, c, pts)
+            })
+            .collect()
+    }
+
+    /// The people the tracker foresees now: each predicted track's (capped) velocity and its
+    /// latest shape at its filtered position (a track missed in the last sweeps included).
+    pub fn people(&self) -> Vec<Person> {
+        self.tracks
+            .iter()
+            .filter(|t| self.predicted(t))
+            .map(|t| {
+                let v = t.velocity(self.cfg.max_speed);
+                Person {
+                    velocity: [v[0] as f32, v[1] as f32],
+                    points: t
+                        .shape
+                        .iter()
+                        .map(|d| [(t.x[0] + d[0] as f64) as f32, (t.x[1] + d[1] as f64) as f32])
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
     fn predicted(&self, t: &Track) -> bool {
         t.hits >= self.cfg.confirm_hits && (t.moving || !self.require_motion)
     }
@@ -491,6 +530,31 @@ impl Tracker {
         }
         out
     }
+}
+
+/// A person the online tracker follows: its velocity (m/s, map frame) and points now.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Person {
+    pub velocity: [f32; 2],
+    pub points: Vec<[f32; 2]>,
+}
+
+/// The online tracker run afresh over a short window of sweeps (time s, sensor, map-frame
+/// points), oldest first: the people it follows after the last one. What a network that reads
+/// the tracker sees at a frame depends on that window only, so a sample is the same whoever
+/// builds it and in whatever order.
+pub fn people_after<'a>(
+    cfg: &TrackerConfig,
+    permanent: std::sync::Arc<PermanentMask>,
+    sweeps: impl Iterator<Item = (f64, [f32; 3], &'a [[f32; 3]])>,
+) -> Vec<Person> {
+    let mut det = Detector::with_mask(cfg, permanent);
+    let mut tr = Tracker::new(cfg, true);
+    for (t, sensor, pts) in sweeps {
+        let c = det.candidates(pts, sensor);
+        tr.step(t, &clusters(&c, cfg));
+    }
+    tr.people()
 }
 
 fn shape(c: &Cluster, centre: [f64; 2]) -> Vec<[f32; 2]> {

@@ -1,0 +1,218 @@
+//! The shipped model: `sogm run pipelines/pretrain.toml` trains it in its own warehouse and
+//! writes it to `pretrained/<name>/` with a model card; `[train] pretrained` makes the main and
+//! nightly jobs fine-tune from it.
+
+use crate::pipeline::{Pipeline, PretrainConfig};
+use crate::train::TrainConfig;
+use serde_json::{Value, json};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// `train` with its shipped starting point resolved: when `pretrained` names a folder that
+/// holds a model and nothing else is set to start from, the run fine-tunes from it, with its
+/// architecture. Also returns the shipped weights' id (an input of the train stage).
+pub(super) fn resolve(train: &TrainConfig) -> anyhow::Result<(TrainConfig, Option<String>)> {
+    let mut t = train.clone();
+    let Some(dir) = train.pretrained.clone() else {
+        return Ok((t, None));
+    };
+    if train.init_from.is_some() {
+        return Ok((t, None));
+    }
+    if !dir.join("checkpoint.safetensors").exists() {
+        eprintln!(
+            "train: no shipped model in {} (make it with `sogm run pipelines/pretrain.toml`): training from scratch",
+            dir.display()
+        );
+        return Ok((t, None));
+    }
+    let text = std::fs::read_to_string(dir.join("checkpoint.json"))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("checkpoint.json").display()))?;
+    let state: Value = serde_json::from_str(&text)?;
+    t.model = serde_json::from_value(state["model"].clone()).map_err(|e| {
+        anyhow::anyhow!("{}: model settings: {e}", dir.join("checkpoint.json").display())
+    })?;
+    eprintln!("train: fine-tuning the shipped model {}", dir.display());
+    t.init_from = Some(dir.clone());
+    let id = crate::pipeline::registry::weights_id(&dir)?;
+    Ok((t, Some(id)))
+}
+
+/// Writes the model of `model_dir` (the pretraining run's) to `<pre.dir>/<pre.name>/`: weights,
+/// settings, lineage, learning curve (`epochs.jsonl` and a PNG), scores (`eval.json`) and the
+/// model card (`README.md`). Written beside and renamed over, so a folder is never half new.
+pub(super) fn ship(
+    pipeline_file: &Path,
+    p: &Pipeline,
+    pre: &PretrainConfig,
+    model_dir: &Path,
+    main_eval: &Value,
+    heldout: &[(String, Value)],
+) -> anyhow::Result<PathBuf> {
+    let out = pre.dir.join(&pre.name);
+    let tmp = pre.dir.join(format!("{}.partial", pre.name));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for f in [
+        "checkpoint.safetensors",
+        "checkpoint.json",
+        "lineage.json",
+        "epochs.jsonl",
+    ] {
+        let from = model_dir.join(f);
+        std::fs::copy(&from, tmp.join(f)).map_err(|e| anyhow::anyhow!("{}: {e}", from.display()))?;
+    }
+    let curve = crate::train::learning_curve(model_dir);
+    let points: Vec<(f64, f64)> = curve
+        .iter()
+        .filter_map(|e| e.val_ap_tot.map(|v| (e.samples_seen as f64, v)))
+        .collect();
+    let cv = num(&main_eval["predictors"]["constant_velocity"]["ap_tot"]);
+    let last_x = points.last().map_or(1.0, |p| p.0);
+    let mut series = vec![("model".to_string(), points)];
+    if cv.is_finite() {
+        series.push((
+            "constant_velocity".to_string(),
+            vec![(0.0, cv), (last_x, cv)],
+        ));
+    }
+    crate::eval::report::curve_png(
+        &tmp.join("learning_curve.png"),
+        &format!("Validation AP_tot of {}", pre.name),
+        "samples seen",
+        &series,
+    )?;
+    let heldout_json: serde_json::Map<String, Value> = heldout
+        .iter()
+        .map(|(n, e)| (n.clone(), e.clone()))
+        .collect();
+    std::fs::write(
+        tmp.join("eval.json"),
+        serde_json::to_string_pretty(&json!({ "validation": main_eval, "heldout": heldout_json }))?,
+    )?;
+    let lineage: Value = std::fs::read_to_string(model_dir.join("lineage.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(Value::Null);
+    std::fs::write(
+        tmp.join("README.md"),
+        card(pipeline_file, p, pre, &curve, &lineage, main_eval, heldout),
+    )?;
+    if out.exists() {
+        std::fs::remove_dir_all(&out)?;
+    }
+    std::fs::rename(&tmp, &out)?;
+    Ok(out)
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// The model card.
+fn card(
+    pipeline_file: &Path,
+    p: &Pipeline,
+    pre: &PretrainConfig,
+    curve: &[crate::train::EpochReport],
+    lineage: &Value,
+    main_eval: &Value,
+    heldout: &[(String, Value)],
+) -> String {
+    let mut md = format!("# {}\n\n", pre.name);
+    let file = pipeline_file
+        .file_name()
+        .map_or_else(|| "pretrain.toml".into(), |f| f.to_string_lossy().into_owned());
+    let _ = writeln!(
+        md,
+        "A SOGM network shipped with sogm: `sogm run pipelines/{file}` trained it, in its own warehouse (`<warehouse>/pretrain/{}/`), and wrote this folder. The main job and the nightly job fine-tune from it (`[train] pretrained`); `sogm eval sogm --model pretrained/{}` scores it on any annotated warehouse.\n",
+        pre.name, pre.name
+    );
+    md.push_str("## How it was made\n\n");
+    let _ = writeln!(md, "- pipeline: `pipelines/{file}` (`{}`)", p.name);
+    let _ = writeln!(
+        md,
+        "- code: `{}`",
+        lineage["code_version"].as_str().unwrap_or("unknown")
+    );
+    if let Some(s) = &p.simulate {
+        let _ = writeln!(
+            md,
+            "- data: {} simulated sessions of {} s in the `{}` world, `{}` crowd of {} people, simulator seed {} (the main job's sessions use other seeds)",
+            s.sessions,
+            s.duration_s,
+            crate::pipeline::world_name(&s.world),
+            s.scenario.name(),
+            s.actors,
+            s.seed
+        );
+    }
+    let _ = writeln!(
+        md,
+        "- training: seed {}, {} epochs of {} steps of up to {} samples, {:?} at lr {}, validation every {} epochs on the last {} session(s), which it never trained on",
+        p.train.seed,
+        p.train.epochs,
+        p.train.steps_per_epoch,
+        p.train.batch,
+        p.train.optimizer,
+        p.train.lr,
+        p.train.val_every,
+        p.train.val_sessions
+    );
+    let _ = writeln!(
+        md,
+        "- network: `{}`",
+        serde_json::to_string(&p.train.model).unwrap_or_default()
+    );
+    if let Some(last) = curve.last() {
+        let threads = rayon::current_num_threads();
+        let _ = writeln!(
+            md,
+            "- samples seen: {}; training time {:.2} h of wall time on {threads} threads ({:.2} CPU hours), validation left out",
+            last.samples_seen,
+            last.train_seconds / 3600.0,
+            last.train_seconds * threads as f64 / 3600.0
+        );
+    }
+    md.push_str("\nTo make it again: `sogm run pipelines/pretrain.toml` (it resumes from its last checkpoint when interrupted; the folder is rewritten when the run ends). Training on a CPU is not bit-reproducible from run to run (thread timing in burn's back-end), so a new run gives a model of the same quality, not the same bytes.\n\n");
+    md.push_str("## Learning curve\n\n![validation AP_tot against samples seen](learning_curve.png)\n\n");
+    md.push_str("## Scores (dynamic channel, AP and soft IoU in %)\n\n");
+    md.push_str("| sessions | predictor | AP 1 s | AP 2 s | AP_tot | soft IoU | ECE |\n|---|---|---|---|---|---|---|\n");
+    let mut rows: Vec<(String, &Value)> = vec![("validation".into(), main_eval)];
+    let world = p.heldout.as_ref().map_or_else(|| "world".into(), |h| h.name());
+    for (_, e) in heldout {
+        rows.push((format!("held-out {world} world"), e));
+    }
+    for (what, e) in rows {
+        for pr in [
+            "model",
+            "constant_velocity",
+            "static",
+            "constant_velocity_annotated",
+        ] {
+            let s = &e["predictors"][pr];
+            if !s.is_object() {
+                continue;
+            }
+            let f = |k: &str| {
+                let v = num(&s[k]);
+                if v.is_finite() {
+                    format!("{v:.1}")
+                } else {
+                    "-".into()
+                }
+            };
+            let _ = writeln!(
+                md,
+                "| {what} | {pr} | {} | {} | {} | {} | {} |",
+                f("ap_1s"),
+                f("ap_2s"),
+                f("ap_tot"),
+                f("soft_iou"),
+                f("ece")
+            );
+        }
+    }
+    md.push_str("\n`constant_velocity` and `static` are the online baselines (the sweeps up to t only); `constant_velocity_annotated` reads the annotation's labels, derived from the whole session.\n");
+    md
+}
