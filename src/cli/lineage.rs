@@ -298,7 +298,9 @@ pub(crate) fn rerun(ctx: &Ctx, a: RerunArgs) -> anyhow::Result<Outcome> {
                 &strings(&p["val_sessions"]),
                 &crate::eval::sogm::EvalOptions::full(&tracker),
             )?;
-            let now = serde_json::to_value(&ev)?;
+            // Through text as the recorded detail went: serde_json's parser may land one
+            // ulp off the value it printed, which is not a difference of the rerun.
+            let now: serde_json::Value = serde_json::from_str(&serde_json::to_string(&ev)?)?;
             let d = max_diff(&now["predictors"], &rec.detail["predictors"]);
             serde_json::json!({
                 "stage": "eval",

@@ -484,6 +484,25 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
             ));
         }
     }
+    // Not the paper's: does carrying the present along a velocity beat its blocks, and does the
+    // network beat the online tracker it reads?
+    if let (Some(blocks), Some(flow)) = (ap(base, "model"), ap("flow", "model")) {
+        out.push((
+            "flow above the paper's blocks (AP_tot)".into(),
+            Verdict::above(flow, blocks),
+            format!("{flow:.2} vs {blocks:.2}"),
+        ));
+    }
+    if let (Some(t), Some(cv)) = (
+        ap("flow + tracker input", "model"),
+        ap(base, "constant_velocity"),
+    ) {
+        out.push((
+            "flow + tracker input above constant velocity (AP_tot)".into(),
+            Verdict::above(t, cv),
+            format!("{t:.2} vs {cv:.2}"),
+        ));
+    }
     if let Some((_, e)) = rows.iter().find(|(n, _)| n == base) {
         let m = &e["predictors"]["model"];
         let (a1, a2) = (num(&m["ap_1s"]), num(&m["ap_2s"]));
@@ -1088,6 +1107,8 @@ mod tests {
             row("GT-Mask", 31.0, 10.0, 5.0, 0.0, 0.0),
             row("No Mask", 12.0, 10.0, 5.0, 0.0, 0.0),
             row("shared weights", 11.0, 10.0, 5.0, 0.0, 0.0),
+            row("flow", 35.0, 10.0, 5.0, 0.0, 0.0),
+            row("flow + tracker input", 12.0, 10.0, 5.0, 0.0, 0.0),
         ];
         let got: Vec<(String, Verdict)> = orderings(&rows)
             .into_iter()
@@ -1102,6 +1123,8 @@ mod tests {
             ("Active-Mask at least GT-Mask", Fails),
             ("Active-Mask at least No Mask", Holds),
             ("shared weights lowest of the networks", Holds),
+            ("flow above the paper's blocks (AP_tot)", Holds),
+            ("flow + tracker input above constant velocity (AP_tot)", Holds),
             ("AP falls with the horizon (1 s above 2 s)", Holds),
         ];
         assert_eq!(got, expect.map(|(w, h)| (w.to_string(), h)).to_vec());

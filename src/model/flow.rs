@@ -248,6 +248,36 @@ impl FlowHead {
 mod tests {
     use super::*;
 
+    /// A cell that moved by d between the grids lights the cost volume's channel of d, and a
+    /// static one the channel of zero displacement.
+    #[test]
+    fn the_cost_volume_lights_the_displacement_a_cell_made() {
+        let device = Device::default();
+        let g = 15usize;
+        // History, newest first: a walker at (7, 9) now, (7, 8) 0.2 s ago, (7, 7) 0.4 s ago;
+        // a wall cell at (2, 2) in all three.
+        let mut h = vec![0f32; 3 * g * g];
+        for (k, j) in [(0usize, 9usize), (1, 8), (2, 7)] {
+            h[k * g * g + 7 * g + j] = 1.0;
+            h[k * g * g + 2 * g + 2] = 1.0;
+        }
+        let cv = cost_volume(Tensor::<4>::from_data(TensorData::new(h, [1, 3, g, g]), &device));
+        assert_eq!(cv.dims(), [1, COST_CHANNELS, g, g]);
+        let v = cv.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let side = (2 * REACH + 1) as usize;
+        let at = |lag: usize, di: i64, dj: i64, i: usize, j: usize| {
+            let ch = lag * side * side + ((di + REACH) as usize) * side + (dj + REACH) as usize;
+            v[ch * g * g + i * g + j]
+        };
+        // The walker moved one cell along j per 0.2 s: displacement (0, 1) on both lags (the
+        // second lag's displacements count in steps of two cells).
+        assert_eq!(at(0, 0, 1, 7, 9), 1.0);
+        assert_eq!(at(1, 0, 1, 7, 9), 1.0);
+        assert_eq!(at(0, 0, 0, 7, 9), 0.0);
+        assert_eq!(at(0, 0, 0, 2, 2), 1.0, "the wall stands still");
+        assert_eq!(at(0, 1, 0, 2, 2), 0.0);
+    }
+
     /// A blob moving at 1 m/s along the grid's first axis is foreseen where it will be: with
     /// the velocity layer set by hand, the splat's mass sits 0.1 s x step further each step,
     /// and the gradient of a loss at the true future position reaches the velocity layer.

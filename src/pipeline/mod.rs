@@ -263,6 +263,12 @@ pub struct AblationRow {
     pub shared: Option<bool>,
     /// false: the 2D-only network on past grids.
     pub kpconv: Option<bool>,
+    /// `blocks` (the paper's) or `flow` (`model::flow`).
+    pub propagation: Option<crate::model::Propagation>,
+    /// Unlabelled history grids the 2D front-end reads.
+    pub history_frames: Option<usize>,
+    /// The online tracker's velocities and points as input.
+    pub tracker_input: Option<bool>,
 }
 
 /// Shorter training for `sogm run --quick`.
@@ -322,6 +328,15 @@ impl AblationRow {
         }
         if let Some(k) = self.kpconv {
             t.model.kpconv = k;
+        }
+        if let Some(p) = self.propagation {
+            t.model.propagation = p;
+        }
+        if let Some(h) = self.history_frames {
+            t.model.history_frames = h;
+        }
+        if let Some(k) = self.tracker_input {
+            t.model.tracker_input = k;
         }
         match quick {
             Some(q) => q.apply(&t),

@@ -809,3 +809,87 @@ fn two_shards_ingesting_side_by_side_write_the_tables_one_process_writes() {
     let (code, _, _) = util::sogm_status(&sharded, &["run", p, "--inbox", i, "--shard", "2/2"]);
     assert_eq!(code, 2);
 }
+
+#[test]
+fn a_pretraining_run_ships_its_model_and_the_main_job_fine_tunes_from_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    let world = util::repo().join("pipelines/worlds/office.toml");
+    let shipped = dir.path().join("pretrained");
+    let model = "[train.model]\nproject_classes = true\npropagation = \"flow\"\nhistory_frames = 3\ntracker_input = true\n";
+    let pre = dir.path().join("pre.toml");
+    std::fs::write(
+        &pre,
+        format!(
+            "name = \"pre\"\nlogs = {:?}\n[pretrain]\nname = \"tiny\"\ndir = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 12\nduration_s = 7.0\nseed = 40\nsessions = 2\n\
+             [train]\nepochs = 2\nval_every = 1\nsteps_per_epoch = 2\nbatch = 1\nbatch_points = 0\nseed = 1\npretrained = \"\"\n{model}",
+            dir.path().join("logs-pre"),
+            shipped,
+            world
+        ),
+    )
+    .expect("write");
+    let ran = sogm(&wh, &["run", pre.to_str().expect("utf8")]);
+    let folder = shipped.join("tiny");
+    assert_eq!(stage(&ran, "ship")["folder"], folder.to_str().expect("utf8"));
+    // Its own warehouse, apart from the main job's.
+    assert!(wh.join("pretrain/tiny/models").is_dir());
+    assert!(!wh.join("models").exists());
+    for f in [
+        "checkpoint.safetensors",
+        "checkpoint.json",
+        "lineage.json",
+        "epochs.jsonl",
+        "eval.json",
+        "README.md",
+        "learning_curve.png",
+    ] {
+        assert!(folder.join(f).exists(), "{f}");
+    }
+    let card = std::fs::read_to_string(folder.join("README.md")).expect("card");
+    assert!(card.contains("samples seen: 4;"), "{card}");
+    assert!(card.contains("| validation | model |"), "{card}");
+    let curve = std::fs::read_to_string(folder.join("epochs.jsonl")).expect("curve");
+    assert_eq!(curve.lines().count(), 2, "one line per epoch: {curve}");
+    image::open(folder.join("learning_curve.png")).expect("a PNG");
+
+    // `sogm eval sogm --model <shipped>` on another warehouse.
+    let main_toml = |pretrained: &std::path::Path| {
+        format!(
+            "name = \"main\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 12\nduration_s = 7.0\nseed = 41\nsessions = 2\n\
+             [train]\nepochs = 1\nval_every = 1\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\npretrained = {:?}\n",
+            dir.path().join("logs-main"),
+            world,
+            pretrained
+        )
+    };
+    let main = dir.path().join("main.toml");
+    std::fs::write(&main, main_toml(&folder)).expect("write");
+    let wh2 = dir.path().join("wh2");
+    let run = sogm(&wh2, &["run", main.to_str().expect("utf8")]);
+    let train = stage(&run, "train");
+    let runs = sogm(&wh2, &["runs", "--stage", "train"]);
+    let rec = runs
+        .as_array()
+        .and_then(|r| r.iter().find(|x| x["run_id"] == train["run_id"]))
+        .expect("the train run")
+        .clone();
+    // The shipped weights are an input, the shipped architecture replaces [train.model].
+    assert!(rec["inputs"]["pretrained"].is_string(), "{rec}");
+    assert_eq!(rec["params"]["train"]["init_from"], folder.to_str().expect("utf8"));
+    assert_eq!(rec["params"]["train"]["model"]["propagation"], "flow");
+    assert_eq!(rec["params"]["train"]["model"]["history_frames"], 3);
+    let ev = sogm(
+        &wh2,
+        &["eval", "sogm", "--model", folder.to_str().expect("utf8")],
+    );
+    assert!(ev["ap_tot"].is_number() || ev["ap_tot"].is_null(), "{ev}");
+    assert!(ev["baselines"]["constant_velocity"]["ap_tot"].is_number());
+    // Without the folder the main job trains from scratch, and says so.
+    std::fs::write(&main, main_toml(&dir.path().join("missing"))).expect("write");
+    let (code, run, err) = util::sogm_status(&dir.path().join("wh3"), &["run", main.to_str().expect("utf8")]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("training from scratch"), "{err}");
+    let train = stage(&run, "train");
+    assert!(train["result"]["train"]["resumed_from_epoch"].is_null());
+}
