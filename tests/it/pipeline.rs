@@ -831,7 +831,10 @@ fn a_pretraining_run_ships_its_model_and_the_main_job_fine_tunes_from_it() {
     .expect("write");
     let ran = sogm(&wh, &["run", pre.to_str().expect("utf8")]);
     let folder = shipped.join("tiny");
-    assert_eq!(stage(&ran, "ship")["folder"], folder.to_str().expect("utf8"));
+    assert_eq!(
+        stage(&ran, "ship")["folder"],
+        folder.to_str().expect("utf8")
+    );
     // Its own warehouse, apart from the main job's.
     assert!(wh.join("pretrain/tiny/models").is_dir());
     assert!(!wh.join("models").exists());
@@ -853,7 +856,6 @@ fn a_pretraining_run_ships_its_model_and_the_main_job_fine_tunes_from_it() {
     assert_eq!(curve.lines().count(), 2, "one line per epoch: {curve}");
     image::open(folder.join("learning_curve.png")).expect("a PNG");
 
-    // `sogm eval sogm --model <shipped>` on another warehouse.
     let main_toml = |pretrained: &std::path::Path| {
         format!(
             "name = \"main\"\nlogs = {:?}\n[simulate]\nworld = {:?}\nscenario = \"mixed\"\nactors = 12\nduration_s = 7.0\nseed = 41\nsessions = 2\n\
@@ -876,18 +878,44 @@ fn a_pretraining_run_ships_its_model_and_the_main_job_fine_tunes_from_it() {
         .clone();
     // The shipped weights are an input, the shipped architecture replaces [train.model].
     assert!(rec["inputs"]["pretrained"].is_string(), "{rec}");
-    assert_eq!(rec["params"]["train"]["init_from"], folder.to_str().expect("utf8"));
+    assert_eq!(
+        rec["params"]["train"]["init_from"],
+        folder.to_str().expect("utf8")
+    );
     assert_eq!(rec["params"]["train"]["model"]["propagation"], "flow");
     assert_eq!(rec["params"]["train"]["model"]["history_frames"], 3);
+    // `sogm eval sogm --model <shipped>` on another warehouse: the shipped network scores every
+    // step of the horizon on that warehouse's own validation session.
     let ev = sogm(
         &wh2,
         &["eval", "sogm", "--model", folder.to_str().expect("utf8")],
     );
-    assert!(ev["ap_tot"].is_number() || ev["ap_tot"].is_null(), "{ev}");
+    assert!(ev["frames"].as_u64().is_some_and(|f| f > 0), "{ev}");
+    assert_eq!(ev["ap_per_step"].as_array().map(Vec::len), Some(30), "{ev}");
+    let ids = |w: &std::path::Path| -> Vec<String> {
+        sogm(w, &["sessions"])
+            .as_array()
+            .expect("sessions")
+            .iter()
+            .filter_map(|s| s["session_id"].as_str().map(String::from))
+            .collect()
+    };
+    let scored: Vec<String> = ev["sessions"]
+        .as_array()
+        .expect("sessions")
+        .iter()
+        .filter_map(|s| s.as_str().map(String::from))
+        .collect();
+    assert_eq!(scored.len(), 1, "{ev}");
+    assert!(ids(&wh2).contains(&scored[0]), "{ev}");
+    assert!(!ids(&wh.join("pretrain/tiny")).contains(&scored[0]), "{ev}");
     assert!(ev["baselines"]["constant_velocity"]["ap_tot"].is_number());
     // Without the folder the main job trains from scratch, and says so.
     std::fs::write(&main, main_toml(&dir.path().join("missing"))).expect("write");
-    let (code, run, err) = util::sogm_status(&dir.path().join("wh3"), &["run", main.to_str().expect("utf8")]);
+    let (code, run, err) = util::sogm_status(
+        &dir.path().join("wh3"),
+        &["run", main.to_str().expect("utf8")],
+    );
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("training from scratch"), "{err}");
     let train = stage(&run, "train");
