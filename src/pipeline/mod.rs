@@ -309,11 +309,15 @@ impl AblationRow {
         let mut t = base.clone();
         if let Some(a) = &self.arch {
             let width = if t.model.width >= 100 { "paper" } else { "cpu" };
+            // The preset sets the sizes only; what the base chose beside them (propagation,
+            // history, tracker input, shared weights, ...) stays.
             if let Some(m) = crate::model::ModelConfig::preset(a, width) {
                 t.model = crate::model::ModelConfig {
-                    shared: t.model.shared,
-                    kpconv: t.model.kpconv,
-                    ..m
+                    levels: m.levels,
+                    resnets: m.resnets,
+                    prop_resnets: m.prop_resnets,
+                    width: m.width,
+                    ..t.model
                 };
             }
         }
@@ -440,6 +444,31 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A row's preset changes the sizes of the base network and nothing the base chose beside
+    /// them; a row's own keys apply on top.
+    #[test]
+    fn an_ablation_row_changes_only_what_it_names() {
+        let mut base = crate::train::TrainConfig::default();
+        base.model.propagation = crate::model::Propagation::Flow;
+        base.model.history_frames = 6;
+        base.model.tracker_input = true;
+        let row: AblationRow =
+            toml::from_str("name = \"big\"\narch = \"4-4-3\"").expect("row");
+        let t = row.apply(&base, None);
+        let m = &t.model;
+        assert_eq!((m.levels, m.resnets, m.prop_resnets, m.width), (4, 4, 3, 16));
+        assert_eq!(m.propagation, crate::model::Propagation::Flow);
+        assert_eq!((m.history_frames, m.tracker_input), (6, true));
+        let row: AblationRow = toml::from_str(
+            "name = \"blocks\"\npropagation = \"blocks\"\nhistory_frames = 0\nkpconv = false",
+        )
+        .expect("row");
+        let m = row.apply(&base, None).model;
+        assert_eq!(m.propagation, crate::model::Propagation::Blocks);
+        assert_eq!((m.history_frames, m.tracker_input, m.kpconv), (0, true, false));
+        assert_eq!((m.levels, m.width), (base.model.levels, base.model.width));
+    }
 
     #[test]
     fn shards_split_an_inbox_into_disjoint_parts_that_cover_it() {
