@@ -72,7 +72,11 @@ pub(super) fn finish(
         cfg.val_session_ids.clone()
     };
     train_cfg.init_from = champion.as_ref().map(|id| root.join("models").join(id));
-    let (train_s, val_s) = crate::train::split(sessions, &train_cfg)?;
+    let crate::train::Split {
+        train: train_s,
+        select: select_s,
+        val: val_s,
+    } = crate::train::split(sessions, &train_cfg)?;
     if val_s.is_empty() {
         anyhow::bail!(
             "nightly: no validation session (only {} annotated): set [nightly] val_session_ids or ingest more sessions",
@@ -111,6 +115,7 @@ pub(super) fn finish(
     let ds = Dataset {
         versions: data,
         train: &train_s,
+        select: &select_s,
         val: &val_s,
     };
     let Some(candidate) = train_model(st, p, &train_cfg, &ds)? else {

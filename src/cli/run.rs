@@ -484,7 +484,11 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
     }
     // Split as `train::train` does; with no session held out, the last (at least one) training
     // sessions are also the ones evaluated (the report names them).
-    let (train_s, mut val_s) = crate::train::split(&sessions, &p.train)?;
+    let crate::train::Split {
+        train: train_s,
+        select: select_s,
+        val: mut val_s,
+    } = crate::train::split(&sessions, &p.train)?;
     if val_s.is_empty() {
         let n = p.train.val_sessions.max(1).min(sessions.len());
         val_s = sessions[sessions.len() - n..].to_vec();
@@ -497,6 +501,7 @@ fn execute(p: &Pipeline, a: &Args, root: &Path) -> anyhow::Result<Executed> {
     let ds = Dataset {
         versions: &data,
         train: &train_s,
+        select: &select_s,
         val: &val_s,
     };
     let main = train_eval(&mut st, p, &main_cfg, &ds)?;
@@ -583,6 +588,7 @@ fn heldout(
         let ds = Dataset {
             versions: &prep.data,
             train: &[],
+            select: &[],
             val: &prep.sessions,
         };
         for (name, model) in models {
@@ -698,6 +704,8 @@ fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> anyhow::Resu
 pub(super) struct Dataset<'a> {
     pub versions: &'a BTreeMap<String, String>,
     pub train: &'a [String],
+    /// Held out from training to choose the checkpoint on (`[train] select_sessions`).
+    pub select: &'a [String],
     pub val: &'a [String],
 }
 
@@ -724,10 +732,10 @@ pub(super) fn train_model(
     ds: &Dataset<'_>,
 ) -> anyhow::Result<Option<String>> {
     let wh = st.wh;
-    let (data, train_s, val_s) = (ds.versions, ds.train, ds.val);
+    let (data, train_s, select_s, val_s) = (ds.versions, ds.train, ds.select, ds.val);
     let (train, pretrained) = super::pretrain::resolve(train)?;
     let train = &train;
-    let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "val_sessions": val_s });
+    let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": train_s, "select_sessions": select_s, "val_sessions": val_s });
     let mut validated = None;
     let mut inputs = data.clone();
     // A new shipped model is a new starting point: it is an input of the stage.

@@ -8,6 +8,7 @@
 //! → movable; people → dynamic. Every lidar point counts; a point labelled uncertain counts as a
 //! miss of its true class.
 
+pub mod calibration;
 pub mod panels;
 pub mod report;
 pub mod sogm;

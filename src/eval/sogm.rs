@@ -302,6 +302,10 @@ pub struct PredictorScore {
 pub fn describe(name: &str) -> &'static str {
     match name {
         "model" => "the trained network, on the raw sweeps up to t",
+        "model_calibrated" => {
+            "the same network's probabilities after the Platt scaling fitted on its held-out \
+             selection sessions"
+        }
         "2d_only" => "the 2D front-end alone on past grids of labelled points",
         "static" => "online: the people the tracker sees at t, kept in place",
         "constant_velocity" => {
@@ -344,6 +348,10 @@ pub struct SogmEval {
     /// Predictor name -> what it is (`describe`).
     #[serde(default)]
     pub descriptions: BTreeMap<String, String>,
+    /// The raw `model` probabilities binned by logit against the outcomes, which
+    /// `calibration::Calibration::fit` reads (not serialised).
+    #[serde(skip)]
+    pub model_logits: Option<super::calibration::LogitHistogram>,
 }
 
 impl SogmEval {
@@ -505,6 +513,9 @@ pub struct Predictor {
     net: SogmNet,
     device: Device,
     pub config: ModelConfig,
+    /// The Platt scaling fitted when the model was trained with held-out selection sessions
+    /// (`eval::calibration`); `predict` returns the raw probabilities either way.
+    pub calibration: Option<super::calibration::Calibration>,
 }
 
 impl Predictor {
@@ -520,6 +531,7 @@ impl Predictor {
             .map_err(|e| bad(format!("model settings: {e}")))?;
         let device = Device::default();
         let mut net = SogmNet::new(&cfg, &crate::model::Geometry::of(sc), &device);
+        let calibration = super::calibration::Calibration::of_checkpoint(&v).map_err(bad)?;
         let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
         net.load_from(&mut store)
             .map_err(|e| bad(format!("{e:?}")))?;
@@ -527,6 +539,7 @@ impl Predictor {
             net,
             device,
             config: cfg,
+            calibration,
         })
     }
 
@@ -607,6 +620,7 @@ struct FrameScores {
     any_3d: bool,
     visible_cells: u64,
     cells: u64,
+    logits: Option<super::calibration::LogitHistogram>,
 }
 
 impl FrameScores {
@@ -643,6 +657,11 @@ impl FrameScores {
         self.any_3d |= other.any_3d;
         self.visible_cells += other.visible_cells;
         self.cells += other.cells;
+        if let Some(h) = other.logits {
+            self.logits
+                .get_or_insert_with(super::calibration::LogitHistogram::default)
+                .merge(&h);
+        }
     }
 }
 
@@ -766,6 +785,19 @@ fn score_frame(
             .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
             .collect();
         out.add(name, &pred, &gt, &visible);
+        if name != "model" {
+            continue;
+        }
+        let mut h = super::calibration::LogitHistogram::new(steps);
+        h.add(&pred, &gt);
+        out.logits = Some(h);
+        if let Some(cal) = &net.calibration {
+            let mut pred = pred;
+            for (k, p) in pred.iter_mut().enumerate() {
+                cal.apply(k, p);
+            }
+            out.add("model_calibrated", &pred, &gt, &visible);
+        }
     }
     out
 }
@@ -851,6 +883,7 @@ pub fn evaluate(
         any_3d,
         visible_cells,
         cells,
+        logits,
     } = all;
     if frames == 0 {
         return Err(super::EvalError::Nothing(
@@ -895,6 +928,7 @@ pub fn evaluate(
             .map(|(k, c)| (k.clone(), c.ap()[0] * 100.0))
             .collect(),
         visible_share: visible_cells as f64 / cells.max(1) as f64,
+        model_logits: logits,
     })
 }
 

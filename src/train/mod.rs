@@ -108,6 +108,16 @@ pub struct TrainConfig {
     /// Validate every this many epochs, and always after the last (default 1: every epoch).
     /// Scoring the held-out session costs about a third of a CPU epoch of 60 samples.
     pub val_every: usize,
+    /// The last this many sessions before the validation ones are held out from training too,
+    /// to pick the checkpoint the run ends with and to fit its calibration: after each
+    /// validation (and, for a fine-tune, before the first epoch) the checkpoint is scored on
+    /// them, and the best one, the starting weights included, becomes the run's model. Default
+    /// 0: no selection, the last checkpoint is the model (and the validation sessions are only
+    /// watched, never chosen on).
+    pub select_sessions: usize,
+    /// With selection sessions: fit Platt scaling of the dynamic channel on them
+    /// (`eval::calibration`) and store it in `checkpoint.json`, scored as `model_calibrated`.
+    pub calibrate: bool,
     /// Validation sessions by id; when set they replace `val_sessions`. The nightly job fixes
     /// them so that a fine-tuned model and its parent are scored on the same sessions while new
     /// ones keep arriving at the end.
@@ -148,6 +158,8 @@ impl Default for TrainConfig {
             velocity_weight: 1.0,
             val_sessions: 1,
             val_every: 1,
+            select_sessions: 0,
+            calibrate: true,
             val_session_ids: vec![],
             seed: 0,
             snapshot: None,
@@ -176,6 +188,9 @@ pub struct EpochReport {
     pub val_ap_tot: Option<f64>,
     /// AP of the t = 0 head against the present dynamic map on the same frames.
     pub val_ap_now: Option<f64>,
+    /// Dynamic AP_tot of this epoch's checkpoint on the selection sessions (none: None).
+    #[serde(default)]
+    pub select_ap_tot: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -190,6 +205,12 @@ pub struct TrainReport {
     pub samples: usize,
     /// The held-out sessions validated on after each epoch.
     pub val_sessions: Vec<String>,
+    /// The held-out sessions the final checkpoint was chosen on (`select_sessions`).
+    pub select_sessions: Vec<String>,
+    /// What the selection chose, when there are selection sessions.
+    pub selected: Option<Selected>,
+    /// The calibration fitted on the selection sessions.
+    pub calibration: Option<crate::eval::calibration::Calibration>,
     /// The last epoch's validation in full: the final checkpoint evaluated on `val_sessions`,
     /// which the eval stage right after would compute again (not serialised: the eval stage
     /// records it).
@@ -534,6 +555,24 @@ pub fn learning_curve(dir: &std::path::Path) -> Vec<EpochReport> {
         .unwrap_or_default()
 }
 
+/// The checkpoint a run with selection sessions ends with: `epoch` None is the starting weights
+/// of a fine-tune (training did not beat them), and its AP_tot on the selection sessions.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Selected {
+    pub epoch: Option<usize>,
+    pub select_ap_tot: f64,
+    /// The selection score of the starting weights of a fine-tune, for comparison.
+    pub start_select_ap_tot: Option<f64>,
+}
+
+/// Sessions by role: trained on, chosen on (`select_sessions`), validated on.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Split {
+    pub train: Vec<String>,
+    pub select: Vec<String>,
+    pub val: Vec<String>,
+}
+
 /// Splits off the last `n` sessions for validation when more than `n` exist (otherwise none:
 /// every session trains). Returns the held-out ones; `sessions` keeps the training ones.
 pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
@@ -544,32 +583,45 @@ pub fn held_out(sessions: &mut Vec<String>, n: usize) -> Vec<String> {
     }
 }
 
-/// The training and validation sessions of `sessions` under `cfg`: the named ones when
-/// `val_session_ids` is set (each must be annotated), else the last `val_sessions`.
-pub fn split(
-    sessions: &[String],
-    cfg: &TrainConfig,
-) -> Result<(Vec<String>, Vec<String>), TrainError> {
-    if cfg.val_session_ids.is_empty() {
+/// The sessions of `sessions` by role under `cfg`: validation by `val_session_ids` when set
+/// (each must be annotated), else the last `val_sessions`; then selection, the last
+/// `select_sessions` of the rest; training, what remains (at least one session).
+pub fn split(sessions: &[String], cfg: &TrainConfig) -> Result<Split, TrainError> {
+    let (mut train, val) = if cfg.val_session_ids.is_empty() {
         let mut train = sessions.to_vec();
         let val = held_out(&mut train, cfg.val_sessions);
-        return Ok((train, val));
-    }
-    if let Some(missing) = cfg.val_session_ids.iter().find(|v| !sessions.contains(v)) {
-        return Err(TrainError::Usage(format!(
-            "validation session {missing} is not annotated in this warehouse (see `sogm sessions`)"
-        )));
-    }
-    let (val, train): (Vec<String>, Vec<String>) = sessions
-        .iter()
-        .cloned()
-        .partition(|s| cfg.val_session_ids.contains(s));
-    if train.is_empty() {
+        (train, val)
+    } else {
+        if let Some(missing) = cfg.val_session_ids.iter().find(|v| !sessions.contains(v)) {
+            return Err(TrainError::Usage(format!(
+                "validation session {missing} is not annotated in this warehouse (see `sogm sessions`)"
+            )));
+        }
+        let (val, train): (Vec<String>, Vec<String>) = sessions
+            .iter()
+            .cloned()
+            .partition(|s| cfg.val_session_ids.contains(s));
+        (train, val)
+    };
+    if train.is_empty() && !val.is_empty() {
         return Err(TrainError::Usage(
             "every annotated session is a validation session: nothing left to train on".into(),
         ));
     }
-    Ok((train, val))
+    let select = if cfg.select_sessions == 0 {
+        vec![]
+    } else if train.len() > cfg.select_sessions {
+        train.split_off(train.len() - cfg.select_sessions)
+    } else {
+        return Err(TrainError::Usage(format!(
+            "[train] select_sessions = {} leaves no session to train on ({} annotated besides \
+             the {} validation ones): simulate or ingest more, or set select_sessions = 0",
+            cfg.select_sessions,
+            train.len(),
+            val.len()
+        )));
+    };
+    Ok(Split { train, select, val })
 }
 
 /// The samples (source, frame) of `epoch` in the order they are served, and the generator
@@ -623,7 +675,11 @@ pub fn train(
             "no annotated session: run `sogm annotate` and `sogm cache` first".into(),
         ));
     }
-    let (sessions, val) = split(&all_sessions, cfg)?;
+    let Split {
+        train: sessions,
+        select,
+        val,
+    } = split(&all_sessions, cfg)?;
     // Sessions are read twice: first without points, to draw every epoch's samples, then with
     // the points of only the frames those samples read (a fine-tune touches a few frames of
     // each session), two sessions at a time (Parquet decoding is single-threaded).
@@ -736,6 +792,40 @@ pub fn train(
     let mut reports = Vec::new();
     let mut curve = Curve::open(dir, start)?;
     let mut final_validation = None;
+    // The network alone on `sessions`: the eval stage adds the baselines it needs.
+    let validate = |model: Option<&std::path::Path>, sessions: &[String]| {
+        crate::eval::sogm::evaluate(
+            wh,
+            slam_cfg,
+            sc,
+            model,
+            None,
+            sessions,
+            &crate::eval::sogm::EvalOptions::default(),
+        )
+        .map_err(|e| TrainError::Validation(e.to_string()))
+    };
+    // With selection sessions, the best checkpoint so far (`best.json`, kept across resumes);
+    // a fine-tune's starting weights are the first candidate, so training that does not beat
+    // them leaves them in place.
+    let mut best = read_best(dir)?;
+    if !select.is_empty() && resumed.is_none() {
+        if let Some(parent) = &cfg.init_from {
+            let ap = validate(Some(parent), &select)?
+                .predictors
+                .get("model")
+                .map_or(f64::NAN, |m| m.ap_tot);
+            if ap.is_finite() {
+                let b = Selected {
+                    epoch: None,
+                    select_ap_tot: ap,
+                    start_select_ap_tot: Some(ap),
+                };
+                keep_best(dir, &parent.join("checkpoint.safetensors"), &b)?;
+                best = Some(b);
+            }
+        }
+    }
     for epoch in start..cfg.epochs {
         let (order, mut rng) = epoch_order(&all, cfg, epoch);
         let n = order.len();
@@ -798,6 +888,7 @@ pub fn train(
             lr,
             val_ap_tot: None,
             val_ap_now: None,
+            select_ap_tot: None,
         };
         // The state file (epochs done, last report, model settings), written beside and renamed
         // over so a kill never leaves half of it.
@@ -828,22 +919,32 @@ pub fn train(
         // Validation: the checkpoint just written, on the held-out sessions (every 10th frame).
         let mut r = r;
         let last = epoch + 1 == cfg.epochs;
-        if !val.is_empty() && ((epoch + 1) % cfg.val_every.max(1) == 0 || last) {
-            // The network alone: the eval stage adds the baselines it needs.
-            let ev = crate::eval::sogm::evaluate(
-                wh,
-                slam_cfg,
-                sc,
-                Some(dir),
-                None,
-                &val,
-                &crate::eval::sogm::EvalOptions::default(),
-            )
-            .map_err(|e| TrainError::Validation(e.to_string()))?;
-            r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
-            r.val_ap_now = ev.ap_now.get("model").copied();
-            if last {
-                final_validation = Some(ev);
+        if (epoch + 1) % cfg.val_every.max(1) == 0 || last {
+            if !val.is_empty() {
+                // The network alone: the eval stage adds the baselines it needs.
+                let ev = validate(Some(dir), &val)?;
+                r.val_ap_tot = ev.predictors.get("model").map(|m| m.ap_tot);
+                r.val_ap_now = ev.ap_now.get("model").copied();
+                if last && select.is_empty() {
+                    final_validation = Some(ev);
+                }
+            }
+            if !select.is_empty() {
+                let ap = validate(Some(dir), &select)?
+                    .predictors
+                    .get("model")
+                    .map_or(f64::NAN, |m| m.ap_tot);
+                r.select_ap_tot = Some(ap);
+                // NaN (no person in the selection frames) chooses nothing.
+                if ap.is_finite() && best.as_ref().is_none_or(|b| ap > b.select_ap_tot) {
+                    let b = Selected {
+                        epoch: Some(epoch),
+                        select_ap_tot: ap,
+                        start_select_ap_tot: best.as_ref().and_then(|b| b.start_select_ap_tot),
+                    };
+                    keep_best(dir, &ckpt, &b)?;
+                    best = Some(b);
+                }
             }
             // The state file now carries the validation result too.
             write_state(&r)?;
@@ -851,6 +952,19 @@ pub fn train(
         curve.append(&r)?;
         reports.push(r);
     }
+    let (selected, calibration) = if select.is_empty() {
+        (None, None)
+    } else {
+        let calibration = finish_selection(dir, &ckpt, best.as_ref(), cfg, |d| {
+            validate(Some(d), &select)
+        })?;
+        // The model the run ends with (the chosen checkpoint, calibrated) on the validation
+        // sessions; the loop's last validation may have scored another checkpoint.
+        if !val.is_empty() && start < cfg.epochs {
+            final_validation = Some(validate(Some(dir), &val)?);
+        }
+        (best, calibration)
+    };
     Ok(TrainReport {
         epochs: reports,
         checkpoint: ckpt.display().to_string(),
@@ -858,13 +972,150 @@ pub fn train(
         optimizer_restored,
         samples: all.len(),
         val_sessions: val,
+        select_sessions: select,
+        selected,
+        calibration,
         final_validation,
     })
+}
+
+/// `best.json` of a run folder: the selection's choice so far (None before the first).
+fn read_best(dir: &std::path::Path) -> Result<Option<Selected>, TrainError> {
+    let path = dir.join("best.json");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| TrainError::Checkpoint {
+                path: path.display().to_string(),
+                msg: format!("{e}: delete it to forget the selection"),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(TrainError::Checkpoint {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        }),
+    }
+}
+
+/// Copies `from` beside and renames it over `to`, so a kill never leaves half a file.
+fn copy_atomic(from: &std::path::Path, to: &std::path::Path) -> Result<(), TrainError> {
+    let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e.to_string(),
+    };
+    let tmp = to.with_extension("partial");
+    std::fs::copy(from, &tmp).map_err(|e| werr(from, e))?;
+    std::fs::rename(&tmp, to).map_err(|e| werr(to, e))
+}
+
+/// Keeps `weights` as `best.safetensors` and the choice as `best.json` (weights first: a
+/// `best.json` always describes the weights beside it).
+fn keep_best(
+    dir: &std::path::Path,
+    weights: &std::path::Path,
+    b: &Selected,
+) -> Result<(), TrainError> {
+    copy_atomic(weights, &dir.join("best.safetensors"))?;
+    let path = dir.join("best.json");
+    let tmp = dir.join("best.json.partial");
+    let werr = |p: &std::path::Path, e: String| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e,
+    };
+    let text = serde_json::to_string(b).map_err(|e| werr(&path, e.to_string()))?;
+    std::fs::write(&tmp, text).map_err(|e| werr(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &path).map_err(|e| werr(&path, e.to_string()))
+}
+
+/// Ends a run with selection sessions: the chosen weights become `checkpoint.safetensors` (the
+/// last epoch's are kept as `last.safetensors`), then, with `cfg.calibrate`, Platt scaling is
+/// fitted on the raw probabilities of the selection sessions (`score` evaluates a model folder
+/// there) and stored with the choice in `checkpoint.json`. Running it again gives the same
+/// files, so a run killed here finishes on resume.
+fn finish_selection(
+    dir: &std::path::Path,
+    ckpt: &std::path::Path,
+    best: Option<&Selected>,
+    cfg: &TrainConfig,
+    score: impl Fn(&std::path::Path) -> Result<crate::eval::sogm::SogmEval, TrainError>,
+) -> Result<Option<crate::eval::calibration::Calibration>, TrainError> {
+    let Some(best) = best else {
+        return Ok(None);
+    };
+    if best.epoch.is_none_or(|e| e + 1 != cfg.epochs) {
+        let last = dir.join("last.safetensors");
+        if !last.exists() {
+            copy_atomic(ckpt, &last)?;
+        }
+        copy_atomic(&dir.join("best.safetensors"), ckpt)?;
+    }
+    let calibration = if cfg.calibrate {
+        let ev = score(dir)?;
+        ev.model_logits
+            .filter(|h| !h.is_empty())
+            .map(|h| crate::eval::calibration::Calibration::fit(&h, &ev.sessions))
+    } else {
+        None
+    };
+    let state = dir.join("checkpoint.json");
+    let werr = |p: &std::path::Path, e: String| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e,
+    };
+    let text = std::fs::read_to_string(&state).map_err(|e| werr(&state, e.to_string()))?;
+    let mut v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
+    v["selected"] = serde_json::json!(best);
+    v["calibration"] = serde_json::json!(calibration);
+    let tmp = dir.join("checkpoint.json.partial");
+    std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
+    Ok(calibration)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Validation comes off the end, selection off the end of the rest, and a split that would
+    /// leave nothing to train on is refused with the setting to change.
+    #[test]
+    fn split_by_role() {
+        let s: Vec<String> = ["a", "b", "c", "d"].map(String::from).to_vec();
+        let cfg = TrainConfig {
+            val_sessions: 1,
+            select_sessions: 1,
+            ..TrainConfig::default()
+        };
+        let r = split(&s, &cfg).expect("split");
+        assert_eq!(
+            (r.train, r.select, r.val),
+            (s[..2].to_vec(), s[2..3].to_vec(), s[3..].to_vec())
+        );
+        let by_id = TrainConfig {
+            val_session_ids: vec!["b".into()],
+            ..cfg.clone()
+        };
+        let r = split(&s, &by_id).expect("split");
+        assert_eq!(
+            (r.train, r.select, r.val),
+            (
+                vec!["a".into(), "c".into()],
+                vec!["d".into()],
+                vec!["b".into()]
+            )
+        );
+        let greedy = TrainConfig {
+            select_sessions: 3,
+            ..cfg
+        };
+        let err = split(&s, &greedy)
+            .expect_err("nothing left to train on")
+            .to_string();
+        assert!(err.contains("select_sessions = 3"), "{err}");
+        let none = split(&s, &TrainConfig::default()).expect("split");
+        assert!(none.select.is_empty());
+    }
 
     /// The masked future loss under each mask: autodiff against central finite differences
     /// (the same generator state for every evaluation, so the random negatives do not move).
