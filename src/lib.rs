@@ -25,6 +25,7 @@ pub mod model;
 pub mod pipeline;
 pub mod risk;
 pub mod ros;
+pub mod serve;
 pub mod sim;
 pub mod slam;
 pub mod sogm;

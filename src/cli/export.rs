@@ -1,4 +1,5 @@
-//! `sogm export`: an annotated session, or with `--raw` a slice of a log, as MCAP (`export`).
+//! `sogm export`: an annotated session, or with `--raw` a slice of a log, as MCAP (`export`);
+//! `sogm serve`: the read-only dashboard (`serve`).
 
 use super::{Ctx, Outcome, emit};
 use std::path::PathBuf;
@@ -106,4 +107,42 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     } else {
         Outcome::DataLoss
     })
+}
+
+/// Example: `sogm serve` (then open http://127.0.0.1:8700), `sogm serve --port 0 --json`
+/// (prints `{"url": ...}` once listening on a free port).
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    /// Port to listen on (0: any free one).
+    #[arg(long, default_value_t = 8700)]
+    port: u16,
+    /// Address to bind; the default serves this machine only. The dashboard has no login:
+    /// bind another address only on a network you trust.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: std::net::IpAddr,
+    /// Pipeline file whose [slam] and [sogm] sections configure exports and predictions.
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+}
+
+pub(crate) fn serve(ctx: &Ctx, a: ServeArgs) -> anyhow::Result<Outcome> {
+    let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
+    let opts = crate::serve::ServeOptions {
+        addr: std::net::SocketAddr::new(a.bind, a.port),
+        slam: p.slam,
+        sogm: p.sogm,
+    };
+    crate::serve::serve(&ctx.warehouse, &opts, |addr| {
+        let url = format!("http://{addr}");
+        // Printed once listening, so a script can wait for the line and then connect.
+        emit(ctx, &serde_json::json!({ "url": url }), || {
+            format!(
+                "serving {} at {url} (read-only; Ctrl-C stops)",
+                ctx.warehouse.display()
+            )
+        });
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(Outcome::Ok)
 }

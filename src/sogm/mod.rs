@@ -676,6 +676,17 @@ pub fn neighbour_limits(
     Ok(l)
 }
 
+/// `neighbour_limits` that never writes: the cached limits when there are some, else computed
+/// here and kept in memory (the dashboard reads the warehouse without changing it).
+pub fn neighbour_limits_read_only(
+    wh: &Warehouse,
+    source: &sample::SampleSource,
+    cfg: &SogmConfig,
+) -> pyramid::Limits {
+    let (_, path) = limits_path(wh, &limits_key(&source.session, cfg));
+    read_limits(&path, cfg).unwrap_or_else(|| source.calibrate(cfg, CALIBRATION_SAMPLES))
+}
+
 /// Top-down PNG of a sample: static channels in grey, the dynamic channel's time steps merged
 /// and coloured from cyan (now) to green (+horizon), like the paper's figures.
 pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), SogmError> {

@@ -7,6 +7,7 @@ mod ingest;
 mod layout;
 mod pipeline;
 mod risk;
+mod serve;
 mod sim;
 mod sogm;
 mod store;
