@@ -82,6 +82,8 @@ enum Command {
     Query(query::Args),
     /// The dataset snapshots (`query --save-as`) with their pinned table versions.
     Snapshots,
+    /// Checkpoints, vacuum of superseded files and log retention, keeping what snapshots and recent runs read.
+    Maintain(query::MaintainArgs),
     /// A read-only local dashboard of the warehouse: sessions, maps, lineage, models, reports, predictions.
     Serve(export::ServeArgs),
     /// Benchmarks that print a table (or JSON with --json).
@@ -187,6 +189,7 @@ pub fn main() -> ExitCode {
         Command::Query(a) => query::run(&ctx, a),
         Command::Snapshots => query::snapshots(&ctx),
         Command::Serve(a) => export::serve(&ctx, a),
+        Command::Maintain(a) => query::maintain(&ctx, a),
         Command::Bench(b) => match b.what {
             BenchWhat::Sim(a) => simulate::bench(&ctx, a),
             BenchWhat::Ingest(a) => ingest::bench(&ctx, a),

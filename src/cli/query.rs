@@ -1,5 +1,6 @@
 //! `sogm query SQL` and `sogm snapshots`: curation over the warehouse (`warehouse::query`)
-//! and dataset snapshots (`warehouse::snapshot`).
+//! and dataset snapshots (`warehouse::snapshot`); `sogm maintain`: checkpoints, vacuum and log
+//! retention (`warehouse::maintain`).
 
 use super::{Ctx, Outcome, emit};
 use crate::warehouse::Warehouse;
@@ -223,6 +224,102 @@ pub(crate) fn snapshots(ctx: &Ctx) -> anyhow::Result<Outcome> {
             })
             .collect::<Vec<_>>()
             .join("\n")
+    });
+    Ok(Outcome::Ok)
+}
+
+/// Example: `sogm maintain` (a week of time travel), `sogm maintain --retention 30d --dry-run`
+#[derive(clap::Args, Debug)]
+pub struct MaintainArgs {
+    /// Versions committed this recently stay readable, and so do the versions every snapshot
+    /// pins and that runs recorded this recently read or wrote (`sogm rerun` keeps working
+    /// for them). Older versions lose their superseded files and, up to a checkpoint, their
+    /// log entries. E.g. 7d, 12h, 0s.
+    #[arg(long, default_value = "7d")]
+    retention: String,
+    /// Write a checkpoint when a table's latest is this many commits past its last one.
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: u64,
+    /// Say what would be deleted without deleting anything (checkpoints are still written).
+    #[arg(long)]
+    dry_run: bool,
+}
+
+pub(crate) fn maintain(ctx: &Ctx, a: MaintainArgs) -> anyhow::Result<Outcome> {
+    use crate::warehouse::Table;
+    use std::collections::{BTreeMap, BTreeSet};
+    let retention = super::simulate::parse_duration(&a.retention)?;
+    anyhow::ensure!(
+        retention >= 0.0,
+        "--retention {}: a duration is not negative",
+        a.retention
+    );
+    let wh = Warehouse::open(&ctx.warehouse)?;
+    let _lock = wh.lock_stages("maintain")?;
+    let mut protect: BTreeMap<Table, BTreeSet<u64>> = BTreeMap::new();
+    let mut pins = |name: &str, v: u64| {
+        if let Some(t) = Table::from_name(name) {
+            protect.entry(t).or_default().insert(v);
+        }
+    };
+    let snaps = snapshot::list(&ctx.warehouse);
+    for s in &snaps {
+        for (t, v) in s.pins() {
+            pins(t.name(), v);
+        }
+    }
+    let since_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+        - (retention * 1e3) as i64;
+    let runs = crate::pipeline::lineage::runs(&wh)?;
+    let recent: Vec<_> = runs
+        .iter()
+        .filter(|r| r.started_unix_ms >= since_ms)
+        .collect();
+    for r in &recent {
+        for (k, v) in r.inputs.iter().chain(&r.outputs) {
+            if let Ok(v) = v.parse::<u64>() {
+                pins(k, v);
+            }
+        }
+    }
+    let opts = crate::warehouse::MaintainOptions {
+        retention: std::time::Duration::from_secs_f64(retention),
+        checkpoint_every: a.checkpoint_every,
+        dry_run: a.dry_run,
+    };
+    let tables = wh.maintain(&opts, &protect)?;
+    let v = json!({
+        "dry_run": a.dry_run,
+        "retention_s": retention,
+        "snapshots_protected": snaps.len(),
+        "runs_protected": recent.len(),
+        "runs_older": runs.len() - recent.len(),
+        "tables": tables,
+    });
+    emit(ctx, &v, || {
+        let mut s = format!(
+            "{} (retention {}, {} snapshots and {} recent runs protected; {} older runs can no longer be rerun where their versions were vacuumed)\n",
+            if a.dry_run { "would delete" } else { "deleted" },
+            a.retention,
+            snaps.len(),
+            recent.len(),
+            runs.len() - recent.len()
+        );
+        for t in &tables {
+            s += &format!(
+                "{:<16} v{:<5} checkpoint {:<8} files {:>5} ({:.1} MB)  log files {:>4}  kept versions {}\n",
+                t.table,
+                t.version,
+                t.last_checkpoint.map_or("-".into(), |c| format!("v{c}")),
+                t.files_deleted,
+                t.bytes_deleted as f64 / 1e6,
+                t.log_files_deleted,
+                t.kept_versions.len()
+            );
+        }
+        s
     });
     Ok(Outcome::Ok)
 }

@@ -41,13 +41,17 @@ pub(crate) fn parse_duration(s: &str) -> anyhow::Result<f64> {
         (v, 1.0)
     } else if let Some(v) = s.strip_suffix('m') {
         (v, 60.0)
+    } else if let Some(v) = s.strip_suffix('h') {
+        (v, 3600.0)
+    } else if let Some(v) = s.strip_suffix('d') {
+        (v, 86400.0)
     } else {
         (s, 1.0)
     };
     let v: f64 = num
         .trim()
         .parse()
-        .with_context(|| format!("duration {s:?}: expected a number with s, m or ms"))?;
+        .with_context(|| format!("duration {s:?}: expected a number with ms, s, m, h or d"))?;
     Ok(v * mul)
 }
 

@@ -10,6 +10,7 @@
 //! Schemas are declared in `schemas/<table>.json` and compiled in; every staged batch is checked
 //! against them.
 
+mod maintain;
 pub mod query;
 pub mod registry;
 pub mod snapshot;
@@ -82,9 +83,17 @@ pub enum WarehouseError {
         path: String,
         source: std::io::Error,
     },
+    #[error("table {table} version {version} can no longer be read: {detail}")]
+    Vacuumed {
+        table: String,
+        version: u64,
+        detail: String,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, WarehouseError>;
+
+pub use maintain::{MaintainOptions, TableMaintenance};
 
 /// The tables of the warehouse.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -937,6 +946,9 @@ impl Warehouse {
             return Err(WarehouseError::NoTable(table.name().to_string()));
         }
         let version = version.or_else(|| self.pins.get(&table).copied());
+        if let Some(v) = version {
+            self.check_readable(table, v)?;
+        }
         let url = self.table_url(table)?;
         self.rt
             .block_on(async {

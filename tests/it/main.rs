@@ -5,6 +5,7 @@ mod eval;
 mod export;
 mod ingest;
 mod layout;
+mod maintain;
 mod pipeline;
 mod risk;
 mod serve;
