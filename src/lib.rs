@@ -17,6 +17,7 @@
 //! files whose schema is declared in `schemas/`.
 
 pub mod annotate;
+pub mod bench;
 pub mod cli;
 pub mod eval;
 pub mod export;

@@ -304,3 +304,65 @@ fn zstd_floor(file: &std::path::Path, dir: &std::path::Path) -> Option<f64> {
     let secs = t.elapsed().as_secs_f64();
     ok.success().then(|| bytes.len() as f64 / 1e6 / secs)
 }
+
+/// Example: `sogm bench scale --sessions 10,100,1000 --duration 0.5s`
+#[derive(clap::Args, Debug)]
+pub struct ScaleArgs {
+    /// Warehouse sizes to measure at, ascending (one warehouse grows through them).
+    #[arg(long, value_delimiter = ',', default_value = "10,100,1000,10000")]
+    sessions: Vec<usize>,
+    /// Length of each simulated session.
+    #[arg(long, default_value = "0.5s")]
+    duration: String,
+    /// Where the logs and the warehouse go (a temporary folder, removed after, by default).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+}
+
+pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
+    let keep = a.dir.is_some();
+    let dir = a.dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("sogm-bench-scale-{}", std::process::id()))
+    });
+    std::fs::create_dir_all(&dir)?;
+    let pb = super::bar(0, "scale");
+    let rows = crate::bench::scale::run(
+        &dir,
+        &a.sessions,
+        super::simulate::parse_duration(&a.duration)?,
+        &|what, d, n| {
+            pb.set_message(what.to_string());
+            pb.set_length(n as u64);
+            pb.set_position(d as u64);
+        },
+    );
+    pb.finish_and_clear();
+    if !keep {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let rows = rows?;
+    let base = rows.first().cloned();
+    emit(ctx, &serde_json::to_value(&rows)?, || {
+        let mut s = String::from(
+            "sessions  ingest one     read sessions  query one      open+versions  log files  checkpoints  data files  peak RSS\n",
+        );
+        for r in &rows {
+            let ratio = |v: f64, b: f64| format!("{v:>7.3} s {:>4.1}x", v / b.max(1e-9));
+            let b = base.as_ref().unwrap_or(r);
+            s += &format!(
+                "{:>8}  {}  {}  {}  {}  {:>9}  {:>11}  {:>10}  {:>6.0} MB\n",
+                r.sessions,
+                ratio(r.ingest_one_s, b.ingest_one_s),
+                ratio(r.read_sessions_s, b.read_sessions_s),
+                ratio(r.query_one_session_s, b.query_one_session_s),
+                ratio(r.open_and_versions_s, b.open_and_versions_s),
+                r.log_files,
+                r.checkpoints,
+                r.data_files,
+                r.peak_rss_mb
+            );
+        }
+        s + "(ratios against the first size)\n"
+    });
+    Ok(Outcome::Ok)
+}

@@ -112,6 +112,8 @@ enum BenchWhat {
     Train(train::BenchArgs),
     /// The nightly job on N sessions plus a new one, against that session ingested and annotated alone.
     Nightly(nightly::BenchArgs),
+    /// Per-session operations (ingest one log, read sessions, query one session, open) at N tiny sessions.
+    Scale(ingest::ScaleArgs),
 }
 
 /// How a command ended.
@@ -198,6 +200,7 @@ pub fn main() -> ExitCode {
             BenchWhat::Srm(a) => risk::bench(&ctx, a),
             BenchWhat::Train(a) => train::bench(&ctx, a),
             BenchWhat::Nightly(a) => nightly::bench(&ctx, a),
+            BenchWhat::Scale(a) => ingest::bench_scale(&ctx, a),
         },
     };
     match result {

@@ -93,6 +93,9 @@ pub enum WarehouseError {
 
 pub type Result<T> = std::result::Result<T, WarehouseError>;
 
+/// Commits between the checkpoints deltalake writes after a commit (tables created by sogm).
+const CHECKPOINT_INTERVAL: &str = "10";
+
 pub use maintain::{MaintainOptions, TableMaintenance};
 
 /// The tables of the warehouse.
@@ -929,6 +932,12 @@ impl Warehouse {
                     .with_configuration_property(
                         TableProperty::EnableExpiredLogCleanup,
                         Some("false"),
+                    )
+                    // A checkpoint every 10 commits (deltalake's default is 100): opening a
+                    // table then replays at most ten JSON commits (BENCHMARKS.md, "Scale").
+                    .with_configuration_property(
+                        TableProperty::CheckpointInterval,
+                        Some(CHECKPOINT_INTERVAL),
                     )
                     .with_save_mode(SaveMode::Ignore)
                     .await

@@ -122,3 +122,45 @@ fn maintenance_checkpoints_vacuums_what_nothing_pins_and_keeps_snapshots_readabl
         assert_eq!(t["files_deleted"], 0, "{t}");
     }
 }
+
+/// The scale benchmark's warehouse: deltalake checkpoints every 10 commits (the interval sogm
+/// sets on its tables), and a reader that never saw sogm reads every session from them.
+#[test]
+fn tables_checkpoint_every_ten_commits_and_external_readers_use_the_checkpoints() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("unused");
+    let rows = sogm(
+        &wh,
+        &[
+            "bench",
+            "scale",
+            "--sessions",
+            "5,24",
+            "--duration",
+            "0.5s",
+            "--dir",
+            dir.path().to_str().expect("utf8"),
+        ],
+    );
+    let rows = rows.as_array().expect("rows");
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["sessions"], 24);
+    // 25 sessions, one commit each in the sessions table: checkpoints at 10 and 20.
+    let sessions = dir.path().join("wh/sessions");
+    let cps: Vec<String> = std::fs::read_dir(sessions.join("_delta_log"))
+        .expect("log")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".checkpoint.parquet"))
+        .collect();
+    assert!(cps.len() >= 2, "{cps:?}");
+    // Without the commits before the last checkpoint the table still reads whole.
+    let last = std::fs::read_to_string(sessions.join("_delta_log/_last_checkpoint")).expect("last");
+    let v: Value = serde_json::from_str(&last).expect("json");
+    let cp = v["version"].as_u64().expect("version");
+    for k in 0..cp {
+        let _ = std::fs::remove_file(sessions.join(format!("_delta_log/{k:020}.json")));
+    }
+    let read = python("delta_read.py", &[&sessions.display().to_string()]);
+    assert_eq!(read["rows"], 25, "{read}");
+}

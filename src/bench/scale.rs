@@ -1,0 +1,172 @@
+//! `sogm bench scale` (issue 24): what one per-session operation costs as a warehouse grows.
+//! Tiny simulated sessions are ingested until the warehouse holds N of them; at each N one
+//! more log is ingested and timed, then the reads every command starts with: the sessions
+//! table, a SQL query on one session (every table registered, as `sogm query` does), and
+//! opening the warehouse with the version of every table (what the nightly job's skip checks
+//! read). The Delta log files and data files are counted beside, and the process's peak RSS.
+
+use crate::warehouse::{Table, Warehouse};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    #[error(transparent)]
+    Warehouse(#[from] crate::warehouse::WarehouseError),
+    #[error(transparent)]
+    Ingest(#[from] crate::ingest::IngestError),
+    #[error(transparent)]
+    Query(#[from] crate::warehouse::query::QueryError),
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// One warehouse size: seconds per operation, file counts, peak RSS so far.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScaleRow {
+    pub sessions: usize,
+    pub ingest_one_s: f64,
+    pub read_sessions_s: f64,
+    pub query_one_session_s: f64,
+    pub open_and_versions_s: f64,
+    pub log_files: usize,
+    pub checkpoints: usize,
+    pub data_files: usize,
+    pub peak_rss_mb: f64,
+}
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// (commit files, checkpoint files, data files) under every table of a local warehouse.
+fn counts(root: &Path) -> (usize, usize, usize) {
+    let (mut logs, mut cps, mut data) = (0, 0, 0);
+    let mut todo = vec![root.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if p.is_dir() {
+                todo.push(p);
+            } else if name.ends_with(".checkpoint.parquet") {
+                cps += 1;
+            } else if name.ends_with(".json") && d.ends_with("_delta_log") {
+                logs += 1;
+            } else if name.ends_with(".parquet") {
+                data += 1;
+            }
+        }
+    }
+    (logs, cps, data)
+}
+
+fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), BenchError> {
+    let t = Instant::now();
+    let v = f()?;
+    Ok((v, t.elapsed().as_secs_f64()))
+}
+
+/// Grows a warehouse in `dir` through `sizes` (ascending) sessions of `duration_s` seconds.
+pub fn run(
+    dir: &Path,
+    sizes: &[usize],
+    duration_s: f64,
+    progress: &dyn Fn(&str, usize, usize),
+) -> Result<Vec<ScaleRow>, BenchError> {
+    if sizes.is_empty() || sizes.windows(2).any(|w| w[0] >= w[1]) || sizes[0] == 0 {
+        return Err(BenchError::Usage(format!(
+            "--sessions {sizes:?}: give ascending sizes, e.g. 10,100,1000"
+        )));
+    }
+    let max = sizes[sizes.len() - 1];
+    // One log per size beyond the N, for the timed ingest.
+    let cfg = crate::sim::SimConfig {
+        duration_s,
+        actors: 2,
+        seed: 24,
+        sessions: max + sizes.len(),
+        ..crate::sim::SimConfig::default()
+    };
+    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, n| progress("simulate", d, n))?;
+    let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
+    files.sort();
+    let (grow, extra) = files.split_at(max);
+    let root = dir.join("wh");
+    let wh = Warehouse::open(&root)?;
+    let opts = crate::ingest::IngestOptions::default();
+    let (mut done, mut rows) = (0usize, Vec::new());
+    for (i, &n) in sizes.iter().enumerate() {
+        // Growth, 50 logs per call; the extra logs ingested at earlier sizes count in `n`.
+        let target = n.saturating_sub(i);
+        while done < target {
+            let to = (done + 50).min(target);
+            crate::ingest::ingest(&wh, &grow[done..to], &opts, &|| {})?;
+            done = to;
+            progress("ingest", done + i, n);
+        }
+        let (rep, ingest_one_s) =
+            timed(|| Ok(crate::ingest::ingest(&wh, &extra[i..=i], &opts, &|| {})?))?;
+        if rep.first().is_none_or(|r| r.status != "clean") {
+            return Err(BenchError::Usage(format!(
+                "the timed ingest was not clean: {rep:?}"
+            )));
+        }
+        let id = rep[0].session_id.clone().unwrap_or_default();
+        let (count, read_sessions_s) = timed(|| {
+            Ok(wh
+                .read(Table::Sessions, None)?
+                .iter()
+                .map(|b| b.num_rows())
+                .sum::<usize>())
+        })?;
+        if count != n + 1 {
+            return Err(BenchError::Usage(format!(
+                "the sessions table holds {count} rows, {} expected",
+                n + 1
+            )));
+        }
+        let sql = format!("SELECT count(*) AS frames FROM lidar_frames WHERE session_id = '{id}'");
+        let (_, query_one_session_s) = timed(|| {
+            Ok(crate::warehouse::query::query(
+                &wh,
+                &sql,
+                &Default::default(),
+            )?)
+        })?;
+        let (_, open_and_versions_s) = timed(|| {
+            let w = Warehouse::open(&root)?;
+            for t in Table::ALL {
+                w.version(t)?;
+            }
+            Ok(())
+        })?;
+        let (log_files, checkpoints, data_files) = counts(&root);
+        rows.push(ScaleRow {
+            sessions: n,
+            ingest_one_s,
+            read_sessions_s,
+            query_one_session_s,
+            open_and_versions_s,
+            log_files,
+            checkpoints,
+            data_files,
+            peak_rss_mb: peak_rss_mb(),
+        });
+    }
+    Ok(rows)
+}
