@@ -64,6 +64,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             secs(&a.from)?,
             secs(&a.to)?,
             model.as_deref(),
+            &p.risk,
         )?;
         emit(ctx, &serde_json::to_value(&r)?, || {
             format!(
@@ -131,6 +132,7 @@ pub(crate) fn serve(ctx: &Ctx, a: ServeArgs) -> anyhow::Result<Outcome> {
         addr: std::net::SocketAddr::new(a.bind, a.port),
         slam: p.slam,
         sogm: p.sogm,
+        risk: p.risk,
     };
     crate::serve::serve(&ctx.warehouse, &opts, |addr| {
         let url = format!("http://{addr}");

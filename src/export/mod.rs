@@ -3,7 +3,9 @@
 //! - `raw.rs`: a time and topic slice of a recorded log, with its own schemas (`--raw`).
 //! - `session.rs`: an annotated session as a ROS 2 MCAP: the labelled frames in the map frame,
 //!   the SLAM poses as `/tf`, the permanent map as a latched cloud, the 2D cache as grids.
+//! - `layout.rs`: the Foxglove / Lichtblick layout written beside a session export.
 
+mod layout;
 mod raw;
 mod session;
 

@@ -32,6 +32,8 @@ pub const CACHE_TOPICS: [(i8, &str); 3] = [
     (4, "/sogm/cache/dynamic"),
 ];
 pub const MERGED_TOPIC: &str = "/sogm/prediction/merged";
+/// The risk map of the prediction (`risk::RiskBuilder`), its maximum over the horizon.
+pub const RISK_TOPIC: &str = "/sogm/risk";
 
 /// Label names by value, for the report.
 const LABELS: [&str; 5] = ["uncertain", "ground", "permanent", "movable", "dynamic"];
@@ -58,6 +60,8 @@ pub struct SessionReport {
     /// Points per label over the exported frames.
     pub labels: BTreeMap<String, u64>,
     pub topics: Vec<String>,
+    /// The Foxglove / Lichtblick layout written beside (`export::layout`).
+    pub layout: String,
 }
 
 /// Writes the labelled frames of `session` whose stamps fall in [first + from_s, first + to_s)
@@ -71,6 +75,7 @@ pub fn export_session(
     from_s: Option<f64>,
     to_s: Option<f64>,
     model: Option<&Path>,
+    risk: &crate::risk::RiskConfig,
 ) -> Result<SessionReport, ExportError> {
     // With a model the sample source holds the labelled frames and the cache the export also
     // writes: the session is read and deskewed once.
@@ -95,7 +100,7 @@ pub fn export_session(
     let (lo, hi) = (from_s.map_or(i64::MIN, ns), to_s.map_or(i64::MAX, ns));
     let permanent = crate::annotate::permanent_map(wh)?;
     let predicted = match (model, src.as_mut()) {
-        (Some(dir), Some(s)) => predictions(wh, s, sc, dir, (lo, hi))?,
+        (Some(dir), Some(s)) => predictions(wh, s, sc, dir, risk, (lo, hi))?,
         _ => Predictions::default(),
     };
     let read_cache = if src.is_none() && wh.version(crate::warehouse::Table::Frames2d)?.is_some() {
@@ -158,6 +163,9 @@ pub fn export_session(
     } else {
         Vec::new()
     };
+    let ch_risk = model
+        .map(|_| channel(RISK_TOPIC, "nav_msgs/OccupancyGrid", false))
+        .transpose()?;
     let mut seq: BTreeMap<u16, u32> = BTreeMap::new();
     let mut put = |w: &mut mcap::Writer<BufWriter<std::fs::File>>,
                    ch: u16,
@@ -229,6 +237,15 @@ pub fn export_session(
                     &encode::occupancy_grid(&g.as_ref(f.stamp_ns)),
                 )?;
             }
+            if let (Some(ch), Some(r)) = (ch_risk, predicted.risk.get(&f.frame)) {
+                let g = predicted.grid(&(p.0, vec![r.clone()]), Some(0));
+                put(
+                    &mut w,
+                    ch,
+                    f.stamp_ns,
+                    &encode::occupancy_grid(&g.as_ref(f.stamp_ns)),
+                )?;
+            }
             n_predicted += 1;
         }
         n_frames += 1;
@@ -246,6 +263,25 @@ pub fn export_session(
     w.finish().map_err(|e| write_err(e.to_string()))?;
     drop(w);
     std::fs::rename(&tmp, out).map_err(|e| write_err(e.to_string()))?;
+    let topics: Vec<String> = [LABELLED_TOPIC, "/tf", PERMANENT_TOPIC]
+        .into_iter()
+        .chain(CACHE_TOPICS.iter().map(|(_, t)| *t))
+        .map(str::to_string)
+        .chain(model.is_some().then(|| MERGED_TOPIC.to_string()))
+        .chain(
+            predicted
+                .seconds
+                .iter()
+                .map(|(s, _)| format!("/sogm/prediction/{s}s")),
+        )
+        .chain(model.is_some().then(|| RISK_TOPIC.to_string()))
+        .collect();
+    let layout_path = out.with_extension("layout.json");
+    let text = serde_json::to_string_pretty(&super::layout::layout(&topics)).unwrap_or_default();
+    std::fs::write(&layout_path, text).map_err(|e| ExportError::Write {
+        path: layout_path.display().to_string(),
+        msg: e.to_string(),
+    })?;
     Ok(SessionReport {
         session: session.to_string(),
         out: out.display().to_string(),
@@ -259,18 +295,8 @@ pub fn export_session(
             .zip(counts)
             .map(|(n, c)| (n.to_string(), c))
             .collect(),
-        topics: [LABELLED_TOPIC, "/tf", PERMANENT_TOPIC]
-            .into_iter()
-            .chain(CACHE_TOPICS.iter().map(|(_, t)| *t))
-            .map(str::to_string)
-            .chain(model.is_some().then(|| MERGED_TOPIC.to_string()))
-            .chain(
-                predicted
-                    .seconds
-                    .iter()
-                    .map(|(s, _)| format!("/sogm/prediction/{s}s")),
-            )
-            .collect(),
+        topics,
+        layout: layout_path.display().to_string(),
     })
 }
 
@@ -346,6 +372,8 @@ struct Predictions {
     dl: f32,
     /// (seconds ahead, layer index) of the per-second topics.
     seconds: Vec<(usize, usize)>,
+    /// Frame -> the risk map of its prediction, its maximum over the layers, on the same grid.
+    risk: BTreeMap<i32, Vec<f32>>,
 }
 
 impl Predictions {
@@ -380,9 +408,12 @@ fn predictions(
     src: &mut crate::sogm::sample::SampleSource,
     sc: &crate::sogm::SogmConfig,
     dir: &Path,
+    risk_cfg: &crate::risk::RiskConfig,
     (lo, hi): (i64, i64),
 ) -> Result<Predictions, ExportError> {
     let bad = |msg: String| ExportError::Usage(format!("model {}: {msg}", dir.display()));
+    let builder =
+        crate::risk::RiskBuilder::new(risk_cfg, sc.dl_2d_m).map_err(|e| bad(e.to_string()))?;
     let net = crate::eval::sogm::Predictor::load(dir, sc).map_err(|e| bad(e.to_string()))?;
     let sc = &net.samples(sc);
     if sc.tracker_frames > 0 {
@@ -395,12 +426,29 @@ fn predictions(
     let seconds = (1..=sc.horizon_s.floor() as usize)
         .map(|s| (s, ((s as f32 / dt).round() as usize).clamp(1, layers) - 1))
         .collect();
-    let mut frames = BTreeMap::new();
+    let (mut frames, mut risk) = (BTreeMap::new(), BTreeMap::new());
     let in_range = |k: &usize| (lo..hi).contains(&src.frames[*k].stamp_ns);
     for k in src.valid(sc).into_iter().filter(in_range) {
         let s = src.sample(k, sc, 0, &limits, false);
         let probs = net.predict(&s, layers);
         let cells = g * g;
+        // The risk the planner would read from this prediction (`risk::RiskBuilder`).
+        let m = builder
+            .compute(&crate::risk::Sogm::predicted(
+                &s,
+                sc,
+                src.frames[k].stamp_ns,
+                probs.clone(),
+            ))
+            .map_err(|e| bad(e.to_string()))?;
+        let merged: Vec<f32> = (0..cells)
+            .map(|c| {
+                (0..m.layers)
+                    .map(|l| m.risk[l * cells + c])
+                    .fold(0.0, f32::max)
+            })
+            .collect();
+        risk.insert(s.frame, merged);
         let dynamic: Vec<Vec<f32>> = (0..layers.min(probs.len() / (3 * cells)))
             .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
             .collect();
@@ -415,5 +463,6 @@ fn predictions(
         grid: g,
         dl: sc.dl_2d_m,
         seconds,
+        risk,
     })
 }

@@ -78,6 +78,7 @@ struct App {
     root: PathBuf,
     slam: crate::slam::SlamConfig,
     sogm: SogmConfig,
+    risk: crate::risk::RiskConfig,
     scratch: PathBuf,
     /// The last model and session scrubbed (one at a time: a session's points are large).
     loaded: Mutex<Option<Arc<Mutex<Loaded>>>>,
@@ -134,6 +135,7 @@ pub struct ServeOptions {
     pub addr: std::net::SocketAddr,
     pub slam: crate::slam::SlamConfig,
     pub sogm: SogmConfig,
+    pub risk: crate::risk::RiskConfig,
 }
 
 /// Serves the dashboard of the warehouse at `root` until the process is stopped; `ready` is
@@ -158,6 +160,7 @@ pub fn serve(
         root: root.to_path_buf(),
         slam: opts.slam.clone(),
         sogm: opts.sogm.clone(),
+        risk: opts.risk.clone(),
         scratch: scratch.clone(),
         loaded: Mutex::new(None),
         sessions: Mutex::new(None),
@@ -277,6 +280,7 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
                 None,
                 None,
                 None,
+                &app.risk,
             )
             .map_err(|e| ServeError::Read(e.to_string()))?;
         }

@@ -163,6 +163,23 @@ fn a_session_export_holds_the_labelled_frames_poses_permanent_map_and_cache_the_
     assert_eq!(topics["/tf"]["count"], frames.len());
     assert_eq!(v["tf_children"][0], "lidar");
     assert_eq!(topics["/sogm/permanent_map"]["count"], 1);
+    // The layout beside it names only topics the file holds, and colours the points by label.
+    let layout: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(r["layout"].as_str().expect("layout path")).expect("layout"),
+    )
+    .expect("layout json");
+    let shown = layout["configById"]["3D!sogm"]["topics"]
+        .as_object()
+        .expect("3D topics");
+    assert!(shown.len() >= 5, "{layout}");
+    for t in shown.keys() {
+        assert!(
+            topics.get(t).is_some(),
+            "the layout's {t} is in the export: {v}"
+        );
+    }
+    assert_eq!(shown["/sogm/labelled_points"]["colorField"], "label");
+    assert_eq!(layout["layout"]["first"], "3D!sogm");
     let qos = topics["/sogm/permanent_map"]["metadata"]["offered_qos_profiles"]
         .as_str()
         .expect("a latched channel says so");
@@ -287,4 +304,13 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
     let everywhere = later["mean_everywhere"].as_f64().expect("mean");
     let swapped = later["mean_at_people_transposed"].as_f64().expect("mean");
     assert!(at > 3.0 * everywhere && at > 2.0 * swapped, "{later}");
+    // The risk map of each prediction rides along, highest where the people go.
+    assert_eq!(p["/sogm/risk"]["messages"].as_u64(), Some(n), "{p}");
+    assert!(p["/sogm/risk"]["max"].as_f64() <= Some(100.0));
+    let risk = &p["risk_at_people_1s_later"];
+    let at = risk["mean_at_people"].as_f64().expect("mean");
+    let everywhere = risk["mean_everywhere"].as_f64().expect("mean");
+    let swapped = risk["mean_at_people_transposed"].as_f64().expect("mean");
+    // The static part (walls) lifts the mean: 75 against 35 and 23 on the main job's session.
+    assert!(at > 1.5 * everywhere && at > 1.5 * swapped, "{risk}");
 }

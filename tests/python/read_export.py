@@ -55,7 +55,7 @@ def main(path, warehouse, session):
                 data = np.frombuffer(bytes(msg.data), dtype=np.int8)
                 assert len(data) == msg.info.width * msg.info.height
                 o = msg.info.origin.position
-                if channel.topic.startswith("/sogm/prediction/"):
+                if channel.topic.startswith("/sogm/prediction/") or channel.topic == "/sogm/risk":
                     predicted.setdefault(channel.topic, {})[stamp] = (
                         o.x, o.y, msg.info.resolution, msg.info.width, data.astype(np.float64)
                     )
@@ -113,27 +113,31 @@ def main(path, warehouse, session):
     prediction_check["merged_at_least_1s"] = all(
         bool(np.all(merged[st][4] >= one[st][4])) for st in one if st in merged
     )
-    hit, hit_t, mean = [], [], []
-    for st, (ox, oy, res, width, values) in one.items():
-        later = min(dynamic_at, key=lambda t: abs(t - (st + 1_000_000_000)), default=None)
-        if later is None or abs(later - (st + 1_000_000_000)) > 60_000_000 or len(dynamic_at[later]) == 0:
-            continue
-        xy = dynamic_at[later]
-        cx = np.floor((xy[:, 0] - ox) / res).astype(int)
-        cy = np.floor((xy[:, 1] - oy) / res).astype(int)
-        ok = (cx >= 0) & (cy >= 0) & (cx < width) & (cy < width)
-        if not ok.any():
-            continue
-        grid = values.reshape(width, width)  # [row = y][col = x]
-        hit.append(float(grid[cy[ok], cx[ok]].mean()))
-        hit_t.append(float(grid[cx[ok], cy[ok]].mean()))
-        mean.append(float(grid.mean()))
-    prediction_check["people_1s_later"] = {
-        "frames": len(hit),
-        "mean_at_people": float(np.mean(hit)) if hit else None,
-        "mean_at_people_transposed": float(np.mean(hit_t)) if hit_t else None,
-        "mean_everywhere": float(np.mean(mean)) if mean else None,
-    }
+    def at_people_1s_later(frames):
+        hit, hit_t, mean = [], [], []
+        for st, (ox, oy, res, width, values) in frames.items():
+            later = min(dynamic_at, key=lambda t: abs(t - (st + 1_000_000_000)), default=None)
+            if later is None or abs(later - (st + 1_000_000_000)) > 60_000_000 or len(dynamic_at[later]) == 0:
+                continue
+            xy = dynamic_at[later]
+            cx = np.floor((xy[:, 0] - ox) / res).astype(int)
+            cy = np.floor((xy[:, 1] - oy) / res).astype(int)
+            ok = (cx >= 0) & (cy >= 0) & (cx < width) & (cy < width)
+            if not ok.any():
+                continue
+            grid = values.reshape(width, width)  # [row = y][col = x]
+            hit.append(float(grid[cy[ok], cx[ok]].mean()))
+            hit_t.append(float(grid[cx[ok], cy[ok]].mean()))
+            mean.append(float(grid.mean()))
+        return {
+            "frames": len(hit),
+            "mean_at_people": float(np.mean(hit)) if hit else None,
+            "mean_at_people_transposed": float(np.mean(hit_t)) if hit_t else None,
+            "mean_everywhere": float(np.mean(mean)) if mean else None,
+        }
+
+    prediction_check["people_1s_later"] = at_people_1s_later(one)
+    prediction_check["risk_at_people_1s_later"] = at_people_1s_later(predicted.get("/sogm/risk", {}))
     print(json.dumps({
         "predictions": prediction_check,
         "grids": grid_check,
