@@ -58,13 +58,16 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         let r = crate::export::export_session(
             &wh,
             &session,
-            &p.slam,
-            &p.sogm,
+            &crate::export::Settings {
+                slam: &p.slam,
+                sogm: &p.sogm,
+                risk: &p.risk,
+                tracker: &p.tracker,
+            },
             &a.out,
             secs(&a.from)?,
             secs(&a.to)?,
             model.as_deref(),
-            &p.risk,
         )?;
         emit(ctx, &serde_json::to_value(&r)?, || {
             format!(
@@ -133,6 +136,7 @@ pub(crate) fn serve(ctx: &Ctx, a: ServeArgs) -> anyhow::Result<Outcome> {
         slam: p.slam,
         sogm: p.sogm,
         risk: p.risk,
+        tracker: p.tracker,
     };
     crate::serve::serve(&ctx.warehouse, &opts, |addr| {
         let url = format!("http://{addr}");

@@ -5,7 +5,8 @@
 //! - a 3D panel following the `map` frame: the labelled points coloured by their `label`
 //!   field (colour map turbo: 0 uncertain, 4 dynamic at the two ends), the permanent map in
 //!   flat grey, the merged prediction when the export has one (otherwise the cache's dynamic
-//!   grid), the other grids present but hidden until ticked, and a 1 m grid on the floor;
+//!   grid) and the tracker's people (cylinders and 1 s velocity arrows), the other grids
+//!   present but hidden until ticked, and a 1 m grid on the floor;
 //! - a raw-messages panel on `/tf`, where the SLAM pose of the frame shown can be read.
 //!
 //! The layout names only topics the export wrote (the end-to-end test checks it against the
@@ -32,6 +33,7 @@ pub fn layout(topics: &[String]) -> Value {
                 "visible": true, "colorMode": "flat", "flatColor": "#9e9e9eff", "pointSize": 1.5
             }),
             "/tf" => continue,
+            "/sogm/tracked_people" => json!({ "visible": true }),
             grid if grid.starts_with("/sogm/") => json!({ "visible": grid == shown_grid }),
             _ => continue,
         };

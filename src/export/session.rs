@@ -34,6 +34,8 @@ pub const CACHE_TOPICS: [(i8, &str); 3] = [
 pub const MERGED_TOPIC: &str = "/sogm/prediction/merged";
 /// The risk map of the prediction (`risk::RiskBuilder`), its maximum over the horizon.
 pub const RISK_TOPIC: &str = "/sogm/risk";
+/// The people the online tracker foresees at each frame (`track`), as markers.
+pub const PEOPLE_TOPIC: &str = "/sogm/tracked_people";
 
 /// Label names by value, for the report.
 const LABELS: [&str; 5] = ["uncertain", "ground", "permanent", "movable", "dynamic"];
@@ -64,19 +66,32 @@ pub struct SessionReport {
     pub layout: String,
 }
 
+/// The pipeline sections an export reads: the frames, grids, risk and tracker settings.
+#[derive(Clone, Copy)]
+pub struct Settings<'a> {
+    pub slam: &'a SlamConfig,
+    pub sogm: &'a crate::sogm::SogmConfig,
+    pub risk: &'a crate::risk::RiskConfig,
+    pub tracker: &'a crate::track::TrackerConfig,
+}
+
 /// Writes the labelled frames of `session` whose stamps fall in [first + from_s, first + to_s)
 /// to `out` (beside it, then renamed over).
 pub fn export_session(
     wh: &Warehouse,
     session: &str,
-    slam: &SlamConfig,
-    sc: &crate::sogm::SogmConfig,
+    settings: &Settings<'_>,
     out: &Path,
     from_s: Option<f64>,
     to_s: Option<f64>,
     model: Option<&Path>,
-    risk: &crate::risk::RiskConfig,
 ) -> Result<SessionReport, ExportError> {
+    let Settings {
+        slam,
+        sogm: sc,
+        risk,
+        tracker,
+    } = *settings;
     // With a model the sample source holds the labelled frames and the cache the export also
     // writes: the session is read and deskewed once.
     let mut src = model
@@ -113,6 +128,7 @@ pub fn export_session(
         None => (&read_frames, &read_cache),
     };
     let cache: BTreeMap<i32, &crate::sogm::Frame2d> = cache.iter().map(|f| (f.frame, f)).collect();
+    let people = tracked_people(wh, session, frames, tracker, hi)?;
 
     let write_err = |msg: String| ExportError::Write {
         path: out.display().to_string(),
@@ -166,6 +182,7 @@ pub fn export_session(
     let ch_risk = model
         .map(|_| channel(RISK_TOPIC, "nav_msgs/OccupancyGrid", false))
         .transpose()?;
+    let ch_people = channel(PEOPLE_TOPIC, "visualization_msgs/MarkerArray", false)?;
     let mut seq: BTreeMap<u16, u32> = BTreeMap::new();
     let mut put = |w: &mut mcap::Writer<BufWriter<std::fs::File>>,
                    ch: u16,
@@ -215,6 +232,9 @@ pub fn export_session(
             q: [q.x, q.y, q.z, q.w],
         }]);
         put(&mut w, ch_tf, f.stamp_ns, &tf)?;
+        if let Some(p) = people.get(&f.frame) {
+            put(&mut w, ch_people, f.stamp_ns, &people_markers(f, p))?;
+        }
         if let Some(c) = cache.get(&f.frame) {
             for (label, ch) in &ch_grid {
                 let g = class_grid(c, *label, [t.x, t.y], sc);
@@ -275,6 +295,7 @@ pub fn export_session(
                 .map(|(s, _)| format!("/sogm/prediction/{s}s")),
         )
         .chain(model.is_some().then(|| RISK_TOPIC.to_string()))
+        .chain([PEOPLE_TOPIC.to_string()])
         .collect();
     let layout_path = out.with_extension("layout.json");
     let text = serde_json::to_string_pretty(&super::layout::layout(&topics)).unwrap_or_default();
@@ -298,6 +319,100 @@ pub fn export_session(
         topics,
         layout: layout_path.display().to_string(),
     })
+}
+
+/// A person the online tracker foresees: track id, filtered position, velocity (m/s).
+type Tracked = (u32, [f64; 2], [f64; 2]);
+
+/// The online tracker (`track`, the `constant_velocity` baseline) run over the session's
+/// sweeps from its start to `hi`, with the permanent map of the sessions before it: per frame,
+/// the people it foresees. Only sweeps up to each frame feed it, as on the robot.
+fn tracked_people(
+    wh: &Warehouse,
+    session: &str,
+    frames: &[crate::sogm::LabelledFrame],
+    tc: &crate::track::TrackerConfig,
+    hi: i64,
+) -> Result<BTreeMap<i32, Vec<Tracked>>, ExportError> {
+    let permanent = crate::annotate::permanent_map_before(wh, session)?;
+    let mut det = crate::track::Detector::new(tc, &permanent, None);
+    let mut tracker = crate::track::Tracker::new(tc, true);
+    let mut out = BTreeMap::new();
+    for f in frames.iter().filter(|f| f.stamp_ns < hi) {
+        let o = f.pose.translation.vector;
+        let cands = det.candidates(&f.pts, [o.x as f32, o.y as f32, o.z as f32]);
+        tracker.step(
+            f.stamp_ns as f64 * 1e-9,
+            &crate::track::clusters(&cands, tc),
+        );
+        out.insert(f.frame, tracker.foreseen_tracks());
+    }
+    Ok(out)
+}
+
+/// One frame's markers: a delete-all (the previous frame's people go), then per person a
+/// 1.7 m cylinder standing on the floor and an arrow to where it will be in 1 s. The floor is
+/// the median height of the frame's ground points (the sensor's minus 0.7 m without any).
+fn people_markers(f: &crate::sogm::LabelledFrame, people: &[Tracked]) -> Vec<u8> {
+    let mut ground: Vec<f32> = f
+        .pts
+        .iter()
+        .zip(&f.labels)
+        .filter(|(_, l)| **l == crate::annotate::labels::GROUND)
+        .map(|(p, _)| p[2])
+        .collect();
+    ground.sort_by(f32::total_cmp);
+    let floor = ground
+        .get(ground.len() / 2)
+        .map_or(f.pose.translation.vector.z - 0.7, |z| f64::from(*z));
+    let arrows: Vec<[[f64; 3]; 2]> = people
+        .iter()
+        .map(|(_, p, v)| {
+            [
+                [p[0], p[1], floor + 1.0],
+                [p[0] + v[0], p[1] + v[1], floor + 1.0],
+            ]
+        })
+        .collect();
+    let mut markers = vec![encode::MarkerRef {
+        ns: "people",
+        id: 0,
+        kind: 0,
+        action: 3,
+        position: [0.0; 3],
+        scale: [0.0; 3],
+        rgba: [0.0; 4],
+        lifetime_s: 0.0,
+        points: &[],
+        text: "",
+    }];
+    for ((id, p, _), arrow) in people.iter().zip(&arrows) {
+        markers.push(encode::MarkerRef {
+            ns: "people",
+            id: 2 * *id as i32,
+            kind: 3,
+            action: 0,
+            position: [p[0], p[1], floor + 0.85],
+            scale: [0.6, 0.6, 1.7],
+            rgba: [1.0, 0.55, 0.1, 0.6],
+            lifetime_s: 0.0,
+            points: &[],
+            text: "",
+        });
+        markers.push(encode::MarkerRef {
+            ns: "people",
+            id: 2 * *id as i32 + 1,
+            kind: 0,
+            action: 0,
+            position: [0.0; 3],
+            scale: [0.05, 0.12, 0.15],
+            rgba: [1.0, 0.55, 0.1, 1.0],
+            lifetime_s: 0.0,
+            points: arrow,
+            text: "",
+        });
+    }
+    encode::marker_array(f.stamp_ns, MAP_FRAME, &markers)
 }
 
 /// Labels are 0..=4; anything else (there is none in a valid table) reads as uncertain.

@@ -337,17 +337,20 @@ fn stage_rank(stage: &str) -> usize {
     .unwrap_or(7)
 }
 
+/// Where the nodes of a lineage picture go: every run and artifact in a column (left to
+/// right from the logs to the target) and a row within it.
+pub struct Placement {
+    /// Column -> the run ids and artifacts in it, top to bottom.
+    pub rows: BTreeMap<usize, Vec<String>>,
+    /// Every artifact (table@version, model@id) with the run that wrote it, if any.
+    pub artifacts: Vec<(String, Option<String>)>,
+    pub columns: usize,
+}
+
 impl Lineage {
-    /// The graph as a PNG: artifacts (table@version, model@id) as rounded labels, runs as
-    /// boxes, in columns from the logs on the left to the target on the right.
-    pub fn write_png(
-        &self,
-        path: &std::path::Path,
-    ) -> Result<(), crate::eval::report::ReportError> {
-        use plotters::prelude::*;
-        crate::eval::report::fonts();
-        // Column of every node: a run at 2 * its stage's rank + 1, an artifact one right of
-        // the run that wrote it (0 when it came from outside the pipeline).
+    /// A run sits at 2 x its stage's rank + 1, an artifact one column right of the run that
+    /// wrote it (column 0 when it came from outside the pipeline).
+    pub fn placement(&self) -> Placement {
         let mut col: BTreeMap<String, usize> = BTreeMap::new();
         for r in &self.runs {
             col.insert(r.run_id.clone(), 2 * stage_rank(&r.stage) + 1);
@@ -375,6 +378,26 @@ impl Lineage {
         for (a, _) in &arts {
             rows.entry(col[a]).or_default().push(a.clone());
         }
+        Placement {
+            rows,
+            artifacts: arts,
+            columns,
+        }
+    }
+
+    /// The graph as a PNG: artifacts (table@version, model@id) as rounded labels, runs as
+    /// boxes, in columns from the logs on the left to the target on the right.
+    pub fn write_png(
+        &self,
+        path: &std::path::Path,
+    ) -> Result<(), crate::eval::report::ReportError> {
+        use plotters::prelude::*;
+        crate::eval::report::fonts();
+        let Placement {
+            rows,
+            artifacts: arts,
+            columns,
+        } = self.placement();
         let tallest = rows.values().map(Vec::len).max().unwrap_or(1);
         let (cw, rh) = (190i32, 46i32);
         let (w, h) = (

@@ -128,6 +128,61 @@ pub fn occupancy_grid(g: &GridRef) -> Vec<u8> {
     w.finish()
 }
 
+/// One visualization_msgs/Marker of a MarkerArray (the Foxy layout of `ros::builtin`).
+pub struct MarkerRef<'a> {
+    pub ns: &'a str,
+    pub id: i32,
+    /// 0 arrow, 3 cylinder ...; `action` 0 add, 3 delete all.
+    pub kind: i32,
+    pub action: i32,
+    pub position: [f64; 3],
+    pub scale: [f64; 3],
+    pub rgba: [f32; 4],
+    /// Lifetime in seconds (0: until replaced).
+    pub lifetime_s: f64,
+    /// For arrows and lines: the points, in the marker's frame.
+    pub points: &'a [[f64; 3]],
+    pub text: &'a str,
+}
+
+/// A `visualization_msgs/MarkerArray` of markers stamped `stamp_ns` in `frame_id`.
+pub fn marker_array(stamp_ns: i64, frame_id: &str, markers: &[MarkerRef]) -> Vec<u8> {
+    let mut w = CdrWriter::new();
+    w.seq_len(markers.len());
+    for m in markers {
+        header(&mut w, stamp_ns, frame_id);
+        w.string(m.ns);
+        w.i32(m.id);
+        w.i32(m.kind);
+        w.i32(m.action);
+        for v in m.position.iter().chain([0.0, 0.0, 0.0, 1.0].iter()) {
+            w.f64(*v);
+        }
+        for v in m.scale {
+            w.f64(v);
+        }
+        for v in m.rgba {
+            w.f32(v);
+        }
+        let ns = (m.lifetime_s * 1e9).round() as i64;
+        w.i32(ns.div_euclid(1_000_000_000) as i32);
+        w.u32(ns.rem_euclid(1_000_000_000) as u32);
+        w.bool(false);
+        w.seq_len(m.points.len());
+        for p in m.points {
+            for v in p {
+                w.f64(*v);
+            }
+        }
+        // colors[]: one colour for the whole marker.
+        w.seq_len(0);
+        w.string(m.text);
+        w.string("");
+        w.bool(false);
+    }
+    w.finish()
+}
+
 /// A rigid transform: translation and unit quaternion (x, y, z, w).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Tf<'a> {

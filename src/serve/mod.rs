@@ -79,6 +79,7 @@ struct App {
     slam: crate::slam::SlamConfig,
     sogm: SogmConfig,
     risk: crate::risk::RiskConfig,
+    tracker: crate::track::TrackerConfig,
     scratch: PathBuf,
     /// The last model and session scrubbed (one at a time: a session's points are large).
     loaded: Mutex<Option<Arc<Mutex<Loaded>>>>,
@@ -136,6 +137,7 @@ pub struct ServeOptions {
     pub slam: crate::slam::SlamConfig,
     pub sogm: SogmConfig,
     pub risk: crate::risk::RiskConfig,
+    pub tracker: crate::track::TrackerConfig,
 }
 
 /// Serves the dashboard of the warehouse at `root` until the process is stopped; `ready` is
@@ -161,6 +163,7 @@ pub fn serve(
         slam: opts.slam.clone(),
         sogm: opts.sogm.clone(),
         risk: opts.risk.clone(),
+        tracker: opts.tracker.clone(),
         scratch: scratch.clone(),
         loaded: Mutex::new(None),
         sessions: Mutex::new(None),
@@ -274,13 +277,16 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
             crate::export::export_session(
                 &wh,
                 &s.session_id,
-                &app.slam,
-                &app.sogm,
+                &crate::export::Settings {
+                    slam: &app.slam,
+                    sogm: &app.sogm,
+                    risk: &app.risk,
+                    tracker: &app.tracker,
+                },
                 &out,
                 None,
                 None,
                 None,
-                &app.risk,
             )
             .map_err(|e| ServeError::Read(e.to_string()))?;
         }

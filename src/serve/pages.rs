@@ -259,44 +259,13 @@ pub fn models(
     page("Models", &b)
 }
 
-/// Left-to-right order of the stages in the lineage picture.
-fn stage_rank(stage: &str) -> usize {
-    [
-        "simulate", "ingest", "annotate", "cache", "train", "eval", "promote",
-    ]
-    .iter()
-    .position(|s| *s == stage)
-    .unwrap_or(7)
-}
-
-/// The lineage as SVG: runs as boxes in stage columns, artifacts one column right of the run
-/// that wrote them (column 0 when written outside a pipeline), edges from inputs to runs and
-/// from runs to outputs.
+/// The lineage as SVG, laid out as `sogm lineage --png` draws it (`Lineage::placement`), with
+/// empty columns squeezed out: runs as boxes, artifacts as rounded labels, edges from inputs
+/// to runs and from runs to outputs.
 fn lineage_svg(g: &Lineage) -> String {
-    let mut col: BTreeMap<String, usize> = BTreeMap::new();
-    for r in &g.runs {
-        col.insert(r.run_id.clone(), 2 * stage_rank(&r.stage) + 1);
-    }
-    let mut arts: Vec<(String, Option<String>)> = g.nodes.clone();
-    for r in &g.runs {
-        for (k, v) in &r.outputs {
-            let a = format!("{k}@{v}");
-            if !arts.iter().any(|n| n.0 == a) {
-                arts.push((a, Some(r.run_id.clone())));
-            }
-        }
-    }
-    for (a, by) in &arts {
-        let c = by.as_ref().and_then(|b| col.get(b)).map_or(0, |c| c + 1);
-        col.insert(a.clone(), c);
-    }
-    // Columns that hold nothing are squeezed out.
-    let used: std::collections::BTreeSet<usize> = col.values().copied().collect();
-    let dense: BTreeMap<usize, usize> = used.iter().enumerate().map(|(i, c)| (*c, i)).collect();
-    let mut rows: BTreeMap<usize, Vec<String>> = BTreeMap::new();
-    for (n, c) in &col {
-        rows.entry(dense[c]).or_default().push(n.clone());
-    }
+    let placed = g.placement();
+    let arts = placed.artifacts;
+    let rows: BTreeMap<usize, Vec<String>> = placed.rows.into_values().enumerate().collect();
     let (cw, rh, bw, bh) = (200.0, 44.0, 176.0, 30.0);
     let mut pos: BTreeMap<String, (f64, f64)> = BTreeMap::new();
     for (c, names) in &rows {

@@ -517,6 +517,15 @@ impl Tracker {
             .collect()
     }
 
+    /// The tracks the baseline foresees now: id, filtered position and (capped) velocity.
+    pub fn foreseen_tracks(&self) -> Vec<(u32, [f64; 2], [f64; 2])> {
+        self.tracks
+            .iter()
+            .filter(|t| self.predicted(t))
+            .map(|t| (t.id, [t.x[0], t.x[1]], t.velocity(self.cfg.max_speed)))
+            .collect()
+    }
+
     fn predicted(&self, t: &Track) -> bool {
         t.hits >= self.cfg.confirm_hits && (t.moving || !self.require_motion)
     }

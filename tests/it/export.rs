@@ -314,3 +314,51 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
     // The static part (walls) lifts the mean: 75 against 35 and 23 on the main job's session.
     assert!(at > 1.5 * everywhere && at > 1.5 * swapped, "{risk}");
 }
+
+/// The online tracker's people, as markers: on a session after a first one (whose permanent
+/// map the tracker masks, as on the robot), most cylinders stand on the annotation's people:
+/// 57% here after one 6 s session, 91% on the main job's evaluation session after three
+/// 30 s ones. On a warehouse's very first session it has no map and finds walls too (18% on
+/// the shipped-model test's session).
+#[test]
+fn a_session_export_marks_the_people_the_online_tracker_follows() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let wh = dir.path().join("wh");
+    for seed in [35, 36] {
+        let cfg = sogm::sim::SimConfig {
+            actors: 30,
+            ..short_config(seed, 6.0)
+        };
+        let (_, log) = util::write_session(&cfg, dir.path());
+        sogm(&wh, &["ingest", log.to_str().expect("utf8")]);
+    }
+    sogm(&wh, &["annotate"]);
+    let sessions = sogm(&wh, &["sessions"]);
+    let second = sessions[1]["session_id"].as_str().expect("id").to_string();
+    let out = dir.path().join("people.mcap");
+    sogm(
+        &wh,
+        &["export", &second, "--out", out.to_str().expect("utf8")],
+    );
+    let v = python(
+        "read_export.py",
+        &[
+            out.to_str().expect("utf8"),
+            wh.to_str().expect("utf8"),
+            &second,
+        ],
+    );
+    let people = &v["people"];
+    assert_eq!(
+        people["messages"], v["topics"]["/sogm/labelled_points"]["count"],
+        "{people}"
+    );
+    assert_eq!(people["arrow_per_person"], true, "{people}");
+    assert_eq!(people["delete_all_first"], true, "{people}");
+    assert_eq!(people["frame_ids"], serde_json::json!(["map"]));
+    let (near, all) = (
+        people["near_dynamic"].as_f64().unwrap_or(0.0),
+        people["people"].as_f64().unwrap_or(0.0),
+    );
+    assert!(all > 0.0 && near >= 0.5 * all, "{people}");
+}

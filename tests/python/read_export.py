@@ -27,6 +27,7 @@ def main(path, warehouse, session):
     grids = {}  # topic -> {stamp_ns: (origin x, origin y, resolution, width, occupied cells)}
     predicted = {}  # topic -> {stamp_ns: (origin x, origin y, resolution, width, values)}
     dynamic_at = {}  # stamp_ns -> the labelled dynamic points (x, y)
+    markers = {}  # stamp_ns -> (people (x, y), arrows, starts with delete-all, frame id)
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         profile = reader.get_header().profile
@@ -63,6 +64,12 @@ def main(path, warehouse, session):
                     grids.setdefault(channel.topic, {})[stamp] = (
                         o.x, o.y, msg.info.resolution, msg.info.width, set(np.nonzero(data == 100)[0].tolist())
                     )
+            elif schema.name == "visualization_msgs/msg/MarkerArray":
+                people = [(m.pose.position.x, m.pose.position.y) for m in msg.markers if m.type == 3 and m.action == 0]
+                arrows = sum(1 for m in msg.markers if m.type == 0 and m.action == 0 and len(m.points) == 2)
+                first = msg.markers[0] if msg.markers else None
+                stamp = first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec if first else message.log_time
+                markers[stamp] = (people, arrows, first is not None and first.action == 3, first.header.frame_id if first else None)
             elif schema.name == "tf2_msgs/msg/TFMessage":
                 for tf in msg.transforms:
                     if tf.header.frame_id not in t["frame_ids"]:
@@ -138,8 +145,26 @@ def main(path, warehouse, session):
 
     prediction_check["people_1s_later"] = at_people_1s_later(one)
     prediction_check["risk_at_people_1s_later"] = at_people_1s_later(predicted.get("/sogm/risk", {}))
+    # Tracked people: each cylinder within 1 m of a point the annotation calls dynamic at the
+    # same stamp (the tracker never read those labels).
+    near, total = 0, 0
+    for st, (people, _, _, _) in markers.items():
+        xy = dynamic_at.get(st)
+        for p in people:
+            total += 1
+            if xy is not None and len(xy) and float(np.min(np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]))) < 1.0:
+                near += 1
+    people_check = {
+        "messages": len(markers),
+        "people": total,
+        "near_dynamic": near,
+        "arrow_per_person": all(len(p) == a for p, a, _, _ in markers.values()),
+        "delete_all_first": all(d for _, _, d, _ in markers.values()),
+        "frame_ids": sorted({f for _, _, _, f in markers.values() if f}),
+    }
     print(json.dumps({
         "predictions": prediction_check,
+        "people": people_check,
         "grids": grid_check,
         "profile": profile,
         "topics": topics,
