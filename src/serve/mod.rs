@@ -147,14 +147,21 @@ pub fn serve(
     opts: &ServeOptions,
     ready: impl FnOnce(std::net::SocketAddr),
 ) -> Result<(), ServeError> {
-    // The folder must be a warehouse before anything is served from it.
-    Warehouse::open(root)?;
     if Warehouse::names_object_store(root) {
         return Err(ServeError::Refused(format!(
             "{} is an object store: the dashboard reads a local warehouse",
             root.display()
         )));
     }
+    // Opening a warehouse creates its tables; a dashboard must not create one where a
+    // mistyped --warehouse points.
+    if !root.join("sessions").join("_delta_log").is_dir() {
+        return Err(ServeError::NotFound(format!(
+            "no warehouse at {}: pass --warehouse, or fill this one with `sogm ingest` or `sogm run`",
+            root.display()
+        )));
+    }
+    Warehouse::open(root)?;
     let scratch = std::env::temp_dir().join(format!("sogm-serve-{}", std::process::id()));
     std::fs::create_dir_all(&scratch)
         .map_err(|e| ServeError::Read(format!("{}: {e}", scratch.display())))?;

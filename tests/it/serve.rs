@@ -97,6 +97,13 @@ fn the_dashboard_renders_every_page_in_chromium_and_serves_nothing_outside_the_w
         .to_string();
     let before = listing(&wh);
 
+    // A mistyped warehouse is refused, and not created.
+    let missing = dir.path().join("no-such-warehouse");
+    let (code, _, err) = util::sogm_status(&missing, &["serve", "--port", "0"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("no warehouse at"), "{err}");
+    assert!(!missing.exists(), "nothing was created");
+
     let mut child = spawn_sogm(&wh, &["serve", "--port", "0"]);
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().expect("stdout"))
