@@ -102,11 +102,42 @@ pub fn run(
         sessions: max + sizes.len(),
         ..crate::sim::SimConfig::default()
     };
-    let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, n| progress("simulate", d, n))?;
-    let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
+    // The logs of an earlier run with the same settings are reused (simulating is most of the
+    // time at 1,000 sessions); the warehouse is always grown afresh.
+    let logs = dir.join("logs");
+    let stamp = logs.join("bench-scale.json");
+    let want = serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed });
+    let reuse = std::fs::read_to_string(&stamp)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v == want);
+    let mut files: Vec<PathBuf> = if reuse {
+        std::fs::read_dir(&logs)
+            .map_err(|e| BenchError::Usage(format!("{}: {e}", logs.display())))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect()
+    } else {
+        let sim = crate::sim::run(&cfg, &logs, &|d, n| progress("simulate", d, n))?;
+        let _ = std::fs::write(&stamp, want.to_string());
+        sim.files.iter().map(PathBuf::from).collect()
+    };
     files.sort();
+    if files.len() != cfg.sessions {
+        return Err(BenchError::Usage(format!(
+            "{} holds {} logs, {} expected: remove it to simulate them again",
+            logs.display(),
+            files.len(),
+            cfg.sessions
+        )));
+    }
     let (grow, extra) = files.split_at(max);
     let root = dir.join("wh");
+    if root.exists() {
+        std::fs::remove_dir_all(&root)
+            .map_err(|e| BenchError::Usage(format!("{}: {e}", root.display())))?;
+    }
     let wh = Warehouse::open(&root)?;
     let opts = crate::ingest::IngestOptions::default();
     let (mut done, mut rows) = (0usize, Vec::new());

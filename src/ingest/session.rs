@@ -7,7 +7,7 @@ use super::{Format, IngestError, IngestOptions, InputReport, MessageEntry, Sink,
 use crate::ros::decode::{self, View, Wire};
 use crate::ros::msgdef::{Schema, normalize_type_name};
 use crate::warehouse::{Staged, Table, Warehouse};
-use arrow::array::{Array, RecordBatch, StringArray};
+use arrow::array::RecordBatch;
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::path::Path;
 use std::sync::Arc;
@@ -622,18 +622,18 @@ impl Sink for SessionBuilder<'_> {
 
 /// Session ids whose `sessions` row is committed.
 pub fn committed_sessions(wh: &Warehouse) -> Result<BTreeSet<String>, IngestError> {
-    let mut out = BTreeSet::new();
     if wh.version(Table::Sessions)?.is_none() {
-        return Ok(out);
+        return Ok(BTreeSet::new());
     }
-    for b in wh.read(Table::Sessions, None)? {
-        if let Some(col) = b.column(0).as_any().downcast_ref::<StringArray>() {
-            for i in 0..col.len() {
-                out.insert(col.value(i).to_string());
-            }
-        }
-    }
-    Ok(out)
+    // Each session's row is one file under `data/<session>/`, so the Delta log alone names
+    // the committed sessions: no Parquet file is opened (at 1,000 sessions, reading them was
+    // most of the cost of ingesting one more; BENCHMARKS.md, "Scale").
+    Ok(wh
+        .files(Table::Sessions, None)?
+        .iter()
+        .map(|rel| crate::warehouse::session_of(rel).to_string())
+        .filter(|s| !s.is_empty())
+        .collect())
 }
 
 /// Removes files an interrupted ingest of `session` committed to data tables before its
