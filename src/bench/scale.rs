@@ -106,7 +106,8 @@ pub fn run(
     // time at 1,000 sessions); the warehouse is always grown afresh.
     let logs = dir.join("logs");
     let stamp = logs.join("bench-scale.json");
-    let want = serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed });
+    let want =
+        serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed });
     let reuse = std::fs::read_to_string(&stamp)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())

@@ -4,7 +4,7 @@
 //!
 //! - a 3D panel following the `map` frame: the labelled points coloured by their `label`
 //!   field (colour map turbo: 0 uncertain, 4 dynamic at the two ends), the permanent map in
-//!   flat grey, the merged prediction when the export has one (otherwise the cache's dynamic
+//!   flat grey, the session's movable points in purple, the merged prediction when the export has one (otherwise the cache's dynamic
 //!   grid) and the tracker's people (cylinders and 1 s velocity arrows), the other grids
 //!   present but hidden until ticked, and a 1 m grid on the floor;
 //! - a raw-messages panel on `/tf`, where the SLAM pose of the frame shown can be read.
@@ -32,7 +32,10 @@ pub fn layout(topics: &[String]) -> Value {
             "/sogm/permanent_map" => json!({
                 "visible": true, "colorMode": "flat", "flatColor": "#9e9e9eff", "pointSize": 1.5
             }),
-            "/tf" => continue,
+            "/tf" | "/tf_static" => continue,
+            "/sogm/movable_points" => json!({
+                "visible": true, "colorMode": "flat", "flatColor": "#963cc8ff", "pointSize": 2
+            }),
             "/sogm/tracked_people" => json!({ "visible": true }),
             grid if grid.starts_with("/sogm/") => json!({ "visible": grid == shown_grid }),
             _ => continue,

@@ -34,6 +34,10 @@ pub const CACHE_TOPICS: [(i8, &str); 3] = [
 pub const MERGED_TOPIC: &str = "/sogm/prediction/merged";
 /// The risk map of the prediction (`risk::RiskBuilder`), its maximum over the horizon.
 pub const RISK_TOPIC: &str = "/sogm/risk";
+/// The session's movable points (label 3) over the exported frames, one per 10 cm voxel.
+pub const MOVABLE_TOPIC: &str = "/sogm/movable_points";
+/// Voxel of the movable cloud (m).
+const MOVABLE_VOXEL_M: f32 = 0.1;
 /// The people the online tracker foresees at each frame (`track`), as markers.
 pub const PEOPLE_TOPIC: &str = "/sogm/tracked_people";
 
@@ -183,6 +187,9 @@ pub fn export_session(
         .map(|_| channel(RISK_TOPIC, "nav_msgs/OccupancyGrid", false))
         .transpose()?;
     let ch_people = channel(PEOPLE_TOPIC, "visualization_msgs/MarkerArray", false)?;
+    let ch_movable = channel(MOVABLE_TOPIC, "sensor_msgs/PointCloud2", true)?;
+    let ch_static = channel("/tf_static", "tf2_msgs/TFMessage", true)?;
+    let statics = static_transforms(wh, session)?;
     let mut seq: BTreeMap<u16, u32> = BTreeMap::new();
     let mut put = |w: &mut mcap::Writer<BufWriter<std::fs::File>>,
                    ch: u16,
@@ -212,6 +219,27 @@ pub fn export_session(
             let all_permanent = vec![encode_label(2); permanent.len()];
             let msg = encode::labelled_cloud(f.stamp_ns, MAP_FRAME, &permanent, &all_permanent);
             put(&mut w, ch_perm, f.stamp_ns, &msg)?;
+            // The latched clouds and static transforms go out with the first frame, so a
+            // viewer joining at any time gets them (transient-local QoS).
+            let movable = movable_points(
+                frames
+                    .iter()
+                    .filter(|f| f.stamp_ns >= lo && f.stamp_ns < hi),
+            );
+            let labels = vec![encode_label(3); movable.len()];
+            let msg = encode::labelled_cloud(f.stamp_ns, MAP_FRAME, &movable, &labels);
+            put(&mut w, ch_movable, f.stamp_ns, &msg)?;
+            let tfs: Vec<encode::Tf> = statics
+                .iter()
+                .map(|(parent, child, t, q)| encode::Tf {
+                    stamp_ns: f.stamp_ns,
+                    parent,
+                    child,
+                    t: *t,
+                    q: *q,
+                })
+                .collect();
+            put(&mut w, ch_static, f.stamp_ns, &encode::tf_message(&tfs))?;
             wrote_permanent = true;
         }
         let labels: Vec<u8> = f.labels.iter().map(|&l| encode_label(l)).collect();
@@ -295,7 +323,7 @@ pub fn export_session(
                 .map(|(s, _)| format!("/sogm/prediction/{s}s")),
         )
         .chain(model.is_some().then(|| RISK_TOPIC.to_string()))
-        .chain([PEOPLE_TOPIC.to_string()])
+        .chain([PEOPLE_TOPIC, MOVABLE_TOPIC, "/tf_static"].map(str::to_string))
         .collect();
     let layout_path = out.with_extension("layout.json");
     let text = serde_json::to_string_pretty(&super::layout::layout(&topics)).unwrap_or_default();
@@ -319,6 +347,62 @@ pub fn export_session(
         topics,
         layout: layout_path.display().to_string(),
     })
+}
+
+/// Every point labelled movable in `frames`, the first of each 10 cm voxel (map frame).
+fn movable_points<'a>(
+    frames: impl Iterator<Item = &'a crate::sogm::LabelledFrame>,
+) -> Vec<[f32; 3]> {
+    let mut seen = std::collections::HashSet::new();
+    let mut out = Vec::new();
+    for f in frames {
+        for (p, l) in f.pts.iter().zip(&f.labels) {
+            if *l != crate::annotate::labels::MOVABLE {
+                continue;
+            }
+            let key = p.map(|v| (v / MOVABLE_VOXEL_M).floor() as i64);
+            if seen.insert(key) {
+                out.push(*p);
+            }
+        }
+    }
+    out
+}
+
+/// A static transform as the log recorded it: parent, child, translation, rotation (x y z w).
+type StaticTf = (String, String, [f64; 3], [f64; 4]);
+
+/// The session's static transforms (`/tf_static` of the log, the `transforms` rows with
+/// `is_static`), the last of each parent-child pair.
+fn static_transforms(wh: &Warehouse, session: &str) -> Result<Vec<StaticTf>, ExportError> {
+    use crate::warehouse::{Table, column};
+    use arrow::array::{Array, BooleanArray, Float64Array, StringArray};
+    let t = Table::Transforms;
+    if wh.version(t)?.is_none() {
+        return Ok(vec![]);
+    }
+    let mut out: BTreeMap<(String, String), ([f64; 3], [f64; 4])> = BTreeMap::new();
+    for b in wh.read_session(t, session, None)? {
+        let st = column::<BooleanArray>(t, &b, "is_static")?;
+        let parent = column::<StringArray>(t, &b, "parent")?;
+        let child = column::<StringArray>(t, &b, "child")?;
+        let f = |n: &str| column::<Float64Array>(t, &b, n);
+        let (tx, ty, tz) = (f("tx")?, f("ty")?, f("tz")?);
+        let (qx, qy, qz, qw) = (f("qx")?, f("qy")?, f("qz")?, f("qw")?);
+        for i in (0..b.num_rows()).filter(|&i| st.is_valid(i) && st.value(i)) {
+            out.insert(
+                (parent.value(i).to_string(), child.value(i).to_string()),
+                (
+                    [tx.value(i), ty.value(i), tz.value(i)],
+                    [qx.value(i), qy.value(i), qz.value(i), qw.value(i)],
+                ),
+            );
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|((p, c), (t, q))| (p, c, t, q))
+        .collect())
 }
 
 /// A person the online tracker foresees: track id, filtered position, velocity (m/s).

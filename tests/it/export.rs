@@ -184,6 +184,36 @@ fn a_session_export_holds_the_labelled_frames_poses_permanent_map_and_cache_the_
         .as_str()
         .expect("a latched channel says so");
     assert!(qos.contains("durability: 1"), "{qos}");
+    // The movable points: one latched cloud, one point per 10 cm voxel of the frames' movable
+    // points (the reader voxelises the labelled clouds itself); the log's static transforms.
+    let latched = &v["latched"];
+    assert_eq!(topics["/sogm/movable_points"]["count"], 1, "{latched}");
+    assert!(
+        topics["/sogm/movable_points"]["metadata"]["offered_qos_profiles"]
+            .as_str()
+            .is_some_and(|q| q.contains("durability: 1"))
+    );
+    assert_eq!(
+        latched["movable"]["points"], latched["movable_voxels"],
+        "{latched}"
+    );
+    if latched["movable_voxels"].as_u64() > Some(0) {
+        assert_eq!(
+            latched["movable"]["labels"],
+            serde_json::json!([3]),
+            "{latched}"
+        );
+    }
+    assert_eq!(latched["static_messages"], 1, "{latched}");
+    assert_eq!(
+        latched["static_pairs"].as_array().map(Vec::len),
+        latched["table_static_pairs"].as_u64().map(|n| n as usize),
+        "{latched}"
+    );
+    assert!(
+        latched["table_static_pairs"].as_u64() > Some(0),
+        "the simulated log has a /tf_static"
+    );
     // The label field is the labels table, point for point: the same histogram as DuckDB's
     // over the table's rows of the session.
     assert_eq!(v["labels"], v["table_labels"], "{v}");

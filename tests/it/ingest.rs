@@ -445,7 +445,8 @@ fn an_unreadable_sessions_table_stops_ingest_before_it_writes_a_duplicate() {
         "clean"
     );
     let points_v = wh.version(Table::LidarPoints).expect("v");
-    // Damage every data file of `sessions`: the log can no longer be recognised as stored.
+    // Damage every data file of `sessions`: the Delta log alone says which sessions are
+    // stored (their files' paths), so the log is still recognised and nothing is added.
     let mut damaged = 0;
     for e in walk(&wh.table_dir(Table::Sessions)) {
         if e.extension().is_some_and(|x| x == "parquet") {
@@ -454,6 +455,22 @@ fn an_unreadable_sessions_table_stops_ingest_before_it_writes_a_duplicate() {
         }
     }
     assert!(damaged > 0);
+    let r = ingest::ingest(
+        &wh,
+        std::slice::from_ref(&path),
+        &IngestOptions::default(),
+        &|| {},
+    )
+    .expect("the log still names the session");
+    assert_eq!(r[0].status, "skipped", "{r:?}");
+    assert_eq!(wh.version(Table::LidarPoints).expect("v"), points_v);
+    // Damage the log itself: now nothing can say what is stored, and ingest stops.
+    let log = wh.table_dir(Table::Sessions).join("_delta_log");
+    for e in walk(&log) {
+        if e.extension().is_some_and(|x| x == "json") {
+            std::fs::write(&e, b"not json").expect("damage");
+        }
+    }
     let err = ingest::ingest(&wh, &[path], &IngestOptions::default(), &|| {})
         .expect_err("the sessions table cannot be read");
     assert!(err.to_string().contains("sessions"), "{err}");

@@ -28,6 +28,9 @@ def main(path, warehouse, session):
     predicted = {}  # topic -> {stamp_ns: (origin x, origin y, resolution, width, values)}
     dynamic_at = {}  # stamp_ns -> the labelled dynamic points (x, y)
     markers = {}  # stamp_ns -> (people (x, y), arrows, starts with delete-all, frame id)
+    movable_voxels = set()  # 10 cm voxels of the labelled clouds' movable points
+    movable = {}  # the latched movable cloud: points, labels
+    static_pairs = []  # (parent, child) of /tf_static
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         profile = reader.get_header().profile
@@ -43,7 +46,13 @@ def main(path, warehouse, session):
                 assert names == ["x", "y", "z", "label"], names
                 pts = np.frombuffer(bytes(msg.data), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "u1")])
                 assert len(pts) == msg.width * msg.height
+                if channel.topic == "/sogm/movable_points":
+                    movable = {"points": int(len(pts)), "labels": sorted({int(v) for v in pts["label"]})}
                 if channel.topic == "/sogm/labelled_points":
+                    mv = pts[pts["label"] == 3]
+                    xyz = np.stack([mv["x"], mv["y"], mv["z"]], axis=1).astype(np.float32)
+                    for key in np.floor(xyz / np.float32(0.1)).astype(np.int64):
+                        movable_voxels.add(tuple(key.tolist()))
                     stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                     dyn = pts[pts["label"] == 4]
                     dynamic_at[stamp] = np.stack([dyn["x"], dyn["y"]], axis=1).astype(np.float64)
@@ -71,6 +80,8 @@ def main(path, warehouse, session):
                 stamp = first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec if first else message.log_time
                 markers[stamp] = (people, arrows, first is not None and first.action == 3, first.header.frame_id if first else None)
             elif schema.name == "tf2_msgs/msg/TFMessage":
+                if channel.topic == "/tf_static":
+                    static_pairs.extend((tf.header.frame_id, tf.child_frame_id) for tf in msg.transforms)
                 for tf in msg.transforms:
                     if tf.header.frame_id not in t["frame_ids"]:
                         t["frame_ids"].append(tf.header.frame_id)
@@ -154,6 +165,19 @@ def main(path, warehouse, session):
             total += 1
             if xy is not None and len(xy) and float(np.min(np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]))) < 1.0:
                 near += 1
+    tfs = DeltaTable(f"{warehouse}/transforms").to_pyarrow_table()
+    con.register("tfs", tfs)
+    table_static = con.execute(
+        "SELECT count(*) FROM (SELECT DISTINCT parent, child FROM tfs WHERE session_id = ? AND is_static)",
+        [session],
+    ).fetchone()[0]
+    latched = {
+        "movable": movable,
+        "movable_voxels": len(movable_voxels),
+        "static_pairs": sorted(set(static_pairs)),
+        "static_messages": topics.get("/tf_static", {}).get("count", 0),
+        "table_static_pairs": int(table_static),
+    }
     people_check = {
         "messages": len(markers),
         "people": total,
@@ -165,6 +189,7 @@ def main(path, warehouse, session):
     print(json.dumps({
         "predictions": prediction_check,
         "people": people_check,
+        "latched": latched,
         "grids": grid_check,
         "profile": profile,
         "topics": topics,
