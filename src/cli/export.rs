@@ -28,7 +28,8 @@ pub struct Args {
     /// End of the slice (exclusive) after the log's first message.
     #[arg(long)]
     to: Option<String>,
-    /// With --raw: topics to keep, comma-separated; all by default. /tf_static is kept whole.
+    /// Topics to keep, comma-separated; all by default. With --raw, the log's topics
+    /// (/tf_static is kept whole); otherwise the export's own (an unknown one lists them).
     #[arg(long, value_delimiter = ',')]
     topics: Vec<String>,
     /// Output MCAP file.
@@ -43,10 +44,6 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             .transpose()
     };
     if !a.raw {
-        anyhow::ensure!(
-            a.topics.is_empty(),
-            "--topics slices a log: it needs --raw (a session export writes its own topics)"
-        );
         let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
         let wh = crate::warehouse::Warehouse::open(&ctx.warehouse)?;
         let session = super::cache::session_id(&wh, Some(&a.input), false)?;
@@ -65,8 +62,11 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
                 tracker: &p.tracker,
             },
             &a.out,
-            secs(&a.from)?,
-            secs(&a.to)?,
+            &crate::export::Selection {
+                from_s: secs(&a.from)?,
+                to_s: secs(&a.to)?,
+                topics: &a.topics,
+            },
             model.as_deref(),
         )?;
         emit(ctx, &serde_json::to_value(&r)?, || {

@@ -10,7 +10,7 @@ mod raw;
 mod session;
 
 pub use raw::{Slice, SliceReport, slice_raw};
-pub use session::{SessionReport, Settings, export_session};
+pub use session::{Selection, SessionReport, Settings, export_session};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {

@@ -79,17 +79,30 @@ pub struct Settings<'a> {
     pub tracker: &'a crate::track::TrackerConfig,
 }
 
+/// What of a session an export holds: a time range after its first frame, and the topics
+/// (all when empty).
+#[derive(Clone, Copy, Default)]
+pub struct Selection<'a> {
+    pub from_s: Option<f64>,
+    pub to_s: Option<f64>,
+    pub topics: &'a [String],
+}
+
 /// Writes the labelled frames of `session` whose stamps fall in [first + from_s, first + to_s)
-/// to `out` (beside it, then renamed over).
+/// to `out` (beside it, then renamed over), on the selected topics.
 pub fn export_session(
     wh: &Warehouse,
     session: &str,
     settings: &Settings<'_>,
     out: &Path,
-    from_s: Option<f64>,
-    to_s: Option<f64>,
+    selection: &Selection<'_>,
     model: Option<&Path>,
 ) -> Result<SessionReport, ExportError> {
+    let Selection {
+        from_s,
+        to_s,
+        topics: only,
+    } = *selection;
     let Settings {
         slam,
         sogm: sc,
@@ -122,6 +135,27 @@ pub fn export_session(
         (Some(dir), Some(s)) => predictions(wh, s, sc, dir, risk, (lo, hi))?,
         _ => Predictions::default(),
     };
+    let all_topics: Vec<String> = [LABELLED_TOPIC, "/tf", PERMANENT_TOPIC]
+        .into_iter()
+        .chain(CACHE_TOPICS.iter().map(|(_, t)| *t))
+        .map(str::to_string)
+        .chain(model.is_some().then(|| MERGED_TOPIC.to_string()))
+        .chain(
+            predicted
+                .seconds
+                .iter()
+                .map(|(s, _)| format!("/sogm/prediction/{s}s")),
+        )
+        .chain(model.is_some().then(|| RISK_TOPIC.to_string()))
+        .chain([PEOPLE_TOPIC, MOVABLE_TOPIC, "/tf_static"].map(str::to_string))
+        .collect();
+    if let Some(unknown) = only.iter().find(|t| !all_topics.contains(t)) {
+        return Err(ExportError::Usage(format!(
+            "--topics {unknown}: this export's topics are {}",
+            all_topics.join(", ")
+        )));
+    }
+    let wanted = |t: &str| only.is_empty() || only.iter().any(|x| x == t);
     let read_cache = if src.is_none() && wh.version(crate::warehouse::Table::Frames2d)?.is_some() {
         crate::sogm::read_frames_2d(wh, session)?
     } else {
@@ -147,7 +181,11 @@ pub fn export_session(
         .compression_level(1)
         .create(BufWriter::with_capacity(1 << 20, file))
         .map_err(|e| write_err(e.to_string()))?;
-    let mut channel = |topic: &str, ty: &str, latched: bool| -> Result<u16, ExportError> {
+    // A topic left out by the selection gets no channel (None) and its messages are skipped.
+    let mut channel = |topic: &str, ty: &str, latched: bool| -> Result<Option<u16>, ExportError> {
+        if !wanted(topic) {
+            return Ok(None);
+        }
         let text = builtin::ros2msg_schema(ty)
             .ok_or_else(|| write_err(format!("no built-in definition of {ty}")))?;
         let sid = w
@@ -161,16 +199,17 @@ pub fn export_session(
             );
         }
         w.add_channel(sid, topic, "cdr", &meta)
+            .map(Some)
             .map_err(|e| write_err(e.to_string()))
     };
     let ch_cloud = channel(LABELLED_TOPIC, "sensor_msgs/PointCloud2", false)?;
     let ch_tf = channel("/tf", "tf2_msgs/TFMessage", false)?;
     let ch_perm = channel(PERMANENT_TOPIC, "sensor_msgs/PointCloud2", true)?;
-    let ch_grid: Vec<(i8, u16)> = CACHE_TOPICS
+    let ch_grid: Vec<(i8, Option<u16>)> = CACHE_TOPICS
         .iter()
         .map(|(l, t)| channel(t, "nav_msgs/OccupancyGrid", false).map(|c| (*l, c)))
         .collect::<Result<_, _>>()?;
-    let ch_pred: Vec<(Option<usize>, u16)> = if model.is_some() {
+    let ch_pred: Vec<(Option<usize>, Option<u16>)> = if model.is_some() {
         let mut v = vec![(
             None,
             channel(MERGED_TOPIC, "nav_msgs/OccupancyGrid", false)?,
@@ -185,17 +224,21 @@ pub fn export_session(
     };
     let ch_risk = model
         .map(|_| channel(RISK_TOPIC, "nav_msgs/OccupancyGrid", false))
-        .transpose()?;
+        .transpose()?
+        .flatten();
     let ch_people = channel(PEOPLE_TOPIC, "visualization_msgs/MarkerArray", false)?;
     let ch_movable = channel(MOVABLE_TOPIC, "sensor_msgs/PointCloud2", true)?;
     let ch_static = channel("/tf_static", "tf2_msgs/TFMessage", true)?;
     let statics = static_transforms(wh, session)?;
     let mut seq: BTreeMap<u16, u32> = BTreeMap::new();
     let mut put = |w: &mut mcap::Writer<BufWriter<std::fs::File>>,
-                   ch: u16,
+                   ch: Option<u16>,
                    t: i64,
                    data: &[u8]|
      -> Result<(), ExportError> {
+        let Some(ch) = ch else {
+            return Ok(());
+        };
         let n = seq.entry(ch).or_insert(0);
         *n += 1;
         let h = MessageHeader {
@@ -289,7 +332,7 @@ pub fn export_session(
                 let g = predicted.grid(&(p.0, vec![r.clone()]), Some(0));
                 put(
                     &mut w,
-                    ch,
+                    Some(ch),
                     f.stamp_ns,
                     &encode::occupancy_grid(&g.as_ref(f.stamp_ns)),
                 )?;
@@ -311,20 +354,7 @@ pub fn export_session(
     w.finish().map_err(|e| write_err(e.to_string()))?;
     drop(w);
     std::fs::rename(&tmp, out).map_err(|e| write_err(e.to_string()))?;
-    let topics: Vec<String> = [LABELLED_TOPIC, "/tf", PERMANENT_TOPIC]
-        .into_iter()
-        .chain(CACHE_TOPICS.iter().map(|(_, t)| *t))
-        .map(str::to_string)
-        .chain(model.is_some().then(|| MERGED_TOPIC.to_string()))
-        .chain(
-            predicted
-                .seconds
-                .iter()
-                .map(|(s, _)| format!("/sogm/prediction/{s}s")),
-        )
-        .chain(model.is_some().then(|| RISK_TOPIC.to_string()))
-        .chain([PEOPLE_TOPIC, MOVABLE_TOPIC, "/tf_static"].map(str::to_string))
-        .collect();
+    let topics: Vec<String> = all_topics.into_iter().filter(|t| wanted(t)).collect();
     let layout_path = out.with_extension("layout.json");
     let text = serde_json::to_string_pretty(&super::layout::layout(&topics)).unwrap_or_default();
     std::fs::write(&layout_path, text).map_err(|e| ExportError::Write {

@@ -291,8 +291,7 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
                     tracker: &app.tracker,
                 },
                 &out,
-                None,
-                None,
+                &crate::export::Selection::default(),
                 None,
             )
             .map_err(|e| ServeError::Read(e.to_string()))?;

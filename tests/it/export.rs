@@ -392,3 +392,56 @@ fn a_session_export_marks_the_people_the_online_tracker_follows() {
     );
     assert!(all > 0.0 && near >= 0.5 * all, "{people}");
 }
+
+/// `--topics` on a session export keeps only those topics (and the layout names only them); an
+/// unknown topic is refused with the export's topic list, before any file is written.
+#[test]
+fn a_session_export_keeps_only_the_topics_asked_for() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = util::annotated_warehouse(&short_config(37, 3.0), dir.path());
+    let session = sogm::annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let out = dir.path().join("two.mcap");
+    let out_s = out.to_str().expect("utf8");
+    let r = sogm(
+        wh.root(),
+        &[
+            "export",
+            &session[..8],
+            "--topics",
+            "/sogm/labelled_points,/tf",
+            "--out",
+            out_s,
+        ],
+    );
+    assert_eq!(
+        r["topics"],
+        serde_json::json!(["/sogm/labelled_points", "/tf"]),
+        "{r}"
+    );
+    let v = python(
+        "read_export.py",
+        &[out_s, wh.root().to_str().expect("utf8"), &session],
+    );
+    let mut got: Vec<&String> = v["topics"].as_object().expect("topics").keys().collect();
+    got.sort();
+    assert_eq!(got, ["/sogm/labelled_points", "/tf"], "{v}");
+    assert_eq!(v["labels"], v["table_labels"], "the clouds are whole: {v}");
+    let bad = dir.path().join("bad.mcap");
+    let (code, _, err) = util::sogm_status(
+        wh.root(),
+        &[
+            "export",
+            &session[..8],
+            "--topics",
+            "/nope",
+            "--out",
+            bad.to_str().expect("utf8"),
+        ],
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("/nope") && err.contains("/sogm/labelled_points"),
+        "{err}"
+    );
+    assert!(!bad.exists());
+}
