@@ -86,11 +86,12 @@ impl Calibration {
     /// occupied cell keeps the identity).
     pub fn fit(h: &LogitHistogram, sessions: &[String]) -> Calibration {
         let (mut before, mut after, mut cells) = (0.0, 0.0, 0.0);
+        // Bin centres, the logit every cell of a bin is fitted at.
+        let z: Vec<f64> = (0..BINS).map(|i| -Z_MAX + (i as f64 + 0.5) * BIN).collect();
         let steps = h
             .steps
             .iter()
             .map(|bins| {
-                let z: Vec<f64> = (0..BINS).map(|i| -Z_MAX + (i as f64 + 0.5) * BIN).collect();
                 let loss = |a: f64, b: f64| -> f64 {
                     bins.iter()
                         .zip(&z)

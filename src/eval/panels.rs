@@ -9,6 +9,11 @@ use image::{Rgb, RgbImage};
 
 const PX: u32 = 4;
 
+/// The layer 2.5 s ahead that the right panel shows, under `sc`'s horizon and layers.
+pub fn layer_2_5s(sc: &crate::sogm::SogmConfig) -> usize {
+    (2.5 / (sc.horizon_s / sc.n_2d_layers as f32)).round() as usize
+}
+
 /// Two panels of one sample: `probs` is `Predictor::predict`'s `[layers][3][grid][grid]`.
 pub fn panel(s: &SogmSample, probs: &[f32], layer_2_5s: usize) -> RgbImage {
     let g = s.grid;

@@ -611,7 +611,7 @@ pub fn write_predictions(
         )));
     }
     let start = valid.len().saturating_sub(frames) / 2;
-    let layer = (2.5 / (sc.horizon_s / sc.n_2d_layers as f32)).round() as usize;
+    let layer = super::panels::layer_2_5s(sc);
     let mut imgs = Vec::new();
     for &k in valid.iter().skip(start).take(frames.max(1)) {
         let s = src.sample(k, sc, 0, &limits, false);

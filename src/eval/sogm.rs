@@ -698,8 +698,7 @@ pub fn track_session(
         let f = &frames[j];
         let t = f.stamp_ns as f64 * 1e-9;
         let o = f.pose.translation.vector;
-        let cands = det.candidates(&f.pts, [o.x as f32, o.y as f32, o.z as f32]);
-        online.step(t, &tracker::clusters(&cands, tc));
+        online.sweep(&mut det, t, &f.pts, [o.x as f32, o.y as f32, o.z as f32]);
         let dynamic: Vec<[f32; 2]> = frames_2d[j]
             .xy
             .iter()

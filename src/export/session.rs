@@ -254,21 +254,15 @@ pub fn export_session(
     let mut counts = [0u64; LABELS.len()];
     let (mut n_frames, mut n_points, mut wrote_permanent) = (0usize, 0u64, false);
     let (mut n_grids, mut n_predicted) = (0usize, 0usize);
-    for f in frames
-        .iter()
-        .filter(|f| f.stamp_ns >= lo && f.stamp_ns < hi)
-    {
+    let in_range = |f: &&crate::sogm::LabelledFrame| f.stamp_ns >= lo && f.stamp_ns < hi;
+    for f in frames.iter().filter(in_range) {
         if !wrote_permanent {
             let all_permanent = vec![encode_label(2); permanent.len()];
             let msg = encode::labelled_cloud(f.stamp_ns, MAP_FRAME, &permanent, &all_permanent);
             put(&mut w, ch_perm, f.stamp_ns, &msg)?;
             // The latched clouds and static transforms go out with the first frame, so a
             // viewer joining at any time gets them (transient-local QoS).
-            let movable = movable_points(
-                frames
-                    .iter()
-                    .filter(|f| f.stamp_ns >= lo && f.stamp_ns < hi),
-            );
+            let movable = movable_points(frames.iter().filter(in_range));
             let labels = vec![encode_label(3); movable.len()];
             let msg = encode::labelled_cloud(f.stamp_ns, MAP_FRAME, &movable, &labels);
             put(&mut w, ch_movable, f.stamp_ns, &msg)?;
@@ -320,7 +314,7 @@ pub fn export_session(
         }
         if let Some(p) = predicted.frames.get(&f.frame) {
             for (layer, ch) in &ch_pred {
-                let g = predicted.grid(p, *layer);
+                let g = predicted.grid(p.0, &p.1, *layer);
                 put(
                     &mut w,
                     *ch,
@@ -329,7 +323,7 @@ pub fn export_session(
                 )?;
             }
             if let (Some(ch), Some(r)) = (ch_risk, predicted.risk.get(&f.frame)) {
-                let g = predicted.grid(&(p.0, vec![r.clone()]), Some(0));
+                let g = predicted.grid(p.0, std::slice::from_ref(r), Some(0));
                 put(
                     &mut w,
                     Some(ch),
@@ -454,11 +448,8 @@ fn tracked_people(
     let mut out = BTreeMap::new();
     for f in frames.iter().filter(|f| f.stamp_ns < hi) {
         let o = f.pose.translation.vector;
-        let cands = det.candidates(&f.pts, [o.x as f32, o.y as f32, o.z as f32]);
-        tracker.step(
-            f.stamp_ns as f64 * 1e-9,
-            &crate::track::clusters(&cands, tc),
-        );
+        let sensor = [o.x as f32, o.y as f32, o.z as f32];
+        tracker.sweep(&mut det, f.stamp_ns as f64 * 1e-9, &f.pts, sensor);
         out.insert(f.frame, tracker.foreseen_tracks());
     }
     Ok(out)
@@ -608,12 +599,12 @@ struct Predictions {
 impl Predictions {
     /// `layer` (None: the maximum over the horizon) as an OccupancyGrid: ROS grids are row-major
     /// in y, the SOGM's cells (i, j) are (x, y).
-    fn grid(&self, p: &([f64; 2], Vec<Vec<f32>>), layer: Option<usize>) -> ClassGrid {
+    fn grid(&self, corner: [f64; 2], layers: &[Vec<f32>], layer: Option<usize>) -> ClassGrid {
         let g = self.grid;
         let at = |i: usize, j: usize| -> f32 {
             match layer {
-                Some(l) => p.1[l][i * g + j],
-                None => p.1.iter().map(|v| v[i * g + j]).fold(0.0, f32::max),
+                Some(l) => layers[l][i * g + j],
+                None => layers.iter().map(|v| v[i * g + j]).fold(0.0, f32::max),
             }
         };
         let mut data = vec![0i8; g * g];
@@ -626,7 +617,7 @@ impl Predictions {
         ClassGrid {
             resolution: self.dl,
             cells: g as u32,
-            origin: [p.0[0] - half, p.0[1] - half, 0.0],
+            origin: [corner[0] - half, corner[1] - half, 0.0],
             data,
         }
     }
@@ -661,13 +652,16 @@ fn predictions(
         let s = src.sample(k, sc, 0, &limits, false);
         let probs = net.predict(&s, layers);
         let cells = g * g;
+        let dynamic: Vec<Vec<f32>> = (0..layers.min(probs.len() / (3 * cells)))
+            .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
+            .collect();
         // The risk the planner would read from this prediction (`risk::RiskBuilder`).
         let m = builder
             .compute(&crate::risk::Sogm::predicted(
                 &s,
                 sc,
                 src.frames[k].stamp_ns,
-                probs.clone(),
+                probs,
             ))
             .map_err(|e| bad(e.to_string()))?;
         let merged: Vec<f32> = (0..cells)
@@ -678,9 +672,6 @@ fn predictions(
             })
             .collect();
         risk.insert(s.frame, merged);
-        let dynamic: Vec<Vec<f32>> = (0..layers.min(probs.len() / (3 * cells)))
-            .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
-            .collect();
         let first = [
             s.origin[0] + f64::from(ticks[0]),
             s.origin[1] + f64::from(ticks[0]),

@@ -76,10 +76,8 @@ struct Loaded {
 
 struct App {
     root: PathBuf,
-    slam: crate::slam::SlamConfig,
-    sogm: SogmConfig,
-    risk: crate::risk::RiskConfig,
-    tracker: crate::track::TrackerConfig,
+    /// The pipeline sections exports and predictions read (`opts.addr` is unused here).
+    opts: ServeOptions,
     scratch: PathBuf,
     /// The last model and session scrubbed (one at a time: a session's points are large).
     loaded: Mutex<Option<Arc<Mutex<Loaded>>>>,
@@ -167,10 +165,7 @@ pub fn serve(
         .map_err(|e| ServeError::Read(format!("{}: {e}", scratch.display())))?;
     let app = Arc::new(App {
         root: root.to_path_buf(),
-        slam: opts.slam.clone(),
-        sogm: opts.sogm.clone(),
-        risk: opts.risk.clone(),
-        tracker: opts.tracker.clone(),
+        opts: opts.clone(),
         scratch: scratch.clone(),
         loaded: Mutex::new(None),
         sessions: Mutex::new(None),
@@ -285,10 +280,10 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
                 &wh,
                 &s.session_id,
                 &crate::export::Settings {
-                    slam: &app.slam,
-                    sogm: &app.sogm,
-                    risk: &app.risk,
-                    tracker: &app.tracker,
+                    slam: &app.opts.slam,
+                    sogm: &app.opts.sogm,
+                    risk: &app.opts.risk,
+                    tracker: &app.opts.tracker,
                 },
                 &out,
                 &crate::export::Selection::default(),
@@ -391,10 +386,10 @@ fn predictions(app: &App, model: &str, session: &str) -> Result<Arc<Mutex<Loaded
     }
     let dir = data::inside(&app.root, &["models"], model)?;
     let read = |e: String| ServeError::Read(format!("predictions of {model} on {session}: {e}"));
-    let net = Predictor::load(&dir, &app.sogm).map_err(|e| read(e.to_string()))?;
-    let sc = net.samples(&app.sogm);
+    let net = Predictor::load(&dir, &app.opts.sogm).map_err(|e| read(e.to_string()))?;
+    let sc = net.samples(&app.opts.sogm);
     let mut src =
-        SampleSource::load(&wh, &s.session_id, &app.slam).map_err(|e| read(e.to_string()))?;
+        SampleSource::load(&wh, &s.session_id, &app.opts.slam).map_err(|e| read(e.to_string()))?;
     if sc.tracker_frames > 0 {
         src.set_permanent(
             crate::sogm::tracker_mask(&wh, &s.session_id).map_err(|e| read(e.to_string()))?,
@@ -402,7 +397,7 @@ fn predictions(app: &App, model: &str, session: &str) -> Result<Arc<Mutex<Loaded
     }
     let limits = crate::sogm::neighbour_limits_read_only(&wh, &src, &sc);
     let valid = src.valid(&sc);
-    let layer = (2.5 / (sc.horizon_s / sc.n_2d_layers as f32)).round() as usize;
+    let layer = crate::eval::panels::layer_2_5s(&sc);
     let l = Arc::new(Mutex::new(Loaded {
         model: model.to_string(),
         session: s.session_id,

@@ -407,6 +407,14 @@ impl Tracker {
         }
     }
 
+    /// One raw sweep at `time` (s), map-frame points seen from `sensor`: the online baseline's
+    /// whole chain, the detector's candidates clustered into people, then `step`.
+    pub fn sweep(&mut self, det: &mut Detector, time: f64, pts: &[[f32; 3]], sensor: [f32; 3]) {
+        let c = det.candidates(pts, sensor);
+        let people = clusters(&c, &self.cfg);
+        self.step(time, &people);
+    }
+
     /// One sweep at `time` (s) with its clusters.
     pub fn step(&mut self, time: f64, clusters: &[Cluster]) {
         self.predict_to(time);
@@ -570,8 +578,7 @@ pub fn people_after<'a>(
     let mut det = Detector::with_mask(cfg, permanent);
     let mut tr = Tracker::new(cfg, true);
     for (t, sensor, pts) in sweeps {
-        let c = det.candidates(pts, sensor);
-        tr.step(t, &clusters(&c, cfg));
+        tr.sweep(&mut det, t, pts, sensor);
     }
     tr.people()
 }

@@ -893,10 +893,8 @@ pub fn train(
         // The state file (epochs done, last report, model settings), written beside and renamed
         // over so a kill never leaves half of it.
         let write_state = |r: &EpochReport| -> Result<(), TrainError> {
-            let tmp = dir.join("checkpoint.json.partial");
             let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
-            std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
-            std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))
+            write_atomic(&state, &v.to_string())
         };
         // Atomic checkpoint: write beside, then rename over.
         {
@@ -997,6 +995,20 @@ fn read_best(dir: &std::path::Path) -> Result<Option<Selected>, TrainError> {
     }
 }
 
+/// Writes `text` beside `path` (`<name>.partial`) and renames it over, so a kill never leaves
+/// half a file.
+fn write_atomic(path: &std::path::Path, text: &str) -> Result<(), TrainError> {
+    let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e.to_string(),
+    };
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, text).map_err(|e| werr(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| werr(path, e))
+}
+
 /// Copies `from` beside and renames it over `to`, so a kill never leaves half a file.
 fn copy_atomic(from: &std::path::Path, to: &std::path::Path) -> Result<(), TrainError> {
     let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
@@ -1016,15 +1028,7 @@ fn keep_best(
     b: &Selected,
 ) -> Result<(), TrainError> {
     copy_atomic(weights, &dir.join("best.safetensors"))?;
-    let path = dir.join("best.json");
-    let tmp = dir.join("best.json.partial");
-    let werr = |p: &std::path::Path, e: String| TrainError::Checkpoint {
-        path: p.display().to_string(),
-        msg: e,
-    };
-    let text = serde_json::to_string(b).map_err(|e| werr(&path, e.to_string()))?;
-    std::fs::write(&tmp, text).map_err(|e| werr(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &path).map_err(|e| werr(&path, e.to_string()))
+    write_atomic(&dir.join("best.json"), &serde_json::json!(b).to_string())
 }
 
 /// Ends a run with selection sessions: the chosen weights become `checkpoint.safetensors` (the
@@ -1058,18 +1062,15 @@ fn finish_selection(
         None
     };
     let state = dir.join("checkpoint.json");
-    let werr = |p: &std::path::Path, e: String| TrainError::Checkpoint {
-        path: p.display().to_string(),
+    let werr = |e: String| TrainError::Checkpoint {
+        path: state.display().to_string(),
         msg: e,
     };
-    let text = std::fs::read_to_string(&state).map_err(|e| werr(&state, e.to_string()))?;
-    let mut v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
+    let text = std::fs::read_to_string(&state).map_err(|e| werr(e.to_string()))?;
+    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| werr(e.to_string()))?;
     v["selected"] = serde_json::json!(best);
     v["calibration"] = serde_json::json!(calibration);
-    let tmp = dir.join("checkpoint.json.partial");
-    std::fs::write(&tmp, v.to_string()).map_err(|e| werr(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &state).map_err(|e| werr(&state, e.to_string()))?;
+    write_atomic(&state, &v.to_string())?;
     Ok(calibration)
 }
 

@@ -145,11 +145,15 @@ impl Warehouse {
         let mut records = self.vacuum_records();
         let mut out = Vec::new();
         for t in Table::ALL {
-            let Some(latest) = self.version(t)? else {
+            if !self.exists(t) {
+                continue;
+            }
+            let delta = Self::delta_err(t);
+            // One open per table: its snapshot gives the version and feeds the vacuum plan.
+            let table = self.open_version(t, None)?;
+            let Some(latest) = table.version().map(|v| v as u64) else {
                 continue;
             };
-            let delta = Self::delta_err(t);
-            let table = self.open_version(t, None)?;
             let behind = self
                 .last_checkpoint(t)
                 .map_or(latest + 1, |c| latest.saturating_sub(c));
