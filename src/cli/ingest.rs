@@ -141,6 +141,7 @@ pub(crate) fn sessions(ctx: &Ctx) -> anyhow::Result<Outcome> {
             let (id, path, status, fmt) =
                 (s("session_id"), s("source_path"), s("status"), s("format"));
             let (frames, points, msgs) = (n("lidar_frames"), n("lidar_points"), n("messages"));
+            let start = n("start_ns");
             for i in 0..b.num_rows() {
                 let gs = |c: &Option<StringArray>| {
                     c.as_ref()
@@ -151,10 +152,21 @@ pub(crate) fn sessions(ctx: &Ctx) -> anyhow::Result<Outcome> {
                 rows.push(serde_json::json!({
                     "session_id": gs(&id), "source_path": gs(&path), "status": gs(&status), "format": gs(&fmt),
                     "messages": gn(&msgs), "lidar_frames": gn(&frames), "lidar_points": gn(&points),
+                    "start_ns": start.as_ref().filter(|c| !c.is_null(i)).map(|c| c.value(i)),
                 }));
             }
         }
     }
+    // Stable order whatever the table's file order: by start time, as annotation takes them.
+    rows.sort_by(|a, b| {
+        let key = |r: &serde_json::Value| {
+            (
+                r["start_ns"].as_i64().unwrap_or(i64::MAX),
+                r["session_id"].as_str().unwrap_or("").to_string(),
+            )
+        };
+        key(a).cmp(&key(b))
+    });
     let v = serde_json::Value::Array(rows.clone());
     emit(ctx, &v, || {
         let mut s = String::from("session_id        status  frames    points  path\n");

@@ -363,8 +363,12 @@ fn a_session_export_marks_the_people_the_online_tracker_follows() {
         sogm(&wh, &["ingest", log.to_str().expect("utf8")]);
     }
     sogm(&wh, &["annotate"]);
-    let sessions = sogm(&wh, &["sessions"]);
-    let second = sessions[1]["session_id"].as_str().expect("id").to_string();
+    // The second session annotation processed, the one after the mapping session: the
+    // warehouse's file order is not the processing order.
+    let opened = sogm::warehouse::Warehouse::open(&wh).expect("wh");
+    let annotated = sogm::annotate::annotated_sessions(&opened).expect("sessions");
+    assert_eq!(annotated.len(), 2, "{annotated:?}");
+    let second = annotated[1].clone();
     let out = dir.path().join("people.mcap");
     sogm(
         &wh,
