@@ -98,9 +98,13 @@ pub(super) fn ship(
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(Value::Null);
+    let state: Value = std::fs::read_to_string(model_dir.join("checkpoint.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(Value::Null);
     std::fs::write(
         tmp.join("README.md"),
-        card(pipeline_file, p, pre, &curve, &lineage, main_eval, heldout),
+        card(pipeline_file, p, pre, &curve, &lineage, &state, main_eval, heldout),
     )?;
     if out.exists() {
         std::fs::remove_dir_all(&out)?;
@@ -114,12 +118,14 @@ fn num(v: &Value) -> f64 {
 }
 
 /// The model card.
+#[allow(clippy::too_many_arguments)]
 fn card(
     pipeline_file: &Path,
     p: &Pipeline,
     pre: &PretrainConfig,
     curve: &[crate::train::EpochReport],
     lineage: &Value,
+    state: &Value,
     main_eval: &Value,
     heldout: &[(String, Value)],
 ) -> String {
@@ -164,6 +170,24 @@ fn card(
         p.train.val_every,
         p.train.val_sessions
     );
+    if let Some(sel) = state["selected"].as_object() {
+        let epoch = sel
+            .get("epoch")
+            .and_then(Value::as_u64)
+            .map_or_else(|| "the starting weights".to_string(), |e| format!("epoch {}", e + 1));
+        let _ = writeln!(
+            md,
+            "- checkpoint: {epoch}, the best validated one on the {} session(s) before the validation ones, which it never trained on (AP_tot {:.2} there); the last epoch's weights are not shipped",
+            p.train.select_sessions,
+            sel.get("select_ap_tot").and_then(Value::as_f64).unwrap_or(f64::NAN)
+        );
+    }
+    if state["calibration"].is_object() {
+        let _ = writeln!(
+            md,
+            "- calibration: per-step Platt scaling fitted on those choosing sessions (`model_calibrated` below); the risk maps and the planner read the calibrated probabilities"
+        );
+    }
     let _ = writeln!(
         md,
         "- network: `{}`",
@@ -196,6 +220,7 @@ fn card(
     for (what, e) in rows {
         for pr in [
             "model",
+            "model_calibrated",
             "constant_velocity",
             "static",
             "constant_velocity_annotated",

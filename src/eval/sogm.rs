@@ -514,7 +514,7 @@ pub struct Predictor {
     device: Device,
     pub config: ModelConfig,
     /// The Platt scaling fitted when the model was trained with held-out selection sessions
-    /// (`eval::calibration`); `predict` returns the raw probabilities either way.
+    /// (`eval::calibration`); `predict` applies it, `predict_with_classes` does not.
     pub calibration: Option<super::calibration::Calibration>,
 }
 
@@ -549,9 +549,21 @@ impl Predictor {
     }
 
     /// Occupancy probabilities `[1 + steps][3][grid][grid]`: layer 0 from the t = 0 head, then
-    /// one layer per propagation step.
+    /// one layer per propagation step. The future dynamic channel is calibrated when the model
+    /// carries a calibration: the risk maps, the planner and the exports read these as the
+    /// chance that a cell holds a person, so they get the calibrated ones. Evaluation scores
+    /// both (`predict_with_classes` returns the raw ones).
     pub fn predict(&self, sample: &SogmSample, steps: usize) -> Vec<f32> {
-        self.predict_with_classes(sample, steps).0
+        let mut v = self.predict_with_classes(sample, steps).0;
+        if let Some(cal) = &self.calibration {
+            let cells = v.len() / (3 * (steps + 1)).max(1);
+            for l in 1..=steps {
+                if let Some(layer) = v.get_mut((l * 3 + 2) * cells..(l * 3 + 3) * cells) {
+                    cal.apply(l - 1, layer);
+                }
+            }
+        }
+        v
     }
 
     /// `predict`, plus the 3D head's class per level-0 point (0 ground, 1 permanent,
