@@ -144,6 +144,46 @@ pub struct AnnotateReport {
     pub ray_checks: u64,
 }
 
+impl AnnotateReport {
+    /// The run's summary as log lines: one per SLAM session, failure and warning, then totals.
+    pub fn log_lines(&self) -> Vec<String> {
+        let mut out: Vec<String> = self
+            .slam
+            .iter()
+            .map(|s| {
+                format!(
+                    "slam: {} {} frames at {:.0} frames/s, {:.1} ICP iterations, {} untrusted, path {:.1} m, {} map points",
+                    &s.session[..8.min(s.session.len())],
+                    s.frames,
+                    s.frames_per_s,
+                    s.mean_iterations,
+                    s.untrusted_frames,
+                    s.path_length_m,
+                    s.map_points
+                )
+            })
+            .collect();
+        out.extend(
+            self.failed
+                .iter()
+                .map(|f| format!("annotate: session {} FAILED: {}", f.session, f.reason)),
+        );
+        out.extend(self.warnings.iter().map(|w| format!("warning: {w}")));
+        out.push(format!(
+            "annotate: run {}: {} sessions added, {} frames labelled, {} frames relabelled, points changed {:?}; permanent map {} points ({} removed) in {:.1} s",
+            self.run,
+            self.added.len(),
+            self.frames_labelled,
+            self.frames_relabelled,
+            self.points_changed,
+            self.permanent_points,
+            self.permanent_removed,
+            self.seconds
+        ));
+        out
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct FailedSession {
     pub session: String,

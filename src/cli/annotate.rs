@@ -43,35 +43,9 @@ pub(crate) fn progress() -> impl Fn(&str, u64, u64) + Sync {
 }
 
 pub(crate) fn print_report(r: &AnnotateReport) {
-    for s in &r.slam {
-        eprintln!(
-            "slam: {} {} frames at {:.0} frames/s, {:.1} ICP iterations, {} untrusted, path {:.1} m, {} map points",
-            &s.session[..8.min(s.session.len())],
-            s.frames,
-            s.frames_per_s,
-            s.mean_iterations,
-            s.untrusted_frames,
-            s.path_length_m,
-            s.map_points
-        );
+    for l in r.log_lines() {
+        eprintln!("{l}");
     }
-    for f in &r.failed {
-        eprintln!("annotate: session {} FAILED: {}", f.session, f.reason);
-    }
-    for w in &r.warnings {
-        eprintln!("warning: {w}");
-    }
-    eprintln!(
-        "annotate: run {}: {} sessions added, {} frames labelled, {} frames relabelled, points changed {:?}; permanent map {} points ({} removed) in {:.1} s",
-        r.run,
-        r.added.len(),
-        r.frames_labelled,
-        r.frames_relabelled,
-        r.points_changed,
-        r.permanent_points,
-        r.permanent_removed,
-        r.seconds
-    );
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {

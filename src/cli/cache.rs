@@ -31,17 +31,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
 }
 
 pub(crate) fn print_report(r: &sogm::CacheReport) {
-    eprintln!(
-        "cache: {} sessions ({} rewritten), {} frames ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
-        r.sessions,
-        r.sessions_rewritten,
-        r.frames,
-        r.frames_rebuilt,
-        r.points_2d,
-        r.bytes_per_frame_2d,
-        r.bytes_per_frame_raw,
-        r.seconds
-    );
+    eprintln!("{}", r.log_line());
 }
 
 /// An annotated session by id prefix, or by default the first (`last == false`) or the last.

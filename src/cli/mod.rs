@@ -9,7 +9,6 @@ mod export;
 mod ingest;
 mod lineage;
 mod nightly;
-mod pretrain;
 mod query;
 mod replay;
 mod risk;
@@ -239,6 +238,29 @@ fn error_text(e: &anyhow::Error) -> String {
         out.push_str(&text);
     }
     out
+}
+
+/// The command line's view of a pipeline run: a progress bar per step on stderr, log lines
+/// printed there too.
+pub(crate) struct Console<F> {
+    bars: F,
+}
+
+impl Console<()> {
+    pub(crate) fn new() -> Console<impl Fn(&str, u64, u64) + Sync> {
+        Console {
+            bars: annotate::progress(),
+        }
+    }
+}
+
+impl<F: Fn(&str, u64, u64) + Sync> crate::pipeline::runner::Observer for Console<F> {
+    fn progress(&self, what: &str, done: u64, total: u64) {
+        (self.bars)(what, done, total)
+    }
+    fn log(&self, line: &str) {
+        eprintln!("{line}");
+    }
 }
 
 pub(crate) fn bar(len: u64, what: &str) -> indicatif::ProgressBar {

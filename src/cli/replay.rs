@@ -87,7 +87,7 @@ pub(super) fn data_stage(
             compare(wh, rec, &scratch, &ANNOTATED, None)?
         }
         "cache" => {
-            let pins = recorded(rec, &super::run::CACHE_IN, Inputs)?;
+            let pins = recorded(rec, &crate::pipeline::stages::CACHE_IN, Inputs)?;
             let scratch = wh.clone_at(&out.join("warehouse"), &pins)?;
             let slam: crate::slam::SlamConfig = serde_json::from_value(p["slam"].clone())?;
             let cfg: crate::sogm::SogmConfig = serde_json::from_value(p["sogm"].clone())?;
@@ -181,7 +181,7 @@ fn simulate(rec: &RunRecord, out: &Path) -> anyhow::Result<Value> {
     );
     let logs = out.join("logs");
     crate::sim::run(&sim, &logs, &|_, _| {})?;
-    let rerun = super::run::logs_digest(&crate::ingest::collect_inputs(&[logs]))?;
+    let rerun = crate::pipeline::runner::logs_digest(&crate::ingest::collect_inputs(&[logs]))?;
     let original = rec.outputs.get("logs").cloned().unwrap_or_default();
     Ok(json!({
         "stage": "simulate",

@@ -5,6 +5,11 @@
 //! annotates them (SLAM, ray tracing, labels), builds the 2D cache, trains and evaluates.
 
 pub mod lineage;
+pub mod nightly;
+pub mod run;
+pub mod runner;
+pub mod ship;
+pub mod stages;
 
 use crate::sim::SimConfig;
 use serde::{Deserialize, Serialize};

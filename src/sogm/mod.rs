@@ -421,6 +421,23 @@ pub struct CacheReport {
     pub seconds: f64,
 }
 
+impl CacheReport {
+    /// The build's summary as one log line.
+    pub fn log_line(&self) -> String {
+        format!(
+            "cache: {} sessions ({} rewritten), {} frames ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
+            self.sessions,
+            self.sessions_rewritten,
+            self.frames,
+            self.frames_rebuilt,
+            self.points_2d,
+            self.bytes_per_frame_2d,
+            self.bytes_per_frame_raw,
+            self.seconds
+        )
+    }
+}
+
 /// Builds or updates the 2D cache of every annotated session.
 pub fn build_cache(
     wh: &Warehouse,

@@ -1,6 +1,7 @@
 //! End-to-end tests: one binary, one module per stage.
 
 mod annotate;
+mod engine;
 mod eval;
 mod export;
 mod ingest;

@@ -2,6 +2,7 @@
 //! writes it to `pretrained/<name>/` with a model card; `[train] pretrained` makes the main and
 //! nightly jobs fine-tune from it.
 
+use super::runner::{Observer, RunError};
 use crate::pipeline::{Pipeline, PretrainConfig};
 use crate::train::TrainConfig;
 use serde_json::{Value, json};
@@ -11,7 +12,10 @@ use std::path::{Path, PathBuf};
 /// `train` with its shipped starting point resolved: when `pretrained` names a folder that
 /// holds a model and nothing else is set to start from, the run fine-tunes from it, with its
 /// architecture. Also returns the shipped weights' id (an input of the train stage).
-pub(super) fn resolve(train: &TrainConfig) -> anyhow::Result<(TrainConfig, Option<String>)> {
+pub fn resolve(
+    train: &TrainConfig,
+    obs: &dyn Observer,
+) -> Result<(TrainConfig, Option<String>), RunError> {
     let mut t = train.clone();
     let Some(dir) = train.pretrained.clone() else {
         return Ok((t, None));
@@ -20,22 +24,21 @@ pub(super) fn resolve(train: &TrainConfig) -> anyhow::Result<(TrainConfig, Optio
         return Ok((t, None));
     }
     if !dir.join("checkpoint.safetensors").exists() {
-        eprintln!(
+        obs.log(&format!(
             "train: no shipped model in {} (make it with `sogm run pipelines/pretrain.toml`): training from scratch",
             dir.display()
-        );
+        ));
         return Ok((t, None));
     }
-    let text = std::fs::read_to_string(dir.join("checkpoint.json"))
-        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("checkpoint.json").display()))?;
-    let state: Value = serde_json::from_str(&text)?;
-    t.model = serde_json::from_value(state["model"].clone()).map_err(|e| {
-        anyhow::anyhow!(
-            "{}: model settings: {e}",
-            dir.join("checkpoint.json").display()
-        )
-    })?;
-    eprintln!("train: fine-tuning the shipped model {}", dir.display());
+    let state_path = dir.join("checkpoint.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| RunError::io(&state_path, e))?;
+    let state: Value = serde_json::from_str(&text).map_err(|e| RunError::io(&state_path, e))?;
+    t.model = serde_json::from_value(state["model"].clone())
+        .map_err(|e| RunError::io(&state_path, format!("model settings: {e}")))?;
+    obs.log(&format!(
+        "train: fine-tuning the shipped model {}",
+        dir.display()
+    ));
     t.init_from = Some(dir.clone());
     let id = crate::warehouse::registry::weights_id(&dir)?;
     Ok((t, Some(id)))
@@ -44,18 +47,18 @@ pub(super) fn resolve(train: &TrainConfig) -> anyhow::Result<(TrainConfig, Optio
 /// Writes the model of `model_dir` (the pretraining run's) to `<pre.dir>/<pre.name>/`: weights,
 /// settings, lineage, learning curve (`epochs.jsonl` and a PNG), scores (`eval.json`) and the
 /// model card (`README.md`). Written beside and renamed over, so a folder is never half new.
-pub(super) fn ship(
+pub fn ship(
     pipeline_file: &Path,
     p: &Pipeline,
     pre: &PretrainConfig,
     model_dir: &Path,
     main_eval: &Value,
     heldout: &[(String, Value)],
-) -> anyhow::Result<PathBuf> {
+) -> Result<PathBuf, RunError> {
     let out = pre.dir.join(&pre.name);
     let tmp = pre.dir.join(format!("{}.partial", pre.name));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
+    std::fs::create_dir_all(&tmp).map_err(|e| RunError::io(&tmp, e))?;
     for f in [
         "checkpoint.safetensors",
         "checkpoint.json",
@@ -63,8 +66,7 @@ pub(super) fn ship(
         "epochs.jsonl",
     ] {
         let from = model_dir.join(f);
-        std::fs::copy(&from, tmp.join(f))
-            .map_err(|e| anyhow::anyhow!("{}: {e}", from.display()))?;
+        std::fs::copy(&from, tmp.join(f)).map_err(|e| RunError::io(&from, e))?;
     }
     let curve = crate::train::learning_curve(model_dir);
     let points: Vec<(f64, f64)> = curve
@@ -90,10 +92,12 @@ pub(super) fn ship(
         .iter()
         .map(|(n, e)| (n.clone(), e.clone()))
         .collect();
+    let eval_path = tmp.join("eval.json");
     std::fs::write(
-        tmp.join("eval.json"),
+        &eval_path,
         serde_json::to_string_pretty(&json!({ "validation": main_eval, "heldout": heldout_json }))?,
-    )?;
+    )
+    .map_err(|e| RunError::io(&eval_path, e))?;
     let lineage: Value = std::fs::read_to_string(model_dir.join("lineage.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -102,14 +106,25 @@ pub(super) fn ship(
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(Value::Null);
+    let card_path = tmp.join("README.md");
     std::fs::write(
-        tmp.join("README.md"),
-        card(pipeline_file, p, pre, &curve, &lineage, &state, main_eval, heldout),
-    )?;
+        &card_path,
+        card(
+            pipeline_file,
+            p,
+            pre,
+            &curve,
+            &lineage,
+            &state,
+            main_eval,
+            heldout,
+        ),
+    )
+    .map_err(|e| RunError::io(&card_path, e))?;
     if out.exists() {
-        std::fs::remove_dir_all(&out)?;
+        std::fs::remove_dir_all(&out).map_err(|e| RunError::io(&out, e))?;
     }
-    std::fs::rename(&tmp, &out)?;
+    std::fs::rename(&tmp, &out).map_err(|e| RunError::io(&out, e))?;
     Ok(out)
 }
 
@@ -171,15 +186,17 @@ fn card(
         p.train.val_sessions
     );
     if let Some(sel) = state["selected"].as_object() {
-        let epoch = sel
-            .get("epoch")
-            .and_then(Value::as_u64)
-            .map_or_else(|| "the starting weights".to_string(), |e| format!("epoch {}", e + 1));
+        let epoch = sel.get("epoch").and_then(Value::as_u64).map_or_else(
+            || "the starting weights".to_string(),
+            |e| format!("epoch {}", e + 1),
+        );
         let _ = writeln!(
             md,
             "- checkpoint: {epoch}, the best validated one on the {} session(s) before the validation ones, which it never trained on (AP_tot {:.2} there); the last epoch's weights are not shipped",
             p.train.select_sessions,
-            sel.get("select_ap_tot").and_then(Value::as_f64).unwrap_or(f64::NAN)
+            sel.get("select_ap_tot")
+                .and_then(Value::as_f64)
+                .unwrap_or(f64::NAN)
         );
     }
     if state["calibration"].is_object() {

@@ -1,0 +1,320 @@
+//! The nightly job's model stages (`sogm run pipelines/nightly.toml --inbox DIR`): once the
+//! inbox is ingested, annotated incrementally and cached by `pipeline::run`, fine-tune the
+//! champion on every training session, evaluate candidate and champion on the same fixed
+//! validation sessions, promote the candidate only if its AP_tot is higher, and write a report
+//! of what changed (sessions, frames relabelled per class, metrics before and after).
+//!
+//! The champion is whatever the `champion` alias names (`sogm models`); the first night, with
+//! none, trains from scratch and promotes that model.
+
+use super::runner::{Dataset, Observer, RunError, Runner};
+use super::stages;
+use crate::annotate::AnnotateReport;
+use crate::ingest::InputReport;
+use crate::pipeline::{NightlyConfig, Pipeline};
+use crate::warehouse::registry;
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// What this run's ingest and annotate stages did (empty when they were skipped).
+#[derive(Default)]
+pub struct Arrivals {
+    pub files: Vec<InputReport>,
+    pub annotate: Option<AnnotateReport>,
+}
+
+/// Scores of the model predictor in an eval result.
+fn scores(ev: &Value) -> Value {
+    let m = &ev["predictors"]["model"];
+    json!({ "ap_tot": m["ap_tot"], "ap_1s": m["ap_1s"], "ap_2s": m["ap_2s"], "mse": m["mse"], "frames": ev["frames"] })
+}
+
+/// Runs the nightly model stages after `run`'s data stages; returns the nightly report (also
+/// written under `<warehouse>/reports/nightly/`).
+pub fn finish(
+    st: &mut Runner<'_>,
+    p: &Pipeline,
+    cfg: &NightlyConfig,
+    data: &BTreeMap<String, String>,
+    sessions: &[String],
+    arrivals: &Arrivals,
+) -> Result<Value, RunError> {
+    let wh = st.wh;
+    let root = wh.root();
+    let champion = registry::aliases(root)?
+        .0
+        .get("champion")
+        .filter(|id| {
+            root.join("models")
+                .join(id)
+                .join("checkpoint.safetensors")
+                .exists()
+        })
+        .cloned();
+    let card = champion
+        .as_ref()
+        .and_then(|id| registry::read_json(&root.join("models").join(id).join("lineage.json")));
+    // Fixed validation sessions: the file's, else the champion's own, so that before and after
+    // are measured on the same frames however many sessions arrive.
+    let champion_val: Vec<String> = card
+        .as_ref()
+        .and_then(|c| c["params"]["val_sessions"].as_array().cloned())
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|v| v.as_str().map(String::from))
+        .collect();
+    let mut train_cfg = p.train.clone();
+    train_cfg.val_session_ids = if cfg.val_session_ids.is_empty() {
+        champion_val
+    } else {
+        cfg.val_session_ids.clone()
+    };
+    train_cfg.init_from = champion.as_ref().map(|id| root.join("models").join(id));
+    let crate::train::Split {
+        train: train_s,
+        select: select_s,
+        val: val_s,
+    } = crate::train::split(sessions, &train_cfg)?;
+    if val_s.is_empty() {
+        return Err(RunError::Usage(format!(
+            "nightly: no validation session (only {} annotated): set [nightly] val_session_ids or ingest more sessions",
+            sessions.len()
+        )));
+    }
+
+    let mut report = json!({
+        "stage": "nightly",
+        "sessions_added": arrivals.files.iter().filter(|f| f.status == "clean" || f.status == "lossy").filter_map(|f| f.session_id.clone()).collect::<Vec<_>>(),
+        "files": arrivals.files.iter().map(|f| json!({ "path": f.path, "status": f.status, "session": f.session_id, "error": f.error })).collect::<Vec<_>>(),
+        "labels": arrivals.annotate.as_ref().map(|a| json!({
+            "sessions_annotated": a.added,
+            "frames_labelled": a.frames_labelled,
+            "frames_relabelled": a.frames_relabelled,
+            "points_changed": a.points_changed,
+            "permanent_points": a.permanent_points,
+            "permanent_removed": a.permanent_removed,
+        })),
+        "train_sessions": train_s,
+        "val_sessions": val_s,
+        "champion_before": champion,
+    });
+
+    // Nothing new since the champion was trained: its data are these very table versions.
+    let unchanged = card
+        .as_ref()
+        .is_some_and(|c| c["dataset"] == serde_json::to_value(data).unwrap_or_default());
+    if unchanged {
+        st.obs
+            .log("nightly: no new data since the champion was trained: nothing to fine-tune");
+        report["decision"] = json!("unchanged");
+        report["champion_after"] = json!(champion);
+        return write(root, st.obs, report);
+    }
+
+    let ds = Dataset {
+        versions: data,
+        train: &train_s,
+        select: &select_s,
+        val: &val_s,
+    };
+    let Some(candidate) = stages::train::run(st, p, &train_cfg, &ds)? else {
+        report["decision"] = json!("no_samples");
+        report["champion_after"] = json!(champion);
+        return write(root, st.obs, report);
+    };
+    let after = stages::eval::run(st, p, &candidate, &ds)?;
+    let before = match &champion {
+        Some(ch) => Some(stages::eval::run(st, p, ch, &ds)?),
+        None => None,
+    };
+    let ap = |ev: &Value| ev["predictors"]["model"]["ap_tot"].as_f64();
+    let (a, b) = (ap(&after), before.as_ref().and_then(ap));
+    // The first model becomes the champion whatever it scores (AP is undefined on validation
+    // frames without people); after that, only a measured gain promotes.
+    let better = match (a, b) {
+        _ if champion.is_none() => true,
+        (Some(a), Some(b)) => a > b + cfg.min_gain,
+        _ => false,
+    };
+    let reason = match (a, b) {
+        _ if champion.is_none() => "first model".to_string(),
+        (Some(a), Some(b)) if better => {
+            let (a, b) = distinct(a, b);
+            format!("AP_tot {a} beats the champion's {b}")
+        }
+        (Some(a), Some(b)) => {
+            let (a, b) = distinct(a, b);
+            format!(
+                "AP_tot {a} does not beat the champion's {b} by more than {}",
+                cfg.min_gain
+            )
+        }
+        _ => "no AP_tot to compare (no person in the validation frames?)".to_string(),
+    };
+    let mut inputs = data.clone();
+    inputs.insert("candidate".into(), candidate.clone());
+    inputs.insert("champion".into(), champion.clone().unwrap_or("-".into()));
+    let params = json!({ "min_gain": cfg.min_gain, "val_sessions": val_s, "candidate_ap_tot": a, "champion_ap_tot": b });
+    let promoted = stages::promote::run(st, root, &candidate, better, &reason, params, inputs)?;
+    report["candidate"] = json!(candidate);
+    report["before"] = before.as_ref().map(scores).unwrap_or(Value::Null);
+    report["after"] = scores(&after);
+    report["decision"] = json!(if promoted { "promoted" } else { "kept" });
+    report["reason"] = json!(reason);
+    report["champion_after"] = json!(registry::aliases(root)?.0.get("champion"));
+    write(root, st.obs, report)
+}
+
+/// Writes the report as `reports/nightly/<time>.json` and `.md` (and `latest.*`), prints the
+/// Markdown to stderr, and returns the JSON with the paths added.
+fn write(root: &Path, obs: &dyn Observer, mut report: Value) -> Result<Value, RunError> {
+    let dir = root.join("reports").join("nightly");
+    std::fs::create_dir_all(&dir).map_err(|e| RunError::io(&dir, e))?;
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis())
+        .unwrap_or(0);
+    let md = markdown(&report);
+    let json_path = dir.join(format!("{stamp}.json"));
+    let md_path = dir.join(format!("{stamp}.md"));
+    report["markdown"] = json!(md_path);
+    report["json"] = json!(json_path);
+    for (path, text) in [
+        (&json_path, serde_json::to_string_pretty(&report)?),
+        (&md_path, md.clone()),
+        (
+            &dir.join("latest.json"),
+            serde_json::to_string_pretty(&report)?,
+        ),
+        (&dir.join("latest.md"), md.clone()),
+    ] {
+        let tmp = path.with_extension("partial");
+        std::fs::write(&tmp, text).map_err(|e| RunError::io(&tmp, e))?;
+        std::fs::rename(&tmp, path).map_err(|e| RunError::io(path, e))?;
+    }
+    obs.log(&md);
+    Ok(report)
+}
+
+/// Session ids of a JSON array, cut to their first 8 hex digits for reading.
+fn short_ids(v: &Value) -> Vec<&str> {
+    v.as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(Value::as_str)
+        .map(|s| s.get(..8).unwrap_or(s))
+        .collect()
+}
+
+fn markdown(r: &Value) -> String {
+    let mut s = String::from("# Nightly report\n\n## What arrived\n\n");
+    let added = short_ids(&r["sessions_added"]);
+    let _ = writeln!(
+        s,
+        "- sessions ingested: {}",
+        if added.is_empty() {
+            "none".to_string()
+        } else {
+            added.join(", ")
+        }
+    );
+    for f in r["files"].as_array().into_iter().flatten() {
+        if f["status"] != "clean" {
+            let _ = writeln!(
+                s,
+                "- {}: {} {}",
+                f["path"].as_str().unwrap_or("?"),
+                f["status"].as_str().unwrap_or("?"),
+                f["error"].as_str().unwrap_or("")
+            );
+        }
+    }
+    s += "\n## Labels\n\n";
+    match r["labels"].as_object() {
+        None => s += "Annotation unchanged (skipped: no new input).\n",
+        Some(l) => {
+            let _ = writeln!(
+                s,
+                "- frames labelled for the first time: {}\n- frames relabelled: {}\n- permanent map: {} points, {} removed",
+                l["frames_labelled"],
+                l["frames_relabelled"],
+                l["permanent_points"],
+                l["permanent_removed"]
+            );
+            if let Some(pc) = l["points_changed"].as_object().filter(|m| !m.is_empty()) {
+                s += "\n| class (new label) | points relabelled |\n|---|---|\n";
+                for (k, v) in pc {
+                    let _ = writeln!(s, "| {k} | {v} |");
+                }
+            }
+        }
+    }
+    s += "\n## Model\n\n";
+    let _ = writeln!(
+        s,
+        "Validation sessions (fixed): {}\n",
+        short_ids(&r["val_sessions"]).join(", ")
+    );
+    let row = |name: &str, id: &Value, m: &Value| {
+        let f = |k: &str| m[k].as_f64().map_or("-".into(), |v| format!("{v:.2}"));
+        format!(
+            "| {name} | {} | {} | {} | {} | {} |\n",
+            id.as_str().unwrap_or("-"),
+            f("ap_1s"),
+            f("ap_2s"),
+            f("ap_tot"),
+            f("mse")
+        )
+    };
+    if r["after"].is_object() {
+        s += "| | model | AP 1 s | AP 2 s | AP_tot | MSE |\n|---|---|---|---|---|---|\n";
+        if r["before"].is_object() {
+            s += &row("champion (before)", &r["champion_before"], &r["before"]);
+        }
+        let what = if r["champion_before"].is_null() {
+            "candidate (from scratch)"
+        } else {
+            "candidate (fine-tuned)"
+        };
+        s += &row(what, &r["candidate"], &r["after"]);
+        s += "\n";
+    }
+    let _ = writeln!(
+        s,
+        "Decision: **{}**{}; champion now {}.",
+        r["decision"].as_str().unwrap_or("?"),
+        r["reason"]
+            .as_str()
+            .map_or(String::new(), |x| format!(" ({x})")),
+        r["champion_after"].as_str().unwrap_or("none")
+    );
+    s
+}
+
+/// Two scores with as many decimals (2 to 6) as it takes to tell them apart, so that a decision
+/// never reads "0.00 beats 0.00".
+pub(crate) fn distinct(a: f64, b: f64) -> (String, String) {
+    let mut d = 2;
+    while d < 6 && format!("{a:.d$}") == format!("{b:.d$}") {
+        d += 1;
+    }
+    (format!("{a:.d$}"), format!("{b:.d$}"))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn scores_that_round_alike_get_more_decimals() {
+        assert_eq!(super::distinct(2.861, 1.42), ("2.86".into(), "1.42".into()));
+        assert_eq!(
+            super::distinct(0.0041, 0.0012),
+            ("0.004".into(), "0.001".into())
+        );
+        assert_eq!(
+            super::distinct(0.5, 0.5),
+            ("0.500000".into(), "0.500000".into())
+        );
+    }
+}

@@ -1,0 +1,104 @@
+//! The eval stage: a model and the baselines scored on the dataset's validation sessions
+//! (`eval::sogm::evaluate`), keyed by the model folder and the tables samples are built from,
+//! then the model's report under `reports/<model>/` (derived from the result alone, so
+//! rewritten on every run rather than keyed).
+
+use crate::pipeline::Pipeline;
+use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
+use serde_json::json;
+use std::path::Path;
+
+/// Evaluates the model trained in this warehouse as `model` (its folder under `models/`).
+pub fn run(
+    r: &mut Runner<'_>,
+    p: &Pipeline,
+    model: &str,
+    ds: &Dataset<'_>,
+) -> Result<serde_json::Value, RunError> {
+    let dir = r.wh.root().join("models").join(model);
+    run_at(r, p, model, &dir, ds)
+}
+
+/// Evaluates the model in `model_dir` (named `model`, its folder name where it was trained),
+/// then writes its report under `reports/<model>/` of this warehouse: the eval result as JSON.
+pub fn run_at(
+    r: &mut Runner<'_>,
+    p: &Pipeline,
+    model: &str,
+    model_dir: &Path,
+    ds: &Dataset<'_>,
+) -> Result<serde_json::Value, RunError> {
+    let (wh, obs) = (r.wh, r.obs);
+    let val_s = ds.val;
+    let mut eval_in = ds.versions.clone();
+    eval_in.insert("model".into(), model.to_string());
+    let params =
+        json!({ "sogm": p.sogm, "slam": p.slam, "tracker": p.tracker, "val_sessions": val_s });
+    // The train stage of this run validated this very checkpoint with the same settings, on
+    // the same tables (nothing is written between the two stages): the same result.
+    let validated = r
+        .validated
+        .remove(model)
+        .filter(|(sessions, _)| sessions.as_slice() == val_s)
+        .map(|(_, ev)| ev);
+    // (The record's detail stays the eval result itself: a later skip returns it.)
+    let full = crate::eval::sogm::EvalOptions::full(&p.tracker);
+    let done = r.stage(StageId::Eval, params, eval_in, |_| match validated {
+        Some(mut ev) => {
+            obs.log(&format!(
+                "eval: {model}: the train stage's final validation, same checkpoint and sessions; \
+                 scoring the baselines beside it"
+            ));
+            let base = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, None, None, val_s, &full)?;
+            ev.add_baselines(base);
+            Ok(ev)
+        }
+        None => Ok(crate::eval::sogm::evaluate(
+            wh,
+            &p.slam,
+            &p.sogm,
+            Some(model_dir),
+            None,
+            val_s,
+            &full,
+        )?),
+    })?;
+    let detail = match &done {
+        Done::Ran(ev) => serde_json::to_value(ev)?,
+        Done::Skipped(prev) => prev.detail.clone(),
+    };
+    for l in lines(&detail) {
+        obs.log(&l);
+    }
+    let dir = wh.root().join("reports").join(model);
+    std::fs::create_dir_all(&dir).map_err(|e| RunError::io(&dir, e))?;
+    let ev_path = dir.join("eval.json");
+    std::fs::write(&ev_path, detail.to_string()).map_err(|e| RunError::io(&ev_path, e))?;
+    let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
+    obs.log(&format!("report: {}", w.markdown.display()));
+    r.report.push(
+        json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }),
+    );
+    Ok(detail)
+}
+
+/// One log line per predictor of an eval result.
+pub fn lines(ev: &serde_json::Value) -> Vec<String> {
+    let Some(preds) = ev["predictors"].as_object() else {
+        return vec![];
+    };
+    preds
+        .iter()
+        .map(|(k, v)| {
+            let f = |n: &str| v[n].as_f64().unwrap_or(f64::NAN);
+            format!(
+                "eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)",
+                f("ap_1s"),
+                f("ap_2s"),
+                f("ap_tot"),
+                f("mse"),
+                ev["frames"]
+            )
+        })
+        .collect()
+}

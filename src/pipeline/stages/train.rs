@@ -1,0 +1,88 @@
+//! The train stage: the network trained on the dataset's training sessions, its checkpoint
+//! chosen on the selection sessions and validated on the validation ones (`train::train`),
+//! into `<warehouse>/models/<first 16 hex digits of the stage key>/` with a `lineage.json`.
+//! A shipped model it starts from (`[train] pretrained`) is one of its inputs.
+
+use crate::pipeline::Pipeline;
+use crate::pipeline::lineage::RunRecord;
+use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
+use serde_json::json;
+use std::path::Path;
+
+/// Trains on `train`'s settings: the model folder name under `models/` (None when the data
+/// held no sample).
+pub fn run(
+    r: &mut Runner<'_>,
+    p: &Pipeline,
+    train: &crate::train::TrainConfig,
+    ds: &Dataset<'_>,
+) -> Result<Option<String>, RunError> {
+    let (wh, obs) = (r.wh, r.obs);
+    let (train, pretrained) = crate::pipeline::ship::resolve(train, obs)?;
+    let train = &train;
+    let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": ds.train, "select_sessions": ds.select, "val_sessions": ds.val });
+    let mut validated = None;
+    let mut inputs = ds.versions.clone();
+    // A new shipped model is a new starting point: it is an input of the stage.
+    if let Some(id) = pretrained {
+        inputs.insert("pretrained".into(), id);
+    }
+    let done = r.stage(StageId::Train, params, inputs, |rec| {
+        let name = rec.key[..16].to_string();
+        let dir = wh.root().join("models").join(&name);
+        let progress = |w: &str, d, t| obs.progress(w, d, t);
+        match crate::train::train(wh, &p.slam, &p.sogm, train, &dir, &progress) {
+            // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
+            // the data stages above are kept, training and evaluation are skipped with the reason.
+            // Every other refusal (a missing snapshot, an unannotated validation session) fails.
+            Err(crate::train::TrainError::NoSamples(why)) => {
+                obs.log(&format!("train: skipped: {why}"));
+                rec.status = "skipped".into();
+                rec.detail = json!({ "reason": why });
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
+            Ok(mut tr) => {
+                // A snapshot's training reads its pinned tables, the eval stage the current ones.
+                if let Some(ev) = tr.final_validation.take().filter(|_| train.snapshot.is_none()) {
+                    validated = Some((name.clone(), (tr.val_sessions.clone(), ev)));
+                }
+                for e in &tr.epochs {
+                    let val = e.val_ap_tot.map_or(String::new(), |v| format!(", validation AP_tot {v:.1}"));
+                    obs.log(&format!("train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s{val}", e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s));
+                }
+                let model_id = crate::warehouse::registry::weights_id(&dir)?;
+                write_model_card(&dir, rec, &model_id)?;
+                rec.outputs.insert("model".into(), name);
+                Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))
+            }
+        }
+    })?;
+    if let Some((name, v)) = validated {
+        r.validated.insert(name, v);
+    }
+    Ok(match &done {
+        Done::Ran(Some(_)) => r.last_outputs().and_then(|o| o.get("model").cloned()),
+        Done::Ran(None) => None,
+        Done::Skipped(prev) => prev.outputs.get("model").cloned(),
+    })
+}
+
+/// `lineage.json` beside the checkpoint: what the model was trained on and with, so the folder
+/// says where it came from even when copied out of the warehouse.
+fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> Result<(), RunError> {
+    let card = json!({
+        "model_id": model_id,
+        "run_id": rec.run_id,
+        "stage_key": rec.key,
+        "dataset": rec.inputs,
+        "params": rec.params,
+        "code_version": rec.code_version,
+    });
+    let path = dir.join("lineage.json");
+    let tmp = dir.join("lineage.json.partial");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&card)?)
+        .map_err(|e| RunError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| RunError::io(&path, e))?;
+    Ok(())
+}
