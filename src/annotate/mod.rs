@@ -687,6 +687,38 @@ pub fn annotated_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateError> 
         .unwrap_or_default())
 }
 
+/// An annotated session by id prefix, or by default the first (`last == false`) or the last.
+pub fn annotated_session(
+    wh: &Warehouse,
+    prefix: Option<&str>,
+    last: bool,
+) -> Result<String, AnnotateError> {
+    let sessions = annotated_sessions(wh)?;
+    match prefix {
+        Some(p) => sessions
+            .iter()
+            .find(|s| s.starts_with(p))
+            .cloned()
+            .ok_or_else(|| {
+                AnnotateError::Usage(format!(
+                    "no annotated session starts with {p:?} (see `sogm sessions`)"
+                ))
+            }),
+        None => if last {
+            sessions.last()
+        } else {
+            sessions.first()
+        }
+        .cloned()
+        .ok_or_else(|| {
+            AnnotateError::Usage(format!(
+                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
+                wh.root().display()
+            ))
+        }),
+    }
+}
+
 /// Number of the last committed annotation run (0 when none).
 pub fn last_run_number(wh: &Warehouse) -> Result<i64, AnnotateError> {
     Ok(tables::last_run(wh)?.map(|r| r.run).unwrap_or(0))

@@ -5,24 +5,11 @@
 //! opening the warehouse with the version of every table (what the nightly job's skip checks
 //! read). The Delta log files and data files are counted beside, and the process's peak RSS.
 
+use super::BenchError;
 use crate::warehouse::{Table, Warehouse};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-#[derive(Debug, thiserror::Error)]
-pub enum BenchError {
-    #[error(transparent)]
-    Sim(#[from] crate::sim::SimError),
-    #[error(transparent)]
-    Warehouse(#[from] crate::warehouse::WarehouseError),
-    #[error(transparent)]
-    Ingest(#[from] crate::ingest::IngestError),
-    #[error(transparent)]
-    Query(#[from] crate::warehouse::query::QueryError),
-    #[error("{0}")]
-    Usage(String),
-}
 
 /// One warehouse size: seconds per operation, file counts, peak RSS so far.
 #[derive(Debug, Clone, Serialize)]
@@ -36,18 +23,6 @@ pub struct ScaleRow {
     pub checkpoints: usize,
     pub data_files: usize,
     pub peak_rss_mb: f64,
-}
-
-fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// (commit files, checkpoint files, data files) under every table of a local warehouse.
@@ -197,8 +172,32 @@ pub fn run(
             log_files,
             checkpoints,
             data_files,
-            peak_rss_mb: peak_rss_mb(),
+            peak_rss_mb: super::peak_rss_kb() as f64 / 1024.0,
         });
     }
     Ok(rows)
+}
+
+/// The rows as the command prints them, each time beside its ratio to the first size's.
+pub fn table(rows: &[ScaleRow]) -> String {
+    let mut s = String::from(
+        "sessions  ingest one     read sessions  query one      open+versions  log files  checkpoints  data files  peak RSS\n",
+    );
+    for r in rows {
+        let ratio = |v: f64, b: f64| format!("{v:>7.3} s {:>4.1}x", v / b.max(1e-9));
+        let b = rows.first().unwrap_or(r);
+        s += &format!(
+            "{:>8}  {}  {}  {}  {}  {:>9}  {:>11}  {:>10}  {:>6.0} MB\n",
+            r.sessions,
+            ratio(r.ingest_one_s, b.ingest_one_s),
+            ratio(r.read_sessions_s, b.read_sessions_s),
+            ratio(r.query_one_session_s, b.query_one_session_s),
+            ratio(r.open_and_versions_s, b.open_and_versions_s),
+            r.log_files,
+            r.checkpoints,
+            r.data_files,
+            r.peak_rss_mb
+        );
+    }
+    s + "(ratios against the first size)\n"
 }

@@ -46,7 +46,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     if !a.raw {
         let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
         let wh = crate::warehouse::Warehouse::open(&ctx.warehouse)?;
-        let session = super::cache::session_id(&wh, Some(&a.input), false)?;
+        let session = crate::annotate::annotated_session(&wh, Some(&a.input), false)?;
         let model = a
             .model
             .as_deref()

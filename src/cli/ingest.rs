@@ -195,126 +195,12 @@ pub struct BenchArgs {
 }
 
 pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
-    let dir = std::env::temp_dir().join(format!("sogm-bench-ingest-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let file = match a.file {
-        Some(f) => f,
-        None => {
-            let cfg = crate::sim::SimConfig {
-                duration_s: super::simulate::parse_duration(&a.duration)?,
-                ..Default::default()
-            };
-            let world = crate::sim::world::World::load(&cfg.world)?;
-            let s = crate::sim::simulate(&cfg, &world, 0)?;
-            let p = dir.join("bench.mcap");
-            crate::sim::record::write_mcap(&s, &cfg, &p)?;
-            p
-        }
-    };
-    let bytes = std::fs::metadata(&file)?.len();
-    let wh = Warehouse::open(&dir.join("warehouse"))?;
-    let t = std::time::Instant::now();
-    let r = ingest::ingest(
-        &wh,
-        std::slice::from_ref(&file),
-        &IngestOptions::default(),
-        &|| {},
-    )?;
-    let secs = t.elapsed().as_secs_f64();
-    let points = r.first().map(|r| r.lidar_points).unwrap_or(0);
-    let rss = peak_rss_kb();
-    // Peers in the same run: the Python reference script, and `zstd -d` over the file's own
-    // compressed chunks (the physical floor of reading it).
-    let py = python_reference(&file, &dir);
-    let floor = zstd_floor(&file, &dir);
-    let _ = std::fs::remove_dir_all(&dir);
-    let v = serde_json::json!({
-        "file_bytes": bytes, "seconds": secs, "mb_per_s": bytes as f64 / 1e6 / secs,
-        "points": points, "points_per_s": points as f64 / secs, "peak_rss_kb": rss,
-        "status": r.first().map(|r| r.status.clone()),
-        "python_seconds": py, "python_ratio": py.map(|p| p / secs),
-        "zstd_d_mb_per_s": floor, "fraction_of_zstd": floor.map(|f| bytes as f64 / 1e6 / secs / f),
-    });
-    emit(ctx, &v, || {
-        format!(
-            "| what | value |\n|---|---|\n| file | {:.1} MB |\n| sogm ingest | {:.2} s, {:.1} MB/s, {:.2e} points/s |\n| peak RSS | {} MB |\n| python reference | {} |\n| zstd -d floor | {} |",
-            bytes as f64 / 1e6,
-            secs,
-            bytes as f64 / 1e6 / secs,
-            points as f64 / secs,
-            rss / 1024,
-            py.map(|p| format!("{p:.2} s (sogm {:.1}x faster)", p / secs))
-                .unwrap_or_else(|| {
-                    "not run (python3 with mcap, mcap-ros2-support, pyarrow needed)".into()
-                }),
-            floor
-                .map(|f| format!(
-                    "{f:.1} MB/s (sogm at {:.0}% of it)",
-                    100.0 * bytes as f64 / 1e6 / secs / f
-                ))
-                .unwrap_or_else(|| "zstd not installed".into()),
-        )
-    });
+    let m = crate::bench::ingest::run(&crate::bench::ingest::IngestBenchOptions {
+        file: a.file,
+        duration_s: super::simulate::parse_duration(&a.duration)?,
+    })?;
+    emit(ctx, &m.json, || m.table.clone());
     Ok(Outcome::Ok)
-}
-
-/// Peak resident set size of this process (Linux), in kB.
-pub(crate) fn peak_rss_kb() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
-        })
-        .unwrap_or(0)
-}
-
-fn python_reference(file: &std::path::Path, dir: &std::path::Path) -> Option<f64> {
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ingest_reference.py");
-    let out = std::process::Command::new("python3")
-        .arg(script)
-        .arg(file)
-        .arg(dir.join("ref.parquet"))
-        .output()
-        .ok()?;
-    if !out.status.success() {
-        eprintln!(
-            "python reference failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        );
-        return None;
-    }
-    serde_json::from_slice::<serde_json::Value>(&out.stdout).ok()?["seconds"].as_f64()
-}
-
-/// MB/s (of the MCAP file) at which `zstd -d` decompresses the file's chunks.
-fn zstd_floor(file: &std::path::Path, dir: &std::path::Path) -> Option<f64> {
-    let bytes = std::fs::read(file).ok()?;
-    // Each zstd chunk's compressed records, concatenated: a valid multi-frame .zst.
-    let mut frames = Vec::new();
-    let summary = mcap::Summary::read(&bytes).ok()??;
-    for ci in &summary.chunk_indexes {
-        let start = (ci.chunk_start_offset + ci.chunk_length - ci.compressed_size) as usize;
-        if ci.compression == "zstd" {
-            frames.extend_from_slice(bytes.get(start..start + ci.compressed_size as usize)?);
-        }
-    }
-    let zst = dir.join("chunks.zst");
-    std::fs::write(&zst, &frames).ok()?;
-    let t = std::time::Instant::now();
-    let ok = std::process::Command::new("zstd")
-        .args(["-d", "-q", "-c", "-T1"])
-        .arg(&zst)
-        .stdout(std::process::Stdio::null())
-        .status()
-        .ok()?;
-    let secs = t.elapsed().as_secs_f64();
-    ok.success().then(|| bytes.len() as f64 / 1e6 / secs)
 }
 
 /// Example: `sogm bench scale --sessions 10,100,1000 --duration 0.5s`
@@ -353,28 +239,8 @@ pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
         let _ = std::fs::remove_dir_all(&dir);
     }
     let rows = rows?;
-    let base = rows.first().cloned();
     emit(ctx, &serde_json::to_value(&rows)?, || {
-        let mut s = String::from(
-            "sessions  ingest one     read sessions  query one      open+versions  log files  checkpoints  data files  peak RSS\n",
-        );
-        for r in &rows {
-            let ratio = |v: f64, b: f64| format!("{v:>7.3} s {:>4.1}x", v / b.max(1e-9));
-            let b = base.as_ref().unwrap_or(r);
-            s += &format!(
-                "{:>8}  {}  {}  {}  {}  {:>9}  {:>11}  {:>10}  {:>6.0} MB\n",
-                r.sessions,
-                ratio(r.ingest_one_s, b.ingest_one_s),
-                ratio(r.read_sessions_s, b.read_sessions_s),
-                ratio(r.query_one_session_s, b.query_one_session_s),
-                ratio(r.open_and_versions_s, b.open_and_versions_s),
-                r.log_files,
-                r.checkpoints,
-                r.data_files,
-                r.peak_rss_mb
-            );
-        }
-        s + "(ratios against the first size)\n"
+        crate::bench::scale::table(&rows)
     });
     Ok(Outcome::Ok)
 }

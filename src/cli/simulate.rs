@@ -3,7 +3,7 @@
 use super::{Ctx, Outcome, emit};
 use crate::sim::{self, Scenario, SimConfig};
 use anyhow::Context;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Examples: `sogm simulate --scenario flow --actors 30 --duration 120s --seed 1 --sessions 3 --out logs/`
 #[derive(clap::Args, Debug)]
@@ -98,53 +98,14 @@ pub struct BenchArgs {
     actors: usize,
 }
 
-/// Times motion + lidar (no file writing) and then the MCAP writing, for one session.
 pub(crate) fn bench(ctx: &Ctx, a: BenchArgs) -> anyhow::Result<Outcome> {
-    let cfg = SimConfig {
-        world: a.world.clone(),
-        actors: a.actors,
+    let m = crate::bench::sim::run(&crate::bench::sim::SimOptions {
+        world: a.world,
         duration_s: parse_duration(&a.duration)?,
-        ..SimConfig::default()
-    };
-    let world = sim::world::World::load(&cfg.world)?;
-    let t = std::time::Instant::now();
-    let s = sim::simulate(&cfg, &world, 0)?;
-    let sim_s = t.elapsed().as_secs_f64();
-    let rays = (s.frames.len() * cfg.lidar.beams * cfg.lidar.columns) as f64;
-    let points: usize = s.frames.iter().map(|f| f.len()).sum();
-    let dir = tempfile_dir()?;
-    let path = dir.join("bench.mcap");
-    let t = std::time::Instant::now();
-    sim::record::write_mcap(&s, &cfg, &path)?;
-    let write_s = t.elapsed().as_secs_f64();
-    let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
-    let _ = std::fs::remove_dir_all(&dir);
-    let v = serde_json::json!({
-        "frames": s.frames.len(), "rays": rays as u64, "points": points,
-        "simulate_s": sim_s, "rays_per_s": rays / sim_s, "frames_per_s": s.frames.len() as f64 / sim_s,
-        "write_s": write_s, "mcap_bytes": bytes, "write_mb_per_s": bytes as f64 / 1e6 / write_s,
-        "threads": rayon::current_num_threads(),
-    });
-    emit(ctx, &v, || {
-        format!(
-            "| what | value |\n|---|---|\n| frames | {} |\n| rays | {:.0} |\n| simulate (motion + lidar) | {:.2} s |\n| rays/s | {:.2e} |\n| frames/s | {:.1} |\n| MCAP write (zstd-1) | {:.2} s, {:.1} MB/s of file |\n| threads | {} |",
-            s.frames.len(),
-            rays,
-            sim_s,
-            rays / sim_s,
-            s.frames.len() as f64 / sim_s,
-            write_s,
-            bytes as f64 / 1e6 / write_s,
-            rayon::current_num_threads()
-        )
-    });
+        actors: a.actors,
+    })?;
+    emit(ctx, &m.json, || m.table.clone());
     Ok(Outcome::Ok)
-}
-
-fn tempfile_dir() -> anyhow::Result<PathBuf> {
-    let d = std::env::temp_dir().join(format!("sogm-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&d)?;
-    Ok(d)
 }
 
 /// The simulated sessions of a benchmark that adds one session to N (`bench annotate`,
@@ -165,21 +126,14 @@ pub struct BenchSessions {
 }
 
 impl BenchSessions {
-    /// Simulates the N + 1 sessions into `<dir>/logs`; their files, sorted (the added one last).
-    pub(crate) fn simulate(&self, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
-        let cfg = crate::sim::SimConfig {
+    pub(crate) fn options(&self) -> anyhow::Result<crate::bench::sim::Sessions> {
+        Ok(crate::bench::sim::Sessions {
             world: self.world.clone(),
-            actors: self.actors,
+            sessions: self.sessions,
             duration_s: parse_duration(&self.duration)?,
+            duration: self.duration.clone(),
+            actors: self.actors,
             seed: self.seed,
-            sessions: self.sessions + 1,
-            ..crate::sim::SimConfig::default()
-        };
-        let pb = super::bar(cfg.sessions as u64, "simulate");
-        let sim = crate::sim::run(&cfg, &dir.join("logs"), &|d, _| pb.set_position(d as u64))?;
-        pb.finish_and_clear();
-        let mut files: Vec<PathBuf> = sim.files.iter().map(PathBuf::from).collect();
-        files.sort();
-        Ok(files)
+        })
     }
 }
