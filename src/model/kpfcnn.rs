@@ -285,6 +285,11 @@ impl Kpfcnn {
         }
     }
 
+    /// The channels of the features `forward` returns (and `project` projects).
+    pub fn width(&self) -> usize {
+        self.head_out.weight.val().dims()[0]
+    }
+
     /// Returns (level-0 features [N0, width], 3D logits [N0, 4]).
     pub fn forward(&self, c: &CloudTensors) -> (Tensor<2>, Tensor<2>) {
         let l0 = &c.levels[0];

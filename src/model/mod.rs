@@ -524,6 +524,16 @@ impl SogmNet {
                 let mut maps = Vec::with_capacity(clouds.len());
                 let mut logits_3d = Vec::with_capacity(clouds.len());
                 for c in clouds {
+                    if c.levels.iter().any(|l| l.n == 0) {
+                        // No point in the input sphere (open space around the robot, a sensor
+                        // dropout): the 3D branch sees nothing, so the map it projects is
+                        // empty. KPConv cannot gather over zero points.
+                        let ch = back.width() + if self.project_classes { 4 } else { 0 };
+                        let device = grids.device();
+                        maps.push(Tensor::zeros([1, ch, c.grid, c.grid], &device));
+                        logits_3d.push(Tensor::zeros([0, 4], &device));
+                        continue;
+                    }
                     let (feats, logits) = back.forward(c);
                     let feats = if self.project_classes {
                         let probs = burn::tensor::activation::softmax(logits.clone(), 1);

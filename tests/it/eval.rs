@@ -67,3 +67,39 @@ fn online_baselines_read_nothing_after_their_frame() {
         "later frames do matter to later predictions"
     );
 }
+
+/// A sweep with no point in the network's input sphere (open space around the robot, a
+/// sensor dropout) still gets a prediction: the 3D branch sees nothing and the 2D network
+/// goes on from the history grids. (It panicked inside KPConv in closed-loop navigation.)
+#[test]
+fn the_shipped_model_predicts_on_a_sample_with_no_point() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = annotated_warehouse(&short_config(61, 5.0), dir.path());
+    let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
+    let base = SogmConfig::default();
+    let net = sogm::eval::sogm::Predictor::load(
+        &crate::util::repo().join("pretrained/office-flow"),
+        &base,
+    )
+    .expect("shipped model");
+    let sc = net.samples(&base);
+    cache::build_cache(&wh, &SlamConfig::default(), &sc, &|_, _, _| {}).expect("cache");
+    let src = SampleSource::load_for(&wh, &session, &SlamConfig::default(), &sc).expect("source");
+    let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
+    let k = *src.valid(&sc).first().expect("a frame with a full horizon");
+    let mut s = src.sample(k, &sc, 0, &limits, false);
+    let full = net.predict(&s, sc.n_2d_layers);
+    s.points.clear();
+    s.features.clear();
+    s.labels.clear();
+    for l in &mut s.pyramid {
+        l.points.clear();
+        l.neighbors.clear();
+        l.pools.clear();
+        l.upsamples.clear();
+    }
+    s.pools_2d.iter_mut().for_each(|i| *i = 0);
+    let empty = net.predict(&s, sc.n_2d_layers);
+    assert_eq!(empty.len(), full.len());
+    assert!(empty.iter().all(|p| p.is_finite() && (0.0..=1.0).contains(p)));
+}
