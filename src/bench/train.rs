@@ -44,10 +44,7 @@ pub fn run(
                 warehouse.display()
             ))
         })?;
-    let mut src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
-    if sc.tracker_frames > 0 {
-        src.set_permanent(crate::sogm::tracker_mask(&wh, &session)?);
-    }
+    let src = crate::sogm::sample::SampleSource::load_for(&wh, &session, &slam, &sc)?;
     let limits = crate::sogm::neighbour_limits(&wh, &src, &sc)?;
     let valid = src.valid(&sc);
     if valid.len() < o.batch.max(1) {

@@ -10,7 +10,6 @@ mod ingest;
 mod lineage;
 mod nightly;
 mod query;
-mod replay;
 mod risk;
 mod run;
 mod simulate;

@@ -45,10 +45,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     // Samples with the history grids the network reads.
     let sc = net.as_ref().map_or(sc.clone(), |n| n.samples(&sc));
     let session = crate::annotate::annotated_session(&wh, a.session.as_deref(), true)?;
-    let mut src = crate::sogm::sample::SampleSource::load(&wh, &session, &slam)?;
-    if sc.tracker_frames > 0 {
-        src.set_permanent(sogm::tracker_mask(&wh, &session)?);
-    }
+    let src = crate::sogm::sample::SampleSource::load_for(&wh, &session, &slam, &sc)?;
     let k = super::cache::frame_index(&src, &sc, a.frame)?;
     let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
     let sample = src.sample(k, &sc, 0, &limits, false);

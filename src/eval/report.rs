@@ -598,11 +598,8 @@ pub fn write_predictions(
     })?;
     let net = super::sogm::Predictor::load(model_dir, sc).map_err(|e| bad(e.to_string()))?;
     let sc = &net.samples(sc);
-    let mut src = crate::sogm::sample::SampleSource::load(wh, session, slam)
+    let src = crate::sogm::sample::SampleSource::load_for(wh, session, slam, sc)
         .map_err(|e| bad(e.to_string()))?;
-    if sc.tracker_frames > 0 {
-        src.set_permanent(crate::sogm::tracker_mask(wh, session).map_err(|e| bad(e.to_string()))?);
-    }
     let limits = crate::sogm::neighbour_limits(wh, &src, sc).map_err(|e| bad(e.to_string()))?;
     let valid = src.valid(sc);
     if valid.is_empty() {

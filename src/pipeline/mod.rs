@@ -6,6 +6,7 @@
 
 pub mod lineage;
 pub mod nightly;
+pub mod rerun;
 pub mod run;
 pub mod runner;
 pub mod ship;

@@ -388,13 +388,8 @@ fn predictions(app: &App, model: &str, session: &str) -> Result<Arc<Mutex<Loaded
     let read = |e: String| ServeError::Read(format!("predictions of {model} on {session}: {e}"));
     let net = Predictor::load(&dir, &app.opts.sogm).map_err(|e| read(e.to_string()))?;
     let sc = net.samples(&app.opts.sogm);
-    let mut src =
-        SampleSource::load(&wh, &s.session_id, &app.opts.slam).map_err(|e| read(e.to_string()))?;
-    if sc.tracker_frames > 0 {
-        src.set_permanent(
-            crate::sogm::tracker_mask(&wh, &s.session_id).map_err(|e| read(e.to_string()))?,
-        );
-    }
+    let src = SampleSource::load_for(&wh, &s.session_id, &app.opts.slam, &sc)
+        .map_err(|e| read(e.to_string()))?;
     let limits = crate::sogm::neighbour_limits_read_only(&wh, &src, &sc);
     let valid = src.valid(&sc);
     let layer = crate::eval::panels::layer_2_5s(&sc);

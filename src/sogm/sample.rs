@@ -263,6 +263,21 @@ impl SampleSource {
         Self::load_frames(wh, session, slam_cfg, None, None)
     }
 
+    /// `load`, with what samples built by `cfg` read besides: the permanent map of earlier
+    /// sessions that the tracker input's detector masks (`tracker_frames > 0`), as on the robot.
+    pub fn load_for(
+        wh: &Warehouse,
+        session: &str,
+        slam_cfg: &SlamConfig,
+        cfg: &SogmConfig,
+    ) -> Result<SampleSource, SogmError> {
+        let mut src = Self::load(wh, session, slam_cfg)?;
+        if cfg.tracker_frames > 0 {
+            src.set_permanent(super::tracker_mask(wh, session)?);
+        }
+        Ok(src)
+    }
+
     /// The session's frames without their points (stamps, poses and the 2D cache only): enough
     /// to choose samples (`valid`, `calibration_keys`) before `with_points` reads what they need.
     pub fn skeleton(

@@ -247,6 +247,8 @@ fn the_top_level_modules_of_src_form_no_cycle() {
         ("train", "pipeline"),
         ("train", "cli"),
         ("pipeline", "cli"),
+        ("bench", "cli"),
+        ("serve", "cli"),
     ] {
         assert!(
             !edges.get(from).is_some_and(|e| e.contains_key(to)),

@@ -3,10 +3,43 @@
 //! then the model's report under `reports/<model>/` (derived from the result alone, so
 //! rewritten on every run rather than keyed).
 
+use crate::eval::sogm::SogmEval;
 use crate::pipeline::Pipeline;
 use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
+use crate::warehouse::Warehouse;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::Path;
+
+/// What the stage is keyed and replayed by.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Params {
+    pub sogm: crate::sogm::SogmConfig,
+    pub slam: crate::slam::SlamConfig,
+    /// Runs recorded before the tracker had settings used its defaults.
+    #[serde(default)]
+    pub tracker: crate::track::TrackerConfig,
+    pub val_sessions: Vec<String>,
+}
+
+/// The stage's work on `wh` for the model in `model_dir` (None: the baselines only), with no
+/// key or record: what `run_at` records and `sogm rerun` replays.
+pub fn body(
+    wh: &Warehouse,
+    params: &Params,
+    model_dir: Option<&Path>,
+) -> Result<SogmEval, RunError> {
+    let full = crate::eval::sogm::EvalOptions::full(&params.tracker);
+    Ok(crate::eval::sogm::evaluate(
+        wh,
+        &params.slam,
+        &params.sogm,
+        model_dir,
+        None,
+        &params.val_sessions,
+        &full,
+    )?)
+}
 
 /// Evaluates the model trained in this warehouse as `model` (its folder under `models/`).
 pub fn run(
@@ -32,8 +65,12 @@ pub fn run_at(
     let val_s = ds.val;
     let mut eval_in = ds.versions.clone();
     eval_in.insert("model".into(), model.to_string());
-    let params =
-        json!({ "sogm": p.sogm, "slam": p.slam, "tracker": p.tracker, "val_sessions": val_s });
+    let params = Params {
+        sogm: p.sogm.clone(),
+        slam: p.slam.clone(),
+        tracker: p.tracker.clone(),
+        val_sessions: val_s.to_vec(),
+    };
     // The train stage of this run validated this very checkpoint with the same settings, on
     // the same tables (nothing is written between the two stages): the same result.
     let validated = r
@@ -42,26 +79,17 @@ pub fn run_at(
         .filter(|(sessions, _)| sessions.as_slice() == val_s)
         .map(|(_, ev)| ev);
     // (The record's detail stays the eval result itself: a later skip returns it.)
-    let full = crate::eval::sogm::EvalOptions::full(&p.tracker);
-    let done = r.stage(StageId::Eval, params, eval_in, |_| match validated {
+    let value = serde_json::to_value(&params)?;
+    let done = r.stage(StageId::Eval, value, eval_in, |_| match validated {
         Some(mut ev) => {
             obs.log(&format!(
                 "eval: {model}: the train stage's final validation, same checkpoint and sessions; \
                  scoring the baselines beside it"
             ));
-            let base = crate::eval::sogm::evaluate(wh, &p.slam, &p.sogm, None, None, val_s, &full)?;
-            ev.add_baselines(base);
+            ev.add_baselines(body(wh, &params, None)?);
             Ok(ev)
         }
-        None => Ok(crate::eval::sogm::evaluate(
-            wh,
-            &p.slam,
-            &p.sogm,
-            Some(model_dir),
-            None,
-            val_s,
-            &full,
-        )?),
+        None => body(wh, &params, Some(model_dir)),
     })?;
     let detail = match &done {
         Done::Ran(ev) => serde_json::to_value(ev)?,

@@ -6,8 +6,35 @@
 use crate::pipeline::Pipeline;
 use crate::pipeline::lineage::RunRecord;
 use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::Path;
+
+/// What the stage is keyed and replayed by: the training settings with their starting point
+/// resolved, the sample settings, and the session split.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Params {
+    pub train: crate::train::TrainConfig,
+    pub sogm: crate::sogm::SogmConfig,
+    pub slam: crate::slam::SlamConfig,
+    pub train_sessions: Vec<String>,
+    #[serde(default)]
+    pub select_sessions: Vec<String>,
+    pub val_sessions: Vec<String>,
+}
+
+/// The stage's work on `wh` into the model folder `dir`, with no key or record: what `run`
+/// records and `sogm rerun` replays. The training error is kept as it is, for `run` to tell a
+/// dataset without samples from a failure.
+pub fn body(
+    wh: &crate::warehouse::Warehouse,
+    params: &Params,
+    dir: &Path,
+    obs: &dyn crate::pipeline::runner::Observer,
+) -> Result<crate::train::TrainReport, crate::train::TrainError> {
+    let progress = |w: &str, d, t| obs.progress(w, d, t);
+    crate::train::train(wh, &params.slam, &params.sogm, &params.train, dir, &progress)
+}
 
 /// Trains on `train`'s settings: the model folder name under `models/` (None when the data
 /// held no sample).
@@ -20,18 +47,24 @@ pub fn run(
     let (wh, obs) = (r.wh, r.obs);
     let (train, pretrained) = crate::pipeline::ship::resolve(train, obs)?;
     let train = &train;
-    let params = json!({ "train": train, "sogm": p.sogm, "slam": p.slam, "train_sessions": ds.train, "select_sessions": ds.select, "val_sessions": ds.val });
+    let params = Params {
+        train: train.clone(),
+        sogm: p.sogm.clone(),
+        slam: p.slam.clone(),
+        train_sessions: ds.train.to_vec(),
+        select_sessions: ds.select.to_vec(),
+        val_sessions: ds.val.to_vec(),
+    };
     let mut validated = None;
     let mut inputs = ds.versions.clone();
     // A new shipped model is a new starting point: it is an input of the stage.
     if let Some(id) = pretrained {
         inputs.insert("pretrained".into(), id);
     }
-    let done = r.stage(StageId::Train, params, inputs, |rec| {
+    let done = r.stage(StageId::Train, serde_json::to_value(&params)?, inputs, |rec| {
         let name = rec.key[..16].to_string();
         let dir = wh.root().join("models").join(&name);
-        let progress = |w: &str, d, t| obs.progress(w, d, t);
-        match crate::train::train(wh, &p.slam, &p.sogm, train, &dir, &progress) {
+        match body(wh, &params, &dir, obs) {
             // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
             // the data stages above are kept, training and evaluation are skipped with the reason.
             // Every other refusal (a missing snapshot, an unannotated validation session) fails.
