@@ -54,7 +54,14 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         (Some(dir), Some(net)) => {
             let id = crate::warehouse::registry::weights_id(dir)?;
             (
-                Sogm::predicted(&sample, &sc, stamp, net.predict(&sample, sc.n_2d_layers)),
+                Sogm::predicted(&sample, &sc, stamp, {
+                    let raw = net.predict(&sample, sc.n_2d_layers);
+                    if p.risk.calibrated {
+                        net.calibrated(raw, sc.n_2d_layers)
+                    } else {
+                        raw
+                    }
+                }),
                 id,
             )
         }

@@ -612,7 +612,7 @@ pub fn write_predictions(
     let mut imgs = Vec::new();
     for &k in valid.iter().skip(start).take(frames.max(1)) {
         let s = src.sample(k, sc, 0, &limits, false);
-        let probs = net.predict(&s, sc.n_2d_layers);
+        let probs = net.predict_calibrated(&s, sc.n_2d_layers);
         imgs.push(super::panels::panel(&s, &probs, layer));
     }
     let (png, gif) = (out.join("panels.png"), out.join("predictions.gif"));

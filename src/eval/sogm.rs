@@ -514,7 +514,7 @@ pub struct Predictor {
     device: Device,
     pub config: ModelConfig,
     /// The Platt scaling fitted when the model was trained with held-out selection sessions
-    /// (`eval::calibration`); `predict` applies it, `predict_with_classes` does not.
+    /// (`eval::calibration`); `predict_calibrated` applies it, `predict` does not.
     pub calibration: Option<super::calibration::Calibration>,
 }
 
@@ -549,12 +549,20 @@ impl Predictor {
     }
 
     /// Occupancy probabilities `[1 + steps][3][grid][grid]`: layer 0 from the t = 0 head, then
-    /// one layer per propagation step. The future dynamic channel is calibrated when the model
-    /// carries a calibration: the risk maps, the planner and the exports read these as the
-    /// chance that a cell holds a person, so they get the calibrated ones. Evaluation scores
-    /// both (`predict_with_classes` returns the raw ones).
+    /// one layer per propagation step, as the network gives them (raw).
     pub fn predict(&self, sample: &SogmSample, steps: usize) -> Vec<f32> {
-        let mut v = self.predict_with_classes(sample, steps).0;
+        self.predict_with_classes(sample, steps).0
+    }
+
+    /// `predict` with the future dynamic channel calibrated when the model carries a
+    /// calibration: the chance that a cell holds a person, which the exports, the dashboard
+    /// and the report panels show. The risk maps read it only with `[risk] calibrated`.
+    pub fn predict_calibrated(&self, sample: &SogmSample, steps: usize) -> Vec<f32> {
+        self.calibrated(self.predict(sample, steps), steps)
+    }
+
+    /// Raw probabilities of `predict` made calibrated ones (unchanged without a calibration).
+    pub fn calibrated(&self, mut v: Vec<f32>, steps: usize) -> Vec<f32> {
         if let Some(cal) = &self.calibration {
             let cells = v.len() / (3 * (steps + 1)).max(1);
             for l in 1..=steps {

@@ -650,7 +650,10 @@ fn predictions(
     let in_range = |k: &usize| (lo..hi).contains(&src.frames[*k].stamp_ns);
     for k in src.valid(sc).into_iter().filter(in_range) {
         let s = src.sample(k, sc, 0, &limits, false);
-        let probs = net.predict(&s, layers);
+        // Shown calibrated; the risk reads what the planner reads (`[risk] calibrated`).
+        let raw = net.predict(&s, layers);
+        let probs = net.calibrated(raw.clone(), layers);
+        let risk_in = if risk_cfg.calibrated { probs.clone() } else { raw };
         let cells = g * g;
         let dynamic: Vec<Vec<f32>> = (0..layers.min(probs.len() / (3 * cells)))
             .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())
@@ -661,7 +664,7 @@ fn predictions(
                 &s,
                 sc,
                 src.frames[k].stamp_ns,
-                probs,
+                risk_in,
             ))
             .map_err(|e| bad(e.to_string()))?;
         let merged: Vec<f32> = (0..cells)

@@ -39,6 +39,13 @@ pub struct RiskConfig {
     pub hysteresis: [f32; 2],
     /// Divide the static and the dynamic risk by their global maxima (reference v1).
     pub normalize: bool,
+    /// Read the model's calibrated probabilities instead of its raw ones (default false). The
+    /// hysteresis above is the reference's, set on probabilities that a loss weighting occupied
+    /// dynamic cells up inflates, as sogm's does; calibrated ones are up to 20 times smaller
+    /// at the far horizon. Measured with the shipped model, 12 episodes a behaviour: calibrated,
+    /// the SOGM planner collided twice with bouncers (none raw) and had more near misses
+    /// (BENCHMARKS.md, "Closed loop with calibrated probabilities").
+    pub calibrated: bool,
 }
 
 impl Default for RiskConfig {
@@ -48,6 +55,7 @@ impl Default for RiskConfig {
             p: 3.0,
             hysteresis: [0.06, 0.09],
             normalize: true,
+            calibrated: false,
         }
     }
 }

@@ -445,7 +445,7 @@ async fn prediction_frame(
             .get(k)
             .ok_or_else(|| ServeError::NotFound(format!("frame {k} is past the last one")))?;
         let s = l.src.sample(frame, &l.sc, 0, &l.limits, false);
-        let probs = l.net.predict(&s, l.sc.n_2d_layers);
+        let probs = l.net.predict_calibrated(&s, l.sc.n_2d_layers);
         let img = crate::eval::panels::panel(&s, &probs, l.layer);
         let mut bytes = Vec::new();
         img.write_to(
