@@ -653,7 +653,11 @@ fn predictions(
         // Shown calibrated; the risk reads what the planner reads (`[risk] calibrated`).
         let raw = net.predict(&s, layers);
         let probs = net.calibrated(raw.clone(), layers);
-        let risk_in = if risk_cfg.calibrated { probs.clone() } else { raw };
+        let risk_in = if risk_cfg.calibrated {
+            probs.clone()
+        } else {
+            raw
+        };
         let cells = g * g;
         let dynamic: Vec<Vec<f32>> = (0..layers.min(probs.len() / (3 * cells)))
             .map(|l| probs[(l * 3 + 2) * cells..(l * 3 + 3) * cells].to_vec())

@@ -32,7 +32,10 @@ pub fn rerun(
     obs: &dyn Observer,
 ) -> Result<(String, Value), RunError> {
     let all = lineage::runs(wh)?;
-    let hits: Vec<&RunRecord> = all.iter().filter(|r| r.run_id.starts_with(run_id)).collect();
+    let hits: Vec<&RunRecord> = all
+        .iter()
+        .filter(|r| r.run_id.starts_with(run_id))
+        .collect();
     // Runs that reused one another share their key (and so their id's prefix): any of them
     // names the same computation, the one that ran.
     let same_key = hits.windows(2).all(|w| w[0].key == w[1].key);
@@ -129,7 +132,12 @@ fn simulate(rec: &RunRecord, out: &Path, obs: &dyn Observer) -> Result<Value, Ru
     }))
 }
 
-fn ingest(wh: &Warehouse, rec: &RunRecord, out: &Path, obs: &dyn Observer) -> Result<Value, RunError> {
+fn ingest(
+    wh: &Warehouse,
+    rec: &RunRecord,
+    out: &Path,
+    obs: &dyn Observer,
+) -> Result<Value, RunError> {
     let p: stages::ingest::Params = params(rec)?;
     // The logs it ingested (not those it found stored or could not read), and their sessions.
     let (paths, sessions): (Vec<std::path::PathBuf>, Vec<String>) = rec
@@ -165,13 +173,19 @@ fn annotate(
 ) -> Result<Value, RunError> {
     let p: stages::annotate::Params = params(rec)?;
     let run = rec.detail["run"].as_i64().ok_or_else(|| {
-        RunError::Usage(format!("run {} records no annotation run number", rec.run_id))
+        RunError::Usage(format!(
+            "run {} records no annotation run number",
+            rec.run_id
+        ))
     })?;
     let mut pins = recorded(rec, &Table::INGEST, Side::Inputs)?;
     // The annotation state it started from: every table as before its own commit (the
     // permanent map and the run log are committed by every run, the others when the run
     // staged files for them).
-    let written: Vec<Table> = ANNOTATED.into_iter().chain([Table::AnnotationRuns]).collect();
+    let written: Vec<Table> = ANNOTATED
+        .into_iter()
+        .chain([Table::AnnotationRuns])
+        .collect();
     for (t, v) in recorded(rec, &written, Side::Outputs)? {
         let committed = matches!(t, Table::PermanentMap | Table::AnnotationRuns)
             || wh
@@ -192,7 +206,12 @@ fn annotate(
     compare(wh, rec, &scratch, &ANNOTATED, None)
 }
 
-fn train(wh: &Warehouse, rec: &RunRecord, out: &Path, obs: &dyn Observer) -> Result<Value, RunError> {
+fn train(
+    wh: &Warehouse,
+    rec: &RunRecord,
+    out: &Path,
+    obs: &dyn Observer,
+) -> Result<Value, RunError> {
     let p: stages::train::Params = params(rec)?;
     let model = rec
         .outputs
@@ -271,7 +290,11 @@ enum Side {
 
 /// The versions `rec` recorded (in its `inputs` or `outputs`) for `tables`; an error naming the
 /// first it lacks.
-fn recorded(rec: &RunRecord, tables: &[Table], side: Side) -> Result<BTreeMap<Table, u64>, RunError> {
+fn recorded(
+    rec: &RunRecord,
+    tables: &[Table],
+    side: Side,
+) -> Result<BTreeMap<Table, u64>, RunError> {
     let (map, name) = match side {
         Side::Inputs => (&rec.inputs, "inputs"),
         Side::Outputs => (&rec.outputs, "outputs"),

@@ -202,7 +202,7 @@ fn card(
     if state["calibration"].is_object() {
         let _ = writeln!(
             md,
-            "- calibration: per-step Platt scaling fitted on those choosing sessions (`model_calibrated` below); the risk maps and the planner read the calibrated probabilities"
+            "- calibration: per-step Platt scaling fitted on those choosing sessions (`model_calibrated` below); exports, the dashboard and report panels show the calibrated probabilities, the risk maps and the planner read the raw ones unless `[risk] calibrated`"
         );
     }
     let _ = writeln!(

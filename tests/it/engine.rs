@@ -28,17 +28,13 @@ impl Observer for Recorder {
     }
 }
 
-fn stage_statuses(stages: &[serde_json::Value]) -> Vec<(String, String)> {
-    stages
-        .iter()
-        .filter(|s| s["status"] != "written")
-        .map(|s| {
-            (
-                s["stage"].as_str().unwrap_or("").to_string(),
-                s["status"].as_str().unwrap_or("").to_string(),
-            )
-        })
-        .collect()
+fn options(file: &std::path::Path) -> RunOptions {
+    RunOptions {
+        pipeline_file: file.to_path_buf(),
+        inbox: None,
+        quick: false,
+        shard: None,
+    }
 }
 
 #[test]
@@ -57,12 +53,7 @@ fn a_program_runs_a_pipeline_through_the_library_and_a_second_run_reuses_every_s
     )
     .expect("pipeline file");
     let p = sogm::pipeline::Pipeline::load(&file).expect("load");
-    let opts = RunOptions {
-        pipeline_file: file.clone(),
-        inbox: None,
-        quick: false,
-        shard: None,
-    };
+    let opts = options(&file);
     let seen = Recorder::default();
     let first = run(&p, &opts, &wh, &seen).expect("run");
     let every: Vec<(String, String)> = [
@@ -76,7 +67,7 @@ fn a_program_runs_a_pipeline_through_the_library_and_a_second_run_reuses_every_s
     .iter()
     .map(|s| (s.name().to_string(), "ran".to_string()))
     .collect();
-    assert_eq!(stage_statuses(&first.stages), every);
+    assert_eq!(crate::util::keyed_statuses(&first.stages), every);
     assert!(!first.lossy);
     let lines = seen.lines.lock().expect("lines").clone();
     assert!(
@@ -99,11 +90,11 @@ fn a_program_runs_a_pipeline_through_the_library_and_a_second_run_reuses_every_s
 
     let again = run(&p, &opts, &wh, &sogm::pipeline::runner::Silent).expect("again");
     assert!(
-        stage_statuses(&again.stages)
+        crate::util::keyed_statuses(&again.stages)
             .iter()
             .all(|(_, st)| st == "skipped"),
         "{:?}",
-        stage_statuses(&again.stages)
+        crate::util::keyed_statuses(&again.stages)
     );
 }
 
@@ -114,12 +105,7 @@ fn a_pipeline_with_nothing_to_ingest_is_a_usage_error_of_the_library() {
     let file = dir.path().join("p.toml");
     std::fs::write(&file, "name = \"empty\"\n").expect("file");
     let p = sogm::pipeline::Pipeline::load(&file).expect("load");
-    let opts = RunOptions {
-        pipeline_file: file.clone(),
-        inbox: None,
-        quick: false,
-        shard: None,
-    };
+    let opts = options(&file);
     let wh = dir.path().join("wh");
     match run(&p, &opts, &wh, &sogm::pipeline::runner::Silent) {
         Err(RunError::Usage(msg)) => assert!(msg.contains("no [simulate] section"), "{msg}"),

@@ -101,5 +101,9 @@ fn the_shipped_model_predicts_on_a_sample_with_no_point() {
     s.pools_2d.iter_mut().for_each(|i| *i = 0);
     let empty = net.predict(&s, sc.n_2d_layers);
     assert_eq!(empty.len(), full.len());
-    assert!(empty.iter().all(|p| p.is_finite() && (0.0..=1.0).contains(p)));
+    assert!(
+        empty
+            .iter()
+            .all(|p| p.is_finite() && (0.0..=1.0).contains(p))
+    );
 }

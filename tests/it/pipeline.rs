@@ -5,18 +5,7 @@ use serde_json::Value;
 
 /// The keyed stages' statuses (reports, rewritten on every run, are checked apart).
 fn statuses(run: &Value) -> Vec<(String, String)> {
-    run["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .filter(|s| s["status"] != "written")
-        .map(|s| {
-            (
-                s["stage"].as_str().unwrap_or("").to_string(),
-                s["status"].as_str().unwrap_or("").to_string(),
-            )
-        })
-        .collect()
+    util::keyed_statuses(run["stages"].as_array().expect("stages"))
 }
 
 #[test]

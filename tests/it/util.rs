@@ -112,3 +112,18 @@ pub fn annotated_warehouse(
     .expect("annotate");
     (s, wh)
 }
+
+/// The (stage, status) pairs of a run's keyed stages; the reports, rewritten on every run
+/// ("written"), are left out.
+pub fn keyed_statuses(stages: &[serde_json::Value]) -> Vec<(String, String)> {
+    stages
+        .iter()
+        .filter(|s| s["status"] != "written")
+        .map(|s| {
+            (
+                s["stage"].as_str().unwrap_or("").to_string(),
+                s["status"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect()
+}

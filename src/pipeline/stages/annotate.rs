@@ -53,13 +53,18 @@ pub fn run(r: &mut Runner<'_>, p: &Pipeline) -> Result<Option<AnnotateReport>, R
     let (wh, obs) = (r.wh, r.obs);
     let params = Params::of(p);
     let inputs = lineage::versions(wh, &Table::INGEST)?;
-    let done = r.stage(StageId::Annotate, serde_json::to_value(&params)?, inputs, |rec| {
-        let ann = body(wh, &params, obs)?;
-        rec.warnings
-            .extend(ann.failed.iter().map(|f| format!("{f:?}")));
-        rec.outputs = lineage::versions(wh, &OUT)?;
-        Ok(ann)
-    })?;
+    let done = r.stage(
+        StageId::Annotate,
+        serde_json::to_value(&params)?,
+        inputs,
+        |rec| {
+            let ann = body(wh, &params, obs)?;
+            rec.warnings
+                .extend(ann.failed.iter().map(|f| format!("{f:?}")));
+            rec.outputs = lineage::versions(wh, &OUT)?;
+            Ok(ann)
+        },
+    )?;
     Ok(match done {
         Done::Ran(a) => Some(a),
         Done::Skipped(_) => None,

@@ -37,10 +37,15 @@ pub fn run(r: &mut Runner<'_>, p: &Pipeline) -> Result<(), RunError> {
     let (wh, obs) = (r.wh, r.obs);
     let params = Params::of(p);
     let inputs = lineage::versions(wh, &CACHE_IN)?;
-    r.stage(StageId::Cache, serde_json::to_value(&params)?, inputs, |rec| {
-        let cache = body(wh, &params, obs)?;
-        rec.outputs = lineage::versions(wh, &[Table::Frames2d])?;
-        Ok(cache)
-    })?;
+    r.stage(
+        StageId::Cache,
+        serde_json::to_value(&params)?,
+        inputs,
+        |rec| {
+            let cache = body(wh, &params, obs)?;
+            rec.outputs = lineage::versions(wh, &[Table::Frames2d])?;
+            Ok(cache)
+        },
+    )?;
     Ok(())
 }

@@ -48,19 +48,24 @@ pub fn run(r: &mut Runner<'_>, files: &[PathBuf]) -> Result<Option<Vec<InputRepo
     let ingest_in = BTreeMap::from([("logs".to_string(), r.logs_digest()?)]);
     let (wh, obs) = (r.wh, r.obs);
     let params = Params::default();
-    let done = r.stage(StageId::Ingest, serde_json::to_value(&params)?, ingest_in, |rec| {
-        let reports = body(wh, &params, files, obs)?;
-        for f in reports.iter().filter(|f| lost(f)) {
-            rec.warnings.push(format!(
-                "{}: {} {}",
-                f.path,
-                f.status,
-                f.error.clone().unwrap_or_default()
-            ));
-        }
-        rec.outputs = lineage::versions(wh, &Table::INGEST)?;
-        Ok(reports)
-    })?;
+    let done = r.stage(
+        StageId::Ingest,
+        serde_json::to_value(&params)?,
+        ingest_in,
+        |rec| {
+            let reports = body(wh, &params, files, obs)?;
+            for f in reports.iter().filter(|f| lost(f)) {
+                rec.warnings.push(format!(
+                    "{}: {} {}",
+                    f.path,
+                    f.status,
+                    f.error.clone().unwrap_or_default()
+                ));
+            }
+            rec.outputs = lineage::versions(wh, &Table::INGEST)?;
+            Ok(reports)
+        },
+    )?;
     Ok(match done {
         Done::Ran(reports) => Some(reports),
         Done::Skipped(_) => None,

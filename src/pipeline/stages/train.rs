@@ -33,7 +33,14 @@ pub fn body(
     obs: &dyn crate::pipeline::runner::Observer,
 ) -> Result<crate::train::TrainReport, crate::train::TrainError> {
     let progress = |w: &str, d, t| obs.progress(w, d, t);
-    crate::train::train(wh, &params.slam, &params.sogm, &params.train, dir, &progress)
+    crate::train::train(
+        wh,
+        &params.slam,
+        &params.sogm,
+        &params.train,
+        dir,
+        &progress,
+    )
 }
 
 /// Trains on `train`'s settings: the model folder name under `models/` (None when the data
