@@ -9,7 +9,7 @@
 
 use crate::warehouse::{Table, Warehouse, WarehouseError, column};
 use arrow::array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -86,6 +86,38 @@ pub fn versions(
     Ok(m)
 }
 
+/// What became of a stage run; stored in `runs` as its name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    Ran,
+    /// Reused an earlier run with the same key (`detail.same_as`), or had nothing to do.
+    Skipped,
+    Failed,
+}
+
+impl RunStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            RunStatus::Ran => "ran",
+            RunStatus::Skipped => "skipped",
+            RunStatus::Failed => "failed",
+        }
+    }
+
+    fn from_name(s: &str) -> Option<RunStatus> {
+        [RunStatus::Ran, RunStatus::Skipped, RunStatus::Failed]
+            .into_iter()
+            .find(|r| r.name() == s)
+    }
+}
+
+impl std::fmt::Display for RunStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// One row of `runs`.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct RunRecord {
@@ -93,8 +125,7 @@ pub struct RunRecord {
     pub pipeline: String,
     pub stage: String,
     pub key: String,
-    /// "ran", "skipped" (same key as `detail.same_as`) or "failed".
-    pub status: String,
+    pub status: RunStatus,
     pub started_unix_ms: i64,
     pub seconds: f64,
     pub params: serde_json::Value,
@@ -124,7 +155,7 @@ impl RunRecord {
             pipeline: pipeline.into(),
             stage: stage.into(),
             key,
-            status: "ran".into(),
+            status: RunStatus::Ran,
             started_unix_ms: now,
             seconds: 0.0,
             params,
@@ -153,7 +184,7 @@ pub fn record(wh: &Warehouse, r: &RunRecord) -> Result<(), LineageError> {
         s(&r.pipeline),
         s(&r.stage),
         s(&r.key),
-        s(&r.status),
+        s(r.status.name()),
         Arc::new(Int64Array::from(vec![r.started_unix_ms])),
         Arc::new(Float64Array::from(vec![r.seconds])),
         j(&r.params),
@@ -205,7 +236,13 @@ pub fn runs(wh: &Warehouse) -> Result<Vec<RunRecord>, LineageError> {
                 pipeline: pl.value(i).into(),
                 stage: stage.value(i).into(),
                 key: key.value(i).into(),
-                status: status.value(i).into(),
+                status: RunStatus::from_name(status.value(i)).ok_or_else(|| {
+                    LineageError::Corrupt(format!(
+                        "run {}: status {:?} is none of ran, skipped, failed",
+                        id.value(i),
+                        status.value(i)
+                    ))
+                })?,
                 started_unix_ms: started.value(i),
                 seconds: secs.value(i),
                 params: serde_json::from_str(params.value(i)).map_err(|e| bad("params", e))?,
@@ -237,7 +274,7 @@ pub fn reusable<'a>(
 ) -> Option<&'a RunRecord> {
     all.iter()
         .rev()
-        .find(|r| r.stage == stage && r.key == key && r.status == "ran")
+        .find(|r| r.stage == stage && r.key == key && r.status == RunStatus::Ran)
         .filter(|r| {
             r.outputs
                 .iter()
@@ -259,7 +296,7 @@ pub struct Lineage {
 pub fn lineage(wh: &Warehouse, target: &str) -> Result<Lineage, LineageError> {
     let all: Vec<RunRecord> = runs(wh)?
         .into_iter()
-        .filter(|r| r.status == "ran")
+        .filter(|r| r.status == RunStatus::Ran)
         .collect();
     let producer = |artifact: &str| -> Option<&RunRecord> {
         let (name, ver) = artifact.split_once('@')?;
@@ -479,6 +516,19 @@ impl Lineage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A status reads back from the name the table stores, and `--json` prints that same name.
+    #[test]
+    fn run_statuses_are_stored_and_printed_by_name() {
+        for s in [RunStatus::Ran, RunStatus::Skipped, RunStatus::Failed] {
+            assert_eq!(RunStatus::from_name(s.name()), Some(s));
+            assert_eq!(
+                serde_json::to_value(s).ok(),
+                Some(serde_json::json!(s.name()))
+            );
+        }
+        assert_eq!(RunStatus::from_name("done"), None);
+    }
 
     #[test]
     fn keys_are_injective_over_their_parts_and_ignore_key_order() {

@@ -49,7 +49,7 @@ pub fn rerun(
         [..] if same_key => hits
             .iter()
             .rev()
-            .find(|r| r.status == "ran")
+            .find(|r| r.status == lineage::RunStatus::Ran)
             .copied()
             .unwrap_or(hits[hits.len() - 1]),
         _ => {

@@ -256,7 +256,7 @@ impl<'a> Runner<'a> {
                 "{name}: skipped: inputs, parameters and code unchanged since run {}",
                 prev.run_id
             ));
-            rec.status = "skipped".into();
+            rec.status = lineage::RunStatus::Skipped;
             rec.outputs = prev.outputs.clone();
             rec.detail = json!({ "same_as": prev.run_id });
             lineage::record(self.wh, &rec)?;
@@ -278,7 +278,7 @@ impl<'a> Runner<'a> {
                 Ok(Done::Ran(v))
             }
             Err(e) => {
-                rec.status = "failed".into();
+                rec.status = lineage::RunStatus::Failed;
                 rec.detail = json!({ "error": e.to_string() });
                 // The failure is recorded when the warehouse still takes writes; the error
                 // that stopped the stage is the one reported either way.

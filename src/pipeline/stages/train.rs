@@ -77,7 +77,7 @@ pub fn run(
             // Every other refusal (a missing snapshot, an unannotated validation session) fails.
             Err(crate::train::TrainError::NoSamples(why)) => {
                 obs.log(&format!("train: skipped: {why}"));
-                rec.status = "skipped".into();
+                rec.status = crate::pipeline::lineage::RunStatus::Skipped;
                 rec.detail = json!({ "reason": why });
                 Ok(None)
             }
