@@ -54,14 +54,12 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         (Some(dir), Some(net)) => {
             let id = crate::warehouse::registry::weights_id(dir)?;
             (
-                Sogm::predicted(&sample, &sc, stamp, {
-                    let raw = net.predict(&sample, sc.n_2d_layers);
-                    if p.risk.calibrated {
-                        net.calibrated(raw, sc.n_2d_layers)
-                    } else {
-                        raw
-                    }
-                }),
+                Sogm::predicted(
+                    &sample,
+                    &sc,
+                    stamp,
+                    net.predict_as(&sample, sc.n_2d_layers, p.risk.calibrated),
+                ),
                 id,
             )
         }

@@ -561,6 +561,16 @@ impl Predictor {
         self.calibrated(self.predict(sample, steps), steps)
     }
 
+    /// `predict_calibrated` when `calibrated`, else `predict`: what a consumer with that
+    /// setting (`[risk] calibrated`) reads.
+    pub fn predict_as(&self, sample: &SogmSample, steps: usize, calibrated: bool) -> Vec<f32> {
+        if calibrated {
+            self.predict_calibrated(sample, steps)
+        } else {
+            self.predict(sample, steps)
+        }
+    }
+
     /// Raw probabilities of `predict` made calibrated ones (unchanged without a calibration).
     pub fn calibrated(&self, mut v: Vec<f32>, steps: usize) -> Vec<f32> {
         if let Some(cal) = &self.calibration {

@@ -190,9 +190,7 @@ fn write(root: &Path, obs: &dyn Observer, mut report: Value) -> Result<Value, Ru
         ),
         (&dir.join("latest.md"), md.clone()),
     ] {
-        let tmp = path.with_extension("partial");
-        std::fs::write(&tmp, text).map_err(|e| RunError::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| RunError::io(path, e))?;
+        super::runner::write_atomic(path, &text)?;
     }
     obs.log(&md);
     Ok(report)

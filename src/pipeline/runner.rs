@@ -60,6 +60,16 @@ impl From<serde_json::Error> for RunError {
     }
 }
 
+/// Writes `text` beside `path` (`<name>.partial`) and renames it over, so a killed run never
+/// leaves half a file behind.
+pub(crate) fn write_atomic(path: &std::path::Path, text: &str) -> Result<(), RunError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text).map_err(|e| RunError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| RunError::io(path, e))
+}
+
 /// What a run tells the person watching it: progress of long steps and log lines. The command
 /// line draws bars and prints to stderr; a program calling the library may drop both
 /// (`Silent`).
@@ -186,11 +196,6 @@ impl<'a> Runner<'a> {
             digest: Default::default(),
             validated: BTreeMap::new(),
         })
-    }
-
-    /// A progress callback for the stage functions that take one.
-    pub fn progress(&self) -> impl Fn(&str, u64, u64) + Sync + '_ {
-        |what, done, total| self.obs.progress(what, done, total)
     }
 
     /// The current value of a recorded output: a table's version, the logs' digest or the

@@ -475,11 +475,7 @@ pub fn episode(
                         src.set_permanent(prior_mask.clone());
                         let sample = src.sample(src.frames.len() - 1, sc, 0, limits, false);
                         (history, flats) = (src.frames, src.frames_2d);
-                        let probs = if risk_cfg.calibrated {
-                            net.predict_calibrated(&sample, sc.n_2d_layers)
-                        } else {
-                            net.predict(&sample, sc.n_2d_layers)
-                        };
+                        let probs = net.predict_as(&sample, sc.n_2d_layers, risk_cfg.calibrated);
                         let cells = sogm.grid * sogm.grid;
                         // The network's dynamic channel; the static channels stay the sweep's.
                         for l in 0..layers.min(probs.len() / (3 * cells)) {

@@ -119,10 +119,8 @@ fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> Result<(), R
         "params": rec.params,
         "code_version": rec.code_version,
     });
-    let path = dir.join("lineage.json");
-    let tmp = dir.join("lineage.json.partial");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&card)?)
-        .map_err(|e| RunError::io(&tmp, e))?;
-    std::fs::rename(&tmp, &path).map_err(|e| RunError::io(&path, e))?;
-    Ok(())
+    crate::pipeline::runner::write_atomic(
+        &dir.join("lineage.json"),
+        &serde_json::to_string_pretty(&card)?,
+    )
 }
