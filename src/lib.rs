@@ -17,16 +17,20 @@
 //! files whose schema is declared in `schemas/`.
 
 pub mod annotate;
+pub mod batch;
 pub mod bench;
 pub mod cli;
 pub mod eval;
 pub mod export;
+pub mod geom;
 pub mod ingest;
 pub mod model;
 pub mod pipeline;
+pub mod plot;
 pub mod risk;
 pub mod ros;
 pub mod serve;
+pub mod session;
 pub mod sim;
 pub mod slam;
 pub mod sogm;

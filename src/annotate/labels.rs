@@ -2,20 +2,14 @@
 //! and their back-projection to frame points (step 4).
 
 use super::AnnotateConfig;
+use crate::geom::grid::{Grid, Reach};
+use crate::geom::plane::{plane_dist, ransac_plane};
 #[cfg(test)]
-use crate::slam::map::d2;
-use crate::slam::map::{Grid, Reach};
-use rand::{Rng, SeedableRng};
+use crate::geom::voxel::d2;
 use rayon::prelude::*;
 use std::collections::HashSet;
 
-/// Label ids of the reference (`myhal_sym.yaml`).
-pub const UNCERTAIN: i8 = 0;
-pub const GROUND: i8 = 1;
-pub const PERMANENT: i8 = 2;
-pub const MOVABLE: i8 = 3;
-pub const DYNAMIC: i8 = 4;
-pub const NAMES: [&str; 5] = ["uncertain", "ground", "permanent", "movable", "dynamic"];
+pub use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, NAMES, PERMANENT, UNCERTAIN};
 
 /// Fraction of observations in which a point was passed through; -2 under `min_rays`.
 pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {
@@ -24,51 +18,6 @@ pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {
     } else {
         passes as f32 / seen as f32
     }
-}
-
-/// RANSAC plane (3-point draws, most inliers within `thresh`) over the points `cand` of `pts`;
-/// inliers are counted on a stride of at most 20 000 candidates. Deterministic for a seed.
-pub(crate) fn ransac_plane(
-    pts: &[[f32; 3]],
-    cand: &[u32],
-    draws: usize,
-    thresh: f32,
-    seed: u64,
-) -> Option<[f32; 4]> {
-    if cand.len() < 3 {
-        return None;
-    }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut best: Option<([f32; 4], usize)> = None;
-    // Inliers are counted on a stride of the candidates: 100 draws over millions of points.
-    let stride = (cand.len() / 20_000).max(1);
-    for _ in 0..draws {
-        let pick =
-            |rng: &mut rand_chacha::ChaCha8Rng| pts[cand[rng.random_range(0..cand.len())] as usize];
-        let (a, b, c) = (pick(&mut rng), pick(&mut rng), pick(&mut rng));
-        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let n = [
-            u[1] * v[2] - u[2] * v[1],
-            u[2] * v[0] - u[0] * v[2],
-            u[0] * v[1] - u[1] * v[0],
-        ];
-        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-        if len < 1e-6 {
-            continue;
-        }
-        let n = [n[0] / len, n[1] / len, n[2] / len];
-        let plane = [n[0], n[1], n[2], -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2])];
-        let count = cand
-            .iter()
-            .step_by(stride)
-            .filter(|&&i| plane_dist(&plane, pts[i as usize]).abs() < thresh)
-            .count();
-        if best.is_none_or(|(_, c)| count > c) {
-            best = Some((plane, count));
-        }
-    }
-    best.map(|b| b.0)
 }
 
 /// Ground points: RANSAC plane over points whose normal is within `vertical_deg` of vertical,
@@ -113,11 +62,6 @@ pub(crate) fn ground(
             });
     }
     (is_ground, Some(plane))
-}
-
-#[inline]
-pub(crate) fn plane_dist(pl: &[f32; 4], p: [f32; 3]) -> f32 {
-    pl[0] * p[0] + pl[1] * p[1] + pl[2] * p[2] + pl[3]
 }
 
 /// Inputs of the labelling of one day map.
@@ -302,6 +246,7 @@ pub(crate) fn brute_nearest(pts: &[[f32; 3]], q: [f32; 3]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     #[test]
     fn ground_plane_is_found_and_walls_are_not_ground() {

@@ -31,8 +31,9 @@ mod tables;
 
 pub(crate) use tables::written_by_run;
 
+use crate::geom::grid::Grid;
 use crate::slam::input::SessionInput;
-use crate::slam::map::{Grid, PointMap};
+use crate::slam::map::PointMap;
 use crate::slam::{self, SlamConfig, SlamError};
 use crate::warehouse::{Table, Warehouse, WarehouseError};
 use labels::DayMap;
@@ -47,6 +48,8 @@ pub enum AnnotateError {
     Warehouse(#[from] WarehouseError),
     #[error(transparent)]
     Slam(#[from] SlamError),
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
     #[error("mapping session {0} is not in the warehouse (see `sogm sessions`)")]
     NoMappingSession(String),
     #[error("{0}")]
@@ -558,7 +561,7 @@ fn backproject(
                     let q = slam::transform(pose, *p);
                     let mut best = (-1i32, f32::INFINITY);
                     map.for_each_neighbour(map.cell_of(q), |j| {
-                        let d = crate::slam::map::d2(map.pts[j as usize], q);
+                        let d = crate::geom::voxel::d2(map.pts[j as usize], q);
                         if d < best.1 {
                             best = (j as i32, d);
                         }

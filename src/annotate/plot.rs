@@ -2,9 +2,9 @@
 //! trajectories of every annotated session.
 
 use super::AnnotateError;
-use super::labels::{DYNAMIC, GROUND, MOVABLE, PERMANENT};
+use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, PERMANENT};
 use crate::warehouse::{Table, Warehouse, column};
-use arrow::array::{Float32Array, Float64Array, Int8Array};
+use arrow::array::{Float32Array, Int8Array};
 use image::{Rgb, RgbImage};
 use serde::Serialize;
 use std::path::Path;
@@ -77,18 +77,12 @@ pub fn map_png(
     }
     let mut tracks = Vec::new();
     for s2 in &sessions {
-        let t = Table::Poses;
-        let mut tr = Vec::new();
-        for b in wh.read_session(t, s2, None)? {
-            let (x, y) = (
-                column::<Float64Array>(t, &b, "x")?,
-                column::<Float64Array>(t, &b, "y")?,
-            );
-            for i in 0..b.num_rows() {
-                tr.push((x.value(i) as f32, y.value(i) as f32));
-            }
-        }
-        tracks.push(tr);
+        let poses = crate::session::poses(wh, s2)?;
+        let tr = poses.iter().map(|p| {
+            let t = p.pose.translation.vector;
+            (t.x as f32, t.y as f32)
+        });
+        tracks.push(tr.collect::<Vec<_>>());
     }
     let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
     for p in &pts {

@@ -8,7 +8,8 @@
 //! against eroding walls).
 
 use super::AnnotateConfig;
-use crate::slam::map::{PointMap, cell, pack};
+use crate::geom::voxel::{cell, pack};
+use crate::slam::map::PointMap;
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 

@@ -16,10 +16,10 @@ pub struct SampleOptions {
 
 pub fn run(warehouse: &Path, o: &SampleOptions) -> Result<Measured, BenchError> {
     let p = crate::pipeline::Pipeline::load_or_default(o.pipeline.as_deref())?;
-    let (slam, cfg) = (p.slam, p.sogm);
+    let cfg = p.sogm;
     let wh = Warehouse::open(warehouse)?;
     let session = crate::annotate::annotated_session(&wh, o.session.as_deref(), false)?;
-    let src = SampleSource::load(&wh, &session, &slam)?;
+    let src = SampleSource::load(&wh, &session)?;
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
     let valid = src.valid(&cfg);
     if valid.is_empty() {

@@ -128,7 +128,10 @@ pub fn run(
         }
         let (rep, ingest_one_s) =
             timed(|| Ok(crate::ingest::ingest(&wh, &extra[i..=i], &opts, &|| {})?))?;
-        if rep.first().is_none_or(|r| r.status != "clean") {
+        if rep
+            .first()
+            .is_none_or(|r| r.status != crate::ingest::InputStatus::Clean)
+        {
             return Err(BenchError::Usage(format!(
                 "the timed ingest was not clean: {rep:?}"
             )));

@@ -38,7 +38,7 @@ pub fn run(warehouse: &Path, o: &SrmOptions) -> Result<Measured, BenchError> {
             .ok()
             .and_then(|v| v.into_iter().next())
     {
-        let src = crate::sogm::sample::SampleSource::load(&wh, &s, &p.slam)?;
+        let src = crate::sogm::sample::SampleSource::load(&wh, &s)?;
         let limits = sogm::neighbour_limits(&wh, &src, &sc)?;
         let valid = src.valid(&sc);
         let step = (valid.len() / o.frames.max(1)).max(1);

@@ -29,11 +29,10 @@ pub fn run(
     progress: Progress,
 ) -> Result<Measured, BenchError> {
     use crate::model::SogmNet;
-    use crate::model::kpfcnn::CloudTensors;
     use burn::tensor::Device;
     let p = crate::pipeline::Pipeline::load_or_default(o.pipeline.as_deref())?;
     let model = o.model.clone();
-    let (slam, sc) = (p.slam, model.samples(&p.sogm));
+    let sc = model.samples(&p.sogm);
     let wh = Warehouse::open(warehouse)?;
     let session = crate::annotate::annotated_sessions(&wh)?
         .into_iter()
@@ -44,7 +43,7 @@ pub fn run(
                 warehouse.display()
             ))
         })?;
-    let src = crate::sogm::sample::SampleSource::load_for(&wh, &session, &slam, &sc)?;
+    let src = crate::sogm::sample::SampleSource::load_for(&wh, &session, &sc)?;
     let limits = crate::sogm::neighbour_limits(&wh, &src, &sc)?;
     let valid = src.valid(&sc);
     if valid.len() < o.batch.max(1) {
@@ -108,7 +107,7 @@ pub fn run(
     for (i, s) in samples.iter().enumerate().take(samples.len().min(6)) {
         let t = std::time::Instant::now();
         let b = crate::train::batch(std::slice::from_ref(s), &plain);
-        let c = [CloudTensors::new(s, &plain)];
+        let c = [crate::batch::cloud(s, &plain)];
         let fwd = inf.forward(b.input, b.history, b.tracked, &c, steps);
         let _ = fwd.out.future.last().map(|x| x.clone().into_data());
         if i > 0 {
@@ -196,7 +195,7 @@ fn export_samples(
             vec![n0, 3],
             &mut bytes,
         );
-        let (targets, mask) = crate::model::kpfcnn::class_targets(&s.labels);
+        let (targets, mask) = crate::batch::class_targets(&s.labels);
         put_f32("target_mask".into(), &mask, vec![n0], &mut bytes);
         put_f32("gt0".into(), &data(b.gt0), vec![3, g, g], &mut bytes);
         put_f32("merged".into(), &data(b.merged), vec![3, g, g], &mut bytes);
@@ -208,7 +207,7 @@ fn export_samples(
             &mut bytes,
         );
         for (l, lv) in s.pyramid.iter().enumerate() {
-            let p = crate::model::kpfcnn::padded_points(&lv.points);
+            let p = crate::batch::padded_points(&lv.points);
             put_f32(
                 format!("pts{l}"),
                 &p,

@@ -112,7 +112,7 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             session,
         } => {
             let p = Pipeline::load_or_default(pipeline.as_deref())?;
-            let (slam, sc, tracker) = (p.slam, p.sogm, p.tracker);
+            let (sc, tracker) = (p.sogm, p.tracker);
             let wh = Warehouse::open(&ctx.warehouse)?;
             let all = crate::annotate::annotated_sessions(&wh)?;
             let chosen: Vec<String> = if session.is_empty() {
@@ -143,7 +143,6 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
                 .transpose()?;
             let r = crate::eval::sogm::evaluate(
                 &wh,
-                &slam,
                 &sc,
                 model.as_deref(),
                 base_2d.as_deref(),

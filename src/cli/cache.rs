@@ -8,21 +8,20 @@ use std::path::{Path, PathBuf};
 /// Example: `sogm cache --pipeline pipelines/default.toml`
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Pipeline file whose [slam] and [sogm] sections configure the cache.
+    /// Pipeline file whose [sogm] section configures the cache.
     #[arg(long)]
     pipeline: Option<PathBuf>,
 }
 
-fn configs(p: Option<&Path>) -> anyhow::Result<(crate::slam::SlamConfig, SogmConfig)> {
-    let p = crate::pipeline::Pipeline::load_or_default(p)?;
-    Ok((p.slam, p.sogm))
+fn configs(p: Option<&Path>) -> anyhow::Result<SogmConfig> {
+    Ok(crate::pipeline::Pipeline::load_or_default(p)?.sogm)
 }
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
-    let (slam, cfg) = configs(a.pipeline.as_deref())?;
+    let cfg = configs(a.pipeline.as_deref())?;
     let wh = Warehouse::open(&ctx.warehouse)?;
     let _lock = wh.lock_stages("cache")?;
-    let r = sogm::build_cache(&wh, &slam, &cfg, &super::annotate::progress())?;
+    let r = sogm::build_cache(&wh, &cfg, &super::annotate::progress())?;
     print_report(&r);
     emit(ctx, &serde_json::to_value(&r)?, || {
         format!("2D cache: {} sessions, {} frames", r.sessions, r.frames)
@@ -60,15 +59,10 @@ pub(super) fn frame_index(
     }
 }
 
-fn source(
-    wh: &Warehouse,
-    slam: &crate::slam::SlamConfig,
-    session: Option<&str>,
-) -> anyhow::Result<SampleSource> {
+fn source(wh: &Warehouse, session: Option<&str>) -> anyhow::Result<SampleSource> {
     Ok(SampleSource::load(
         wh,
         &crate::annotate::annotated_session(wh, session, false)?,
-        slam,
     )?)
 }
 
@@ -114,9 +108,9 @@ pub struct PlotSampleArgs {
 }
 
 pub(crate) fn plot_sample(ctx: &Ctx, a: PlotSampleArgs) -> anyhow::Result<Outcome> {
-    let (slam, cfg) = configs(a.pipeline.as_deref())?;
+    let cfg = configs(a.pipeline.as_deref())?;
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let src = source(&wh, &slam, a.session.as_deref())?;
+    let src = source(&wh, a.session.as_deref())?;
     let k = frame_index(&src, &cfg, a.frame)?;
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
     let s = src.sample(

@@ -18,7 +18,7 @@ pub struct Args {
     /// A model (folder, alias or id) whose predicted SOGMs the session export adds.
     #[arg(long)]
     model: Option<String>,
-    /// Pipeline file whose [slam] and [sogm] sections configure the frames and grids (the
+    /// Pipeline file whose [sogm] section configures the frames and grids (the
     /// defaults otherwise).
     #[arg(long)]
     pipeline: Option<PathBuf>,
@@ -56,7 +56,6 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
             &wh,
             &session,
             &crate::export::Settings {
-                slam: &p.slam,
                 sogm: &p.sogm,
                 risk: &p.risk,
                 tracker: &p.tracker,
@@ -124,7 +123,7 @@ pub struct ServeArgs {
     /// bind another address only on a network you trust.
     #[arg(long, default_value = "127.0.0.1")]
     bind: std::net::IpAddr,
-    /// Pipeline file whose [slam] and [sogm] sections configure exports and predictions.
+    /// Pipeline file whose [sogm] section configures exports and predictions.
     #[arg(long)]
     pipeline: Option<PathBuf>,
 }
@@ -133,7 +132,6 @@ pub(crate) fn serve(ctx: &Ctx, a: ServeArgs) -> anyhow::Result<Outcome> {
     let p = crate::pipeline::Pipeline::load_or_default(a.pipeline.as_deref())?;
     let opts = crate::serve::ServeOptions {
         addr: std::net::SocketAddr::new(a.bind, a.port),
-        slam: p.slam,
         sogm: p.sogm,
         risk: p.risk,
         tracker: p.tracker,

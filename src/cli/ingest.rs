@@ -1,7 +1,7 @@
 //! `sogm ingest`, `sogm inspect`, `sogm sessions`, `sogm bench ingest`.
 
 use super::{Ctx, Outcome, emit};
-use crate::ingest::{self, IngestOptions};
+use crate::ingest::{self, IngestOptions, InputStatus};
 use crate::warehouse::{Table, Warehouse};
 use anyhow::Context;
 use arrow::array::{Array, Int64Array, StringArray};
@@ -51,8 +51,8 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         &|| pb.inc(1),
     )?;
     pb.finish_and_clear();
-    let failed = reports.iter().any(|r| r.status == "failed");
-    let lossy = reports.iter().any(|r| r.status == "lossy");
+    let failed = reports.iter().any(|r| r.status == InputStatus::Failed);
+    let lossy = reports.iter().any(|r| r.status == InputStatus::Lossy);
     emit(ctx, &serde_json::json!({ "inputs": reports }), || {
         let mut s = String::from("status   frames    points  messages  path\n");
         for r in &reports {
@@ -72,7 +72,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         s
     });
     if failed {
-        for r in reports.iter().filter(|r| r.status == "failed") {
+        for r in reports.iter().filter(|r| r.status == InputStatus::Failed) {
             eprintln!("error: {}", r.error.as_deref().unwrap_or("failed"));
         }
         std::process::exit(1);

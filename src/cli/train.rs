@@ -9,7 +9,7 @@ use std::path::PathBuf;
 /// The data and network settings `train` and `bench train` share.
 #[derive(clap::Args, Debug)]
 pub struct NetArgs {
-    /// Pipeline file whose [slam] and [sogm] sections describe the data.
+    /// Pipeline file whose [sogm] section describes the data.
     #[arg(long)]
     pipeline: Option<PathBuf>,
     /// Architecture preset (n1-n2-n3): 4-4-3, 3-2-2 or 2-2-1.
@@ -125,7 +125,7 @@ pub struct Args {
 
 pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let p = crate::pipeline::Pipeline::load_or_default(a.net.pipeline.as_deref())?;
-    let (slam, sc) = (p.slam, p.sogm);
+    let sc = p.sogm;
     let mut model = a.net.model()?;
     model.shared = a.shared;
     model.kpconv = !a.grids_only;
@@ -164,7 +164,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         ..TrainConfig::default()
     };
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let r = crate::train::train(&wh, &slam, &sc, &cfg, &a.out, &super::annotate::progress())?;
+    let r = crate::train::train(&wh, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {
         let val = e
             .val_ap_tot

@@ -13,11 +13,12 @@ pub mod panels;
 pub mod report;
 pub mod sogm;
 
-use crate::annotate::labels::NAMES;
+use crate::geom::label::NAMES;
+use crate::geom::pose::interpolate;
 use crate::slam::SlamConfig;
-use crate::slam::input::{SessionInput, interpolate, iso};
+use crate::slam::input::SessionInput;
 use crate::warehouse::{Table, Warehouse, WarehouseError, column};
-use arrow::array::{Array, Float64Array, Int8Array, Int32Array, Int64Array, StringArray};
+use arrow::array::{Array, Int8Array, Int32Array};
 use nalgebra::{Isometry3, Matrix3, Vector3};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -30,6 +31,8 @@ pub enum EvalError {
     Slam(#[from] crate::slam::SlamError),
     #[error(transparent)]
     Annotate(#[from] crate::annotate::AnnotateError),
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
     #[error("nothing to evaluate: {0}")]
     Nothing(String),
 }
@@ -49,13 +52,7 @@ pub struct LabelEval {
 
 /// Simulator truth class → label id (None: not scored).
 pub(crate) fn truth_label(c: i8) -> Option<usize> {
-    match c {
-        0 => Some(1),
-        1 | 2 => Some(2),
-        4 => Some(3),
-        3 => Some(4),
-        _ => None,
-    }
+    crate::geom::Label::of_truth_class(c).map(|l| l.id() as usize)
 }
 
 /// Rigid alignment (Kabsch/Umeyama without scale) of `a` onto `b`.
@@ -109,49 +106,20 @@ pub fn labels(
     for s in &sessions {
         let input = SessionInput::load(wh, s, slam_cfg, Isometry3::identity())?;
         // Truth track of the base.
-        let mut truth: Vec<(i64, Isometry3<f64>)> = Vec::new();
-        for b in wh.read_session(Table::Odometry, s, None)? {
-            let t = Table::Odometry;
-            let topic = column::<StringArray>(t, &b, "topic")?;
-            let st = column::<Int64Array>(t, &b, "stamp_ns")?;
-            let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-                .iter()
-                .map(|n| column::<Float64Array>(t, &b, n))
-                .collect::<Result<_, _>>()?;
-            for i in 0..b.num_rows() {
-                if topic.value(i) == truth_topic {
-                    truth.push((
-                        st.value(i),
-                        iso(
-                            [c[0].value(i), c[1].value(i), c[2].value(i)],
-                            [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
-                        ),
-                    ));
-                }
-            }
-        }
-        truth.sort_by_key(|x| x.0);
-        let t = Table::Poses;
-        let (lo, hi) = (est.len(), est.len());
-        let _ = hi;
-        for b in wh.read_session(t, s, None)? {
-            let st = column::<Int64Array>(t, &b, "stamp_ns")?;
-            let c: Vec<&Float64Array> = ["x", "y", "z"]
-                .iter()
-                .map(|n| column::<Float64Array>(t, &b, n))
-                .collect::<Result<_, _>>()?;
-            for i in 0..b.num_rows() {
-                let stamp = st.value(i);
-                let (Some(g), Some(o)) = (interpolate(&truth, stamp), input.odometry_lidar(stamp))
-                else {
-                    continue;
-                };
-                let g = g * input.base_to_lidar;
-                est.push(Vector3::new(c[0].value(i), c[1].value(i), c[2].value(i)));
-                odo.push(o.translation.vector);
-                gt.push(g.translation.vector);
-                frames += 1;
-            }
+        let (truth, _) = crate::slam::input::odometry_track(wh, s, truth_topic)?;
+        let lo = est.len();
+        for p in crate::session::poses(wh, s)? {
+            let (Some(g), Some(o)) = (
+                interpolate(&truth, p.stamp_ns),
+                input.odometry_lidar(p.stamp_ns),
+            ) else {
+                continue;
+            };
+            let g = g * input.base_to_lidar;
+            est.push(p.pose.translation.vector);
+            odo.push(o.translation.vector);
+            gt.push(g.translation.vector);
+            frames += 1;
         }
         per_session.push((s.clone(), lo, est.len()));
         // Labels against truth, row by row.
@@ -223,6 +191,23 @@ pub fn labels(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_simulator_class_is_scored_against_the_label_it_stands_for() {
+        use crate::geom::Label;
+        use crate::sim::world::Class;
+        let expect = [
+            (Class::Ground, Label::Ground),
+            (Class::Wall, Label::Permanent),
+            (Class::Furniture, Label::Permanent),
+            (Class::Actor, Label::Dynamic),
+            (Class::MovableFurniture, Label::Movable),
+        ];
+        for (c, l) in expect {
+            assert_eq!(truth_label(c as i8), Some(l.id() as usize), "{c:?}");
+        }
+        assert_eq!(truth_label(-1), None);
+    }
 
     #[test]
     fn alignment_recovers_a_rigid_motion() {

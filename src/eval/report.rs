@@ -4,8 +4,8 @@
 //!
 //! The report reads what the other commands print with `--json` (`sogm eval sogm`,
 //! `sogm navigate`), so it can be rebuilt from stored results without rerunning a model.
-//! Text in the plots uses the DejaVu Sans font compiled into the binary (its licence is beside
-//! it in `fonts/`), so a machine without fonts draws the same pictures.
+//! Text in the plots uses the font `plot` compiles in, so a machine without fonts draws the
+//! same pictures.
 
 use plotters::prelude::*;
 use serde_json::Value;
@@ -22,14 +22,15 @@ pub enum ReportError {
     Plot(String),
 }
 
-static FONT: &[u8] = include_bytes!("fonts/DejaVuSans.ttf");
+use crate::plot::fonts;
 
-pub(crate) fn fonts() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        // The font is compiled in and known good; a failure would only leave text out.
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    });
+impl From<crate::plot::PlotError> for ReportError {
+    fn from(e: crate::plot::PlotError) -> ReportError {
+        match e {
+            crate::plot::PlotError::Plot(m) => ReportError::Plot(m),
+            crate::plot::PlotError::Write { path, msg } => ReportError::Write { path, msg },
+        }
+    }
 }
 
 /// Colours per predictor or planner, the same in every plot.
@@ -201,13 +202,8 @@ fn bar_chart(
     save_rgb(path, w, h, buf)
 }
 
-pub(crate) fn save_rgb(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<(), ReportError> {
-    let img = image::RgbImage::from_raw(w, h, buf)
-        .ok_or_else(|| ReportError::Plot(format!("{}: buffer size", path.display())))?;
-    img.save(path).map_err(|e| ReportError::Write {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })
+fn save_rgb(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<(), ReportError> {
+    Ok(crate::plot::save_rgb(path, w, h, buf)?)
 }
 
 fn read_json(path: &Path) -> Result<Value, ReportError> {
@@ -581,7 +577,6 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
 /// middle frame) and `predictions.gif` (every frame, 0.1 s apart, shown at real time).
 pub fn write_predictions(
     wh: &crate::warehouse::Warehouse,
-    slam: &crate::slam::SlamConfig,
     sc: &crate::sogm::SogmConfig,
     model_dir: &Path,
     session: &str,
@@ -598,7 +593,7 @@ pub fn write_predictions(
     })?;
     let net = super::sogm::Predictor::load(model_dir, sc).map_err(|e| bad(e.to_string()))?;
     let sc = &net.samples(sc);
-    let src = crate::sogm::sample::SampleSource::load_for(wh, session, slam, sc)
+    let src = crate::sogm::sample::SampleSource::load_for(wh, session, sc)
         .map_err(|e| bad(e.to_string()))?;
     let limits = crate::sogm::neighbour_limits(wh, &src, sc).map_err(|e| bad(e.to_string()))?;
     let valid = src.valid(sc);

@@ -476,7 +476,7 @@ fn visibility(frame: &LabelledFrame, grid: &GridFrame) -> Vec<bool> {
     const BINS: usize = 720;
     let o = frame.pose.translation.vector;
     let sensor = [o.x as f32, o.y as f32, o.z as f32];
-    let floor = sensor[2] + crate::slam::floor_below(&frame.pts, sensor).unwrap_or(-0.6);
+    let floor = sensor[2] + crate::geom::plane::floor_below(&frame.pts, sensor).unwrap_or(-0.6);
     let bin = |dx: f32, dy: f32| {
         let a = dy.atan2(dx) + std::f32::consts::PI;
         ((a / std::f32::consts::TAU * BINS as f32) as usize).min(BINS - 1)
@@ -591,12 +591,9 @@ impl Predictor {
         sample: &SogmSample,
         steps: usize,
     ) -> (Vec<f32>, Option<Vec<u8>>) {
-        let b = crate::model::batch::batch(std::slice::from_ref(sample), &self.device);
+        let b = crate::batch::batch(std::slice::from_ref(sample), &self.device);
         let clouds = if self.net.has_back_end() {
-            vec![crate::model::kpfcnn::CloudTensors::new(
-                sample,
-                &self.device,
-            )]
+            vec![crate::batch::cloud(sample, &self.device)]
         } else {
             vec![]
         };
@@ -714,7 +711,7 @@ pub fn track_session(
     sc: &SogmConfig,
     tc: &TrackerConfig,
 ) -> BTreeMap<usize, (tracker::Foreseen, tracker::Foreseen)> {
-    use crate::annotate::labels::DYNAMIC;
+    use crate::geom::label::DYNAMIC;
     let mut out = BTreeMap::new();
     let Some(&last) = scored.iter().max() else {
         return out;
@@ -835,7 +832,6 @@ fn score_frame(
 /// baselines on `sessions`.
 pub fn evaluate(
     wh: &Warehouse,
-    slam: &crate::slam::SlamConfig,
     sc: &SogmConfig,
     model_dir: Option<&std::path::Path>,
     baseline_2d: Option<&std::path::Path>,
@@ -858,14 +854,14 @@ pub fn evaluate(
         let nothing = |e: sogm::SogmError| super::EvalError::Nothing(e.to_string());
         // Every 10th valid frame is scored: read the points of only the frames they need (and,
         // for the trackers, of every frame up to the last scored one).
-        let skeleton = SampleSource::skeleton(wh, s, slam).map_err(nothing)?;
+        let skeleton = SampleSource::skeleton(wh, s).map_err(nothing)?;
         let scored: Vec<usize> = skeleton.valid(sc).into_iter().step_by(10).collect();
         let mut keys: BTreeSet<usize> = scored.iter().copied().collect();
         if opts.baselines {
             keys.extend(0..=scored.last().copied().unwrap_or(0));
         }
         keys.extend(sogm::calibration_keys(wh, &skeleton, sc));
-        let src = skeleton.with_points(wh, slam, sc, &keys).map_err(nothing)?;
+        let src = skeleton.with_points(wh, sc, &keys).map_err(nothing)?;
         let limits = sogm::neighbour_limits(wh, &src, sc).map_err(nothing)?;
         let mut tracked: BTreeMap<usize, Tracked> = if opts.baselines {
             let permanent = crate::annotate::permanent_map_before(wh, s)?;

@@ -23,6 +23,8 @@ pub enum ExportError {
     #[error(transparent)]
     Sogm(#[from] crate::sogm::SogmError),
     #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    #[error(transparent)]
     Annotate(#[from] crate::annotate::AnnotateError),
     #[error(transparent)]
     Warehouse(#[from] crate::warehouse::WarehouseError),

@@ -13,7 +13,6 @@
 
 use super::ExportError;
 use crate::ros::{builtin, encode};
-use crate::slam::SlamConfig;
 use crate::warehouse::Warehouse;
 use mcap::records::MessageHeader;
 use serde::Serialize;
@@ -73,7 +72,6 @@ pub struct SessionReport {
 /// The pipeline sections an export reads: the frames, grids, risk and tracker settings.
 #[derive(Clone, Copy)]
 pub struct Settings<'a> {
-    pub slam: &'a SlamConfig,
     pub sogm: &'a crate::sogm::SogmConfig,
     pub risk: &'a crate::risk::RiskConfig,
     pub tracker: &'a crate::track::TrackerConfig,
@@ -104,7 +102,6 @@ pub fn export_session(
         topics: only,
     } = *selection;
     let Settings {
-        slam,
         sogm: sc,
         risk,
         tracker,
@@ -112,11 +109,11 @@ pub fn export_session(
     // With a model the sample source holds the labelled frames and the cache the export also
     // writes: the session is read and deskewed once.
     let mut src = model
-        .map(|_| crate::sogm::sample::SampleSource::load(wh, session, slam))
+        .map(|_| crate::sogm::sample::SampleSource::load(wh, session))
         .transpose()?;
     let read_frames = match src {
         Some(_) => Vec::new(),
-        None => crate::sogm::labelled_frames(wh, session, slam)?,
+        None => crate::session::labelled_frames(wh, session)?,
     };
     let first_stamp = src
         .as_ref()
@@ -381,7 +378,7 @@ fn movable_points<'a>(
     let mut out = Vec::new();
     for f in frames {
         for (p, l) in f.pts.iter().zip(&f.labels) {
-            if *l != crate::annotate::labels::MOVABLE {
+            if *l != crate::geom::label::MOVABLE {
                 continue;
             }
             let key = p.map(|v| (v / MOVABLE_VOXEL_M).floor() as i64);
@@ -463,7 +460,7 @@ fn people_markers(f: &crate::sogm::LabelledFrame, people: &[Tracked]) -> Vec<u8>
         .pts
         .iter()
         .zip(&f.labels)
-        .filter(|(_, l)| **l == crate::annotate::labels::GROUND)
+        .filter(|(_, l)| **l == crate::geom::label::GROUND)
         .map(|(p, _)| p[2])
         .collect();
     ground.sort_by(f32::total_cmp);

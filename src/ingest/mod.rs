@@ -160,13 +160,45 @@ pub struct IngestOptions {
     pub lidar_topic: Option<String>,
 }
 
+/// How the ingest of one input ended. The names are what `--json` and the run records store,
+/// so they must not change.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputStatus {
+    /// Read whole; every known message decoded.
+    Clean,
+    /// Ingested, but part of the file could not be read or some messages not decoded.
+    Lossy,
+    /// Nothing ingested (see the report's error).
+    Failed,
+    /// Already in the warehouse (same file bytes); nothing added.
+    Skipped,
+}
+
+impl InputStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            InputStatus::Clean => "clean",
+            InputStatus::Lossy => "lossy",
+            InputStatus::Failed => "failed",
+            InputStatus::Skipped => "skipped",
+        }
+    }
+}
+
+impl std::fmt::Display for InputStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // `pad`, not `write_str`: the ingest table aligns the status with `{:<8}`.
+        f.pad(self.as_str())
+    }
+}
+
 /// Result for one input.
 #[derive(Debug, Clone, Serialize)]
 pub struct InputReport {
     pub path: String,
     pub session_id: Option<String>,
-    /// clean | lossy | failed | skipped (already in the warehouse)
-    pub status: String,
+    pub status: InputStatus,
     pub messages: i64,
     pub lidar_frames: i64,
     pub lidar_points: i64,
@@ -267,7 +299,7 @@ pub fn ingest(
                 Ok(id) if *dup => InputReport {
                     path: path.display().to_string(),
                     session_id: Some(id.clone()),
-                    status: "skipped".into(),
+                    status: InputStatus::Skipped,
                     messages: 0,
                     lidar_frames: 0,
                     lidar_points: 0,
@@ -289,7 +321,7 @@ fn failed(path: &Path, error: String) -> InputReport {
     InputReport {
         path: path.display().to_string(),
         session_id: None,
-        status: "failed".into(),
+        status: InputStatus::Failed,
         messages: 0,
         lidar_frames: 0,
         lidar_points: 0,
@@ -363,4 +395,28 @@ pub fn inspect(path: &Path, list_messages: bool) -> Result<Inspection, IngestErr
         bytes_unread: end.bytes_unread,
         message_list: cat.list,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::InputStatus;
+
+    #[test]
+    fn input_status_keeps_its_stored_names() {
+        let all = [
+            (InputStatus::Clean, "clean"),
+            (InputStatus::Lossy, "lossy"),
+            (InputStatus::Failed, "failed"),
+            (InputStatus::Skipped, "skipped"),
+        ];
+        for (status, name) in all {
+            assert_eq!(
+                serde_json::to_string(&status).unwrap(),
+                format!("\"{name}\"")
+            );
+            assert_eq!(status.as_str(), name);
+            assert_eq!(status.to_string(), name);
+        }
+        assert_eq!(format!("{:<8}|", InputStatus::Lossy), "lossy   |");
+    }
 }

@@ -4,11 +4,10 @@
 //! Channel widths follow the reference table scaled by `width / 100`.
 
 use super::kpconv::KpConv;
-use crate::sogm::sample::SogmSample;
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::leaky_relu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor};
 
 const SLOPE: f64 = 0.1;
 pub(crate) const N_KERNEL: usize = 15;
@@ -16,22 +15,6 @@ pub(crate) const N_KERNEL: usize = 15;
 /// `conv_radius`, `KP_extent`).
 pub(crate) const CONV_RADIUS_CELLS: f32 = 2.5;
 pub(crate) const KP_EXTENT_CELLS: f32 = 1.2;
-
-/// A level's points, flattened, with the far shadow row that padded neighbour lists point at.
-pub(crate) fn padded_points(points: &[[f32; 3]]) -> Vec<f32> {
-    let mut p: Vec<f32> = points.iter().flatten().copied().collect();
-    p.extend([1e6, 1e6, 1e6]);
-    p
-}
-
-/// Level-0 class targets 0..3 (ground, permanent, movable, dynamic) and their mask (0 for
-/// uncertain points, label 0).
-pub(crate) fn class_targets(labels: &[i8]) -> (Vec<i64>, Vec<f32>) {
-    labels
-        .iter()
-        .map(|&l| ((i64::from(l) - 1).max(0), if l >= 1 { 1.0 } else { 0.0 }))
-        .unzip()
-}
 
 /// Batch norm over point features [N, C].
 #[derive(Module, Debug)]
@@ -96,55 +79,6 @@ pub struct CloudTensors {
     pub pools_2d: Tensor<1, Int>,
     pub grid: usize,
     pub max_2d_pools: usize,
-}
-
-impl CloudTensors {
-    pub fn new(s: &SogmSample, device: &Device) -> CloudTensors {
-        let levels = s
-            .pyramid
-            .iter()
-            .map(|l| {
-                let n = l.points.len();
-                let p = padded_points(&l.points);
-                let ints = |v: &[u32]| {
-                    Tensor::<1, Int>::from_data(
-                        TensorData::new(
-                            v.iter().map(|x| *x as i64).collect::<Vec<i64>>(),
-                            [v.len()],
-                        ),
-                        device,
-                    )
-                };
-                LevelTensors {
-                    pts: Tensor::<2>::from_data(TensorData::new(p, [n + 1, 3]), device),
-                    n,
-                    neighbors: ints(&l.neighbors),
-                    k: l.limit,
-                    pools: (!l.pools.is_empty()).then(|| (ints(&l.pools), l.pool_limit)),
-                    upsamples: (!l.upsamples.is_empty()).then(|| ints(&l.upsamples)),
-                }
-            })
-            .collect();
-        let n0 = s.points.len();
-        let f: Vec<f32> = s.features.iter().flatten().copied().collect();
-        let (targets, mask) = class_targets(&s.labels);
-        let m = s.pools_2d.len() / (s.grid * s.grid).max(1);
-        CloudTensors {
-            levels,
-            features: Tensor::<2>::from_data(TensorData::new(f, [n0, 3]), device),
-            targets: Tensor::<1, Int>::from_data(TensorData::new(targets, [n0]), device),
-            target_mask: Tensor::<1>::from_data(TensorData::new(mask, [n0]), device),
-            pools_2d: Tensor::<1, Int>::from_data(
-                TensorData::new(
-                    s.pools_2d.iter().map(|x| *x as i64).collect::<Vec<i64>>(),
-                    [s.pools_2d.len()],
-                ),
-                device,
-            ),
-            grid: s.grid,
-            max_2d_pools: m,
-        }
-    }
 }
 
 fn pad(x: Tensor<2>) -> Tensor<2> {

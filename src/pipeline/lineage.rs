@@ -424,12 +424,9 @@ impl Lineage {
 
     /// The graph as a PNG: artifacts (table@version, model@id) as rounded labels, runs as
     /// boxes, in columns from the logs on the left to the target on the right.
-    pub fn write_png(
-        &self,
-        path: &std::path::Path,
-    ) -> Result<(), crate::eval::report::ReportError> {
+    pub fn write_png(&self, path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
         use plotters::prelude::*;
-        crate::eval::report::fonts();
+        crate::plot::fonts();
         let Placement {
             rows,
             artifacts: arts,
@@ -448,12 +445,12 @@ impl Lineage {
             }
         }
         let mut buf = vec![255u8; (w * h * 3) as usize];
-        let plot = |e: String| crate::eval::report::ReportError::Plot(e);
+        let plot = crate::plot::PlotError::Plot;
         {
             let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
             let text = ("sans-serif", 12).into_font().color(&BLACK);
             let bw = cw - 30;
-            let line = |from: &str, to: &str| -> Result<(), crate::eval::report::ReportError> {
+            let line = |from: &str, to: &str| -> Result<(), crate::plot::PlotError> {
                 if let (Some(a), Some(b)) = (pos.get(from), pos.get(to)) {
                     root.draw(&PathElement::new(
                         vec![(a.0 + bw, a.1 + 14), (b.0, b.1 + 14)],
@@ -509,7 +506,7 @@ impl Lineage {
             .map_err(|e| plot(e.to_string()))?;
             root.present().map_err(|e| plot(e.to_string()))?;
         }
-        crate::eval::report::save_rgb(path, w, h, buf)
+        crate::plot::save_rgb(path, w, h, buf)
     }
 }
 

@@ -10,7 +10,7 @@
 use super::runner::{Dataset, Observer, RunError, Runner};
 use super::stages;
 use crate::annotate::AnnotateReport;
-use crate::ingest::InputReport;
+use crate::ingest::{InputReport, InputStatus};
 use crate::pipeline::{NightlyConfig, Pipeline};
 use crate::warehouse::registry;
 use serde_json::{Value, json};
@@ -86,7 +86,7 @@ pub fn finish(
 
     let mut report = json!({
         "stage": "nightly",
-        "sessions_added": arrivals.files.iter().filter(|f| f.status == "clean" || f.status == "lossy").filter_map(|f| f.session_id.clone()).collect::<Vec<_>>(),
+        "sessions_added": arrivals.files.iter().filter(|f| matches!(f.status, InputStatus::Clean | InputStatus::Lossy)).filter_map(|f| f.session_id.clone()).collect::<Vec<_>>(),
         "files": arrivals.files.iter().map(|f| json!({ "path": f.path, "status": f.status, "session": f.session_id, "error": f.error })).collect::<Vec<_>>(),
         "labels": arrivals.annotate.as_ref().map(|a| json!({
             "sessions_annotated": a.added,
@@ -219,7 +219,7 @@ fn markdown(r: &Value) -> String {
         }
     );
     for f in r["files"].as_array().into_iter().flatten() {
-        if f["status"] != "clean" {
+        if f["status"] != InputStatus::Clean.as_str() {
             let _ = writeln!(
                 s,
                 "- {}: {} {}",

@@ -11,6 +11,7 @@
 use super::lineage::{self, RunRecord};
 use super::runner::{Observer, RunError, StageId};
 use super::stages;
+use crate::ingest::InputStatus;
 use crate::warehouse::{Table, Warehouse};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -145,7 +146,10 @@ fn ingest(
         .as_array()
         .into_iter()
         .flatten()
-        .filter(|r| r["status"] != "skipped" && r["status"] != "failed")
+        .filter(|r| {
+            r["status"] != InputStatus::Skipped.as_str()
+                && r["status"] != InputStatus::Failed.as_str()
+        })
         .filter_map(|r| {
             Some((
                 r["path"].as_str()?.into(),

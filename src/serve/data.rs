@@ -4,7 +4,7 @@
 //! engine of `sogm query`), so the pages show what the command line shows.
 
 use super::ServeError;
-use crate::annotate::labels::NAMES;
+use crate::geom::label::NAMES;
 use crate::warehouse::query::{query, rows_json};
 use crate::warehouse::{Table, Warehouse};
 use serde::Serialize;

@@ -132,7 +132,6 @@ fn read(path: &Path) -> Result<Vec<u8>, ServeError> {
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
     pub addr: std::net::SocketAddr,
-    pub slam: crate::slam::SlamConfig,
     pub sogm: SogmConfig,
     pub risk: crate::risk::RiskConfig,
     pub tracker: crate::track::TrackerConfig,
@@ -280,7 +279,6 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
                 &wh,
                 &s.session_id,
                 &crate::export::Settings {
-                    slam: &app.opts.slam,
                     sogm: &app.opts.sogm,
                     risk: &app.opts.risk,
                     tracker: &app.opts.tracker,
@@ -388,8 +386,7 @@ fn predictions(app: &App, model: &str, session: &str) -> Result<Arc<Mutex<Loaded
     let read = |e: String| ServeError::Read(format!("predictions of {model} on {session}: {e}"));
     let net = Predictor::load(&dir, &app.opts.sogm).map_err(|e| read(e.to_string()))?;
     let sc = net.samples(&app.opts.sogm);
-    let src = SampleSource::load_for(&wh, &s.session_id, &app.opts.slam, &sc)
-        .map_err(|e| read(e.to_string()))?;
+    let src = SampleSource::load_for(&wh, &s.session_id, &sc).map_err(|e| read(e.to_string()))?;
     let limits = crate::sogm::neighbour_limits_read_only(&wh, &src, &sc);
     let valid = src.valid(&sc);
     let layer = crate::eval::panels::layer_2_5s(&sc);

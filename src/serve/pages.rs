@@ -2,7 +2,7 @@
 //! stylesheet and script are compiled into the binary and served under `/assets/`).
 
 use super::data::{ReportDir, SessionRow, TimelineFrame};
-use crate::annotate::labels::NAMES;
+use crate::geom::label::NAMES;
 use crate::pipeline::lineage::Lineage;
 use crate::warehouse::registry::ModelEntry;
 use std::collections::BTreeMap;

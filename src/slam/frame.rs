@@ -1,6 +1,6 @@
 //! Per-frame preprocessing: motion deskewing, barycentre grid subsampling and PCA normals.
 
-use super::map::{Grid, KeyMap, cell, pack};
+use crate::geom::grid::Grid;
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 
 /// One lidar sweep as SLAM sees it: points in the lidar frame, each with its time after the
@@ -45,44 +45,6 @@ pub(crate) fn deskew(
             let m = &table[(s * STEPS as f64).round() as usize];
             let q = m * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             [q.x as f32, q.y as f32, q.z as f32]
-        })
-        .collect()
-}
-
-/// Barycentres of the points in each `dl` cell, in first-seen cell order (deterministic).
-pub(crate) fn grid_subsample(
-    pts: &[[f32; 3]],
-    dl: f32,
-    min_range: f32,
-    max_range: f32,
-) -> Vec<[f32; 3]> {
-    let inv = 1.0 / dl;
-    let mut index: KeyMap<u32> = KeyMap::default();
-    let mut acc: Vec<([f64; 3], u32)> = Vec::new();
-    let (r0, r1) = (min_range * min_range, max_range * max_range);
-    for p in pts {
-        let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
-        if !(r2 >= r0 && r2 <= r1) {
-            continue;
-        }
-        let k = pack(cell(*p, inv));
-        let i = *index.entry(k).or_insert_with(|| {
-            acc.push(([0.0; 3], 0));
-            (acc.len() - 1) as u32
-        }) as usize;
-        let a = &mut acc[i];
-        for d in 0..3 {
-            a.0[d] += p[d] as f64;
-        }
-        a.1 += 1;
-    }
-    acc.iter()
-        .map(|(s, n)| {
-            [
-                (s[0] / *n as f64) as f32,
-                (s[1] / *n as f64) as f32,
-                (s[2] / *n as f64) as f32,
-            ]
         })
         .collect()
 }
@@ -170,6 +132,7 @@ pub(crate) fn normals(pts: &[[f32; 3]], radius: f32) -> (Vec<[f32; 3]>, Vec<f32>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geom::grid::grid_subsample;
 
     #[test]
     fn subsampling_gives_cell_barycentres() {

@@ -3,11 +3,12 @@
 
 use super::frame::LidarFrame;
 use super::{SlamConfig, SlamError};
+use crate::geom::pose::{interpolate, iso};
 use crate::warehouse::{Table, Warehouse, column};
 use arrow::array::{
     Array, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, StringArray,
 };
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 
 pub(crate) struct SessionInput {
     pub frames: Vec<LidarFrame>,
@@ -22,32 +23,6 @@ pub(crate) struct SessionInput {
     pub warnings: Vec<String>,
     /// Pose of the lidar in the map frame at the first frame, before ICP.
     pub initial: Isometry3<f64>,
-}
-
-pub(crate) fn iso(t: [f64; 3], q: [f64; 4]) -> Isometry3<f64> {
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
-    Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), q)
-}
-
-/// Linear interpolation of poses sorted by stamp (slerp for rotations); None outside the range.
-pub(crate) fn interpolate(track: &[(i64, Isometry3<f64>)], t: i64) -> Option<Isometry3<f64>> {
-    let i = track.partition_point(|(s, _)| *s <= t);
-    if i == 0 {
-        return (track.first()?.0 == t).then(|| track[0].1);
-    }
-    if i == track.len() {
-        let (s, p) = track[i - 1];
-        return (s == t).then_some(p);
-    }
-    let ((a, pa), (b, pb)) = (track[i - 1], track[i]);
-    let w = if b > a {
-        (t - a) as f64 / (b - a) as f64
-    } else {
-        0.0
-    };
-    let tr = pa.translation.vector.lerp(&pb.translation.vector, w);
-    let rot = pa.rotation.slerp(&pb.rotation, w);
-    Some(Isometry3::from_parts(Translation3::from(tr), rot))
 }
 
 impl SessionInput {
@@ -83,6 +58,87 @@ impl SessionInput {
         initial_base: Isometry3<f64>,
         only: Option<&std::collections::BTreeSet<i32>>,
     ) -> Result<SessionInput, SlamError> {
+        let (sweeps, lidar_frame_id) = Self::read_sweeps(wh, session, only)?;
+        let SessionInput {
+            frames,
+            period,
+            timed,
+            mut warnings,
+            ..
+        } = sweeps;
+        let (odometry, odom_child) = odometry_track(wh, session, &cfg.odometry_topic)?;
+        if odometry.is_empty() {
+            warnings.push(format!(
+                "no odometry on {}: ICP starts from identity and a constant-velocity guess",
+                cfg.odometry_topic
+            ));
+        }
+        let mut base_to_lidar = None;
+        for b in wh.read_session(Table::Transforms, session, None)? {
+            let t = Table::Transforms;
+            let (parent, child, stat) = (
+                column::<StringArray>(t, &b, "parent")?,
+                column::<StringArray>(t, &b, "child")?,
+                column::<BooleanArray>(t, &b, "is_static")?,
+            );
+            let c: Vec<&Float64Array> = ["tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+                .iter()
+                .map(|n| column::<Float64Array>(t, &b, n))
+                .collect::<Result<_, _>>()?;
+            for i in 0..b.num_rows() {
+                let parent_ok = odom_child.is_empty() || parent.value(i) == odom_child;
+                if stat.value(i)
+                    && child.value(i) == lidar_frame_id
+                    && parent_ok
+                    && base_to_lidar.is_none()
+                {
+                    base_to_lidar = Some(iso(
+                        [c[0].value(i), c[1].value(i), c[2].value(i)],
+                        [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                    ));
+                }
+            }
+        }
+        let base_to_lidar = base_to_lidar.unwrap_or_else(|| {
+            warnings.push(format!("no static transform to the lidar frame {lidar_frame_id:?}: the lidar is taken to be at the base"));
+            Isometry3::identity()
+        });
+        // The map frame is the mapping session's odometry frame; every session's odometry starts
+        // at the same dock, so its first pose maps through `initial_base`.
+        let first_odo =
+            interpolate(&odometry, frames[0].stamp_ns).or_else(|| odometry.first().map(|o| o.1));
+        let initial = match first_odo {
+            Some(o) => initial_base * o * base_to_lidar,
+            None => initial_base * base_to_lidar,
+        };
+        Ok(SessionInput {
+            frames,
+            odometry,
+            base_to_lidar,
+            period,
+            timed,
+            warnings,
+            initial,
+        })
+    }
+
+    /// The lidar sweeps of a session alone (frames `only`, the others listed empty), without
+    /// odometry or transforms: what re-deskewing frames with the recorded SLAM trajectory needs
+    /// (`slam::deskew_with_poses`), so readers after annotation need no SLAM settings.
+    pub fn load_sweeps(
+        wh: &Warehouse,
+        session: &str,
+        only: Option<&std::collections::BTreeSet<i32>>,
+    ) -> Result<SessionInput, SlamError> {
+        Ok(Self::read_sweeps(wh, session, only)?.0)
+    }
+
+    /// `load_sweeps`, with the frame id the lidar points are stamped in.
+    fn read_sweeps(
+        wh: &Warehouse,
+        session: &str,
+        only: Option<&std::collections::BTreeSet<i32>>,
+    ) -> Result<(SessionInput, String), SlamError> {
         let mut warnings = Vec::new();
         let mut frames: Vec<LidarFrame> = Vec::new();
         let mut lidar_frame_id = String::new();
@@ -167,85 +223,54 @@ impl SessionInput {
             .map(|d| *d as f64 * 1e-9)
             .unwrap_or(0.1);
 
-        let mut odometry = Vec::new();
-        let mut odom_child = String::new();
-        for b in wh.read_session(Table::Odometry, session, None)? {
-            let t = Table::Odometry;
-            let topic = column::<StringArray>(t, &b, "topic")?;
-            let st = column::<Int64Array>(t, &b, "stamp_ns")?;
-            let child = column::<StringArray>(t, &b, "child_frame_id")?;
-            let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-                .iter()
-                .map(|n| column::<Float64Array>(t, &b, n))
-                .collect::<Result<_, _>>()?;
-            for i in 0..b.num_rows() {
-                if topic.value(i) != cfg.odometry_topic {
-                    continue;
-                }
-                odom_child = child.value(i).to_string();
-                odometry.push((
-                    st.value(i),
-                    iso(
-                        [c[0].value(i), c[1].value(i), c[2].value(i)],
-                        [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
-                    ),
-                ));
+        Ok((
+            SessionInput {
+                frames,
+                odometry: Vec::new(),
+                base_to_lidar: Isometry3::identity(),
+                period,
+                timed,
+                warnings,
+                initial: Isometry3::identity(),
+            },
+            lidar_frame_id,
+        ))
+    }
+}
+
+/// The odometry poses of `topic` in a session, sorted by stamp (one per stamp), and the child
+/// frame they move (empty without any).
+pub(crate) fn odometry_track(
+    wh: &Warehouse,
+    session: &str,
+    topic: &str,
+) -> Result<(Vec<(i64, Isometry3<f64>)>, String), SlamError> {
+    let mut odometry = Vec::new();
+    let mut odom_child = String::new();
+    for b in wh.read_session(Table::Odometry, session, None)? {
+        let t = Table::Odometry;
+        let topics = column::<StringArray>(t, &b, "topic")?;
+        let st = column::<Int64Array>(t, &b, "stamp_ns")?;
+        let child = column::<StringArray>(t, &b, "child_frame_id")?;
+        let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+            .iter()
+            .map(|n| column::<Float64Array>(t, &b, n))
+            .collect::<Result<_, _>>()?;
+        for i in 0..b.num_rows() {
+            if topics.value(i) != topic {
+                continue;
             }
-        }
-        odometry.sort_by_key(|(s, _)| *s);
-        odometry.dedup_by_key(|(s, _)| *s);
-        if odometry.is_empty() {
-            warnings.push(format!(
-                "no odometry on {}: ICP starts from identity and a constant-velocity guess",
-                cfg.odometry_topic
+            odom_child = child.value(i).to_string();
+            odometry.push((
+                st.value(i),
+                iso(
+                    [c[0].value(i), c[1].value(i), c[2].value(i)],
+                    [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
+                ),
             ));
         }
-        let mut base_to_lidar = None;
-        for b in wh.read_session(Table::Transforms, session, None)? {
-            let t = Table::Transforms;
-            let (parent, child, stat) = (
-                column::<StringArray>(t, &b, "parent")?,
-                column::<StringArray>(t, &b, "child")?,
-                column::<BooleanArray>(t, &b, "is_static")?,
-            );
-            let c: Vec<&Float64Array> = ["tx", "ty", "tz", "qx", "qy", "qz", "qw"]
-                .iter()
-                .map(|n| column::<Float64Array>(t, &b, n))
-                .collect::<Result<_, _>>()?;
-            for i in 0..b.num_rows() {
-                let parent_ok = odom_child.is_empty() || parent.value(i) == odom_child;
-                if stat.value(i)
-                    && child.value(i) == lidar_frame_id
-                    && parent_ok
-                    && base_to_lidar.is_none()
-                {
-                    base_to_lidar = Some(iso(
-                        [c[0].value(i), c[1].value(i), c[2].value(i)],
-                        [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
-                    ));
-                }
-            }
-        }
-        let base_to_lidar = base_to_lidar.unwrap_or_else(|| {
-            warnings.push(format!("no static transform to the lidar frame {lidar_frame_id:?}: the lidar is taken to be at the base"));
-            Isometry3::identity()
-        });
-        // The map frame is the mapping session's odometry frame; every session's odometry starts
-        // at the same dock, so its first pose maps through `initial_base`.
-        let first_odo =
-            interpolate(&odometry, frames[0].stamp_ns).or_else(|| odometry.first().map(|o| o.1));
-        let initial = match first_odo {
-            Some(o) => initial_base * o * base_to_lidar,
-            None => initial_base * base_to_lidar,
-        };
-        Ok(SessionInput {
-            frames,
-            odometry,
-            base_to_lidar,
-            period,
-            timed,
-            warnings,
-            initial,
-        })
     }
+    odometry.sort_by_key(|(s, _)| *s);
+    odometry.dedup_by_key(|(s, _)| *s);
+    Ok((odometry, odom_child))
 }

@@ -17,7 +17,7 @@ pub(crate) mod map;
 
 use frame::LidarFrame;
 use map::PointMap;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -124,10 +124,7 @@ pub(crate) struct SlamResult {
     pub parts: std::collections::BTreeMap<&'static str, f64>,
 }
 
-pub(crate) fn transform(t: &Isometry3<f64>, p: [f32; 3]) -> [f32; 3] {
-    let q = t * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-    [q.x as f32, q.y as f32, q.z as f32]
-}
+pub(crate) use crate::geom::pose::transform;
 
 fn rotate(t: &Isometry3<f64>, n: [f32; 3]) -> [f32; 3] {
     let q = t.rotation * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
@@ -168,7 +165,12 @@ pub(crate) fn run(
             };
         let desk = frame::deskew(f, &motion, period, centre);
         lap("deskew", &mut parts);
-        let pts = frame::grid_subsample(&desk, cfg.frame_dl_m, cfg.min_range_m, cfg.max_range_m);
+        let pts = crate::geom::grid::grid_subsample(
+            &desk,
+            cfg.frame_dl_m,
+            cfg.min_range_m,
+            cfg.max_range_m,
+        );
         lap("subsample", &mut parts);
         let (normals, scores) = frame::normals(&pts, cfg.normal_radius_m);
         lap("normals", &mut parts);
@@ -345,23 +347,4 @@ pub(crate) fn deskew_with_poses(
             frame::deskew(f, &motion, period, 0.0)
         })
         .collect()
-}
-
-/// The floor height below the sensor in one sweep (negative, m): the fullest 2 cm height bin
-/// of the points 1 to 8 m away and at least 0.2 m below the sensor (a robot on a flat floor
-/// sees most of its returns there on the floor). None without such points.
-pub fn floor_below(pts: &[[f32; 3]], sensor: [f32; 3]) -> Option<f32> {
-    const BIN: f32 = 0.02;
-    let mut hist: std::collections::HashMap<i32, u32> = std::collections::HashMap::new();
-    for p in pts.iter().step_by(4) {
-        let (dx, dy, dz) = (p[0] - sensor[0], p[1] - sensor[1], p[2] - sensor[2]);
-        let r2 = dx * dx + dy * dy;
-        if !(1.0..=64.0).contains(&r2) || dz > -0.2 {
-            continue;
-        }
-        *hist.entry(map::ffloor(dz / BIN)).or_default() += 1;
-    }
-    hist.into_iter()
-        .max_by_key(|(b, n)| (*n, std::cmp::Reverse(*b)))
-        .map(|(b, _)| (b as f32 + 0.5) * BIN)
 }

@@ -9,14 +9,9 @@
 pub(crate) mod pyramid;
 pub mod sample;
 
-use crate::annotate::labels::{self, DYNAMIC, GROUND, MOVABLE, PERMANENT};
-use crate::slam::input::{SessionInput, iso};
-use crate::slam::{self, SlamConfig};
+use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, PERMANENT};
 use crate::warehouse::{Table, Warehouse, WarehouseError, column};
-use arrow::array::{
-    ArrayRef, Float32Array, Float64Array, Int8Array, Int32Array, Int64Array, RecordBatch,
-};
-use nalgebra::Isometry3;
+use arrow::array::{ArrayRef, Float32Array, Int8Array, Int32Array, Int64Array, RecordBatch};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -30,6 +25,8 @@ pub enum SogmError {
     Slam(#[from] crate::slam::SlamError),
     #[error(transparent)]
     Annotate(#[from] crate::annotate::AnnotateError),
+    #[error(transparent)]
+    Frames(#[from] crate::session::SessionError),
     #[error("session {session}: {msg}")]
     Session { session: String, msg: String },
     #[error("{0}")]
@@ -135,14 +132,7 @@ pub fn tracker_mask(
     )))
 }
 
-/// A lidar frame with its labels, in the map frame (deskewed with the SLAM trajectory).
-pub struct LabelledFrame {
-    pub frame: i32,
-    pub stamp_ns: i64,
-    pub pose: Isometry3<f64>,
-    pub pts: Vec<[f32; 3]>,
-    pub labels: Vec<i8>,
-}
+pub use crate::session::LabelledFrame;
 
 /// A frame of the 2D cache.
 #[derive(Debug, Clone, Default)]
@@ -152,110 +142,6 @@ pub struct Frame2d {
     pub xy: Vec<[f32; 2]>,
     pub label: Vec<i8>,
     pub digest: i64,
-}
-
-/// Loads a session's annotated frames.
-pub fn labelled_frames(
-    wh: &Warehouse,
-    session: &str,
-    slam_cfg: &SlamConfig,
-) -> Result<Vec<LabelledFrame>, SogmError> {
-    labelled_frames_of(wh, session, slam_cfg, None, false)
-}
-
-/// `labelled_frames` of the frames `only` (all when None), reading only the row groups of the
-/// lidar points and labels that hold them; the other frames are left out, or with
-/// `placeholders` kept without points (training and evaluation cut samples from a few frames
-/// of each session: reading every point first was a sixth of a nightly run).
-fn labelled_frames_of(
-    wh: &Warehouse,
-    session: &str,
-    slam_cfg: &SlamConfig,
-    only: Option<&BTreeSet<i32>>,
-    placeholders: bool,
-) -> Result<Vec<LabelledFrame>, SogmError> {
-    let input = SessionInput::load_frames(wh, session, slam_cfg, Isometry3::identity(), only)?;
-    let mut poses: BTreeMap<i32, Isometry3<f64>> = BTreeMap::new();
-    for b in wh.read_session(Table::Poses, session, None)? {
-        let t = Table::Poses;
-        let f = column::<Int32Array>(t, &b, "frame")?;
-        let c: Vec<&Float64Array> = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-            .iter()
-            .map(|n| column::<Float64Array>(t, &b, n))
-            .collect::<Result<_, _>>()?;
-        for i in 0..b.num_rows() {
-            poses.insert(
-                f.value(i),
-                iso(
-                    [c[0].value(i), c[1].value(i), c[2].value(i)],
-                    [c[3].value(i), c[4].value(i), c[5].value(i), c[6].value(i)],
-                ),
-            );
-        }
-    }
-    let session_err = |msg: String| SogmError::Session {
-        session: session.to_string(),
-        msg,
-    };
-    if poses.len() != input.frames.len() {
-        return Err(session_err(format!(
-            "{} poses for {} lidar frames: annotate the session first (sogm annotate)",
-            poses.len(),
-            input.frames.len()
-        )));
-    }
-    let pose_list: Vec<Isometry3<f64>> = input.frames.iter().map(|f| poses[&f.index]).collect();
-    let desk = slam::deskew_with_poses(&input, &pose_list);
-    // Labels are stored frame by frame in lidar-point order.
-    let t = Table::Labels;
-    let mut labels: BTreeMap<i32, Vec<i8>> = BTreeMap::new();
-    for b in &wh.read_session_columns(t, session, only, &["frame", "label"])? {
-        let (fr, lab) = (
-            column::<Int32Array>(t, b, "frame")?,
-            column::<Int8Array>(t, b, "label")?,
-        );
-        for (f, rows) in crate::warehouse::runs(fr.values()) {
-            if only.is_none_or(|o| o.contains(&f)) {
-                labels
-                    .entry(f)
-                    .or_default()
-                    .extend_from_slice(&lab.values()[rows]);
-            }
-        }
-    }
-    let mut out = Vec::with_capacity(desk.len());
-    for (k, pts) in desk.into_iter().enumerate() {
-        let frame = input.frames[k].index;
-        let pose = pose_list[k];
-        if only.is_some_and(|o| !o.contains(&frame)) {
-            if placeholders {
-                out.push(LabelledFrame {
-                    frame,
-                    stamp_ns: input.frames[k].stamp_ns,
-                    pose,
-                    pts: Vec::new(),
-                    labels: Vec::new(),
-                });
-            }
-            continue;
-        }
-        let lab = labels.remove(&frame).unwrap_or_default();
-        if lab.len() != pts.len() {
-            return Err(session_err(format!(
-                "frame {frame}: {} labels for {} lidar points: the labels table does not match lidar_points; re-run sogm annotate",
-                lab.len(),
-                pts.len()
-            )));
-        }
-        out.push(LabelledFrame {
-            frame,
-            stamp_ns: input.frames[k].stamp_ns,
-            pose,
-            pts: pts.iter().map(|p| slam::transform(&pose, *p)).collect(),
-            labels: lab,
-        });
-    }
-    Ok(out)
 }
 
 /// The session's ground plane: RANSAC over its day map's ground points.
@@ -280,7 +166,7 @@ fn ground_plane(
         }
     }
     let cand: Vec<u32> = (0..pts.len() as u32).collect();
-    Ok(labels::ransac_plane(
+    Ok(crate::geom::plane::ransac_plane(
         &pts,
         &cand,
         100,
@@ -292,7 +178,7 @@ fn ground_plane(
 /// One frame of the 2D cache (reference collision_annotation steps 1 to 4).
 pub(crate) fn flatten(f: &LabelledFrame, plane: Option<[f32; 4]>, cfg: &SogmConfig) -> Frame2d {
     let inv = 1.0 / cfg.cache_dl_m;
-    let mut cells: crate::slam::map::KeyMap<usize> = Default::default();
+    let mut cells: crate::geom::voxel::KeyMap<usize> = Default::default();
     // (sum x, sum y, n, votes for permanent / movable / dynamic)
     let mut acc: Vec<([f64; 2], u32, [u32; 3])> = Vec::new();
     for (p, &l) in f.pts.iter().zip(&f.labels) {
@@ -300,13 +186,13 @@ pub(crate) fn flatten(f: &LabelledFrame, plane: Option<[f32; 4]>, cfg: &SogmConf
             continue;
         }
         if let Some(pl) = plane {
-            if labels::plane_dist(&pl, *p).abs() <= cfg.ground_clearance_m {
+            if crate::geom::plane::plane_dist(&pl, *p).abs() <= cfg.ground_clearance_m {
                 continue;
             }
         }
-        let key = crate::slam::map::pack([
-            crate::slam::map::ffloor(p[0] * inv),
-            crate::slam::map::ffloor(p[1] * inv),
+        let key = crate::geom::voxel::pack([
+            crate::geom::voxel::ffloor(p[0] * inv),
+            crate::geom::voxel::ffloor(p[1] * inv),
             0,
         ]);
         let i = *cells.entry(key).or_insert_with(|| {
@@ -441,7 +327,6 @@ impl CacheReport {
 /// Builds or updates the 2D cache of every annotated session.
 pub fn build_cache(
     wh: &Warehouse,
-    slam_cfg: &SlamConfig,
     cfg: &SogmConfig,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<CacheReport, SogmError> {
@@ -458,7 +343,7 @@ pub fn build_cache(
         .par_iter()
         .with_max_len(1)
         .map(|s| {
-            let c = cache_session(wh, s, slam_cfg, cfg, run);
+            let c = cache_session(wh, s, cfg, run);
             let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress("cache", k, sessions.len() as u64);
             c
@@ -509,7 +394,6 @@ struct SessionCache {
 fn cache_session(
     wh: &Warehouse,
     s: &str,
-    slam_cfg: &SlamConfig,
     cfg: &SogmConfig,
     run: i64,
 ) -> Result<SessionCache, SogmError> {
@@ -550,7 +434,7 @@ fn cache_session(
         .collect();
     let only = (!old.is_empty()).then_some(&stale);
     // Without a cache yet every frame is stale, and all of them are read.
-    let fresh = labelled_frames_of(wh, s, slam_cfg, only, false)?;
+    let fresh = crate::session::labelled_frames_of(wh, s, only, false)?;
     let plane = ground_plane(wh, s, cfg)?;
     let mut flat: BTreeMap<i32, Frame2d> = fresh
         .par_iter()
@@ -760,6 +644,7 @@ pub fn sample_png(s: &sample::SogmSample, out: &std::path::Path) -> Result<(), S
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Isometry3;
 
     #[test]
     fn flattening_drops_ground_and_uncertain_and_votes_per_cell() {

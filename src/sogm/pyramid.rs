@@ -3,9 +3,9 @@
 //! from each level into the next, nearest-upsampling indices back, all truncated to neighbour
 //! limits and padded with a shadow index (= the level's point count), as `batch_neighbors` does.
 
-use crate::slam::frame::grid_subsample;
+use crate::geom::grid::grid_subsample;
 #[cfg(test)]
-use crate::slam::map::d2;
+use crate::geom::voxel::d2;
 use serde::{Deserialize, Serialize};
 
 /// One level of the pyramid.

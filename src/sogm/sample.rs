@@ -11,9 +11,7 @@
 
 use super::pyramid::{self, Level, Limits};
 use super::{Frame2d, LabelledFrame, SogmConfig, SogmError};
-use crate::annotate::labels::{DYNAMIC, MOVABLE, PERMANENT};
-use crate::slam::SlamConfig;
-use crate::slam::map::{KeyMap, cell, ffloor, pack};
+use crate::geom::voxel::{KeyMap, cell, ffloor, pack};
 use crate::warehouse::Warehouse;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -172,15 +170,7 @@ fn reach(u: f32, g: usize) -> (i32, i32) {
     )
 }
 
-/// SOGM channel of a label: permanent, movable, dynamic.
-pub(crate) fn channel(label: i8) -> Option<usize> {
-    match label {
-        PERMANENT => Some(0),
-        MOVABLE => Some(1),
-        DYNAMIC => Some(2),
-        _ => None,
-    }
-}
+pub(crate) use crate::geom::label::channel;
 
 /// A session's frames, ready to cut samples from.
 pub struct SampleSource {
@@ -255,12 +245,8 @@ fn rng_for(cfg: &SogmConfig, epoch: u64, session: &str, frame: i32) -> rand_chac
 }
 
 impl SampleSource {
-    pub fn load(
-        wh: &Warehouse,
-        session: &str,
-        slam_cfg: &SlamConfig,
-    ) -> Result<SampleSource, SogmError> {
-        Self::load_frames(wh, session, slam_cfg, None, None)
+    pub fn load(wh: &Warehouse, session: &str) -> Result<SampleSource, SogmError> {
+        Self::load_frames(wh, session, None, None)
     }
 
     /// `load`, with what samples built by `cfg` read besides: the permanent map of earlier
@@ -268,10 +254,9 @@ impl SampleSource {
     pub fn load_for(
         wh: &Warehouse,
         session: &str,
-        slam_cfg: &SlamConfig,
         cfg: &SogmConfig,
     ) -> Result<SampleSource, SogmError> {
-        let mut src = Self::load(wh, session, slam_cfg)?;
+        let mut src = Self::load(wh, session)?;
         if cfg.tracker_frames > 0 {
             src.set_permanent(super::tracker_mask(wh, session)?);
         }
@@ -280,12 +265,8 @@ impl SampleSource {
 
     /// The session's frames without their points (stamps, poses and the 2D cache only): enough
     /// to choose samples (`valid`, `calibration_keys`) before `with_points` reads what they need.
-    pub fn skeleton(
-        wh: &Warehouse,
-        session: &str,
-        slam_cfg: &SlamConfig,
-    ) -> Result<SampleSource, SogmError> {
-        Self::load_frames(wh, session, slam_cfg, Some(&BTreeSet::new()), None)
+    pub fn skeleton(wh: &Warehouse, session: &str) -> Result<SampleSource, SogmError> {
+        Self::load_frames(wh, session, Some(&BTreeSet::new()), None)
     }
 
     /// This session again, with the points of the frames that the samples `keys` read (see
@@ -293,7 +274,6 @@ impl SampleSource {
     pub fn with_points(
         self,
         wh: &Warehouse,
-        slam_cfg: &SlamConfig,
         cfg: &SogmConfig,
         keys: &BTreeSet<usize>,
     ) -> Result<SampleSource, SogmError> {
@@ -305,13 +285,7 @@ impl SampleSource {
                 }
             }
         }
-        let mut src = Self::load_frames(
-            wh,
-            &self.session,
-            slam_cfg,
-            Some(&wanted),
-            Some(self.frames_2d),
-        )?;
+        let mut src = Self::load_frames(wh, &self.session, Some(&wanted), Some(self.frames_2d))?;
         if cfg.tracker_frames > 0 {
             src.set_permanent(super::tracker_mask(wh, &src.session)?);
         }
@@ -321,11 +295,10 @@ impl SampleSource {
     fn load_frames(
         wh: &Warehouse,
         session: &str,
-        slam_cfg: &SlamConfig,
         only: Option<&BTreeSet<i32>>,
         frames_2d: Option<Vec<Frame2d>>,
     ) -> Result<SampleSource, SogmError> {
-        let frames = super::labelled_frames_of(wh, session, slam_cfg, only, true)?;
+        let frames = crate::session::labelled_frames_of(wh, session, only, true)?;
         let frames_2d = match frames_2d {
             Some(f) => f,
             None => super::read_frames_2d(wh, session)?,
@@ -393,7 +366,7 @@ impl SampleSource {
     /// after (as far as the track reaches). It reads frames after t: a training target only.
     pub fn motion(&self) -> &[Vec<Motion>] {
         self.motion.get_or_init(|| {
-            use crate::annotate::labels::DYNAMIC;
+            use crate::geom::label::DYNAMIC;
             let cfg = crate::track::TrackerConfig::default();
             let mut tr = crate::track::Tracker::new(&cfg, false);
             let mut seen = Vec::with_capacity(self.frames_2d.len());
@@ -632,7 +605,7 @@ impl SampleSource {
             let f = &self.frames[j];
             let o = f.pose.translation.vector;
             let sensor = [o.x as f32, o.y as f32, o.z as f32];
-            let floor = sensor[2] + crate::slam::floor_below(&f.pts, sensor).unwrap_or(-0.6);
+            let floor = sensor[2] + crate::geom::plane::floor_below(&f.pts, sensor).unwrap_or(-0.6);
             let layer = &mut out[h * cells..(h + 1) * cells];
             for p in &f.pts {
                 let z = p[2] - floor;
@@ -1016,6 +989,7 @@ pub fn pools_2d(pts: &[[f32; 3]], cfg: &SogmConfig) -> Vec<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geom::label::{DYNAMIC, MOVABLE, PERMANENT};
     use nalgebra::Isometry3;
 
     #[test]

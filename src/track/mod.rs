@@ -97,8 +97,8 @@ impl Default for TrackerConfig {
 #[inline]
 fn cell2(p: [f32; 2], inv: f32) -> (i32, i32) {
     (
-        crate::slam::map::ffloor(p[0] * inv),
-        crate::slam::map::ffloor(p[1] * inv),
+        crate::geom::voxel::ffloor(p[0] * inv),
+        crate::geom::voxel::ffloor(p[1] * inv),
     )
 }
 
@@ -119,7 +119,7 @@ impl PermanentMask {
             let mut hist: HashMap<i32, u32> = HashMap::new();
             for p in permanent {
                 *hist
-                    .entry(crate::slam::map::ffloor(p[2] / 0.02))
+                    .entry(crate::geom::voxel::ffloor(p[2] / 0.02))
                     .or_default() += 1;
             }
             hist.into_iter()
@@ -183,7 +183,7 @@ impl Detector {
     fn floor(&mut self, pts: &[[f32; 3]], sensor: [f32; 3]) -> f32 {
         let f = match (
             self.floor_below_sensor,
-            crate::slam::floor_below(pts, sensor),
+            crate::geom::plane::floor_below(pts, sensor),
         ) {
             (Some(prev), Some(now)) => 0.8 * prev + 0.2 * now,
             (None, Some(now)) => now,

@@ -9,7 +9,7 @@
 //! with `model.kpconv = false`, the front-end alone on past occupancy grids (the 2D-only
 //! baseline).
 
-pub use crate::model::batch::{Batch, batch};
+pub use crate::batch::{Batch, batch};
 use crate::model::kpfcnn::{CloudTensors, cross_entropy_3d};
 use crate::model::{ModelConfig, SogmNet};
 use crate::sogm::sample::{BatchRule, Loader, SampleSource, SogmSample};
@@ -372,7 +372,7 @@ pub fn batch_gradients(
             let local = net.clone().fork(device);
             let b = batch(std::slice::from_ref(s), device);
             let clouds: Vec<CloudTensors> = if cfg.model.kpconv {
-                vec![CloudTensors::new(s, device)]
+                vec![crate::batch::cloud(s, device)]
             } else {
                 vec![]
             };
@@ -642,7 +642,6 @@ fn epoch_order(
 /// Trains from scratch, or resumes from `<dir>/checkpoint.safetensors` when it exists.
 pub fn train(
     wh: &crate::warehouse::Warehouse,
-    slam_cfg: &crate::slam::SlamConfig,
     sc: &SogmConfig,
     cfg: &TrainConfig,
     dir: &std::path::Path,
@@ -685,7 +684,7 @@ pub fn train(
     // each session), two sessions at a time (Parquet decoding is single-threaded).
     let skeletons: Vec<SampleSource> = sessions
         .par_iter()
-        .map(|s| SampleSource::skeleton(wh, s, slam_cfg))
+        .map(|s| SampleSource::skeleton(wh, s))
         .collect::<Result<_, _>>()?;
     let mut all: Vec<(usize, usize)> = Vec::new();
     for (i, s) in skeletons.iter().enumerate() {
@@ -716,7 +715,7 @@ pub fn train(
     let sources: Vec<SampleSource> = skeletons
         .into_par_iter()
         .zip(keys.par_iter())
-        .map(|(s, keys)| s.with_points(wh, slam_cfg, sc, keys))
+        .map(|(s, keys)| s.with_points(wh, sc, keys))
         .collect::<Result<_, _>>()?;
     let limits = sogm::neighbour_limits(wh, &sources[0], sc)?;
     let sources = Arc::new(sources);
@@ -796,7 +795,6 @@ pub fn train(
     let validate = |model: Option<&std::path::Path>, sessions: &[String]| {
         crate::eval::sogm::evaluate(
             wh,
-            slam_cfg,
             sc,
             model,
             None,

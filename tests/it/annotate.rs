@@ -13,7 +13,10 @@ use std::path::PathBuf;
 fn ingest_files(wh: &Warehouse, files: &[PathBuf]) {
     let r =
         ingest::ingest(wh, files, &IngestOptions::default(), &|| {}).expect("sessions readable");
-    assert!(r.iter().all(|r| r.status == "clean"), "{r:?}");
+    assert!(
+        r.iter().all(|r| r.status == ingest::InputStatus::Clean),
+        "{r:?}"
+    );
 }
 
 fn run(wh: &Warehouse, slam: &SlamConfig) -> AnnotateReport {

@@ -4,7 +4,6 @@
 use crate::util::{annotated_warehouse, short_config};
 use sogm::annotate;
 use sogm::eval::sogm::track_session;
-use sogm::slam::SlamConfig;
 use sogm::sogm::sample::SampleSource;
 use sogm::sogm::{self as cache, SogmConfig};
 use sogm::track::TrackerConfig;
@@ -17,17 +16,13 @@ fn online_baselines_read_nothing_after_their_frame() {
         ..short_config(21, 10.0)
     };
     let (_, wh) = annotated_warehouse(&cfg, dir.path());
-    let (slam, sc, tc) = (
-        SlamConfig::default(),
-        SogmConfig::default(),
-        TrackerConfig::default(),
-    );
-    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let (sc, tc) = (SogmConfig::default(), TrackerConfig::default());
+    cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
     // The only session maps the world: no earlier session left it a permanent map.
     let permanent = annotate::permanent_map_before(&wh, &session).expect("permanent map");
     assert!(permanent.is_empty());
-    let mut src = SampleSource::load(&wh, &session, &slam).expect("source");
+    let mut src = SampleSource::load(&wh, &session).expect("source");
     let n = src.frames.len();
     let scored: Vec<usize> = (20..n).step_by(20).collect();
     let full = track_session(&src.frames, &src.frames_2d, &permanent, &scored, &sc, &tc);
@@ -83,8 +78,8 @@ fn the_shipped_model_predicts_on_a_sample_with_no_point() {
     )
     .expect("shipped model");
     let sc = net.samples(&base);
-    cache::build_cache(&wh, &SlamConfig::default(), &sc, &|_, _, _| {}).expect("cache");
-    let src = SampleSource::load_for(&wh, &session, &SlamConfig::default(), &sc).expect("source");
+    cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
+    let src = SampleSource::load_for(&wh, &session, &sc).expect("source");
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
     let k = *src.valid(&sc).first().expect("a frame with a full horizon");
     let mut s = src.sample(k, &sc, 0, &limits, false);

@@ -64,7 +64,7 @@ fn slice_and_ingest(
         &|| {},
     )
     .expect("sessions readable");
-    assert_eq!(got[0].status, "clean", "{:?}", got[0]);
+    assert_eq!(got[0].status, ingest::InputStatus::Clean, "{:?}", got[0]);
     (v["expected"].clone(), rows(&wh, Table::LidarFrames))
 }
 
@@ -130,8 +130,7 @@ fn a_session_export_holds_the_labelled_frames_poses_permanent_map_and_cache_the_
     let dir = tempfile::tempdir().expect("tmp");
     let (_, wh) = util::annotated_warehouse(&short_config(33, 3.0), dir.path());
     let session = sogm::annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let frames = sogm::sogm::labelled_frames(&wh, &session, &sogm::slam::SlamConfig::default())
-        .expect("labelled frames");
+    let frames = sogm::session::labelled_frames(&wh, &session).expect("labelled frames");
     sogm(wh.root(), &["cache"]);
     let out = dir.path().join("session.mcap");
     let r = sogm(

@@ -2,7 +2,7 @@
 
 use crate::util::{python, real_data, short_config, write_session};
 use arrow::array::{Array, Float32Array, Int32Array, StringArray};
-use sogm::ingest::{self, IngestOptions};
+use sogm::ingest::{self, IngestOptions, InputStatus};
 use sogm::warehouse::{Table, Warehouse};
 use std::path::PathBuf;
 
@@ -16,7 +16,7 @@ fn simulated_session_round_trips_and_a_second_ingest_adds_nothing() {
     let (s, path) = write_session(&short_config(21, 2.0), dir.path());
     let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
     let r = ingest_files(&wh, std::slice::from_ref(&path));
-    assert_eq!(r[0].status, "clean", "{:?}", r[0]);
+    assert_eq!(r[0].status, InputStatus::Clean, "{:?}", r[0]);
     let total: usize = s.frames.iter().map(|f| f.len()).sum();
     assert_eq!(r[0].lidar_points as usize, total);
     assert_eq!(r[0].lidar_frames as usize, s.frames.len());
@@ -55,7 +55,7 @@ fn simulated_session_round_trips_and_a_second_ingest_adds_nothing() {
     assert!(frames.windows(2).all(|w| w[0] <= w[1]));
     let v_before = wh.version(Table::Sessions).expect("v");
     let again = ingest_files(&wh, std::slice::from_ref(&path));
-    assert_eq!(again[0].status, "skipped");
+    assert_eq!(again[0].status, InputStatus::Skipped);
     assert_eq!(
         wh.version(Table::Sessions).expect("v"),
         v_before,
@@ -155,7 +155,7 @@ fn every_real_log_ingests_with_the_counts_of_the_python_readers_or_fails_clearly
     assert!(checked >= 10, "only {checked} logs compared");
     // And they ingest: every file either lands as a session or fails with a named error.
     for r in ingest_files(&wh, &files) {
-        if r.status == "failed" {
+        if r.status == InputStatus::Failed {
             assert!(r.error.as_deref().unwrap_or("").contains(&r.path), "{r:?}");
         }
     }
@@ -167,7 +167,7 @@ fn embag_lidar_log_ingests_all_points() {
     let dir = tempfile::tempdir().expect("tmp");
     let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
     let r = ingest_files(&wh, &[f]);
-    assert_eq!(r[0].status, "clean", "{:?}", r[0]);
+    assert_eq!(r[0].status, InputStatus::Clean, "{:?}", r[0]);
     assert_eq!(r[0].lidar_points, 180_822);
 }
 
@@ -212,10 +212,13 @@ fn truncated_and_bit_flipped_logs_never_panic_nor_leave_partial_sessions() {
         std::fs::write(&p, &b).expect("write");
         let r = &ingest_files(&wh, &[p])[0];
         assert!(
-            ["clean", "lossy", "failed"].contains(&r.status.as_str()),
+            matches!(
+                r.status,
+                InputStatus::Clean | InputStatus::Lossy | InputStatus::Failed
+            ),
             "{r:?}"
         );
-        if r.status == "failed" {
+        if r.status == InputStatus::Failed {
             assert!(r.error.is_some());
         }
     }
@@ -326,7 +329,7 @@ fn embag_lidar_log_converted_to_ros2_mcap_gives_identical_points() {
     let mcap_file = dst.join("conv.mcap");
     let read = |file: PathBuf, wh: &Warehouse| {
         let r = ingest_files(wh, &[file]);
-        assert_eq!(r[0].status, "clean", "{:?}", r[0]);
+        assert_eq!(r[0].status, InputStatus::Clean, "{:?}", r[0]);
         assert_eq!(r[0].lidar_points, 180_822);
         let mut pts = Vec::new();
         for b in wh.read(Table::LidarPoints, None).expect("read") {
@@ -376,7 +379,7 @@ fn laserscan_logs_become_planar_lidar_frames_as_the_python_readers_count_them() 
     let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
     let r = ingest::ingest(&wh, &[log.clone()], &IngestOptions::default(), &|| {})
         .expect("sessions readable");
-    assert_eq!(r[0].status, "clean", "{r:?}");
+    assert_eq!(r[0].status, InputStatus::Clean, "{r:?}");
     assert_eq!(Some(r[0].lidar_frames as u64), written["frames"].as_u64());
     assert_eq!(Some(r[0].lidar_points as u64), written["points"].as_u64());
     assert!(
@@ -442,7 +445,7 @@ fn an_unreadable_sessions_table_stops_ingest_before_it_writes_a_duplicate() {
     let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
     assert_eq!(
         ingest_files(&wh, std::slice::from_ref(&path))[0].status,
-        "clean"
+        InputStatus::Clean
     );
     let points_v = wh.version(Table::LidarPoints).expect("v");
     // Damage every data file of `sessions`: the Delta log alone says which sessions are
@@ -462,7 +465,7 @@ fn an_unreadable_sessions_table_stops_ingest_before_it_writes_a_duplicate() {
         &|| {},
     )
     .expect("the log still names the session");
-    assert_eq!(r[0].status, "skipped", "{r:?}");
+    assert_eq!(r[0].status, InputStatus::Skipped, "{r:?}");
     assert_eq!(wh.version(Table::LidarPoints).expect("v"), points_v);
     // Damage the log itself: now nothing can say what is stored, and ingest stops.
     let log = wh.table_dir(Table::Sessions).join("_delta_log");

@@ -256,6 +256,26 @@ fn the_top_level_modules_of_src_form_no_cycle() {
             edges[from][to]
         );
     }
+    // Geometry is the bottom layer: it uses nothing of the crate.
+    assert!(
+        edges.get("geom").is_none_or(|e| e.is_empty()),
+        "geom must use no other module: {:?}",
+        edges.get("geom")
+    );
+    // After annotation, frames are read through `session` with the recorded poses: no stage
+    // downstream depends on the SLAM settings (they would key it for nothing).
+    for m in [
+        "session", "sogm", "train", "model", "track", "risk", "export", "serve",
+    ] {
+        for f in rust_files(&src.join(m)) {
+            let code = shipped_code(&std::fs::read_to_string(&f).expect("read"));
+            assert!(
+                !code.contains("SlamConfig"),
+                "{} names SlamConfig: frames after annotation come from `session`",
+                f.display()
+            );
+        }
+    }
 }
 
 #[test]

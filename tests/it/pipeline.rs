@@ -128,11 +128,10 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         .find(|r| r["stage"] == "train")
         .expect("train")["inputs"]
         .clone();
-    // Samples are deskewed from the raw points with the odometry and the transforms, and the
+    // Samples are the raw points deskewed with the recorded poses, with their labels, and the
     // tracker input masks the permanent map: `sogm rerun` must pin every one of them.
     for t in [
-        "odometry",
-        "transforms",
+        "lidar_frames",
         "permanent_map",
         "lidar_points",
         "labels",
@@ -141,6 +140,13 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         assert!(
             train_inputs[t].is_string(),
             "the train stage records the {t} version it read: {train_inputs}"
+        );
+    }
+    // Odometry and transforms are SLAM's inputs: after annotation no stage reads them.
+    for t in ["odometry", "transforms"] {
+        assert!(
+            train_inputs.get(t).is_none(),
+            "the train stage does not read {t}: {train_inputs}"
         );
     }
     let labels_read = train_inputs["labels"].clone();
@@ -542,11 +548,10 @@ fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train()
     let (_, log) = util::write_session(&one, dir.path());
     let r =
         sogm::ingest::ingest(&wh, &[log], &Default::default(), &|| {}).expect("sessions readable");
-    assert_eq!(r[0].status, "clean");
+    assert_eq!(r[0].status, sogm::ingest::InputStatus::Clean);
     sogm::annotate::annotate(&wh, &Default::default(), &Default::default(), &|_, _, _| {})
         .expect("annotate");
-    sogm::sogm::build_cache(&wh, &Default::default(), &Default::default(), &|_, _, _| {})
-        .expect("cache");
+    sogm::sogm::build_cache(&wh, &Default::default(), &|_, _, _| {}).expect("cache");
     drop(wh);
 
     let sql = "SELECT count(*) AS n, count(DISTINCT session_id) AS s FROM labels";

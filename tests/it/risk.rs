@@ -70,17 +70,10 @@ fn closed_loop_episodes_are_reproducible_and_every_planner_reaches_the_table() {
 
 #[test]
 fn a_trained_network_drives_the_sogm_planner_and_risk_maps_are_stored_once() {
-    use sogm::slam::SlamConfig;
     use sogm::sogm::SogmConfig;
     let dir = tempfile::tempdir().expect("tmp");
     let (_, wh) = annotated_warehouse(&short_config(61, 6.0), dir.path());
-    sogm::sogm::build_cache(
-        &wh,
-        &SlamConfig::default(),
-        &SogmConfig::default(),
-        &|_, _, _| {},
-    )
-    .expect("cache");
+    sogm::sogm::build_cache(&wh, &SogmConfig::default(), &|_, _, _| {}).expect("cache");
     let root = wh.root().to_path_buf();
     drop(wh);
 

@@ -3,7 +3,6 @@
 
 use crate::util::{annotated_warehouse, short_config};
 use sogm::annotate;
-use sogm::slam::SlamConfig;
 use sogm::sogm::sample::{SampleSource, ticks};
 use sogm::sogm::{self as cache, SogmConfig};
 
@@ -15,16 +14,15 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
         ..short_config(21, 10.0)
     };
     let (s, wh) = annotated_warehouse(&cfg, dir.path());
-    let slam = SlamConfig::default();
     let sc = SogmConfig::default();
-    let first = cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let first = cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
     assert_eq!(first.frames, 100);
     assert_eq!(first.frames_rebuilt, 100);
     assert!(
         first.bytes_per_frame_2d < first.bytes_per_frame_raw / 10.0,
         "{first:?}"
     );
-    let again = cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    let again = cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
     assert_eq!(
         (again.frames_rebuilt, again.sessions_rewritten),
         (0, 0),
@@ -32,7 +30,7 @@ fn dynamic_ground_truth_follows_the_actor_tracks_and_the_cache_is_incremental() 
     );
 
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let src = SampleSource::load(&wh, &session, &slam).expect("source");
+    let src = SampleSource::load(&wh, &session).expect("source");
     let valid = src.valid(&sc);
     assert_eq!(valid.first(), Some(&2), "two past frames are needed");
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
@@ -100,11 +98,10 @@ fn projected_points_land_on_their_own_cells_of_the_ground_truth() {
         ..short_config(23, 6.0)
     };
     let (_, wh) = annotated_warehouse(&cfg, dir.path());
-    let slam = SlamConfig::default();
     let sc = SogmConfig::default();
-    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let src = SampleSource::load(&wh, &session, &slam).expect("source");
+    let src = SampleSource::load(&wh, &session).expect("source");
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
     for augment in [false, true] {
         let (mut hits, mut total) = (0usize, 0usize);

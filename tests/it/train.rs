@@ -4,7 +4,6 @@
 
 use crate::util::{annotated_warehouse, short_config};
 use sogm::annotate;
-use sogm::slam::SlamConfig;
 use sogm::sogm::{self as cache, SogmConfig};
 use sogm::train::{self, TrainConfig};
 
@@ -12,9 +11,8 @@ use sogm::train::{self, TrainConfig};
 fn training_lowers_the_loss_checkpoints_and_resumes() {
     let dir = tempfile::tempdir().expect("tmp");
     let (_, wh) = annotated_warehouse(&short_config(31, 8.0), dir.path());
-    let slam = SlamConfig::default();
     let sc = SogmConfig::default();
-    cache::build_cache(&wh, &slam, &sc, &|_, _, _| {}).expect("cache");
+    cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
     let cfg = TrainConfig {
         epochs: 3,
         steps_per_epoch: 3,
@@ -23,7 +21,7 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         ..TrainConfig::default()
     };
     let out = dir.path().join("model");
-    let r = train::train(&wh, &slam, &sc, &cfg, &out, &|_, _, _| {}).expect("train");
+    let r = train::train(&wh, &sc, &cfg, &out, &|_, _, _| {}).expect("train");
     assert_eq!(r.epochs.len(), 3);
     assert!(r.epochs.iter().all(|e| e.loss.is_finite()));
     assert!(
@@ -37,7 +35,7 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         epochs: 4,
         ..cfg.clone()
     };
-    let r2 = train::train(&wh, &slam, &sc, &more, &out, &|_, _, _| {}).expect("resume");
+    let r2 = train::train(&wh, &sc, &more, &out, &|_, _, _| {}).expect("resume");
     assert_eq!(r2.resumed_from_epoch, Some(3));
     assert_eq!(r2.optimizer_restored, Some(true));
     assert_eq!(r.optimizer_restored, None, "a fresh run restores nothing");
@@ -45,8 +43,8 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     // Evaluation reads the checkpoint: the true future scores 100, every score is finite.
     let sessions = annotate::annotated_sessions(&wh).expect("sessions");
     let opts = sogm::eval::sogm::EvalOptions::full(&Default::default());
-    let ev = sogm::eval::sogm::evaluate(&wh, &slam, &sc, Some(&out), None, &sessions, &opts)
-        .expect("eval");
+    let ev =
+        sogm::eval::sogm::evaluate(&wh, &sc, Some(&out), None, &sessions, &opts).expect("eval");
     assert!(ev.frames > 0);
     assert!((ev.predictors["true_future"].ap_tot - 100.0).abs() < 1e-9);
     assert!(
@@ -78,15 +76,8 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     // Same seed, fresh folder, four epochs without a stop: the same first-epoch loss, and the
     // same fourth epoch as the resumed run (the optimiser's momentum was restored with the
     // weights; restarting it at zero changes the loss in the third digit).
-    let again = train::train(
-        &wh,
-        &slam,
-        &sc,
-        &more,
-        &dir.path().join("again"),
-        &|_, _, _| {},
-    )
-    .expect("train");
+    let again =
+        train::train(&wh, &sc, &more, &dir.path().join("again"), &|_, _, _| {}).expect("train");
     assert!(
         (again.epochs[0].loss - r.epochs[0].loss).abs() < 1e-6 * r.epochs[0].loss.abs().max(1.0),
         "{} vs {}",
@@ -105,15 +96,8 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         init_from: Some(out.clone()),
         ..cfg.clone()
     };
-    let ft = train::train(
-        &wh,
-        &slam,
-        &sc,
-        &tune,
-        &dir.path().join("tuned"),
-        &|_, _, _| {},
-    )
-    .expect("fine-tune");
+    let ft =
+        train::train(&wh, &sc, &tune, &dir.path().join("tuned"), &|_, _, _| {}).expect("fine-tune");
     assert!(
         ft.epochs[0].loss < again.epochs[0].loss,
         "fine-tuned {} vs fresh {}",
@@ -125,15 +109,8 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         init_from: Some(dir.path().join("nothing")),
         ..cfg
     };
-    let err = train::train(
-        &wh,
-        &slam,
-        &sc,
-        &missing,
-        &dir.path().join("x"),
-        &|_, _, _| {},
-    )
-    .expect_err("no parent model");
+    let err = train::train(&wh, &sc, &missing, &dir.path().join("x"), &|_, _, _| {})
+        .expect_err("no parent model");
     assert!(err.to_string().contains("fine-tune"), "{err}");
 }
 
@@ -149,17 +126,16 @@ fn sample_source(
 ) {
     let dir = tempfile::tempdir().expect("tmp");
     let (_, wh) = annotated_warehouse(&short_config(seed, 6.0), dir.path());
-    let slam = SlamConfig::default();
-    cache::build_cache(&wh, &slam, sc, &|_, _, _| {}).expect("cache");
+    cache::build_cache(&wh, sc, &|_, _, _| {}).expect("cache");
     let session = annotate::annotated_sessions(&wh).expect("sessions")[0].clone();
-    let src = sogm::sogm::sample::SampleSource::load(&wh, &session, &slam).expect("source");
+    let src = sogm::sogm::sample::SampleSource::load(&wh, &session).expect("source");
     (dir, wh, src)
 }
 
 #[test]
 fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     use burn::optim::{GradientsParams, SgdConfig};
-    use sogm::model::kpfcnn::{CloudTensors, Kpfcnn, cross_entropy_3d};
+    use sogm::model::kpfcnn::{Kpfcnn, cross_entropy_3d};
     let sc = SogmConfig::default();
     let (_dir, wh, src) = sample_source(41, &sc);
     let limits = cache::neighbour_limits(&wh, &src, &sc).expect("limits");
@@ -169,7 +145,7 @@ fn the_kpconv_back_end_runs_on_a_real_sample_and_learns_its_labels() {
     device.seed(3);
     let width = 8;
     let mut net = Kpfcnn::new(width, sc.levels, sc.first_dl_m, 0.02, &device);
-    let c = CloudTensors::new(&sample, &device);
+    let c = sogm::batch::cloud(&sample, &device);
     let (feats, logits) = net.forward(&c);
     assert_eq!(feats.dims(), [sample.points.len(), width]);
     assert_eq!(logits.dims(), [sample.points.len(), 4]);
@@ -251,7 +227,7 @@ fn the_3d_2d_network_overfits_two_samples() {
     let b = train::batch(&samples, &device);
     let clouds: Vec<CloudTensors> = samples
         .iter()
-        .map(|s| CloudTensors::new(s, &device))
+        .map(|s| sogm::batch::cloud(s, &device))
         .collect();
     let floor = entropy(&b.gt0)
         + entropy(&b.merged)
@@ -287,20 +263,19 @@ fn a_source_read_for_some_samples_cuts_them_as_the_full_source_does() {
     use std::collections::BTreeSet;
     let sc = SogmConfig::default();
     let (_dir, wh, full) = sample_source(43, &sc);
-    let slam = SlamConfig::default();
     let limits = cache::neighbour_limits(&wh, &full, &sc).expect("limits");
     let valid = full.valid(&sc);
     assert!(valid.len() > 20, "{} valid frames", valid.len());
     let keys: BTreeSet<usize> = [valid[0], valid[7], valid[valid.len() - 1]].into();
     let skeleton =
-        sogm::sogm::sample::SampleSource::skeleton(&wh, &full.session, &slam).expect("skeleton");
+        sogm::sogm::sample::SampleSource::skeleton(&wh, &full.session).expect("skeleton");
     assert_eq!(
         skeleton.valid(&sc),
         valid,
         "the skeleton draws the same samples"
     );
     assert!(skeleton.frames.iter().all(|f| f.pts.is_empty()));
-    let part = skeleton.with_points(&wh, &slam, &sc, &keys).expect("part");
+    let part = skeleton.with_points(&wh, &sc, &keys).expect("part");
     let read = part.frames.iter().filter(|f| !f.pts.is_empty()).count();
     assert!(read <= 3 * sc.n_frames && read > 0, "{read} frames read");
     for &k in &keys {

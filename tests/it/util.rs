@@ -102,7 +102,7 @@ pub fn annotated_warehouse(
     let wh = sogm::warehouse::Warehouse::open(&dir.join("wh")).expect("warehouse");
     let r = sogm::ingest::ingest(&wh, &[log], &sogm::ingest::IngestOptions::default(), &|| {})
         .expect("sessions readable");
-    assert_eq!(r[0].status, "clean", "{r:?}");
+    assert_eq!(r[0].status, sogm::ingest::InputStatus::Clean, "{r:?}");
     sogm::annotate::annotate(
         &wh,
         &sogm::slam::SlamConfig::default(),

@@ -12,14 +12,12 @@ use serde::{Deserialize, Serialize};
 /// What the stage is keyed and replayed by.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Params {
-    pub slam: crate::slam::SlamConfig,
     pub sogm: crate::sogm::SogmConfig,
 }
 
 impl Params {
     pub fn of(p: &Pipeline) -> Params {
         Params {
-            slam: p.slam.clone(),
             sogm: p.sogm.clone(),
         }
     }
@@ -28,7 +26,7 @@ impl Params {
 /// The stage's work on `wh`, with no key or record: what `run` records and `sogm rerun` replays.
 pub fn body(wh: &Warehouse, params: &Params, obs: &dyn Observer) -> Result<CacheReport, RunError> {
     let progress = |w: &str, d, t| obs.progress(w, d, t);
-    let cache = crate::sogm::build_cache(wh, &params.slam, &params.sogm, &progress)?;
+    let cache = crate::sogm::build_cache(wh, &params.sogm, &progress)?;
     obs.log(&cache.log_line());
     Ok(cache)
 }

@@ -15,7 +15,6 @@ use std::path::Path;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Params {
     pub sogm: crate::sogm::SogmConfig,
-    pub slam: crate::slam::SlamConfig,
     /// Runs recorded before the tracker had settings used its defaults.
     #[serde(default)]
     pub tracker: crate::track::TrackerConfig,
@@ -32,7 +31,6 @@ pub fn body(
     let full = crate::eval::sogm::EvalOptions::full(&params.tracker);
     Ok(crate::eval::sogm::evaluate(
         wh,
-        &params.slam,
         &params.sogm,
         model_dir,
         None,
@@ -67,7 +65,6 @@ pub fn run_at(
     eval_in.insert("model".into(), model.to_string());
     let params = Params {
         sogm: p.sogm.clone(),
-        slam: p.slam.clone(),
         tracker: p.tracker.clone(),
         val_sessions: val_s.to_vec(),
     };

@@ -2,7 +2,7 @@
 //! (`ingest::ingest`), keyed by the logs' digest. A log that could not be read whole is a
 //! warning of the run, not a failure: the rest are ingested.
 
-use crate::ingest::{IngestOptions, InputReport};
+use crate::ingest::{IngestOptions, InputReport, InputStatus};
 use crate::pipeline::lineage;
 use crate::pipeline::runner::{Done, Observer, RunError, Runner, StageId};
 use crate::warehouse::{Table, Warehouse};
@@ -74,5 +74,5 @@ pub fn run(r: &mut Runner<'_>, files: &[PathBuf]) -> Result<Option<Vec<InputRepo
 
 /// Whether a file's ingest lost data (anything but a clean read or an already-stored log).
 pub fn lost(f: &InputReport) -> bool {
-    f.status != "clean" && f.status != "skipped"
+    !matches!(f.status, InputStatus::Clean | InputStatus::Skipped)
 }

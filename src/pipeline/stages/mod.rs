@@ -14,11 +14,11 @@ pub mod train;
 use crate::warehouse::Table;
 
 /// Every table the cache reads, recorded so that `sogm rerun` can replay it at these versions.
-pub const CACHE_IN: [Table; 8] = [
+/// Frames are deskewed with the recorded poses (`session`): odometry and transforms are SLAM's
+/// inputs alone.
+pub const CACHE_IN: [Table; 6] = [
     Table::LidarFrames,
     Table::LidarPoints,
-    Table::Odometry,
-    Table::Transforms,
     Table::Poses,
     Table::MapPoints,
     Table::Labels,
@@ -27,16 +27,13 @@ pub const CACHE_IN: [Table; 8] = [
 
 /// Every table a training sample is built from, so that `sogm rerun` can read them all at the
 /// recorded versions.
-pub const SAMPLES_IN: [Table; 9] = [
+pub const SAMPLES_IN: [Table; 7] = [
     Table::Frames2d,
     Table::Labels,
     Table::Poses,
     Table::AnnotationRuns,
     Table::LidarPoints,
     Table::LidarFrames,
-    // Samples are deskewed again from the raw points.
-    Table::Odometry,
-    Table::Transforms,
     // The tracker input's detector masks the permanent map of earlier sessions.
     Table::PermanentMap,
 ];

@@ -16,7 +16,6 @@ use std::path::Path;
 pub struct Params {
     pub train: crate::train::TrainConfig,
     pub sogm: crate::sogm::SogmConfig,
-    pub slam: crate::slam::SlamConfig,
     pub train_sessions: Vec<String>,
     #[serde(default)]
     pub select_sessions: Vec<String>,
@@ -33,14 +32,7 @@ pub fn body(
     obs: &dyn crate::pipeline::runner::Observer,
 ) -> Result<crate::train::TrainReport, crate::train::TrainError> {
     let progress = |w: &str, d, t| obs.progress(w, d, t);
-    crate::train::train(
-        wh,
-        &params.slam,
-        &params.sogm,
-        &params.train,
-        dir,
-        &progress,
-    )
+    crate::train::train(wh, &params.sogm, &params.train, dir, &progress)
 }
 
 /// Trains on `train`'s settings: the model folder name under `models/` (None when the data
@@ -57,7 +49,6 @@ pub fn run(
     let params = Params {
         train: train.clone(),
         sogm: p.sogm.clone(),
-        slam: p.slam.clone(),
         train_sessions: ds.train.to_vec(),
         select_sessions: ds.select.to_vec(),
         val_sessions: ds.val.to_vec(),

@@ -1,8 +1,11 @@
-//! Samples stacked into the tensors the network reads and the losses compare against: the
-//! model's side of the sample (`sogm::sample::SogmSample`), shared by training and evaluation.
+//! Samples into tensors: what the network reads (`model::kpfcnn::CloudTensors` for the 3D
+//! back-end, the grids of `Batch` for the 2D front-end) and what the losses compare against,
+//! from a `sogm::sample::SogmSample`. It sits between the two, so the model knows tensors and
+//! the sample builder knows no network; training and evaluation both feed the network here.
 
+use crate::model::kpfcnn::{CloudTensors, LevelTensors};
 use crate::sogm::sample::SogmSample;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 /// A batch of samples as tensors: input [B, C, G, G], history grids [B, H, G, G] (one empty
 /// channel without them), t = 0 GT [B, 3, G, G], merged GT, and the future GT per step
@@ -112,5 +115,66 @@ pub fn batch(samples: &[SogmSample], device: &Device) -> Batch {
         gt0: t(gt0, 3),
         merged: t(merged, 3),
         future,
+    }
+}
+
+/// A level's points, flattened, with the far shadow row that padded neighbour lists point at.
+pub(crate) fn padded_points(points: &[[f32; 3]]) -> Vec<f32> {
+    let mut p: Vec<f32> = points.iter().flatten().copied().collect();
+    p.extend([1e6, 1e6, 1e6]);
+    p
+}
+
+/// Level-0 class targets 0..3 (ground, permanent, movable, dynamic) and their mask (0 for
+/// uncertain points, label 0).
+pub(crate) fn class_targets(labels: &[i8]) -> (Vec<i64>, Vec<f32>) {
+    labels
+        .iter()
+        .map(|&l| ((i64::from(l) - 1).max(0), if l >= 1 { 1.0 } else { 0.0 }))
+        .unzip()
+}
+
+/// A sample's 3D inputs (its pyramid, frame features and level-0 class targets) as tensors.
+pub fn cloud(s: &SogmSample, device: &Device) -> CloudTensors {
+    let levels = s
+        .pyramid
+        .iter()
+        .map(|l| {
+            let n = l.points.len();
+            let p = padded_points(&l.points);
+            let ints = |v: &[u32]| {
+                Tensor::<1, Int>::from_data(
+                    TensorData::new(v.iter().map(|x| *x as i64).collect::<Vec<i64>>(), [v.len()]),
+                    device,
+                )
+            };
+            LevelTensors {
+                pts: Tensor::<2>::from_data(TensorData::new(p, [n + 1, 3]), device),
+                n,
+                neighbors: ints(&l.neighbors),
+                k: l.limit,
+                pools: (!l.pools.is_empty()).then(|| (ints(&l.pools), l.pool_limit)),
+                upsamples: (!l.upsamples.is_empty()).then(|| ints(&l.upsamples)),
+            }
+        })
+        .collect();
+    let n0 = s.points.len();
+    let f: Vec<f32> = s.features.iter().flatten().copied().collect();
+    let (targets, mask) = class_targets(&s.labels);
+    let m = s.pools_2d.len() / (s.grid * s.grid).max(1);
+    CloudTensors {
+        levels,
+        features: Tensor::<2>::from_data(TensorData::new(f, [n0, 3]), device),
+        targets: Tensor::<1, Int>::from_data(TensorData::new(targets, [n0]), device),
+        target_mask: Tensor::<1>::from_data(TensorData::new(mask, [n0]), device),
+        pools_2d: Tensor::<1, Int>::from_data(
+            TensorData::new(
+                s.pools_2d.iter().map(|x| *x as i64).collect::<Vec<i64>>(),
+                [s.pools_2d.len()],
+            ),
+            device,
+        ),
+        grid: s.grid,
+        max_2d_pools: m,
     }
 }

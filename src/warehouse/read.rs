@@ -1,0 +1,242 @@
+//! Reading tables: the data files of a version, whole tables, one session's rows (optionally
+//! only some frames and columns, skipping row groups by their frame statistics), and typed
+//! access to the columns of what was read.
+
+use super::{Result, Table, Warehouse, WarehouseError, session_of};
+use arrow::array::RecordBatch;
+use object_store::ObjectStoreExt;
+use std::sync::Arc;
+
+/// Which frames to read of a table with a `frame` column (None: every row).
+pub type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
+
+fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
+    r: R,
+    frames: Frames<'_>,
+    columns: Option<&[&str]>,
+    rerr: &dyn Fn(String) -> WarehouseError,
+) -> Result<Vec<RecordBatch>> {
+    let mut b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
+        .map_err(|e| rerr(e.to_string()))?
+        .with_batch_size(64 * 1024);
+    if let Some(names) = columns {
+        let mask =
+            parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
+        b = b.with_projection(mask);
+    }
+    if let Some(frames) = frames {
+        // Row groups hold whole frames in order (lidar_points, labels): those whose frame
+        // range holds none of the wanted frames are skipped without being decoded.
+        let meta = b.metadata().clone();
+        let col = b
+            .parquet_schema()
+            .columns()
+            .iter()
+            .position(|c| c.name() == "frame")
+            .ok_or_else(|| rerr("no frame column to select frames by".into()))?;
+        let keep: Vec<usize> = (0..meta.num_row_groups())
+            .filter(|&g| match meta.row_group(g).column(col).statistics() {
+                Some(parquet::file::statistics::Statistics::Int32(st)) => {
+                    match (st.min_opt(), st.max_opt()) {
+                        (Some(lo), Some(hi)) => frames.range(*lo..=*hi).next().is_some(),
+                        _ => true,
+                    }
+                }
+                _ => true,
+            })
+            .collect();
+        b = b.with_row_groups(keep);
+    }
+    b.build()
+        .map_err(|e| rerr(e.to_string()))?
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| rerr(e.to_string()))
+}
+
+impl Warehouse {
+    /// Relative paths of the data files of a table at a version (latest when `None`).
+    pub fn files(&self, table: Table, version: Option<u64>) -> Result<Vec<String>> {
+        let t = self.open_version(table, version)?;
+        let snap = t.snapshot().map_err(Self::delta_err(table))?;
+        let mut v: Vec<String> = snap
+            .log_data()
+            .iter()
+            .map(|f| f.path().into_owned())
+            .collect();
+        v.sort();
+        Ok(v)
+    }
+
+    /// Current version of a table, if it exists.
+    pub fn version(&self, table: Table) -> Result<Option<u64>> {
+        if !self.exists(table) {
+            return Ok(None);
+        }
+        Ok(self.open_version(table, None)?.version().map(|v| v as u64))
+    }
+
+    /// Reads the whole table (at a version) as record batches.
+    pub fn read(&self, table: Table, version: Option<u64>) -> Result<Vec<RecordBatch>> {
+        let mut out = Vec::new();
+        for rel in self.files(table, version)? {
+            out.extend(self.read_file(table, &rel)?);
+        }
+        Ok(out)
+    }
+
+    /// Data files of one session (partitioned tables: its partition folder).
+    pub fn session_files(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+    ) -> Result<Vec<String>> {
+        let prefix = format!("data/{session}/");
+        Ok(self
+            .files(table, version)?
+            .into_iter()
+            .filter(|p| p.starts_with(&prefix))
+            .collect())
+    }
+
+    /// Reads the rows of one session, in the table's file schema (without the session id
+    /// column of partitioned tables). Every table keeps a session's rows in files under
+    /// `data/<session>/`, so this never scans other sessions.
+    pub fn read_session(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+    ) -> Result<Vec<RecordBatch>> {
+        self.read_session_at(table, session, version, None, None)
+    }
+
+    fn read_session_at(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+        frames: Frames<'_>,
+        columns: Option<&[&str]>,
+    ) -> Result<Vec<RecordBatch>> {
+        let mut out = Vec::new();
+        for rel in self.session_files(table, session, version)? {
+            out.extend(self.read_file_frames(table, &rel, frames, columns, false)?);
+        }
+        Ok(out)
+    }
+
+    /// The `columns` of one session's rows, and with `frames` only of those frames (a table
+    /// with a `frame` column, in row groups of whole frames), reading only the row groups that
+    /// hold them; rows of other frames that share those groups come too. Decoding a column
+    /// costs: the readers of lidar points want half of them.
+    pub fn read_session_columns(
+        &self,
+        table: Table,
+        session: &str,
+        frames: Frames<'_>,
+        columns: &[&str],
+    ) -> Result<Vec<RecordBatch>> {
+        self.read_session_at(table, session, None, frames, Some(columns))
+    }
+
+    /// The rows of one data file, in the table's schema (the partition column put back).
+    pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
+        self.read_file_frames(table, rel, None, None, true)
+    }
+
+    /// The rows of one data file; with `partition` in the table's schema, else in its file
+    /// schema (no session id column: per-session readers named the session, and a column of
+    /// 18 million copies of it was most of what reading a long session's points cost).
+    fn read_file_frames(
+        &self,
+        table: Table,
+        rel: &str,
+        frames: Frames<'_>,
+        columns: Option<&[&str]>,
+        partition: bool,
+    ) -> Result<Vec<RecordBatch>> {
+        let rerr = |msg: String| WarehouseError::Read {
+            path: self.file_location(table, rel),
+            msg,
+        };
+        let batches = match &self.remote {
+            None => {
+                let file = std::fs::File::open(self.table_dir(table).join(rel))
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(file, frames, columns, &rerr)?
+            }
+            Some(r) => {
+                let bytes = self
+                    .rt
+                    .block_on(async {
+                        r.store.get(&r.path(table.name(), rel)).await?.bytes().await
+                    })
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(bytes, frames, columns, &rerr)?
+            }
+        };
+        if table.partition_columns().is_empty() || !partition {
+            return Ok(batches);
+        }
+        // Put the partition column (the session id, from the path) back in front.
+        let session = session_of(rel).to_string();
+        batches
+            .into_iter()
+            .map(|b| {
+                let mut cols: Vec<arrow::array::ArrayRef> =
+                    vec![Arc::new(arrow::array::StringArray::from_iter_values(
+                        std::iter::repeat_n(session.as_str(), b.num_rows()),
+                    ))];
+                cols.extend(b.columns().iter().cloned());
+                RecordBatch::try_new(table.schema(), cols).map_err(|e| rerr(e.to_string()))
+            })
+            .collect()
+    }
+}
+
+/// The runs of equal values of `v`, in order, as (value, rows). Point tables hold each frame's
+/// rows together, so per-frame lookups are made once per run rather than once per point.
+pub(crate) fn runs(v: &[i32]) -> impl Iterator<Item = (i32, std::ops::Range<usize>)> + '_ {
+    let mut lo = 0;
+    std::iter::from_fn(move || {
+        let first = *v.get(lo)?;
+        let len = v[lo..]
+            .iter()
+            .position(|&x| x != first)
+            .unwrap_or(v.len() - lo);
+        let r = lo..lo + len;
+        lo += len;
+        Some((first, r))
+    })
+}
+
+/// A typed column of a batch read from `table`.
+pub fn column<'a, T: arrow::array::Array + 'static>(
+    table: Table,
+    b: &'a RecordBatch,
+    name: &str,
+) -> Result<&'a T> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| WarehouseError::Column {
+            table: table.name().to_string(),
+            column: name.to_string(),
+            expected: std::any::type_name::<T>()
+                .rsplit("::")
+                .next()
+                .unwrap_or("?"),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_split_at_every_change_of_value() {
+        let got: Vec<(i32, std::ops::Range<usize>)> = runs(&[3, 3, 1, 1, 1, 3, 7]).collect();
+        assert_eq!(got, vec![(3, 0..2), (1, 2..5), (3, 5..6), (7, 6..7)]);
+        assert_eq!(runs(&[]).count(), 0);
+    }
+}
