@@ -2,6 +2,7 @@
 
 use super::{Ctx, Outcome, emit};
 use crate::annotate::{self, AnnotateReport};
+use crate::eval::request::{self, EvalRequest};
 use crate::pipeline::Pipeline;
 use crate::warehouse::Warehouse;
 use std::path::PathBuf;
@@ -112,71 +113,13 @@ pub(crate) fn eval(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<Outcome> {
             session,
         } => {
             let p = Pipeline::load_or_default(pipeline.as_deref())?;
-            let (sc, tracker) = (p.sogm, p.tracker);
-            let wh = Warehouse::open(&ctx.warehouse)?;
-            let all = crate::annotate::annotated_sessions(&wh)?;
-            let chosen: Vec<String> = if session.is_empty() {
-                all.last().cloned().into_iter().collect()
-            } else {
-                session
-                    .iter()
-                    .map(|p| {
-                        all.iter()
-                            .find(|s| s.starts_with(p.as_str()))
-                            .cloned()
-                            .ok_or_else(|| {
-                                anyhow::anyhow!("no annotated session starts with {p:?}")
-                            })
-                    })
-                    .collect::<anyhow::Result<_>>()?
+            let req = EvalRequest {
+                model,
+                baseline_2d,
+                sessions: session,
             };
-            anyhow::ensure!(
-                !chosen.is_empty(),
-                "no annotated session in {}: run `sogm annotate` and `sogm cache` first",
-                ctx.warehouse.display()
-            );
-            let model = model
-                .map(|m| resolve_model(&ctx.warehouse, &m))
-                .transpose()?;
-            let base_2d = baseline_2d
-                .map(|m| resolve_model(&ctx.warehouse, &m))
-                .transpose()?;
-            let r = crate::eval::sogm::evaluate(
-                &wh,
-                &sc,
-                model.as_deref(),
-                base_2d.as_deref(),
-                &chosen,
-                &crate::eval::sogm::EvalOptions::full(&tracker),
-            )?;
-            // The model's scores at the top, every other predictor under "baselines".
-            let mut v = serde_json::to_value(&r)?;
-            if let Some(m) = r.predictors.get("model") {
-                for (k, x) in serde_json::to_value(m)?.as_object().into_iter().flatten() {
-                    v[k.as_str()] = x.clone();
-                }
-                v["model"] = serde_json::json!(model.as_ref().map(|p| p.display().to_string()));
-            }
-            v["baselines"] = serde_json::to_value(
-                r.predictors
-                    .iter()
-                    .filter(|(k, _)| k.as_str() != "model")
-                    .collect::<std::collections::BTreeMap<_, _>>(),
-            )?;
-            emit(ctx, &v, || {
-                let mut s = format!(
-                    "{} frames of {} session(s)\n| predictor | AP 1 s | AP 2 s | AP_tot | MSE (1e-4) |\n|---|---|---|---|---|\n",
-                    r.frames,
-                    r.sessions.len()
-                );
-                for (k, v) in &r.predictors {
-                    s.push_str(&format!(
-                        "| {k} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
-                        v.ap_1s, v.ap_2s, v.ap_tot, v.mse
-                    ));
-                }
-                s
-            });
+            let ev = request::evaluate(&ctx.warehouse, &p.sogm, &p.tracker, &req)?;
+            emit(ctx, &ev.json()?, || ev.table());
             Ok(Outcome::Ok)
         }
         EvalWhat::Labels {
@@ -263,56 +206,16 @@ pub(crate) fn plot(ctx: &Ctx, a: PlotArgs) -> anyhow::Result<Outcome> {
             out,
             title,
         } => {
-            let split = |s: &str, what: &str| {
-                s.split_once('=')
-                    .map(|(a, b)| (a.to_string(), b.to_string()))
-                    .ok_or_else(|| anyhow::anyhow!("{what} {s:?}: expected NAME=VALUE"))
-            };
-            let mut series = Vec::new();
-            let mut rows = Vec::new();
-            for r in &runs {
-                let (name, dir) = split(r, "--run")?;
-                let curve = crate::train::learning_curve(std::path::Path::new(&dir));
-                anyhow::ensure!(
-                    !curve.is_empty(),
-                    "--run {r}: no epochs.jsonl in {dir} (a model folder of `sogm train --out`)"
-                );
-                let pts: Vec<(f64, f64)> = curve
-                    .iter()
-                    .filter_map(|e| {
-                        let at = if x == "seconds" {
-                            e.train_seconds
-                        } else {
-                            e.samples_seen as f64
-                        };
-                        e.val_ap_tot.map(|v| (at, v))
-                    })
-                    .collect();
-                rows.push(serde_json::json!({ "name": name, "points": pts }));
-                series.push((name, pts));
-            }
-            let right = series
-                .iter()
-                .flat_map(|s| s.1.iter().map(|p| p.0))
-                .fold(1.0f64, f64::max);
-            for l in &lines {
-                let (name, v) = split(l, "--line")?;
-                let v: f64 = v
-                    .parse()
-                    .map_err(|_| anyhow::anyhow!("--line {l}: {v:?} is not a number"))?;
-                series.push((name, vec![(0.0, v), (right, v)]));
-            }
-            let x_desc = if x == "seconds" {
-                "training seconds (2 cores)"
-            } else {
-                "samples seen"
-            };
-            crate::eval::report::curve_png(&out, &title, x_desc, &series)?;
-            emit(
-                ctx,
-                &serde_json::json!({ "png": out, "runs": rows }),
-                || format!("wrote {}", out.display()),
-            );
+            let r = crate::train::curves::plot(&crate::train::curves::CurvesRequest {
+                runs,
+                lines,
+                seconds: x == "seconds",
+                title,
+                out,
+            })?;
+            emit(ctx, &serde_json::to_value(&r)?, || {
+                format!("wrote {}", r.png.display())
+            });
             Ok(Outcome::Ok)
         }
     }

@@ -2,9 +2,8 @@
 
 use super::{Ctx, Outcome, emit};
 use crate::ingest::{self, IngestOptions, InputStatus};
-use crate::warehouse::{Table, Warehouse};
+use crate::warehouse::Warehouse;
 use anyhow::Context;
-use arrow::array::{Array, Int64Array, StringArray};
 use std::path::PathBuf;
 
 /// Example: `sogm ingest logs/ --json`
@@ -127,60 +126,9 @@ pub(crate) fn inspect(ctx: &Ctx, a: InspectArgs) -> anyhow::Result<Outcome> {
 
 pub(crate) fn sessions(ctx: &Ctx) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
-    let mut rows = Vec::new();
-    if wh.version(Table::Sessions)?.is_some() {
-        for b in wh.read(Table::Sessions, None)? {
-            let s = |name: &str| {
-                b.column_by_name(name)
-                    .and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned())
-            };
-            let n = |name: &str| {
-                b.column_by_name(name)
-                    .and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned())
-            };
-            let (id, path, status, fmt) =
-                (s("session_id"), s("source_path"), s("status"), s("format"));
-            let (frames, points, msgs) = (n("lidar_frames"), n("lidar_points"), n("messages"));
-            let start = n("start_ns");
-            for i in 0..b.num_rows() {
-                let gs = |c: &Option<StringArray>| {
-                    c.as_ref()
-                        .map(|c| c.value(i).to_string())
-                        .unwrap_or_default()
-                };
-                let gn = |c: &Option<Int64Array>| c.as_ref().map(|c| c.value(i)).unwrap_or(0);
-                rows.push(serde_json::json!({
-                    "session_id": gs(&id), "source_path": gs(&path), "status": gs(&status), "format": gs(&fmt),
-                    "messages": gn(&msgs), "lidar_frames": gn(&frames), "lidar_points": gn(&points),
-                    "start_ns": start.as_ref().filter(|c| !c.is_null(i)).map(|c| c.value(i)),
-                }));
-            }
-        }
-    }
-    // Stable order whatever the table's file order: by start time, as annotation takes them.
-    rows.sort_by(|a, b| {
-        let key = |r: &serde_json::Value| {
-            (
-                r["start_ns"].as_i64().unwrap_or(i64::MAX),
-                r["session_id"].as_str().unwrap_or("").to_string(),
-            )
-        };
-        key(a).cmp(&key(b))
-    });
-    let v = serde_json::Value::Array(rows.clone());
-    emit(ctx, &v, || {
-        let mut s = String::from("session_id        status  frames    points  path\n");
-        for r in &rows {
-            s.push_str(&format!(
-                "{:.16}  {:<6} {:>6} {:>9}  {}\n",
-                r["session_id"].as_str().unwrap_or(""),
-                r["status"].as_str().unwrap_or(""),
-                r["lidar_frames"],
-                r["lidar_points"],
-                r["source_path"].as_str().unwrap_or("")
-            ));
-        }
-        s
+    let rows = ingest::catalog::sessions(&wh)?;
+    emit(ctx, &serde_json::to_value(&rows)?, || {
+        ingest::catalog::table(&rows)
     });
     Ok(Outcome::Ok)
 }

@@ -2,6 +2,7 @@
 
 use super::{Ctx, Outcome, emit};
 use crate::model::ModelConfig;
+use crate::train::summary::TrainSummary;
 use crate::train::{Mask, OptimizerKind, TrainConfig};
 use crate::warehouse::Warehouse;
 use std::path::PathBuf;
@@ -166,36 +167,13 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let wh = Warehouse::open(&ctx.warehouse)?;
     let r = crate::train::train(&wh, &sc, &cfg, &a.out, &super::annotate::progress())?;
     for e in &r.epochs {
-        let val = e
-            .val_ap_tot
-            .map_or(String::new(), |v| format!(", validation AP_tot {v:.2}"));
-        let now = e
-            .val_ap_now
-            .map_or(String::new(), |v| format!(", AP now {v:.1}"));
-        eprintln!(
-            "train: epoch {} loss {:.4} (init {:.4}, propagation {:.4}, 3D {:.4}) {:.2} samples/s lr {:.5}{val}{now}",
-            e.epoch, e.loss, e.loss_init, e.loss_prop, e.loss_3d, e.samples_per_s, e.lr
-        );
+        eprintln!("{}", e.log_line());
     }
-    // Validation ran after every epoch on the held-out sessions (the last `val_sessions`).
-    let val_ap_tot = r.epochs.last().and_then(|e| e.val_ap_tot);
-    let model_id = crate::warehouse::registry::weights_id(&a.out)?;
-    let v = serde_json::json!({
-        "model_id": model_id,
-        "epochs": r.epochs,
-        "samples_per_s": r.epochs.last().map(|e| e.samples_per_s),
-        "val_ap_tot": val_ap_tot,
-        "val_sessions": r.val_sessions,
-        "samples": r.samples,
-        "snapshot": cfg.snapshot,
-        "checkpoint": r.checkpoint,
-        "resumed_from_epoch": r.resumed_from_epoch,
-        "optimizer_restored": r.optimizer_restored,
-    });
-    emit(ctx, &v, || {
+    let s = TrainSummary::new(r, cfg.snapshot.clone(), &a.out)?;
+    emit(ctx, &serde_json::to_value(&s)?, || {
         format!(
-            "model {model_id}: checkpoint {}, validation AP_tot {:?}",
-            r.checkpoint, val_ap_tot
+            "model {}: checkpoint {}, validation AP_tot {:?}",
+            s.model_id, s.checkpoint, s.val_ap_tot
         )
     });
     Ok(Outcome::Ok)

@@ -11,6 +11,7 @@
 pub mod calibration;
 pub mod panels;
 pub mod report;
+pub mod request;
 pub mod sogm;
 
 use crate::geom::label::NAMES;

@@ -8,6 +8,7 @@
 //! so ingesting a file twice adds nothing.
 
 pub mod bag;
+pub mod catalog;
 pub mod db3;
 pub mod mapped;
 pub mod mcap_src;

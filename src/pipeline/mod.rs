@@ -5,6 +5,7 @@
 //! annotates them (SLAM, ray tracing, labels), builds the 2D cache, trains and evaluates.
 
 pub mod lineage;
+pub mod maintenance;
 pub mod nightly;
 pub mod rerun;
 pub mod run;

@@ -17,6 +17,7 @@ pub mod query;
 mod read;
 pub mod registry;
 mod replica;
+pub mod result;
 pub mod snapshot;
 mod stage;
 mod store;

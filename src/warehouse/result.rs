@@ -9,6 +9,20 @@ use std::path::Path;
 pub type Selection = (Vec<String>, Option<Vec<(String, i64)>>);
 
 impl QueryResult {
+    /// Its size and the table versions it read, as `sogm query` logs them.
+    pub fn log_line(&self) -> String {
+        format!(
+            "query: {} rows × {} columns (read at {})",
+            self.frame.height(),
+            self.frame.width(),
+            self.versions
+                .iter()
+                .map(|(t, v)| format!("{t}@{v}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        )
+    }
+
     /// The selection for a snapshot: its sessions, and its frames when it has them.
     pub fn selection(&self) -> Result<Selection, QueryError> {
         let df = &self.frame;

@@ -312,8 +312,56 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
             out.to_str().expect("utf8"),
             wh.root().to_str().expect("utf8"),
             &session,
+            "/sogm/prediction/1s",
         ],
     );
+    // Cell for cell: the 1 s grid of each of a few frames is what the model predicts for that
+    // frame (calibrated, as exports show it), read back by the independent reader.
+    let base = sogm::sogm::SogmConfig::default();
+    let net = sogm::eval::sogm::Predictor::load(&util::repo().join("pretrained/office-flow"), &base)
+        .expect("shipped model");
+    let sc = net.samples(&base);
+    let src = sogm::sogm::sample::SampleSource::load_for(&wh, &session, &sc).expect("source");
+    let limits = sogm::sogm::neighbour_limits(&wh, &src, &sc).expect("limits");
+    let ticks = sogm::sogm::sample::ticks(&sc);
+    let (g, layers) = (ticks.len(), sc.n_2d_layers);
+    let one_s = (1.0 / (sc.horizon_s / layers as f32)).round() as usize - 1;
+    let grids = v["grids_of"].as_object().expect("grids of the 1 s topic");
+    assert_eq!(grids.len() as u64, n, "one 1 s grid per prediction");
+    let valid = src.valid(&sc);
+    let (mut cells, mut equal) = (0usize, 0usize);
+    for &k in valid.iter().step_by((valid.len() / 3).max(1)) {
+        let stamp = src.frames[k].stamp_ns.to_string();
+        let got = &grids[&stamp];
+        let s = src.sample(k, &sc, 0, &limits, false);
+        let probs = net.calibrated(net.predict(&s, layers), layers);
+        let dynamic = &probs[(one_s * 3 + 2) * g * g..(one_s * 3 + 3) * g * g];
+        let half = f64::from(sc.dl_2d_m) / 2.0;
+        for (a, corner) in [s.origin[0], s.origin[1]].into_iter().enumerate() {
+            let want = corner + f64::from(ticks[0]) - half;
+            let o = got["origin"][a].as_f64().expect("origin");
+            assert!((o - want).abs() < 1e-4, "frame {stamp}: origin {a} {o} vs {want}");
+        }
+        assert_eq!(got["width"].as_u64(), Some(g as u64));
+        let data = got["data"].as_array().expect("data");
+        assert_eq!(data.len(), g * g);
+        // ROS grids are row-major in y; the SOGM's cell (i, j) is (x, y).
+        for i in 0..g {
+            for j in 0..g {
+                let want = (dynamic[i * g + j].clamp(0.0, 1.0) * 100.0).round() as i64;
+                let have = data[j * g + i].as_i64().expect("cell");
+                assert!(
+                    (have - want).abs() <= 1,
+                    "frame {stamp} cell ({i}, {j}): exported {have}, predicted {want}"
+                );
+                cells += 1;
+                equal += usize::from(have == want);
+            }
+        }
+    }
+    // Two runs of the network (the binary's and this test's) agree to float rounding: a
+    // percent off only where a probability sits on a rounding edge.
+    assert!(cells > 0 && equal * 1000 >= cells * 999, "{equal} of {cells} cells equal");
     let p = &v["predictions"];
     for t in [
         "/sogm/prediction/merged",

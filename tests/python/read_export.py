@@ -1,7 +1,10 @@
 """Reads an MCAP that `sogm export SESSION` wrote, with `mcap` + `mcap-ros2-support`, and the
 session's rows of the warehouse's `labels` table with `deltalake` + DuckDB.
 
-Usage: read_export.py EXPORT.mcap WAREHOUSE SESSION_ID
+Usage: read_export.py EXPORT.mcap WAREHOUSE SESSION_ID [TOPIC]
+
+With TOPIC (a prediction or risk grid topic), every message of it is printed too, cell by
+cell, under "grids_of": stamp -> origin, resolution, width and the int8 values.
 
 Prints one JSON object: per topic its message count, schema name and frame ids, the channel
 metadata, the histogram of the clouds' `label` field, the labelled points' x, y, z sums, the
@@ -19,7 +22,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 
-def main(path, warehouse, session):
+def main(path, warehouse, session, dump=None):
     topics = {}
     labels = {}
     sums = [0.0, 0.0, 0.0]
@@ -186,7 +189,15 @@ def main(path, warehouse, session):
         "delete_all_first": all(d for _, _, d, _ in markers.values()),
         "frame_ids": sorted({f for _, _, _, f in markers.values() if f}),
     }
+    grids_of = {}
+    if dump is not None:
+        for stamp, (ox, oy, res, width, data) in predicted.get(dump, {}).items():
+            grids_of[str(stamp)] = {
+                "origin": [ox, oy], "resolution": res, "width": width,
+                "data": [int(v) for v in data],
+            }
     print(json.dumps({
+        "grids_of": grids_of,
         "predictions": prediction_check,
         "people": people_check,
         "latched": latched,
@@ -201,4 +212,4 @@ def main(path, warehouse, session):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], sys.argv[3])
+    main(*sys.argv[1:5])

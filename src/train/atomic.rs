@@ -1,0 +1,29 @@
+//! Atomic replacement of a run folder's files: written or copied beside, then renamed over, so
+//! a killed run never leaves half a checkpoint, state file or selection behind.
+
+use super::TrainError;
+
+/// Writes `text` beside `path` (`<name>.partial`) and renames it over, so a kill never leaves
+/// half a file.
+pub(super) fn write_atomic(path: &std::path::Path, text: &str) -> Result<(), TrainError> {
+    let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e.to_string(),
+    };
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, text).map_err(|e| werr(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| werr(path, e))
+}
+
+/// Copies `from` beside and renames it over `to`, so a kill never leaves half a file.
+pub(super) fn copy_atomic(from: &std::path::Path, to: &std::path::Path) -> Result<(), TrainError> {
+    let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
+        path: p.display().to_string(),
+        msg: e.to_string(),
+    };
+    let tmp = to.with_extension("partial");
+    std::fs::copy(from, &tmp).map_err(|e| werr(from, e))?;
+    std::fs::rename(&tmp, to).map_err(|e| werr(to, e))
+}

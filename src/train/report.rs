@@ -1,0 +1,55 @@
+//! What a training run reports: one record per epoch (losses, throughput, validation and
+//! selection scores; a line of `epochs.jsonl` and the `last` of `checkpoint.json`), and the run's
+//! whole account.
+
+use super::Selected;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub loss: f64,
+    pub loss_init: f64,
+    pub loss_prop: f64,
+    pub loss_3d: f64,
+    pub samples_per_s: f64,
+    pub lr: f64,
+    /// Samples trained on up to the end of this epoch, and the wall seconds of those training
+    /// steps (validation left out), both counted across resumes: the learning curve's axes.
+    #[serde(default)]
+    pub samples_seen: usize,
+    #[serde(default)]
+    pub train_seconds: f64,
+    /// Dynamic AP_tot of this epoch's checkpoint on the held-out sessions (none held out: None).
+    pub val_ap_tot: Option<f64>,
+    /// AP of the t = 0 head against the present dynamic map on the same frames.
+    pub val_ap_now: Option<f64>,
+    /// Dynamic AP_tot of this epoch's checkpoint on the selection sessions (none: None).
+    #[serde(default)]
+    pub select_ap_tot: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub epochs: Vec<EpochReport>,
+    pub checkpoint: String,
+    pub resumed_from_epoch: Option<usize>,
+    /// On resume: whether the optimiser's momentum was restored from `optimizer.bpk` (false for
+    /// a checkpoint written before it was saved, where the run then differs from an
+    /// uninterrupted one).
+    pub optimizer_restored: Option<bool>,
+    pub samples: usize,
+    /// The held-out sessions validated on after each epoch.
+    pub val_sessions: Vec<String>,
+    /// The held-out sessions the final checkpoint was chosen on (`select_sessions`).
+    pub select_sessions: Vec<String>,
+    /// What the selection chose, when there are selection sessions.
+    pub selected: Option<Selected>,
+    /// The calibration fitted on the selection sessions.
+    pub calibration: Option<crate::eval::calibration::Calibration>,
+    /// The last epoch's validation in full: the final checkpoint evaluated on `val_sessions`,
+    /// which the eval stage right after would compute again (not serialised: the eval stage
+    /// records it).
+    #[serde(skip)]
+    pub final_validation: Option<crate::eval::sogm::SogmEval>,
+}
