@@ -104,7 +104,7 @@ pub(super) fn relabel_points(st: &mut DayState, changed: &[u32]) -> Relabelled {
             point_labels[i] = lab[j as usize];
             frames.insert(st.point_frame[i]);
             *out.points
-                .entry(labels::NAMES[lab[j as usize] as usize].to_string())
+                .entry(crate::geom::label::NAMES[lab[j as usize] as usize].to_string())
                 .or_default() += 1;
         }
     }
@@ -134,7 +134,7 @@ pub(super) fn label_session(
             if j >= 0 {
                 lab[j as usize]
             } else {
-                labels::UNCERTAIN
+                crate::geom::label::UNCERTAIN
             }
         })
         .collect();

@@ -9,7 +9,7 @@ use crate::geom::voxel::d2;
 use rayon::prelude::*;
 use std::collections::HashSet;
 
-pub use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, NAMES, PERMANENT, UNCERTAIN};
+use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, PERMANENT, UNCERTAIN};
 
 /// Fraction of observations in which a point was passed through; -2 under `min_rays`.
 pub(crate) fn pass_ratio(seen: u32, passes: u32, min_rays: u32) -> f32 {

@@ -158,7 +158,7 @@ pub fn annotate(
             let d = st.day_map();
             let lab = labels::label_map(&d, &labels::PermIndex::new(&[], &[], cfg), cfg, cfg.seed);
             for i in 0..st.pts.len() {
-                if lab[i] != labels::DYNAMIC {
+                if lab[i] != crate::geom::label::DYNAMIC {
                     let id = (ordinal << 32) | i as i64;
                     st.perm_id[i] = id;
                     perm.id.push(id);

@@ -156,6 +156,7 @@ pub fn run(
                 &wh,
                 &sql,
                 &Default::default(),
+                None,
             )?)
         })?;
         let (_, open_and_versions_s) = timed(|| {

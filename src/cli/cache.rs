@@ -33,32 +33,6 @@ pub(crate) fn print_report(r: &sogm::CacheReport) {
     eprintln!("{}", r.log_line());
 }
 
-/// The index of lidar frame `frame` among the session's frames with a full horizon, or of the
-/// middle such frame by default.
-pub(super) fn frame_index(
-    src: &SampleSource,
-    cfg: &SogmConfig,
-    frame: Option<i32>,
-) -> anyhow::Result<usize> {
-    let valid = src.valid(cfg);
-    match frame {
-        Some(f) => valid
-            .iter()
-            .copied()
-            .find(|&k| src.frames[k].frame == f)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "frame {f} has no full {} s horizon in session {}",
-                    cfg.horizon_s,
-                    src.session
-                )
-            }),
-        None => valid.get(valid.len() / 2).copied().ok_or_else(|| {
-            anyhow::anyhow!("session {} has no frame with a full horizon", src.session)
-        }),
-    }
-}
-
 fn source(wh: &Warehouse, session: Option<&str>) -> anyhow::Result<SampleSource> {
     Ok(SampleSource::load(
         wh,
@@ -111,7 +85,7 @@ pub(crate) fn plot_sample(ctx: &Ctx, a: PlotSampleArgs) -> anyhow::Result<Outcom
     let cfg = configs(a.pipeline.as_deref())?;
     let wh = Warehouse::open(&ctx.warehouse)?;
     let src = source(&wh, a.session.as_deref())?;
-    let k = frame_index(&src, &cfg, a.frame)?;
+    let k = src.frame_index(&cfg, a.frame)?;
     let limits = sogm::neighbour_limits(&wh, &src, &cfg)?;
     let s = src.sample(
         k,

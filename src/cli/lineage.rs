@@ -125,7 +125,7 @@ pub(crate) fn models(ctx: &Ctx, a: ModelsArgs) -> anyhow::Result<Outcome> {
         );
         return Ok(Outcome::Ok);
     }
-    let all = registry::list(&ctx.warehouse)?;
+    let all = crate::eval::models::list(&ctx.warehouse)?;
     emit(ctx, &serde_json::to_value(&all)?, || {
         let mut s = String::from(
             "| model | aliases | network | epochs | validation AP_tot | eval AP_tot | parent | code |\n|---|---|---|---|---|---|---|---|\n",

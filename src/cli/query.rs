@@ -41,7 +41,10 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         None => Default::default(),
     };
     pins.extend(query::parse_pins(&a.at)?);
-    let mut res = query::query(&wh, &a.sql, &pins)?;
+    let models = crate::eval::models::list(wh.root())?;
+    let frame = crate::eval::models::frame(&models)
+        .map_err(|e| query::QueryError::Polars(e.to_string()))?;
+    let mut res = query::query(&wh, &a.sql, &pins, Some(frame))?;
     eprintln!("{}", res.log_line());
     if let Some(name) = &a.save_as {
         let (sessions, frames) = res.selection()?;

@@ -9,7 +9,7 @@
 //! step, so per-step rankings do not change; AP can still move, because the reference's
 //! thresholds stop at 0.01 and cells pushed below it are never counted as predicted.
 
-use serde::{Deserialize, Serialize};
+pub use crate::model::checkpoint::Calibration;
 
 /// Logit range and bin width of the histograms the fit reads.
 const Z_MAX: f64 = 16.0;
@@ -69,18 +69,7 @@ impl LogitHistogram {
     }
 }
 
-/// Platt scaling per future step (`[a, b]`, step 1 first), stored in the model's
-/// `checkpoint.json` under `calibration` with the sessions it was fitted on.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Calibration {
-    pub steps: Vec<[f64; 2]>,
-    /// The sessions the fit read (held out from training and from the evaluation).
-    pub sessions: Vec<String>,
-    /// Mean log loss per cell on those sessions before and after (the fit's own measure).
-    pub log_loss_before: f64,
-    pub log_loss_after: f64,
-}
-
+/// The fit; what a checkpoint stores and how it is applied is `model::checkpoint::Calibration`.
 impl Calibration {
     /// Fits every step of `h` by Newton's method on the binned log loss (a step without an
     /// occupied cell keeps the identity).
@@ -168,28 +157,6 @@ impl Calibration {
             sessions: sessions.to_vec(),
             log_loss_before: before / cells.max(1.0),
             log_loss_after: after / cells.max(1.0),
-        }
-    }
-
-    /// Maps the probabilities of future step `step` (0: the first step ahead) in place.
-    pub fn apply(&self, step: usize, probs: &mut [f32]) {
-        let Some(&[a, b]) = self.steps.get(step) else {
-            return;
-        };
-        for p in probs {
-            // Unclamped logit here: the histogram's clamp only bounds its bins.
-            let q = f64::from(*p).clamp(1e-12, 1.0 - 1e-12);
-            *p = sigmoid(a * (q / (1.0 - q)).ln() + b) as f32;
-        }
-    }
-
-    /// Reads the `calibration` entry of a model's `checkpoint.json` (None when absent).
-    pub fn of_checkpoint(v: &serde_json::Value) -> Result<Option<Calibration>, String> {
-        match v.get("calibration") {
-            None | Some(serde_json::Value::Null) => Ok(None),
-            Some(c) => serde_json::from_value(c.clone())
-                .map(Some)
-                .map_err(|e| format!("calibration: {e}")),
         }
     }
 }

@@ -9,6 +9,7 @@
 //! miss of its true class.
 
 pub mod calibration;
+pub mod models;
 pub mod panels;
 pub mod report;
 pub mod request;
@@ -36,6 +37,9 @@ pub enum EvalError {
     Session(#[from] crate::session::SessionError),
     #[error("nothing to evaluate: {0}")]
     Nothing(String),
+    /// A stored evaluation that cannot be read back (`sogm::SogmEval::read`).
+    #[error("{path}: {msg}")]
+    Stored { path: String, msg: String },
 }
 
 #[derive(Debug, Clone, Serialize)]

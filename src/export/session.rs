@@ -251,7 +251,7 @@ pub fn export_session(
     let mut counts = [0u64; LABELS.len()];
     let (mut n_frames, mut n_points, mut wrote_permanent) = (0usize, 0u64, false);
     let (mut n_grids, mut n_predicted) = (0usize, 0usize);
-    let in_range = |f: &&crate::sogm::LabelledFrame| f.stamp_ns >= lo && f.stamp_ns < hi;
+    let in_range = |f: &&crate::session::LabelledFrame| f.stamp_ns >= lo && f.stamp_ns < hi;
     for f in frames.iter().filter(in_range) {
         if !wrote_permanent {
             let all_permanent = vec![encode_label(2); permanent.len()];
@@ -372,7 +372,7 @@ pub fn export_session(
 
 /// Every point labelled movable in `frames`, the first of each 10 cm voxel (map frame).
 fn movable_points<'a>(
-    frames: impl Iterator<Item = &'a crate::sogm::LabelledFrame>,
+    frames: impl Iterator<Item = &'a crate::session::LabelledFrame>,
 ) -> Vec<[f32; 3]> {
     let mut seen = std::collections::HashSet::new();
     let mut out = Vec::new();
@@ -435,7 +435,7 @@ type Tracked = (u32, [f64; 2], [f64; 2]);
 fn tracked_people(
     wh: &Warehouse,
     session: &str,
-    frames: &[crate::sogm::LabelledFrame],
+    frames: &[crate::session::LabelledFrame],
     tc: &crate::track::TrackerConfig,
     hi: i64,
 ) -> Result<BTreeMap<i32, Vec<Tracked>>, ExportError> {
@@ -455,7 +455,7 @@ fn tracked_people(
 /// One frame's markers: a delete-all (the previous frame's people go), then per person a
 /// 1.7 m cylinder standing on the floor and an arrow to where it will be in 1 s. The floor is
 /// the median height of the frame's ground points (the sensor's minus 0.7 m without any).
-fn people_markers(f: &crate::sogm::LabelledFrame, people: &[Tracked]) -> Vec<u8> {
+fn people_markers(f: &crate::session::LabelledFrame, people: &[Tracked]) -> Vec<u8> {
     let mut ground: Vec<f32> = f
         .pts
         .iter()

@@ -12,6 +12,7 @@
 //! samples a run affords; BENCHMARKS.md has the runs), and narrow stride-1 convolutions run as
 //! one matrix product (`conv_as_gemm`, same result, faster on the CPU back-end).
 
+pub mod checkpoint;
 pub mod flow;
 pub mod kpconv;
 pub mod kpfcnn;

@@ -10,9 +10,11 @@
 use super::runner::{Dataset, Observer, RunError, Runner};
 use super::stages;
 use crate::annotate::AnnotateReport;
+use crate::eval::sogm::SogmEval;
 use crate::ingest::{InputReport, InputStatus};
 use crate::pipeline::{NightlyConfig, Pipeline};
-use crate::warehouse::registry;
+use crate::warehouse::registry::{self, ModelCard};
+use serde::Deserialize;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -26,9 +28,9 @@ pub struct Arrivals {
 }
 
 /// Scores of the model predictor in an eval result.
-fn scores(ev: &Value) -> Value {
-    let m = &ev["predictors"]["model"];
-    json!({ "ap_tot": m["ap_tot"], "ap_1s": m["ap_1s"], "ap_2s": m["ap_2s"], "mse": m["mse"], "frames": ev["frames"] })
+fn scores(ev: &SogmEval) -> Value {
+    let m = ev.model();
+    json!({ "ap_tot": m.map(|m| m.ap_tot), "ap_1s": m.map(|m| m.ap_1s), "ap_2s": m.map(|m| m.ap_2s), "mse": m.map(|m| m.mse), "frames": ev.frames })
 }
 
 /// Runs the nightly model stages after `run`'s data stages; returns the nightly report (also
@@ -53,25 +55,31 @@ pub fn finish(
                 .exists()
         })
         .cloned();
-    let card = champion
-        .as_ref()
-        .and_then(|id| registry::read_json(&root.join("models").join(id).join("lineage.json")));
+    let champion_dir = champion.as_ref().map(|id| root.join("models").join(id));
+    let card = champion_dir
+        .as_deref()
+        .map(ModelCard::read)
+        .transpose()?
+        .flatten();
+    let mut train_cfg = p.train.clone();
     // Fixed validation sessions: the file's, else the champion's own, so that before and after
     // are measured on the same frames however many sessions arrive.
-    let champion_val: Vec<String> = card
-        .as_ref()
-        .and_then(|c| c["params"]["val_sessions"].as_array().cloned())
-        .unwrap_or_default()
-        .iter()
-        .filter_map(|v| v.as_str().map(String::from))
-        .collect();
-    let mut train_cfg = p.train.clone();
-    train_cfg.val_session_ids = if cfg.val_session_ids.is_empty() {
-        champion_val
-    } else {
-        cfg.val_session_ids.clone()
+    train_cfg.val_session_ids = match (&card, &champion_dir) {
+        (Some(c), Some(dir)) if cfg.val_session_ids.is_empty() => {
+            stages::train::Params::deserialize(&c.params)
+                .map_err(|e| {
+                    RunError::io(
+                        &dir.join(ModelCard::FILE),
+                        format!(
+                            "the champion's parameters do not read as a train stage's ({e}): set [nightly] val_session_ids"
+                        ),
+                    )
+                })?
+                .val_sessions
+        }
+        _ => cfg.val_session_ids.clone(),
     };
-    train_cfg.init_from = champion.as_ref().map(|id| root.join("models").join(id));
+    train_cfg.init_from = champion_dir;
     let crate::train::Split {
         train: train_s,
         select: select_s,
@@ -102,9 +110,7 @@ pub fn finish(
     });
 
     // Nothing new since the champion was trained: its data are these very table versions.
-    let unchanged = card
-        .as_ref()
-        .is_some_and(|c| c["dataset"] == serde_json::to_value(data).unwrap_or_default());
+    let unchanged = card.as_ref().is_some_and(|c| c.dataset == *data);
     if unchanged {
         st.obs
             .log("nightly: no new data since the champion was trained: nothing to fine-tune");
@@ -129,8 +135,10 @@ pub fn finish(
         Some(ch) => Some(stages::eval::run(st, p, ch, &ds)?),
         None => None,
     };
-    let ap = |ev: &Value| ev["predictors"]["model"]["ap_tot"].as_f64();
-    let (a, b) = (ap(&after), before.as_ref().and_then(ap));
+    let (a, b) = (
+        after.ap_tot("model"),
+        before.as_ref().and_then(|ev| ev.ap_tot("model")),
+    );
     // The first model becomes the champion whatever it scores (AP is undefined on validation
     // frames without people); after that, only a measured gain promotes.
     let better = match (a, b) {

@@ -11,7 +11,9 @@
 use super::lineage::{self, RunRecord};
 use super::runner::{Observer, RunError, StageId};
 use super::stages;
+use crate::eval::sogm::SogmEval;
 use crate::ingest::InputStatus;
+use crate::model::checkpoint::CheckpointRecord;
 use crate::warehouse::{Table, Warehouse};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -225,18 +227,16 @@ fn train(
     let original = wh.root().join("models").join(model);
     let weights = crate::warehouse::registry::weights_id;
     let (w0, w1) = (weights(&original)?, weights(out)?);
-    let state = original.join("checkpoint.json");
-    let text = std::fs::read_to_string(&state).map_err(|e| RunError::io(&state, e))?;
-    let ck: Value = serde_json::from_str(&text).map_err(|e| RunError::io(&state, e))?;
+    let ck = CheckpointRecord::read(&original).map_err(crate::train::TrainError::from)?;
     let rerun_last = r.epochs.last().map(|e| (e.loss, e.val_ap_tot));
     Ok(json!({
         "stage": "train",
         "weights_original": w0,
         "weights_rerun": w1,
         "identical_weights": w0 == w1,
-        "last_loss_original": ck["last"]["loss"].as_f64(),
+        "last_loss_original": ck.last.loss,
         "last_loss_rerun": rerun_last.map(|l| l.0),
-        "val_ap_tot_original": ck["last"]["val_ap_tot"],
+        "val_ap_tot_original": ck.last.val_ap_tot,
         "val_ap_tot_rerun": rerun_last.and_then(|l| l.1),
         "out": out,
     }))
@@ -250,16 +250,21 @@ fn eval(wh: &Warehouse, rec: &RunRecord) -> Result<Value, RunError> {
         .ok_or_else(|| RunError::Usage(format!("run {} names no model", rec.run_id)))?;
     let dir = wh.root().join("models").join(model);
     let ev = stages::eval::body(&pinned(wh, rec)?, &p, Some(&dir))?;
+    let original = stages::eval::recorded(rec)?;
     // Through text as the recorded detail went: serde_json's parser may land one ulp off the
     // value it printed, which is not a difference of the rerun.
-    let now: Value = serde_json::from_str(&serde_json::to_string(&ev)?)?;
-    let d = max_diff(&now["predictors"], &rec.detail["predictors"]);
+    let now: SogmEval = serde_json::from_str(&serde_json::to_string(&ev)?)?;
+    let d = max_diff(
+        &serde_json::to_value(&now.predictors)?,
+        &serde_json::to_value(&original.predictors)?,
+    );
+    let ap_tot = |e: &SogmEval| e.model().map(|m| m.ap_tot);
     Ok(json!({
         "stage": "eval",
         "max_abs_difference": d,
         "identical": d == 0.0,
-        "ap_tot_original": rec.detail["predictors"]["model"]["ap_tot"],
-        "ap_tot_rerun": now["predictors"]["model"]["ap_tot"],
+        "ap_tot_original": ap_tot(&original),
+        "ap_tot_rerun": ap_tot(&now),
     }))
 }
 

@@ -11,6 +11,7 @@ use super::Pipeline;
 use super::nightly::Arrivals;
 use super::runner::{Dataset, Observer, RunError, Runner};
 use super::stages;
+use crate::eval::sogm::SogmEval;
 use crate::warehouse::Warehouse;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -82,7 +83,8 @@ pub fn run(
         let dir = root.join("reports").join(format!("behaviours-{}", p.name));
         let w = crate::eval::report::write_behaviours(&rows, &dir)?;
         obs.log(&format!("behaviour report: {}", w.display()));
-        done.report.push(json!({ "stage": "behaviour_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "behaviour": n, "model": e["predictors"]["model"]["ap_tot"], "constant_velocity": e["predictors"]["constant_velocity"]["ap_tot"], "static": e["predictors"]["static"]["ap_tot"] })).collect::<Vec<_>>() }));
+        let ap = |e: &SogmEval, p: &str| e.score(p).map(|s| s.ap_tot);
+        done.report.push(json!({ "stage": "behaviour_report", "status": "written", "markdown": w, "rows": rows.iter().map(|(n, e)| json!({ "behaviour": n, "model": ap(e, "model"), "constant_velocity": ap(e, "constant_velocity"), "static": ap(e, "static") })).collect::<Vec<_>>() }));
     }
     let mut heldout_rows = Vec::new();
     if let (Some(h), None) = (&p.heldout, opts.shard) {
@@ -116,11 +118,11 @@ pub fn run(
 struct Executed {
     report: Vec<Value>,
     lossy: bool,
-    main: Option<(String, Value)>,
+    main: Option<(String, SogmEval)>,
     /// Every model trained: (row name, model folder under `models/`).
     models: Vec<(String, String)>,
     /// The held-out world's evaluations: (row name, eval result).
-    rows: Vec<(String, Value)>,
+    rows: Vec<(String, SogmEval)>,
 }
 
 impl Executed {
@@ -298,12 +300,12 @@ const ABLATION_HEADING: crate::eval::report::Heading = crate::eval::report::Head
 };
 
 /// The `--json` entry of a written table of rows (ablation, held-out world).
-fn table_entry(stage: &str, markdown: &Path, rows: &[(String, Value)]) -> Value {
+fn table_entry(stage: &str, markdown: &Path, rows: &[(String, SogmEval)]) -> Value {
     let rows: Vec<_> = rows
         .iter()
         .map(|(n, e)| {
-            let m = &e["predictors"]["model"];
-            json!({ "name": n, "ap_tot": m["ap_tot"], "ap_1s": m["ap_1s"], "ap_2s": m["ap_2s"] })
+            let m = e.model();
+            json!({ "name": n, "ap_tot": m.map(|m| m.ap_tot), "ap_1s": m.map(|m| m.ap_1s), "ap_2s": m.map(|m| m.ap_2s) })
         })
         .collect();
     json!({ "stage": stage, "status": "written", "markdown": markdown, "rows": rows })
@@ -385,7 +387,7 @@ fn train_eval(
     p: &Pipeline,
     train: &crate::train::TrainConfig,
     ds: &Dataset<'_>,
-) -> Result<Option<(String, Value)>, RunError> {
+) -> Result<Option<(String, SogmEval)>, RunError> {
     let Some(model) = stages::train::run(r, p, train, ds)? else {
         return Ok(None);
     };

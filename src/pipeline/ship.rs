@@ -3,9 +3,12 @@
 //! nightly jobs fine-tune from it.
 
 use super::runner::{Observer, RunError};
+use crate::eval::sogm::SogmEval;
+use crate::model::checkpoint::CheckpointRecord;
 use crate::pipeline::{Pipeline, PretrainConfig};
 use crate::train::TrainConfig;
-use serde_json::{Value, json};
+use crate::warehouse::registry::ModelCard;
+use serde_json::json;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -30,11 +33,9 @@ pub fn resolve(
         ));
         return Ok((t, None));
     }
-    let state_path = dir.join("checkpoint.json");
-    let text = std::fs::read_to_string(&state_path).map_err(|e| RunError::io(&state_path, e))?;
-    let state: Value = serde_json::from_str(&text).map_err(|e| RunError::io(&state_path, e))?;
-    t.model = serde_json::from_value(state["model"].clone())
-        .map_err(|e| RunError::io(&state_path, format!("model settings: {e}")))?;
+    t.model = CheckpointRecord::read(&dir)
+        .map_err(|e| RunError::Usage(format!("shipped model: {e}")))?
+        .model;
     obs.log(&format!(
         "train: fine-tuning the shipped model {}",
         dir.display()
@@ -52,8 +53,8 @@ pub fn ship(
     p: &Pipeline,
     pre: &PretrainConfig,
     model_dir: &Path,
-    main_eval: &Value,
-    heldout: &[(String, Value)],
+    main_eval: &SogmEval,
+    heldout: &[(String, SogmEval)],
 ) -> Result<PathBuf, RunError> {
     let out = pre.dir.join(&pre.name);
     let tmp = pre.dir.join(format!("{}.partial", pre.name));
@@ -73,10 +74,9 @@ pub fn ship(
         .iter()
         .filter_map(|e| e.val_ap_tot.map(|v| (e.samples_seen as f64, v)))
         .collect();
-    let cv = num(&main_eval["predictors"]["constant_velocity"]["ap_tot"]);
     let last_x = points.last().map_or(1.0, |p| p.0);
     let mut series = vec![("model".to_string(), points)];
-    if cv.is_finite() {
+    if let Some(cv) = main_eval.ap_tot("constant_velocity") {
         series.push((
             "constant_velocity".to_string(),
             vec![(0.0, cv), (last_x, cv)],
@@ -88,24 +88,17 @@ pub fn ship(
         "samples seen",
         &series,
     )?;
-    let heldout_json: serde_json::Map<String, Value> = heldout
-        .iter()
-        .map(|(n, e)| (n.clone(), e.clone()))
-        .collect();
+    let heldout_json: std::collections::BTreeMap<&str, &SogmEval> =
+        heldout.iter().map(|(n, e)| (n.as_str(), e)).collect();
     let eval_path = tmp.join("eval.json");
     std::fs::write(
         &eval_path,
         serde_json::to_string_pretty(&json!({ "validation": main_eval, "heldout": heldout_json }))?,
     )
     .map_err(|e| RunError::io(&eval_path, e))?;
-    let lineage: Value = std::fs::read_to_string(model_dir.join("lineage.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(Value::Null);
-    let state: Value = std::fs::read_to_string(model_dir.join("checkpoint.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(Value::Null);
+    let lineage = ModelCard::read(model_dir)?;
+    let state = CheckpointRecord::read(model_dir)
+        .map_err(|e| RunError::Usage(format!("the model to ship: {e}")))?;
     let card_path = tmp.join("README.md");
     std::fs::write(
         &card_path,
@@ -114,7 +107,7 @@ pub fn ship(
             p,
             pre,
             &curve,
-            &lineage,
+            lineage.as_ref(),
             &state,
             main_eval,
             heldout,
@@ -128,10 +121,6 @@ pub fn ship(
     Ok(out)
 }
 
-fn num(v: &Value) -> f64 {
-    v.as_f64().unwrap_or(f64::NAN)
-}
-
 /// The model card.
 #[allow(clippy::too_many_arguments)]
 fn card(
@@ -139,10 +128,10 @@ fn card(
     p: &Pipeline,
     pre: &PretrainConfig,
     curve: &[crate::train::EpochReport],
-    lineage: &Value,
-    state: &Value,
-    main_eval: &Value,
-    heldout: &[(String, Value)],
+    lineage: Option<&ModelCard>,
+    state: &CheckpointRecord,
+    main_eval: &SogmEval,
+    heldout: &[(String, SogmEval)],
 ) -> String {
     let mut md = format!("# {}\n\n", pre.name);
     let file = pipeline_file.file_name().map_or_else(
@@ -159,7 +148,7 @@ fn card(
     let _ = writeln!(
         md,
         "- code: `{}`",
-        lineage["code_version"].as_str().unwrap_or("unknown")
+        lineage.map_or("unknown", |c| c.code_version.as_str())
     );
     if let Some(s) = &p.simulate {
         let _ = writeln!(
@@ -185,21 +174,18 @@ fn card(
         p.train.val_every,
         p.train.val_sessions
     );
-    if let Some(sel) = state["selected"].as_object() {
-        let epoch = sel.get("epoch").and_then(Value::as_u64).map_or_else(
+    if let Some(sel) = &state.selected {
+        let epoch = sel.epoch.map_or_else(
             || "the starting weights".to_string(),
             |e| format!("epoch {}", e + 1),
         );
         let _ = writeln!(
             md,
             "- checkpoint: {epoch}, the best validated one on the {} session(s) before the validation ones, which it never trained on (AP_tot {:.2} there); the last epoch's weights are not shipped",
-            p.train.select_sessions,
-            sel.get("select_ap_tot")
-                .and_then(Value::as_f64)
-                .unwrap_or(f64::NAN)
+            p.train.select_sessions, sel.select_ap_tot
         );
     }
-    if state["calibration"].is_object() {
+    if state.calibration.is_some() {
         let _ = writeln!(
             md,
             "- calibration: per-step Platt scaling fitted on those choosing sessions (`model_calibrated` below); exports, the dashboard and report panels show the calibrated probabilities, the risk maps and the planner read the raw ones unless `[risk] calibrated`"
@@ -226,7 +212,7 @@ fn card(
     );
     md.push_str("## Scores (dynamic channel, AP and soft IoU in %)\n\n");
     md.push_str("| sessions | predictor | AP 1 s | AP 2 s | AP_tot | soft IoU | ECE |\n|---|---|---|---|---|---|---|\n");
-    let mut rows: Vec<(String, &Value)> = vec![("validation".into(), main_eval)];
+    let mut rows: Vec<(String, &SogmEval)> = vec![("validation".into(), main_eval)];
     let world = p
         .heldout
         .as_ref()
@@ -242,12 +228,10 @@ fn card(
             "static",
             "constant_velocity_annotated",
         ] {
-            let s = &e["predictors"][pr];
-            if !s.is_object() {
+            let Some(s) = e.score(pr) else {
                 continue;
-            }
-            let f = |k: &str| {
-                let v = num(&s[k]);
+            };
+            let f = |v: f64| {
                 if v.is_finite() {
                     format!("{v:.1}")
                 } else {
@@ -257,11 +241,11 @@ fn card(
             let _ = writeln!(
                 md,
                 "| {what} | {pr} | {} | {} | {} | {} | {} |",
-                f("ap_1s"),
-                f("ap_2s"),
-                f("ap_tot"),
-                f("soft_iou"),
-                f("ece")
+                f(s.ap_1s),
+                f(s.ap_2s),
+                f(s.ap_tot),
+                f(s.soft_iou),
+                f(s.ece)
             );
         }
     }

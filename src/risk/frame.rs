@@ -22,14 +22,6 @@ pub enum FrameError {
     Sogm(#[from] SogmError),
     #[error(transparent)]
     Risk(#[from] RiskError),
-    #[error("frame {frame} has no full {horizon_s} s horizon in session {session}")]
-    NoHorizon {
-        frame: i32,
-        horizon_s: f32,
-        session: String,
-    },
-    #[error("session {0} has no frame with a full horizon")]
-    NoFrame(String),
 }
 
 /// Which frame, whose prediction, and where the map goes.
@@ -107,7 +99,7 @@ pub fn run(
     let sc = net.as_ref().map_or(sc.clone(), |n| n.samples(sc));
     let session = crate::annotate::annotated_session(&wh, o.session.as_deref(), true)?;
     let src = SampleSource::load_for(&wh, &session, &sc)?;
-    let k = frame_index(&src, &sc, o.frame)?;
+    let k = src.frame_index(&sc, o.frame)?;
     let limits = crate::sogm::neighbour_limits(&wh, &src, &sc)?;
     let sample = src.sample(k, &sc, 0, &limits, false);
     let stamp = src.frames[k].stamp_ns;
@@ -169,29 +161,4 @@ pub fn run(
         rows_stored: stored.map(|s| s.0),
         risk_maps_version: stored.map(|s| s.1),
     })
-}
-
-/// The index of lidar frame `frame` among the session's frames with a full horizon, or of the
-/// middle such frame by default.
-fn frame_index(
-    src: &SampleSource,
-    cfg: &SogmConfig,
-    frame: Option<i32>,
-) -> Result<usize, FrameError> {
-    let valid = src.valid(cfg);
-    match frame {
-        Some(f) => valid
-            .iter()
-            .copied()
-            .find(|&k| src.frames[k].frame == f)
-            .ok_or_else(|| FrameError::NoHorizon {
-                frame: f,
-                horizon_s: cfg.horizon_s,
-                session: src.session.clone(),
-            }),
-        None => valid
-            .get(valid.len() / 2)
-            .copied()
-            .ok_or_else(|| FrameError::NoFrame(src.session.clone())),
-    }
 }

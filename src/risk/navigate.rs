@@ -137,7 +137,7 @@ pub struct Episode {
 /// One sweep as the network's sample builder wants it (map frame, labels from the simulator's
 /// classes) plus its 2D flattening and its person points.
 struct Sweep {
-    frame: crate::sogm::LabelledFrame,
+    frame: crate::session::LabelledFrame,
     flat: crate::sogm::Frame2d,
     people: Vec<[f32; 2]>,
     statics: Vec<([f32; 2], usize)>,
@@ -182,12 +182,12 @@ fn sweep(
             (scan.z[i] as f64 + h) as f32,
         ];
         let label = crate::eval::truth_label(scan.class[i] as i8)
-            .map_or(crate::annotate::labels::UNCERTAIN, |l| l as i8);
+            .map_or(crate::geom::label::UNCERTAIN, |l| l as i8);
         if p[2] > sc.ground_clearance_m {
             match label {
-                crate::annotate::labels::DYNAMIC => ppl.push([p[0], p[1]]),
-                crate::annotate::labels::PERMANENT => statics.push(([p[0], p[1]], 0)),
-                crate::annotate::labels::MOVABLE => statics.push(([p[0], p[1]], 1)),
+                crate::geom::label::DYNAMIC => ppl.push([p[0], p[1]]),
+                crate::geom::label::PERMANENT => statics.push(([p[0], p[1]], 0)),
+                crate::geom::label::MOVABLE => statics.push(([p[0], p[1]], 1)),
                 _ => {}
             }
         }
@@ -198,7 +198,7 @@ fn sweep(
         nalgebra::Vector3::new(origin[0], origin[1], h),
         nalgebra::Vector3::new(0.0, 0.0, yaw),
     );
-    let frame = crate::sogm::LabelledFrame {
+    let frame = crate::session::LabelledFrame {
         frame: k,
         stamp_ns: (now * 1e9).round() as i64,
         pose,
@@ -365,8 +365,10 @@ pub fn episode(
     };
     let step_s = 0.02;
     let replan_every = 5;
-    let (mut history, mut flats): (Vec<crate::sogm::LabelledFrame>, Vec<crate::sogm::Frame2d>) =
-        (Vec::new(), Vec::new());
+    let (mut history, mut flats): (
+        Vec<crate::session::LabelledFrame>,
+        Vec<crate::sogm::Frame2d>,
+    ) = (Vec::new(), Vec::new());
     let mut tracking = Tracking::new(predictor, world, &layout, tracker_cfg);
     // A network that reads the tracker masks the same permanent map.
     let prior_mask = std::sync::Arc::new(crate::track::PermanentMask::new(

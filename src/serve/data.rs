@@ -26,7 +26,7 @@ pub struct SessionRow {
 }
 
 fn sql_rows(wh: &Warehouse, sql: &str) -> Result<Vec<serde_json::Value>, ServeError> {
-    let r = query(wh, sql, &BTreeMap::new()).map_err(|e| ServeError::Read(e.to_string()))?;
+    let r = query(wh, sql, &BTreeMap::new(), None).map_err(|e| ServeError::Read(e.to_string()))?;
     rows_json(&r.frame).map_err(|e| ServeError::Read(e.to_string()))
 }
 

@@ -247,8 +247,8 @@ async fn session_page(State(app): State<Shared>, UrlPath(id): UrlPath<String>) -
         let wh = app.open()?;
         let s = session_arg(&app, &wh, &id)?;
         let timeline = data::timeline(&wh, &s.session_id)?;
-        let models = crate::warehouse::registry::list(&app.root)
-            .map_err(|e| ServeError::Read(e.to_string()))?;
+        let models =
+            crate::eval::models::list(&app.root).map_err(|e| ServeError::Read(e.to_string()))?;
         let ids: Vec<String> = models.into_iter().map(|m| m.id).collect();
         Ok(Html(pages::session(&s, &timeline, &ids)).into_response())
     })
@@ -304,8 +304,8 @@ async fn session_export(State(app): State<Shared>, UrlPath(id): UrlPath<String>)
 
 async fn models_page(State(app): State<Shared>) -> Response {
     blocking(move || {
-        let models = crate::warehouse::registry::list(&app.root)
-            .map_err(|e| ServeError::Read(e.to_string()))?;
+        let models =
+            crate::eval::models::list(&app.root).map_err(|e| ServeError::Read(e.to_string()))?;
         let (aliases, history) = crate::warehouse::registry::aliases(&app.root)
             .map_err(|e| ServeError::Read(e.to_string()))?;
         Ok(Html(pages::models(&models, &aliases, &history)).into_response())

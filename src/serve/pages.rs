@@ -2,9 +2,9 @@
 //! stylesheet and script are compiled into the binary and served under `/assets/`).
 
 use super::data::{ReportDir, SessionRow, TimelineFrame};
+use crate::eval::models::ModelEntry;
 use crate::geom::label::NAMES;
 use crate::pipeline::lineage::Lineage;
-use crate::warehouse::registry::ModelEntry;
 use std::collections::BTreeMap;
 use std::fmt::Write;
 

@@ -3,8 +3,9 @@
 //! set to 0, 3 cm grid subsampling with a majority label; and a session's frames read back from
 //! the `frames_2d` table.
 
-use super::{LabelledFrame, SogmConfig, SogmError};
+use super::{SogmConfig, SogmError};
 use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, PERMANENT};
+use crate::session::LabelledFrame;
 use crate::warehouse::{Table, Warehouse, column};
 use arrow::array::{Float32Array, Int8Array, Int32Array, Int64Array};
 

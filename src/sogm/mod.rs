@@ -137,5 +137,3 @@ pub fn tracker_mask(
         None,
     )))
 }
-
-pub use crate::session::LabelledFrame;

@@ -48,3 +48,12 @@ pub enum TrainError {
     #[error("validation on the held-out sessions: {0}")]
     Validation(String),
 }
+
+impl From<crate::model::checkpoint::CheckpointError> for TrainError {
+    fn from(e: crate::model::checkpoint::CheckpointError) -> TrainError {
+        TrainError::Checkpoint {
+            path: e.path,
+            msg: e.msg,
+        }
+    }
+}

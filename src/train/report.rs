@@ -2,32 +2,9 @@
 //! selection scores; a line of `epochs.jsonl` and the `last` of `checkpoint.json`), and the run's
 //! whole account.
 
-use super::Selected;
-use serde::{Deserialize, Serialize};
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct EpochReport {
-    pub epoch: usize,
-    pub loss: f64,
-    pub loss_init: f64,
-    pub loss_prop: f64,
-    pub loss_3d: f64,
-    pub samples_per_s: f64,
-    pub lr: f64,
-    /// Samples trained on up to the end of this epoch, and the wall seconds of those training
-    /// steps (validation left out), both counted across resumes: the learning curve's axes.
-    #[serde(default)]
-    pub samples_seen: usize,
-    #[serde(default)]
-    pub train_seconds: f64,
-    /// Dynamic AP_tot of this epoch's checkpoint on the held-out sessions (none held out: None).
-    pub val_ap_tot: Option<f64>,
-    /// AP of the t = 0 head against the present dynamic map on the same frames.
-    pub val_ap_now: Option<f64>,
-    /// Dynamic AP_tot of this epoch's checkpoint on the selection sessions (none: None).
-    #[serde(default)]
-    pub select_ap_tot: Option<f64>,
-}
+pub use crate::model::checkpoint::EpochReport;
+use crate::model::checkpoint::Selected;
+use serde::Serialize;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {

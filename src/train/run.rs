@@ -3,7 +3,6 @@
 //! checkpoint (weights, optimiser momentum, state file), its validation and, with selection
 //! sessions, the choice of the best checkpoint (reference section 3.6 schedule).
 
-use super::atomic::write_atomic;
 use super::epoch_log::Curve;
 use super::selection::{finish_selection, keep_best, read_best};
 use super::{
@@ -134,13 +133,11 @@ pub fn train(
         let mut store = SafetensorsStore::from_file(&ckpt);
         net.load_from(&mut store)
             .map_err(|e| werr(&ckpt, format!("{e:?}: delete it to start over")))?;
-        let text = std::fs::read_to_string(&state).map_err(|e| werr(&state, e.to_string()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| werr(&state, e.to_string()))?;
-        start = v["epochs_done"].as_u64().unwrap_or(0) as usize;
+        let rec = crate::model::checkpoint::CheckpointRecord::read(dir)?;
+        start = rec.epochs_done;
         resumed = Some(start);
-        seen = v["last"]["samples_seen"].as_u64().unwrap_or(0) as usize;
-        trained_s = v["last"]["train_seconds"].as_f64().unwrap_or(0.0);
+        seen = rec.last.samples_seen;
+        trained_s = rec.last.train_seconds;
     } else if let Some(parent) = &cfg.init_from {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let from = parent.join("checkpoint.safetensors");
@@ -287,8 +284,14 @@ pub fn train(
         // The state file (epochs done, last report, model settings), written beside and renamed
         // over so a kill never leaves half of it.
         let write_state = |r: &EpochReport| -> Result<(), TrainError> {
-            let v = serde_json::json!({ "epochs_done": epoch + 1, "last": r, "model": cfg.model });
-            write_atomic(&state, &v.to_string())
+            let rec = crate::model::checkpoint::CheckpointRecord {
+                epochs_done: epoch + 1,
+                last: r.clone(),
+                model: cfg.model.clone(),
+                selected: None,
+                calibration: None,
+            };
+            Ok(rec.write(dir)?)
         };
         // Atomic checkpoint: write beside, then rename over.
         {

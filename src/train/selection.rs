@@ -4,17 +4,8 @@
 
 use super::atomic::{copy_atomic, write_atomic};
 use super::{TrainConfig, TrainError};
-use serde::{Deserialize, Serialize};
-
-/// The checkpoint a run with selection sessions ends with: `epoch` None is the starting weights
-/// of a fine-tune (training did not beat them), and its AP_tot on the selection sessions.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Selected {
-    pub epoch: Option<usize>,
-    pub select_ap_tot: f64,
-    /// The selection score of the starting weights of a fine-tune, for comparison.
-    pub start_select_ap_tot: Option<f64>,
-}
+use crate::model::checkpoint::CheckpointRecord;
+pub use crate::model::checkpoint::Selected;
 
 /// `best.json` of a run folder: the selection's choice so far (None before the first).
 pub(super) fn read_best(dir: &std::path::Path) -> Result<Option<Selected>, TrainError> {
@@ -75,15 +66,9 @@ pub(super) fn finish_selection(
     } else {
         None
     };
-    let state = dir.join("checkpoint.json");
-    let werr = |e: String| TrainError::Checkpoint {
-        path: state.display().to_string(),
-        msg: e,
-    };
-    let text = std::fs::read_to_string(&state).map_err(|e| werr(e.to_string()))?;
-    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| werr(e.to_string()))?;
-    v["selected"] = serde_json::json!(best);
-    v["calibration"] = serde_json::json!(calibration);
-    write_atomic(&state, &v.to_string())?;
+    let mut rec = CheckpointRecord::read(dir)?;
+    rec.selected = Some(best.clone());
+    rec.calibration = calibration.clone();
+    rec.write(dir)?;
     Ok(calibration)
 }

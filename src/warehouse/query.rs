@@ -4,7 +4,7 @@
 //! version: the latest, or the one a pin (`labels@3`, or a dataset snapshot) names. The session
 //! partition column, which Delta keeps in the log and the folder name rather than in the
 //! files, is put back from the path, as `Warehouse::read_file` does. Only the tables and
-//! columns a query names are read. The model registry is the table `models`.
+//! columns a query names are read. The caller may add the model registry as the table `models`.
 
 use super::{Table, Warehouse, WarehouseError};
 use polars::prelude::*;
@@ -95,50 +95,15 @@ fn scan(
     Ok(Some(concat(scans, UnionArgs::default())?))
 }
 
-/// The model registry as a table.
-fn models(wh: &Warehouse) -> Result<DataFrame, QueryError> {
-    let m = crate::warehouse::registry::list(wh.root())
-        .map_err(|e| QueryError::Usage(e.to_string()))?;
-    let s = |f: &dyn Fn(&crate::warehouse::registry::ModelEntry) -> Option<String>| {
-        m.iter().map(f).collect::<Vec<Option<String>>>()
-    };
-    let cols = vec![
-        Column::new("id".into(), s(&|e| Some(e.id.clone()))),
-        Column::new("weights_id".into(), s(&|e| e.weights_id.clone())),
-        Column::new(
-            "epochs_done".into(),
-            m.iter().map(|e| e.epochs_done).collect::<Vec<u64>>(),
-        ),
-        Column::new(
-            "kpconv".into(),
-            m.iter().map(|e| e.kpconv).collect::<Vec<Option<bool>>>(),
-        ),
-        Column::new(
-            "val_ap_tot".into(),
-            m.iter().map(|e| e.val_ap_tot).collect::<Vec<Option<f64>>>(),
-        ),
-        Column::new(
-            "eval_ap_tot".into(),
-            m.iter()
-                .map(|e| e.eval_ap_tot)
-                .collect::<Vec<Option<f64>>>(),
-        ),
-        Column::new("parent".into(), s(&|e| e.parent.clone())),
-        Column::new("aliases".into(), s(&|e| Some(e.aliases.join(",")))),
-        Column::new("code_version".into(), s(&|e| e.code_version.clone())),
-        Column::new(
-            "dataset".into(),
-            s(&|e| e.dataset.as_ref().map(|d| d.to_string())),
-        ),
-    ];
-    Ok(DataFrame::new(m.len(), cols)?)
-}
-
 /// Runs `sql` with every table registered at its pinned (else latest) version.
+/// `models`, when given, is registered as the table of that name (the model registry as
+/// `eval::models::frame` lays it out: the warehouse stores model folders, it does not read
+/// them).
 pub fn query(
     wh: &Warehouse,
     sql: &str,
     pins: &BTreeMap<Table, u64>,
+    models: Option<DataFrame>,
 ) -> Result<QueryResult, QueryError> {
     let mut ctx = SQLContext::new();
     let mut versions = BTreeMap::new();
@@ -165,7 +130,9 @@ pub fn query(
             versions.insert(t.name().to_string(), v);
         }
     }
-    ctx.register("models", models(wh)?.lazy());
+    if let Some(m) = models {
+        ctx.register("models", m.lazy());
+    }
     let frame = ctx.execute(sql).and_then(|lf| lf.collect()).map_err(|e| {
         QueryError::Polars(format!(
             "{e} (tables here: {}, models)",

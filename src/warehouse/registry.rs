@@ -1,13 +1,15 @@
-//! The model registry: every model folder under `<warehouse>/models/`, what made it, how it
-//! scored, and the aliases `champion` and `challenger` (`sogm models`).
+//! The model registry's storage: the model folders under `<warehouse>/models/`, their lineage
+//! cards, and the aliases `champion` and `challenger`. What a folder's checkpoint record and
+//! evaluation say is read above the warehouse (`eval::models`), which knows no network.
 //!
 //! A model folder holds its weights and settings (`checkpoint.*`, written by `train`), its
-//! lineage card (`lineage.json`, written by `sogm run`: dataset table versions, parameters,
-//! code version) and, once evaluated by the main job, `<warehouse>/reports/<id>/eval.json`.
+//! lineage card (`lineage.json`, `ModelCard`, written by `sogm run`: dataset table versions,
+//! parameters, code version) and, once evaluated by the main job,
+//! `<warehouse>/reports/<id>/eval.json`.
 //! Aliases live in `<warehouse>/models/aliases.json` with the history of every promotion,
 //! replaced atomically (write beside, rename over).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -22,31 +24,64 @@ pub enum RegistryError {
     Usage(String),
 }
 
-#[derive(Debug, Clone, Serialize)]
-pub struct ModelEntry {
-    /// Folder name under `models/` (the train stage's key prefix for the main job's models).
-    pub id: String,
-    /// First 16 hex digits of the BLAKE3 of the weights, when the lineage card records it.
-    pub weights_id: Option<String>,
-    pub epochs_done: u64,
-    pub kpconv: Option<bool>,
-    pub val_ap_tot: Option<f64>,
-    /// AP_tot of the main job's evaluation of this model, when it ran.
-    pub eval_ap_tot: Option<f64>,
-    /// The model it was fine-tuned from (`[train] init_from`), if any.
-    pub parent: Option<String>,
-    pub dataset: Option<Value>,
-    pub code_version: Option<String>,
-    pub aliases: Vec<String>,
-    pub path: PathBuf,
+/// A model's lineage card, `<model folder>/lineage.json`: what the train stage made it from,
+/// so that the folder says where it came from even when copied out of the warehouse.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct ModelCard {
+    /// The weights id (`weights_id`).
+    pub model_id: String,
+    /// The train run that wrote the model, and its stage key.
+    pub run_id: String,
+    pub stage_key: String,
+    /// The train stage's inputs: table versions, and the shipped model it started from.
+    pub dataset: BTreeMap<String, String>,
+    /// The train stage's parameters as it recorded them; the pipeline reads them as that
+    /// stage's own `Params`, which this layer does not know.
+    pub params: Value,
+    pub code_version: String,
 }
 
-/// A JSON file of the registry (a lineage card, a checkpoint state, an eval), when it is there
-/// and parses.
-pub(crate) fn read_json(path: &Path) -> Option<Value> {
-    std::fs::read_to_string(path)
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
+impl ModelCard {
+    pub(crate) const FILE: &str = "lineage.json";
+
+    /// The card of the model in `dir`: None for a folder without one (a model trained by
+    /// `sogm train`, outside a pipeline); an error naming the file when it cannot be read or
+    /// holds no card.
+    pub(crate) fn read(dir: &Path) -> Result<Option<ModelCard>, RegistryError> {
+        let path = dir.join(ModelCard::FILE);
+        let bad = |msg: String| RegistryError::Io {
+            path: path.display().to_string(),
+            msg: format!(
+                "{msg}; the model's lineage card cannot be read (restore it from the folder the model was copied from, or move it away: the model then has no recorded lineage)"
+            ),
+        };
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(bad(e.to_string())),
+        };
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| bad(format!("not a lineage card ({e})")))
+    }
+
+    /// Writes the card into `dir`, beside and renamed over, so a killed run never leaves half a
+    /// card.
+    pub(crate) fn write(&self, dir: &Path) -> Result<(), RegistryError> {
+        let path = dir.join(ModelCard::FILE);
+        let tmp = dir.join(format!("{}.partial", ModelCard::FILE));
+        let io = |p: &Path, e: String| RegistryError::Io {
+            path: p.display().to_string(),
+            msg: e,
+        };
+        // Through a JSON value, whose keys are sorted: the cards written before this struct
+        // existed have their keys in that order.
+        let text = serde_json::to_value(self)
+            .and_then(|v| serde_json::to_string_pretty(&v))
+            .map_err(|e| io(&path, e.to_string()))?;
+        std::fs::write(&tmp, text).map_err(|e| io(&tmp, e.to_string()))?;
+        std::fs::rename(&tmp, &path).map_err(|e| io(&path, e.to_string()))
+    }
 }
 
 /// A model's weights id: the first 16 hex digits of the BLAKE3 of
@@ -99,61 +134,6 @@ pub fn aliases(warehouse: &Path) -> Result<(BTreeMap<String, String>, Vec<Value>
         _ => return Err(bad("\"history\" is not a list".into())),
     };
     Ok((map, history))
-}
-
-/// Every model folder, oldest first.
-pub fn list(warehouse: &Path) -> Result<Vec<ModelEntry>, RegistryError> {
-    let dir = warehouse.join("models");
-    let (alias_map, _) = aliases(warehouse)?;
-    let mut out: Vec<(std::time::SystemTime, ModelEntry)> = std::fs::read_dir(&dir)
-        .map(|r| r.filter_map(|e| e.ok()).collect::<Vec<_>>())
-        .unwrap_or_default()
-        .into_iter()
-        .filter_map(|e| {
-            let path = e.path();
-            let ck = read_json(&path.join("checkpoint.json"))?;
-            let id = e.file_name().to_string_lossy().into_owned();
-            let card = read_json(&path.join("lineage.json"));
-            let eval = read_json(&warehouse.join("reports").join(&id).join("eval.json"));
-            let created = std::fs::metadata(path.join("checkpoint.json"))
-                .and_then(|m| m.modified())
-                .unwrap_or(std::time::UNIX_EPOCH);
-            let parent = card.as_ref().and_then(|c| {
-                c["params"]["train"]["init_from"].as_str().map(|p| {
-                    Path::new(p)
-                        .file_name()
-                        .map(|n| n.to_string_lossy().into_owned())
-                        .unwrap_or_else(|| p.to_string())
-                })
-            });
-            let entry = ModelEntry {
-                weights_id: card
-                    .as_ref()
-                    .and_then(|c| c["model_id"].as_str().map(String::from)),
-                epochs_done: ck["epochs_done"].as_u64().unwrap_or(0),
-                kpconv: ck["model"]["kpconv"].as_bool(),
-                val_ap_tot: ck["last"]["val_ap_tot"].as_f64(),
-                eval_ap_tot: eval
-                    .as_ref()
-                    .and_then(|e| e["predictors"]["model"]["ap_tot"].as_f64()),
-                parent,
-                dataset: card.as_ref().map(|c| c["dataset"].clone()),
-                code_version: card
-                    .as_ref()
-                    .and_then(|c| c["code_version"].as_str().map(String::from)),
-                aliases: alias_map
-                    .iter()
-                    .filter(|(_, v)| **v == id)
-                    .map(|(k, _)| k.clone())
-                    .collect(),
-                path,
-                id,
-            };
-            Some((created, entry))
-        })
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.id.cmp(&b.1.id)));
-    Ok(out.into_iter().map(|(_, e)| e).collect())
 }
 
 /// Points `alias` at model `id` (a folder name or unique prefix) and records the promotion.
@@ -266,7 +246,47 @@ mod tests {
         let err = aliases(dir.path()).expect_err("a torn file is refused");
         assert!(err.to_string().contains("aliases.json"), "{err}");
         assert!(promote(dir.path(), "m1", "challenger", "second").is_err());
-        assert!(list(dir.path()).is_err());
+        assert!(crate::eval::models::list(dir.path()).is_err());
         assert_eq!(std::fs::read_to_string(&path).expect("still there"), torn);
+    }
+
+    #[test]
+    fn a_lineage_card_reads_back_as_written_and_a_damaged_one_is_named() {
+        let dir = tempfile::tempdir().expect("tmp");
+        assert_eq!(ModelCard::read(dir.path()).expect("no card is none"), None);
+        let card = ModelCard {
+            model_id: "0123456789abcdef".into(),
+            run_id: "train-01234567-1".into(),
+            stage_key: "01234567".repeat(8),
+            dataset: [("labels".to_string(), "3".to_string())].into(),
+            params: serde_json::json!({ "val_sessions": ["s9"], "train": { "init_from": null } }),
+            code_version: "0.1.0+abc".into(),
+        };
+        card.write(dir.path()).expect("write");
+        assert_eq!(
+            ModelCard::read(dir.path()).expect("read"),
+            Some(card.clone())
+        );
+        // The keys as the cards written before the struct have them: sorted, pretty-printed.
+        let text = std::fs::read_to_string(dir.path().join(ModelCard::FILE)).expect("text");
+        let expect = serde_json::json!({
+            "model_id": card.model_id, "run_id": card.run_id, "stage_key": card.stage_key,
+            "dataset": card.dataset, "params": card.params, "code_version": card.code_version,
+        });
+        assert_eq!(text, serde_json::to_string_pretty(&expect).expect("json"));
+        // The card shipped with the repository reads.
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("pretrained/office-flow");
+        let c = ModelCard::read(&shipped)
+            .expect("shipped card")
+            .expect("there");
+        assert_eq!(c.model_id.len(), 16);
+
+        for bad in [&text[..text.len() / 2], r#"{"model_id": "x"}"#] {
+            std::fs::write(dir.path().join(ModelCard::FILE), bad).expect("write");
+            let err = ModelCard::read(dir.path())
+                .expect_err("refused")
+                .to_string();
+            assert!(err.contains("lineage.json"), "{err}");
+        }
     }
 }

@@ -318,8 +318,9 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
     // Cell for cell: the 1 s grid of each of a few frames is what the model predicts for that
     // frame (calibrated, as exports show it), read back by the independent reader.
     let base = sogm::sogm::SogmConfig::default();
-    let net = sogm::eval::sogm::Predictor::load(&util::repo().join("pretrained/office-flow"), &base)
-        .expect("shipped model");
+    let net =
+        sogm::eval::sogm::Predictor::load(&util::repo().join("pretrained/office-flow"), &base)
+            .expect("shipped model");
     let sc = net.samples(&base);
     let src = sogm::sogm::sample::SampleSource::load_for(&wh, &session, &sc).expect("source");
     let limits = sogm::sogm::neighbour_limits(&wh, &src, &sc).expect("limits");
@@ -340,7 +341,10 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
         for (a, corner) in [s.origin[0], s.origin[1]].into_iter().enumerate() {
             let want = corner + f64::from(ticks[0]) - half;
             let o = got["origin"][a].as_f64().expect("origin");
-            assert!((o - want).abs() < 1e-4, "frame {stamp}: origin {a} {o} vs {want}");
+            assert!(
+                (o - want).abs() < 1e-4,
+                "frame {stamp}: origin {a} {o} vs {want}"
+            );
         }
         assert_eq!(got["width"].as_u64(), Some(g as u64));
         let data = got["data"].as_array().expect("data");
@@ -361,7 +365,10 @@ fn a_session_export_with_the_shipped_model_puts_its_predictions_where_the_people
     }
     // Two runs of the network (the binary's and this test's) agree to float rounding: a
     // percent off only where a probability sits on a rounding edge.
-    assert!(cells > 0 && equal * 1000 >= cells * 999, "{equal} of {cells} cells equal");
+    assert!(
+        cells > 0 && equal * 1000 >= cells * 999,
+        "{equal} of {cells} cells equal"
+    );
     let p = &v["predictions"];
     for t in [
         "/sogm/prediction/merged",

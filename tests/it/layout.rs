@@ -243,6 +243,9 @@ fn the_top_level_modules_of_src_form_no_cycle() {
         ("warehouse", "pipeline"),
         ("warehouse", "train"),
         ("warehouse", "model"),
+        ("warehouse", "eval"),
+        ("model", "train"),
+        ("model", "eval"),
         ("sogm", "model"),
         ("train", "pipeline"),
         ("train", "cli"),
@@ -255,6 +258,27 @@ fn the_top_level_modules_of_src_form_no_cycle() {
             "{from} must not use {to}: {:?}",
             edges[from][to]
         );
+    }
+    // The command line is arguments, one library call and rendering: what grows there is logic
+    // that belongs to a stage.
+    let cli_lines: usize = rust_files(&src.join("cli"))
+        .iter()
+        .map(|f| {
+            shipped_code(&std::fs::read_to_string(f).expect("read"))
+                .matches('\n')
+                .count()
+        })
+        .sum();
+    assert!(
+        cli_lines < 2000,
+        "src/cli/ holds {cli_lines} lines of non-test code"
+    );
+    // One noun a file, said in its module doc: a file past 700 lines of code holds several.
+    for f in rust_files(&src) {
+        let text = std::fs::read_to_string(&f).expect("read");
+        assert!(text.starts_with("//!"), "{} has no module doc", f.display());
+        let lines = shipped_code(&text).matches('\n').count();
+        assert!(lines <= 700, "{} holds {lines} lines of code", f.display());
     }
     // Geometry is the bottom layer: it uses nothing of the crate.
     assert!(

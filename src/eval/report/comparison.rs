@@ -6,7 +6,7 @@ use super::ReportError;
 use super::orderings::orderings;
 use super::plots::{ap_chart, ap_series};
 use super::table::{Table, row_of};
-use serde_json::Value;
+use crate::eval::sogm::SogmEval;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -20,7 +20,7 @@ pub struct Heading<'a> {
 /// and their AP against the horizon, into `out/report.md` and `out/ap_vs_time.png`.
 
 pub fn write_ablation(
-    rows: &[(String, Value)],
+    rows: &[(String, SogmEval)],
     out: &Path,
     heading: &Heading<'_>,
 ) -> Result<PathBuf, ReportError> {
@@ -28,7 +28,6 @@ pub fn write_ablation(
         path: out.display().to_string(),
         msg: e.to_string(),
     })?;
-    let model = |e: &Value| e["predictors"]["model"].clone();
     let mut md = format!("# {}\n\n{}\n\n", heading.title, heading.intro);
     let mut t = Table {
         head: ["row", "AP 1 s", "AP 2 s", "AP_tot", "MSE (1e-4)"]
@@ -37,7 +36,7 @@ pub fn write_ablation(
         rows: vec![],
     };
     for (name, e) in rows {
-        t.rows.push(row_of(name.clone(), &model(e)));
+        t.rows.push(row_of(name.clone(), e.model()));
     }
     if let Some((_, e)) = rows.first() {
         for b in [
@@ -46,9 +45,8 @@ pub fn write_ablation(
             "constant_velocity_annotated",
             "static_annotated",
         ] {
-            if e["predictors"][b].is_object() {
-                t.rows
-                    .push(row_of(format!("baseline: {b}"), &e["predictors"][b]));
+            if let Some(s) = e.score(b) {
+                t.rows.push(row_of(format!("baseline: {b}"), Some(s)));
             }
         }
     }
@@ -63,7 +61,7 @@ pub fn write_ablation(
     md.push_str("\n![AP against the horizon](ap_vs_time.png)\n");
     let series: Vec<(String, Vec<(f64, f64)>)> = rows
         .iter()
-        .map(|(n, e)| (n.clone(), ap_series(&model(e))))
+        .map(|(n, e)| (n.clone(), e.model().map_or_else(Vec::new, ap_series)))
         .collect();
     ap_chart(
         &out.join("ap_vs_time.png"),
@@ -86,7 +84,7 @@ fn write_markdown(out: &Path, md: &str) -> Result<PathBuf, ReportError> {
 /// The behaviour comparison: one row per crowd behaviour (its own sessions and model) with the
 /// model and the baselines, and a plot of AP against the horizon per behaviour
 /// (`ap_<behaviour>.png`).
-pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf, ReportError> {
+pub fn write_behaviours(rows: &[(String, SogmEval)], out: &Path) -> Result<PathBuf, ReportError> {
     std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
         path: out.display().to_string(),
         msg: e.to_string(),
@@ -115,13 +113,13 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
         "constant_velocity_annotated",
     ];
     for (name, e) in rows {
-        for p in predictors
+        for (p, s) in predictors
             .into_iter()
-            .filter(|p| e["predictors"][*p].is_object())
+            .filter_map(|p| e.score(p).map(|s| (p, s)))
         {
             let mut row = vec![name.clone()];
-            row.extend(row_of(p.replace('_', " "), &e["predictors"][p]));
-            row.push(e["frames"].to_string());
+            row.extend(row_of(p.replace('_', " "), Some(s)));
+            row.push(e.frames.to_string());
             t.rows.push(row);
         }
     }
@@ -129,8 +127,7 @@ pub fn write_behaviours(rows: &[(String, Value)], out: &Path) -> Result<PathBuf,
     for (name, e) in rows {
         let series: Vec<(String, Vec<(f64, f64)>)> = predictors
             .iter()
-            .filter(|p| e["predictors"][**p].is_object())
-            .map(|p| (p.to_string(), ap_series(&e["predictors"][*p])))
+            .filter_map(|p| e.score(p).map(|s| (p.to_string(), ap_series(s))))
             .collect();
         let file = format!("ap_{name}.png");
         ap_chart(

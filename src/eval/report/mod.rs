@@ -36,6 +36,8 @@ pub enum ReportError {
     Write { path: String, msg: String },
     #[error("plot {0}")]
     Plot(String),
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
 }
 
 impl From<crate::plot::PlotError> for ReportError {
@@ -78,13 +80,8 @@ pub fn write(
         path: out.display().to_string(),
         msg: e.to_string(),
     })?;
-    let ev = read_json(eval)?;
-    let preds = ev["predictors"]
-        .as_object()
-        .ok_or_else(|| ReportError::Input {
-            path: eval.display().to_string(),
-            msg: "no \"predictors\": write it with `sogm eval sogm --json`".into(),
-        })?;
+    let ev = crate::eval::sogm::SogmEval::read(eval)?;
+    let preds = &ev.predictors;
     // The paper's row order: learned models first, then the online baselines, then the
     // references that see the future, the bound last.
     let order = [
@@ -102,13 +99,16 @@ pub fn write(
     let mut html = String::from(
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>sogm report</title>\n<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.3em .6em;text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>\n<h1>sogm report</h1>\n",
     );
-    let sessions = ev["sessions"].as_array().map_or(0, |a| a.len());
-    let visible = ev["visible_share"].as_f64().map_or(String::new(), |v| {
-        format!(" ({:.0}% of the cells)", 100.0 * v)
-    });
+    let sessions = ev.sessions.len();
+    // An evaluation stored before the share was measured says nothing of it.
+    let visible = if ev.visible_share.is_finite() {
+        format!(" ({:.0}% of the cells)", 100.0 * ev.visible_share)
+    } else {
+        String::new()
+    };
     let intro = format!(
         "SOGM prediction on {} frame(s) of {} validation session(s): the dynamic channel only, average precision from 100 thresholds pooled over frames and pixels, AP at 1 s and 2 s (step indices 9 and 19), AP_tot the mean over the 30 steps, MSE in units of 1e-4 (reference section 4; it is the Brier score of the dynamic channel times 10^4). Beside them: the soft IoU (mean over the steps), AP_tot over the cells the sweep at t sees{visible} and over those it cannot, and the expected calibration error of the probabilities over ten bins. All in %.",
-        ev["frames"], sessions
+        ev.frames, sessions
     );
     let _ = write!(
         md,
@@ -136,11 +136,8 @@ pub fn write(
             .iter()
             .map(|n| {
                 let p = &preds[n.as_str()];
-                let mut r = row_of(n.to_string(), p);
-                r.extend(
-                    ["soft_iou", "ap_tot_visible", "ap_tot_occluded", "ece"]
-                        .map(|k| fmt1(num(&p[k]))),
-                );
+                let mut r = row_of(n.to_string(), Some(p));
+                r.extend([p.soft_iou, p.ap_tot_visible, p.ap_tot_occluded, p.ece].map(fmt1));
                 r
             })
             .collect(),
@@ -152,8 +149,10 @@ pub fn write(
     let mut legend = String::new();
     let mut legend_html = String::from("<ul>\n");
     for n in &names {
-        let d = ev["descriptions"][n.as_str()]
-            .as_str()
+        let d = ev
+            .descriptions
+            .get(n.as_str())
+            .map(String::as_str)
             .filter(|d| !d.is_empty())
             .unwrap_or_else(|| super::sogm::describe(n));
         if !d.is_empty() {
@@ -166,14 +165,16 @@ pub fn write(
         let _ = write!(md, "\n{legend}");
         html.push_str(&legend_html);
     }
-    if let Some(iou) = ev["iou_3d"].as_object() {
+    if let Some(iou) = &ev.iou_3d {
         let parts: Vec<String> = iou
             .iter()
             .map(|(k, v)| {
-                format!(
-                    "{k} {}",
-                    v.as_f64().map_or("-".into(), |x| format!("{x:.3}"))
-                )
+                let x = if v.is_finite() {
+                    format!("{v:.3}")
+                } else {
+                    "-".into()
+                };
+                format!("{k} {x}")
             })
             .collect();
         let line = format!(
@@ -200,14 +201,19 @@ pub fn write(
         &series,
     )?;
     pngs.push(ap_png);
-    for (key, label) in [("pr_1s", "1 s"), ("pr_2s", "2 s")] {
+    type Curve = fn(&crate::eval::sogm::PredictorScore) -> &[[f64; 2]];
+    let curves: [(&str, &str, Curve); 2] = [
+        ("pr_1s", "1 s", |p| &p.pr_1s),
+        ("pr_2s", "2 s", |p| &p.pr_2s),
+    ];
+    for (key, label, curve) in curves {
         let series: Vec<(String, Vec<(f64, f64)>)> = shown
             .iter()
             .map(|n| {
-                let pts = preds[n.as_str()][key]
-                    .as_array()
-                    .map(|a| a.iter().map(|p| (num(&p[0]), num(&p[1]))).collect())
-                    .unwrap_or_default();
+                let pts = curve(&preds[n.as_str()])
+                    .iter()
+                    .map(|p| (p[0], p[1]))
+                    .collect();
                 (n.to_string(), pts)
             })
             .collect();
@@ -228,15 +234,12 @@ pub fn write(
     let iou_series: Vec<(String, Vec<(f64, f64)>)> = shown
         .iter()
         .map(|n| {
-            let pts = preds[n.as_str()]["soft_iou_per_step"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .enumerate()
-                        .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
-                        .collect()
-                })
-                .unwrap_or_default();
+            let pts = preds[n.as_str()]
+                .soft_iou_per_step
+                .iter()
+                .enumerate()
+                .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * v))
+                .collect();
             (n.to_string(), pts)
         })
         .collect();
@@ -260,15 +263,12 @@ pub fn write(
     let mut cal_series: Vec<(String, Vec<(f64, f64)>)> =
         vec![("perfect".into(), vec![(0.0, 0.0), (1.0, 1.0)])];
     cal_series.extend(shown.iter().map(|n| {
-        let pts = preds[n.as_str()]["reliability"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .filter(|b| num(&b[2]) > 0.0)
-                    .map(|b| (num(&b[0]), num(&b[1])))
-                    .collect()
-            })
-            .unwrap_or_default();
+        let pts = preds[n.as_str()]
+            .reliability
+            .iter()
+            .filter(|b| b[2] > 0.0)
+            .map(|b| (b[0], b[1]))
+            .collect();
         (n.to_string(), pts)
     }));
     let cal_png = out.join("calibration.png");

@@ -1,8 +1,7 @@
 //! The orderings the paper reports (section IV, Table I) checked on ablation rows, with a
 //! verdict that says so when the table, at one decimal, cannot tell two numbers apart.
 
-use super::table::num;
-use serde_json::Value;
+use crate::eval::sogm::SogmEval;
 
 /// How an expected ordering came out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,12 +37,11 @@ impl Verdict {
 /// The orderings the paper reports (section IV, Table I), checked on ablation rows: (what,
 /// verdict, the numbers). Rows are found by the names `pipelines/ablation.toml` gives them; a
 /// check whose rows are missing or unscored is left out.
-pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
+pub fn orderings(rows: &[(String, SogmEval)]) -> Vec<(String, Verdict, String)> {
     let ap = |name: &str, predictor: &str| -> Option<f64> {
         rows.iter()
             .find(|(n, _)| n == name)
-            .map(|(_, e)| num(&e["predictors"][predictor]["ap_tot"]))
-            .filter(|v| v.is_finite())
+            .and_then(|(_, e)| e.ap_tot(predictor))
     };
     let base = "base [train]";
     let mut out = Vec::new();
@@ -52,8 +50,7 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
     if let Some(st) = ap(base, "static") {
         let nets: Vec<(String, f64)> = rows
             .iter()
-            .map(|(n, e)| (n.clone(), num(&e["predictors"]["model"]["ap_tot"])))
-            .filter(|r| r.1.is_finite())
+            .filter_map(|(n, e)| Some((n.clone(), e.ap_tot("model")?)))
             .collect();
         if !nets.is_empty() {
             let (low, lv) = nets
@@ -103,8 +100,7 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
         let others: Vec<f64> = rows
             .iter()
             .filter(|(n, _)| n != "shared weights")
-            .map(|(_, e)| num(&e["predictors"]["model"]["ap_tot"]))
-            .filter(|v| v.is_finite())
+            .filter_map(|(_, e)| e.ap_tot("model"))
             .collect();
         if !others.is_empty() {
             let lowest = others.iter().copied().fold(f64::INFINITY, f64::min);
@@ -134,9 +130,12 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
             format!("{t:.2} vs {cv:.2}"),
         ));
     }
-    if let Some((_, e)) = rows.iter().find(|(n, _)| n == base) {
-        let m = &e["predictors"]["model"];
-        let (a1, a2) = (num(&m["ap_1s"]), num(&m["ap_2s"]));
+    if let Some(m) = rows
+        .iter()
+        .find(|(n, _)| n == base)
+        .and_then(|(_, e)| e.model())
+    {
+        let (a1, a2) = (m.ap_1s, m.ap_2s);
         if a1.is_finite() && a2.is_finite() {
             out.push((
                 "AP falls with the horizon (1 s above 2 s)".into(),
@@ -152,11 +151,16 @@ pub fn orderings(rows: &[(String, Value)]) -> Vec<(String, Verdict, String)> {
 mod tests {
     use super::*;
 
-    fn row(name: &str, model: f64, cv: f64, st: f64, a1: f64, a2: f64) -> (String, Value) {
-        let p = |v: f64| serde_json::json!({ "ap_tot": v, "ap_1s": a1, "ap_2s": a2 });
+    fn row(name: &str, model: f64, cv: f64, st: f64, a1: f64, a2: f64) -> (String, SogmEval) {
+        let p = |v: f64| {
+            serde_json::json!({ "ap_tot": v, "ap_1s": a1, "ap_2s": a2, "mse": 0.0,
+                "ap_per_step": [], "pr_1s": [], "pr_2s": [] })
+        };
+        let ev = serde_json::json!({ "sessions": [], "frames": 1, "ap_now": {},
+            "predictors": { "model": p(model), "constant_velocity": p(cv), "static": p(st) } });
         (
             name.to_string(),
-            serde_json::json!({ "predictors": { "model": p(model), "constant_velocity": p(cv), "static": p(st) } }),
+            serde_json::from_value(ev).expect("an evaluation"),
         )
     }
 

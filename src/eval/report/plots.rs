@@ -4,10 +4,9 @@
 //! in, so a machine without fonts draws the same pictures.
 
 use super::ReportError;
-use super::table::num;
+use crate::eval::sogm::PredictorScore;
 use crate::plot::fonts;
 use plotters::prelude::*;
-use serde_json::Value;
 use std::path::Path;
 
 /// Colours per predictor or planner, the same in every plot.
@@ -209,16 +208,13 @@ pub fn curve_png(
 }
 
 /// A predictor's AP (%) per future step as (seconds ahead, AP) points.
-pub(super) fn ap_series(score: &Value) -> Vec<(f64, f64)> {
-    score["ap_per_step"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .enumerate()
-                .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * num(v)))
-                .collect()
-        })
-        .unwrap_or_default()
+pub(super) fn ap_series(score: &PredictorScore) -> Vec<(f64, f64)> {
+    score
+        .ap_per_step
+        .iter()
+        .enumerate()
+        .map(|(i, v)| ((i + 1) as f64 * 0.1, 100.0 * v))
+        .collect()
 }
 
 /// AP against the horizon (0 to 3 s), the y axis up to just above the highest point.

@@ -1,7 +1,8 @@
 //! Tables as Markdown and as HTML, and their cells: numbers read from the `--json` results,
-//! one decimal or a dash, and a predictor's row in the paper's Table I layout (section IV:
+//! one decimal or a dash, and an evaluated predictor's row in the paper's Table I layout (section IV:
 //! AP 1 s, AP 2 s, AP_tot, MSE).
 
+use crate::eval::sogm::PredictorScore;
 use serde_json::Value;
 use std::fmt::Write as _;
 
@@ -18,10 +19,11 @@ pub(super) fn fmt1(v: f64) -> String {
 }
 
 /// A table row in the paper's Table I layout: the name, then a predictor's AP 1 s, AP 2 s,
-/// AP_tot and MSE.
-pub(super) fn row_of(name: String, score: &Value) -> Vec<String> {
+/// AP_tot and MSE (dashes for a row that has no such predictor, like a run without a model).
+pub(super) fn row_of(name: String, score: Option<&PredictorScore>) -> Vec<String> {
     let mut row = vec![name];
-    row.extend(["ap_1s", "ap_2s", "ap_tot", "mse"].map(|k| fmt1(num(&score[k]))));
+    let cells = score.map_or([f64::NAN; 4], |s| [s.ap_1s, s.ap_2s, s.ap_tot, s.mse]);
+    row.extend(cells.map(fmt1));
     row
 }
 

@@ -2,8 +2,9 @@
 //! predictor's name stands for, the online tracker and its annotated reference run over a
 //! session, and the people they foresee rasterised like the ground truth's dynamic channel.
 
+use crate::session::LabelledFrame;
 use crate::sogm::sample::GridFrame;
-use crate::sogm::{self, LabelledFrame, SogmConfig};
+use crate::sogm::{self, SogmConfig};
 use crate::track::{self as tracker, TrackerConfig};
 use std::collections::{BTreeMap, BTreeSet};
 

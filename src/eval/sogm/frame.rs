@@ -8,8 +8,9 @@ use super::counts::Counts;
 use super::predictor::Predictor;
 use super::score::Scored;
 use super::truth::{future_gt, grid_of, visibility};
+use crate::session::LabelledFrame;
+use crate::sogm::SogmConfig;
 use crate::sogm::sample::SogmSample;
-use crate::sogm::{LabelledFrame, SogmConfig};
 use std::collections::BTreeMap;
 
 /// The scores of some evaluated frames: pooled counts per predictor, the present-map counts

@@ -27,14 +27,12 @@ impl Predictor {
     ) -> Result<Predictor, crate::eval::EvalError> {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let bad = |e: String| crate::eval::EvalError::Nothing(format!("{}: {e}", dir.display()));
-        let text = std::fs::read_to_string(dir.join("checkpoint.json"))
-            .map_err(|e| bad(format!("{e}; train a model first (sogm train --out DIR)")))?;
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        let cfg: ModelConfig = serde_json::from_value(v["model"].clone())
-            .map_err(|e| bad(format!("model settings: {e}")))?;
+        let rec = crate::model::checkpoint::CheckpointRecord::read(dir)
+            .map_err(|e| crate::eval::EvalError::Nothing(e.to_string()))?;
+        let cfg: ModelConfig = rec.model;
         let device = Device::default();
         let mut net = SogmNet::new(&cfg, &crate::model::Geometry::of(sc), &device);
-        let calibration = crate::eval::calibration::Calibration::of_checkpoint(&v).map_err(bad)?;
+        let calibration = rec.calibration;
         let mut store = SafetensorsStore::from_file(dir.join("checkpoint.safetensors"));
         net.load_from(&mut store)
             .map_err(|e| bad(format!("{e:?}")))?;

@@ -4,6 +4,7 @@
 //! calibration beside them.
 
 use super::counts::Counts;
+use super::nan;
 use serde::{Deserialize, Serialize};
 
 /// Counts of one predictor on every pixel, and on the pixels visible and occluded at t.
@@ -35,44 +36,52 @@ impl Scored {
     }
 }
 
+/// Every number of it reads `null` back as NaN (`nan`): that is how a NaN was written.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PredictorScore {
+    #[serde(deserialize_with = "nan::one")]
     pub ap_1s: f64,
+    #[serde(deserialize_with = "nan::one")]
     pub ap_2s: f64,
+    #[serde(deserialize_with = "nan::one")]
     pub ap_tot: f64,
+    #[serde(deserialize_with = "nan::one")]
     pub mse: f64,
+    #[serde(deserialize_with = "nan::list")]
     pub ap_per_step: Vec<f64>,
     /// Precision-recall curves at 1 s and 2 s: `[recall, precision]` at thresholds 0.99 down
     /// to 0.00 (the reference's 100 thresholds; undefined precision as 1).
+    #[serde(deserialize_with = "nan::pairs")]
     pub pr_1s: Vec<[f64; 2]>,
+    #[serde(deserialize_with = "nan::pairs")]
     pub pr_2s: Vec<[f64; 2]>,
     /// Soft IoU (percent) of the dynamic channel: mean over the steps, at 1 s and 2 s, per step.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub soft_iou: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub soft_iou_1s: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub soft_iou_2s: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::list")]
     pub soft_iou_per_step: Vec<f64>,
     /// AP_tot and AP at 1 s (percent) over the cells the current sweep sees, and over those it
     /// cannot see (behind an obstacle or a person at t): what is foreseen of the unseen.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub ap_tot_visible: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub ap_tot_occluded: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub ap_1s_visible: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub ap_1s_occluded: f64,
     /// Calibration of the probabilities, which the risk maps read as they are: expected
     /// calibration error over ten bins (percent) and the Brier score (the mean squared error).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub ece: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::one")]
     pub brier: f64,
     /// Per probability bin [0, 0.1) ... [0.9, 1]: mean prediction, observed frequency, pixels.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan::triples")]
     pub reliability: Vec<[f64; 3]>,
 }
 

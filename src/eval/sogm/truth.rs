@@ -2,8 +2,9 @@
 //! target's dynamic channel, its grid laid on the map, and which cells the sweep at t sees (the
 //! visible / occluded split of `PredictorScore`).
 
+use crate::session::LabelledFrame;
+use crate::sogm::SogmConfig;
 use crate::sogm::sample::{GridFrame, SogmSample};
-use crate::sogm::{LabelledFrame, SogmConfig};
 
 /// The dynamic channel of the future stamps: (probability-free GT booleans per step).
 pub(super) fn future_gt(s: &SogmSample) -> (Vec<Vec<bool>>, Vec<f32>) {

@@ -5,6 +5,7 @@
 
 use crate::eval::sogm::SogmEval;
 use crate::pipeline::Pipeline;
+use crate::pipeline::lineage::{LineageError, RunRecord};
 use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
 use crate::warehouse::Warehouse;
 use serde::{Deserialize, Serialize};
@@ -45,7 +46,7 @@ pub fn run(
     p: &Pipeline,
     model: &str,
     ds: &Dataset<'_>,
-) -> Result<serde_json::Value, RunError> {
+) -> Result<SogmEval, RunError> {
     let dir = r.wh.root().join("models").join(model);
     run_at(r, p, model, &dir, ds)
 }
@@ -58,7 +59,7 @@ pub fn run_at(
     model: &str,
     model_dir: &Path,
     ds: &Dataset<'_>,
-) -> Result<serde_json::Value, RunError> {
+) -> Result<SogmEval, RunError> {
     let (wh, obs) = (r.wh, r.obs);
     let val_s = ds.val;
     let mut eval_in = ds.versions.clone();
@@ -88,11 +89,15 @@ pub fn run_at(
         }
         None => body(wh, &params, Some(model_dir)),
     })?;
-    let detail = match &done {
-        Done::Ran(ev) => serde_json::to_value(ev)?,
-        Done::Skipped(prev) => prev.detail.clone(),
+    // eval.json is the recorded detail as it was stored, so a skip rewrites the same bytes.
+    let (ev, detail) = match done {
+        Done::Ran(ev) => {
+            let detail = serde_json::to_value(&ev)?;
+            (ev, detail)
+        }
+        Done::Skipped(prev) => (recorded(&prev)?, prev.detail),
     };
-    for l in lines(&detail) {
+    for l in lines(&ev) {
         obs.log(&l);
     }
     let dir = wh.root().join("reports").join(model);
@@ -104,25 +109,29 @@ pub fn run_at(
     r.report.push(
         json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }),
     );
-    Ok(detail)
+    Ok(ev)
+}
+
+/// The evaluation an eval run recorded as its detail; a detail that does not read as one is a
+/// corrupt record, named. (A build with changed results but the same commit keys its stages
+/// alike, so it can meet a detail it cannot read.)
+pub(crate) fn recorded(rec: &RunRecord) -> Result<SogmEval, RunError> {
+    SogmEval::deserialize(&rec.detail).map_err(|e| {
+        RunError::Lineage(LineageError::Corrupt(format!(
+            "run {}: its detail does not read as an evaluation ({e}); it cannot be reused: commit the code change (a new code version evaluates again) or restore the runs table",
+            rec.run_id
+        )))
+    })
 }
 
 /// One log line per predictor of an eval result.
-pub fn lines(ev: &serde_json::Value) -> Vec<String> {
-    let Some(preds) = ev["predictors"].as_object() else {
-        return vec![];
-    };
-    preds
+pub fn lines(ev: &SogmEval) -> Vec<String> {
+    ev.predictors
         .iter()
         .map(|(k, v)| {
-            let f = |n: &str| v[n].as_f64().unwrap_or(f64::NAN);
             format!(
                 "eval: {k:<12} AP 1 s {:5.1}  AP 2 s {:5.1}  AP_tot {:5.1}  MSE {:6.1}e-4 ({} frames)",
-                f("ap_1s"),
-                f("ap_2s"),
-                f("ap_tot"),
-                f("mse"),
-                ev["frames"]
+                v.ap_1s, v.ap_2s, v.ap_tot, v.mse, ev.frames
             )
         })
         .collect()

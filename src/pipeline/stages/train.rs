@@ -6,6 +6,7 @@
 use crate::pipeline::Pipeline;
 use crate::pipeline::lineage::RunRecord;
 use crate::pipeline::runner::{Dataset, Done, RunError, Runner, StageId};
+use crate::warehouse::registry::ModelCard;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::Path;
@@ -102,16 +103,28 @@ pub fn run(
 /// `lineage.json` beside the checkpoint: what the model was trained on and with, so the folder
 /// says where it came from even when copied out of the warehouse.
 fn write_model_card(dir: &Path, rec: &RunRecord, model_id: &str) -> Result<(), RunError> {
-    let card = json!({
-        "model_id": model_id,
-        "run_id": rec.run_id,
-        "stage_key": rec.key,
-        "dataset": rec.inputs,
-        "params": rec.params,
-        "code_version": rec.code_version,
-    });
-    crate::pipeline::runner::write_atomic(
-        &dir.join("lineage.json"),
-        &serde_json::to_string_pretty(&card)?,
-    )
+    let card = ModelCard {
+        model_id: model_id.to_string(),
+        run_id: rec.run_id.clone(),
+        stage_key: rec.key.clone(),
+        dataset: rec.inputs.clone(),
+        params: rec.params.clone(),
+        code_version: rec.code_version.clone(),
+    };
+    Ok(card.write(dir)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the nightly job reads of its champion's card: the shipped card's parameters read as
+    /// this stage's.
+    #[test]
+    fn a_model_cards_parameters_read_as_the_train_stages() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pretrained/office-flow");
+        let card = ModelCard::read(&dir).expect("card").expect("there");
+        let p = Params::deserialize(&card.params).expect("train parameters");
+        assert_eq!(p.val_sessions.len(), 1);
+    }
 }

@@ -4,7 +4,8 @@
 
 use super::SampleSource;
 use crate::geom::voxel::{KeyMap, cell, pack};
-use crate::sogm::{LabelledFrame, SogmConfig};
+use crate::session::LabelledFrame;
+use crate::sogm::SogmConfig;
 
 /// One frame's points in map-aligned cells of the input subsampling: sums, counts, label votes.
 ///

@@ -180,7 +180,8 @@ impl SampleSource {
 mod tests {
     use super::*;
     use crate::geom::label::{DYNAMIC, MOVABLE, PERMANENT};
-    use crate::sogm::{Frame2d, LabelledFrame};
+    use crate::session::LabelledFrame;
+    use crate::sogm::Frame2d;
     use nalgebra::Isometry3;
 
     /// A session of `frames` frames: a wall point 2 m away, a movable one and a dynamic one at

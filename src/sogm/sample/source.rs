@@ -5,8 +5,9 @@
 
 use super::cloud::FrameCells;
 use super::motion::Motion;
+use crate::session::LabelledFrame;
 use crate::sogm::pyramid::{self, Limits};
-use crate::sogm::{Frame2d, LabelledFrame, SogmConfig, SogmError};
+use crate::sogm::{Frame2d, SogmConfig, SogmError};
 use crate::warehouse::Warehouse;
 use rayon::prelude::*;
 use std::collections::BTreeSet;
@@ -141,6 +142,30 @@ impl SampleSource {
     /// of this session; none by default).
     pub fn set_permanent(&mut self, mask: std::sync::Arc<crate::track::PermanentMask>) {
         self.permanent = mask;
+    }
+
+    /// The index of lidar frame `frame` among the frames with a full horizon (`valid`), or of
+    /// the middle such frame by default: the frame a picture or a risk map of one sample shows.
+    pub fn frame_index(&self, cfg: &SogmConfig, frame: Option<i32>) -> Result<usize, SogmError> {
+        let valid = self.valid(cfg);
+        match frame {
+            Some(f) => valid
+                .iter()
+                .copied()
+                .find(|&k| self.frames[k].frame == f)
+                .ok_or_else(|| {
+                    SogmError::Usage(format!(
+                        "frame {f} has no full {} s horizon in session {}",
+                        cfg.horizon_s, self.session
+                    ))
+                }),
+            None => valid.get(valid.len() / 2).copied().ok_or_else(|| {
+                SogmError::Usage(format!(
+                    "session {} has no frame with a full horizon",
+                    self.session
+                ))
+            }),
+        }
     }
 
     /// Frames with the past frames and the whole horizon available (the reference's samples
