@@ -3,8 +3,7 @@
 
 use super::AnnotateError;
 use crate::geom::label::{DYNAMIC, GROUND, MOVABLE, PERMANENT};
-use crate::warehouse::{Table, Warehouse, column};
-use arrow::array::{Float32Array, Int8Array};
+use crate::warehouse::Warehouse;
 use image::{Rgb, RgbImage};
 use serde::Serialize;
 use std::path::Path;
@@ -62,19 +61,10 @@ pub fn map_png(
             AnnotateError::Usage("no annotated session; run `sogm annotate` first".into())
         })?,
     };
-    let t = Table::MapPoints;
-    let mut pts = Vec::new();
-    for b in wh.read_session(t, &s, None)? {
-        let (x, y, z, l) = (
-            column::<Float32Array>(t, &b, "x")?,
-            column::<Float32Array>(t, &b, "y")?,
-            column::<Float32Array>(t, &b, "z")?,
-            column::<Int8Array>(t, &b, "label")?,
-        );
-        for i in 0..b.num_rows() {
-            pts.push((x.value(i), y.value(i), z.value(i), l.value(i)));
-        }
-    }
+    let pts: Vec<(f32, f32, f32, i8)> = crate::session::map_points(wh, &s)?
+        .into_iter()
+        .map(|(p, l)| (p[0], p[1], p[2], l))
+        .collect();
     let mut tracks = Vec::new();
     for s2 in &sessions {
         let poses = crate::session::poses(wh, s2)?;

@@ -3,15 +3,16 @@
 //! section III-A; the reference's `collision_annotation` reloads its frames the same way).
 //!
 //! Every stage after annotation (the 2D cache, samples for training and evaluation, exports,
-//! the viewer, the planner's replay) reads frames here. The deskew follows the recorded poses
-//! alone, so none of those stages depends on the SLAM settings: changing an ICP parameter
-//! re-runs annotation, whose new tables then re-key what reads them.
+//! the viewer, the planner's replay) reads frames, the trajectory and the labelled day map
+//! here. The deskew follows the recorded poses alone, so none of those stages depends on the
+//! SLAM settings: changing an ICP parameter re-runs annotation, whose new tables then re-key
+//! what reads them.
 
 use crate::geom::pose::{iso, transform};
 use crate::slam::input::SessionInput;
 use crate::slam::{self, SlamError};
 use crate::warehouse::{Table, Warehouse, WarehouseError, column};
-use arrow::array::{Float64Array, Int8Array, Int32Array, Int64Array};
+use arrow::array::{Float32Array, Float64Array, Int8Array, Int32Array, Int64Array};
 use nalgebra::Isometry3;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -68,6 +69,25 @@ pub fn poses(wh: &Warehouse, session: &str) -> Result<Vec<RecordedPose>, Session
         }
     }
     out.sort_by_key(|p| p.frame);
+    Ok(out)
+}
+
+/// The session's day map (`map_points`, SLAM's map with the labels annotation gave it), each
+/// point with its label.
+pub fn map_points(wh: &Warehouse, session: &str) -> Result<Vec<([f32; 3], i8)>, SessionError> {
+    let t = Table::MapPoints;
+    let mut out = Vec::new();
+    for b in wh.read_session(t, session, None)? {
+        let (x, y, z, l) = (
+            column::<Float32Array>(t, &b, "x")?,
+            column::<Float32Array>(t, &b, "y")?,
+            column::<Float32Array>(t, &b, "z")?,
+            column::<Int8Array>(t, &b, "label")?,
+        );
+        for i in 0..b.num_rows() {
+            out.push(([x.value(i), y.value(i), z.value(i)], l.value(i)));
+        }
+    }
     Ok(out)
 }
 

@@ -25,21 +25,11 @@ pub(super) fn ground_plane(
     session: &str,
     cfg: &SogmConfig,
 ) -> Result<Option<[f32; 4]>, SogmError> {
-    let t = Table::MapPoints;
-    let mut pts = Vec::new();
-    for b in wh.read_session(t, session, None)? {
-        let (x, y, z, l) = (
-            column::<Float32Array>(t, &b, "x")?,
-            column::<Float32Array>(t, &b, "y")?,
-            column::<Float32Array>(t, &b, "z")?,
-            column::<Int8Array>(t, &b, "label")?,
-        );
-        for i in 0..b.num_rows() {
-            if l.value(i) == GROUND {
-                pts.push([x.value(i), y.value(i), z.value(i)]);
-            }
-        }
-    }
+    let pts: Vec<[f32; 3]> = crate::session::map_points(wh, session)?
+        .into_iter()
+        .filter(|(_, l)| *l == GROUND)
+        .map(|(p, _)| p)
+        .collect();
     let cand: Vec<u32> = (0..pts.len() as u32).collect();
     Ok(crate::geom::plane::ransac_plane(
         &pts,
