@@ -10,6 +10,7 @@
 //! thresholds stop at 0.01 and cells pushed below it are never counted as predicted.
 
 pub use crate::model::checkpoint::Calibration;
+use crate::model::checkpoint::sigmoid;
 
 /// Logit range and bin width of the histograms the fit reads.
 const Z_MAX: f64 = 16.0;
@@ -19,10 +20,6 @@ const BINS: usize = (2.0 * Z_MAX / BIN) as usize;
 fn logit(p: f32) -> f64 {
     let p = f64::from(p).clamp(1e-9, 1.0 - 1e-9);
     (p / (1.0 - p)).ln().clamp(-Z_MAX, Z_MAX)
-}
-
-fn sigmoid(z: f64) -> f64 {
-    1.0 / (1.0 + (-z).exp())
 }
 
 /// Per future step, the cells binned by logit: [cells, occupied cells] per bin.

@@ -47,7 +47,7 @@ pub fn list(warehouse: &Path) -> Result<Vec<ModelEntry>, RegistryError> {
             // A listing shows what it can: a folder whose card is damaged lists without lineage.
             let card = ModelCard::read(&path).ok().flatten();
             let eval = SogmEval::read(&warehouse.join("reports").join(&id).join("eval.json")).ok();
-            let created = std::fs::metadata(path.join("checkpoint.json"))
+            let created = std::fs::metadata(path.join(CheckpointRecord::FILE))
                 .and_then(|m| m.modified())
                 .unwrap_or(std::time::UNIX_EPOCH);
             let parent = card.as_ref().and_then(|c| {

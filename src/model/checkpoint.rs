@@ -72,10 +72,13 @@ impl Calibration {
         for p in probs {
             // Unclamped logit here: the fit's histogram clamps only to bound its bins.
             let q = f64::from(*p).clamp(1e-12, 1.0 - 1e-12);
-            let z = a * (q / (1.0 - q)).ln() + b;
-            *p = (1.0 / (1.0 + (-z).exp())) as f32;
+            *p = sigmoid(a * (q / (1.0 - q)).ln() + b) as f32;
         }
     }
+}
+
+pub(crate) fn sigmoid(z: f64) -> f64 {
+    1.0 / (1.0 + (-z).exp())
 }
 
 /// The contents of `checkpoint.json`.
@@ -120,9 +123,7 @@ impl CheckpointRecord {
             msg: e,
         };
         let text = serde_json::to_string(self).map_err(|e| err(&path, e.to_string()))?;
-        let tmp = dir.join(format!("{}.partial", Self::FILE));
-        std::fs::write(&tmp, text).map_err(|e| err(&tmp, e.to_string()))?;
-        std::fs::rename(&tmp, &path).map_err(|e| err(&path, e.to_string()))
+        crate::warehouse::replace(&path, text).map_err(|(p, e)| err(&p, e.to_string()))
     }
 }
 

@@ -63,11 +63,7 @@ impl From<serde_json::Error> for RunError {
 /// Writes `text` beside `path` (`<name>.partial`) and renames it over, so a killed run never
 /// leaves half a file behind.
 pub(crate) fn write_atomic(path: &std::path::Path, text: &str) -> Result<(), RunError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, text).map_err(|e| RunError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| RunError::io(path, e))
+    crate::warehouse::replace(path, text).map_err(|(p, e)| RunError::io(&p, e))
 }
 
 /// What a run tells the person watching it: progress of long steps and log lines. The command

@@ -60,9 +60,8 @@ pub fn neighbour_limits(
     let l = source.calibrate(cfg, CALIBRATION_SAMPLES);
     let werr = |e: std::io::Error| SogmError::Usage(format!("writing {}: {e}", path.display()));
     std::fs::create_dir_all(&dir).map_err(werr)?;
-    let tmp = path.with_extension("json.partial");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&l).unwrap_or_default()).map_err(werr)?;
-    std::fs::rename(&tmp, &path).map_err(werr)?;
+    let text = serde_json::to_string_pretty(&l).unwrap_or_default();
+    crate::warehouse::replace(&path, text).map_err(|(_, e)| werr(e))?;
     Ok(l)
 }
 

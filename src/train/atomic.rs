@@ -6,15 +6,10 @@ use super::TrainError;
 /// Writes `text` beside `path` (`<name>.partial`) and renames it over, so a kill never leaves
 /// half a file.
 pub(super) fn write_atomic(path: &std::path::Path, text: &str) -> Result<(), TrainError> {
-    let werr = |p: &std::path::Path, e: std::io::Error| TrainError::Checkpoint {
+    crate::warehouse::replace(path, text).map_err(|(p, e)| TrainError::Checkpoint {
         path: p.display().to_string(),
         msg: e.to_string(),
-    };
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = std::path::PathBuf::from(tmp);
-    std::fs::write(&tmp, text).map_err(|e| werr(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| werr(path, e))
+    })
 }
 
 /// Copies `from` beside and renames it over `to`, so a kill never leaves half a file.

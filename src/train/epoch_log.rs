@@ -24,10 +24,8 @@ impl Curve {
                 .collect(),
             Err(_) => vec![],
         };
-        let tmp = dir.join("epochs.jsonl.partial");
         let body: String = kept.iter().map(|l| format!("{l}\n")).collect();
-        std::fs::write(&tmp, body).map_err(err)?;
-        std::fs::rename(&tmp, &path).map_err(err)?;
+        crate::warehouse::replace(&path, body).map_err(|(_, e)| err(e))?;
         Ok(Curve { path })
     }
 

@@ -124,7 +124,7 @@ pub fn train(
     };
     std::fs::create_dir_all(dir).map_err(|e| werr(dir, e.to_string()))?;
     let ckpt = dir.join("checkpoint.safetensors");
-    let state = dir.join("checkpoint.json");
+    let state = dir.join(crate::model::checkpoint::CheckpointRecord::FILE);
     let mut start = 0usize;
     let mut resumed = None;
     let (mut seen, mut trained_s) = (0usize, 0.0f64);

@@ -251,13 +251,10 @@ impl Warehouse {
 
     fn write_records(&self, records: &BTreeMap<String, Vacuumed>) -> Result<()> {
         let path = self.maintenance_path();
-        let tmp = path.with_extension("json.partial");
-        let io = |e: std::io::Error| WarehouseError::Io {
+        let text = serde_json::to_string_pretty(records).unwrap_or_default();
+        super::replace(&path, text).map_err(|(_, e)| WarehouseError::Io {
             path: path.display().to_string(),
             source: e,
-        };
-        let text = serde_json::to_string_pretty(records).unwrap_or_default();
-        std::fs::write(&tmp, text).map_err(io)?;
-        std::fs::rename(&tmp, &path).map_err(io)
+        })
     }
 }

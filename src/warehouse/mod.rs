@@ -16,6 +16,7 @@ mod maintain;
 pub mod query;
 mod read;
 pub mod registry;
+mod replace;
 mod replica;
 pub mod result;
 pub mod snapshot;
@@ -36,6 +37,7 @@ pub use lock::StageLock;
 pub use maintain::{MaintainOptions, TableMaintenance};
 pub(crate) use read::runs;
 pub use read::{Frames, column};
+pub(crate) use replace::replace;
 pub use stage::{StageWriter, Staged};
 pub use table::Table;
 

@@ -130,15 +130,15 @@ pub fn query(
             versions.insert(t.name().to_string(), v);
         }
     }
+    let mut names: Vec<String> = versions.keys().cloned().collect();
     if let Some(m) = models {
         ctx.register("models", m.lazy());
+        names.push("models".into());
     }
-    let frame = ctx.execute(sql).and_then(|lf| lf.collect()).map_err(|e| {
-        QueryError::Polars(format!(
-            "{e} (tables here: {}, models)",
-            versions.keys().cloned().collect::<Vec<_>>().join(", ")
-        ))
-    })?;
+    let frame = ctx
+        .execute(sql)
+        .and_then(|lf| lf.collect())
+        .map_err(|e| QueryError::Polars(format!("{e} (tables here: {})", names.join(", "))))?;
     Ok(QueryResult { frame, versions })
 }
 

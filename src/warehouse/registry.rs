@@ -69,7 +69,6 @@ impl ModelCard {
     /// card.
     pub(crate) fn write(&self, dir: &Path) -> Result<(), RegistryError> {
         let path = dir.join(ModelCard::FILE);
-        let tmp = dir.join(format!("{}.partial", ModelCard::FILE));
         let io = |p: &Path, e: String| RegistryError::Io {
             path: p.display().to_string(),
             msg: e,
@@ -79,8 +78,7 @@ impl ModelCard {
         let text = serde_json::to_value(self)
             .and_then(|v| serde_json::to_string_pretty(&v))
             .map_err(|e| io(&path, e.to_string()))?;
-        std::fs::write(&tmp, text).map_err(|e| io(&tmp, e.to_string()))?;
-        std::fs::rename(&tmp, &path).map_err(|e| io(&path, e.to_string()))
+        super::replace(&path, text).map_err(|(p, e)| io(&p, e.to_string()))
     }
 }
 
@@ -161,12 +159,10 @@ pub fn promote(
         path: path.display().to_string(),
         msg: e.to_string(),
     };
-    let tmp = path.with_extension("json.partial");
     let text =
         serde_json::to_string_pretty(&serde_json::json!({ "aliases": map, "history": history }))
             .unwrap_or_default();
-    std::fs::write(&tmp, text).map_err(io)?;
-    std::fs::rename(&tmp, &path).map_err(io)?;
+    super::replace(&path, text).map_err(|(_, e)| io(e))?;
     Ok(id)
 }
 
