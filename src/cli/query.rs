@@ -127,6 +127,11 @@ pub struct MaintainArgs {
     /// Write a checkpoint when a table's latest is this many commits past its last one.
     #[arg(long, default_value_t = 10)]
     checkpoint_every: u64,
+    /// Compact a small table (sessions, topics, lidar frames, odometry, transforms, actors,
+    /// runs, annotation runs) that holds at least this many small files; the per-session stages
+    /// compact at 32 by themselves.
+    #[arg(long, default_value_t = 8)]
+    compact_min_files: usize,
     /// Say what would be deleted without deleting anything (checkpoints are still written).
     #[arg(long)]
     dry_run: bool,
@@ -143,6 +148,7 @@ pub(crate) fn maintain(ctx: &Ctx, a: MaintainArgs) -> anyhow::Result<Outcome> {
         &ctx.warehouse,
         retention,
         a.checkpoint_every,
+        a.compact_min_files,
         a.dry_run,
     )?;
     emit(ctx, &serde_json::to_value(&m)?, || m.describe(&a.retention));

@@ -16,7 +16,7 @@ pub mod pointcloud;
 pub mod session;
 pub mod tables;
 
-use crate::warehouse::{Warehouse, WarehouseError};
+use crate::warehouse::{Table, Warehouse, WarehouseError};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -292,7 +292,7 @@ pub fn ingest(
             (p, id, dup)
         })
         .collect();
-    Ok(jobs
+    let reports: Vec<InputReport> = jobs
         .par_iter()
         .map(|(path, id, dup)| {
             let r = match id {
@@ -315,7 +315,14 @@ pub fn ingest(
             progress();
             r
         })
-        .collect())
+        .collect();
+    // The per-session tables gain a file per session: merged once enough accumulate, so that
+    // reads stay flat however many sessions the warehouse holds (`warehouse::compact`).
+    // Best effort: a concurrent writer's commit only defers it to the next ingest.
+    if reports.iter().any(|r| r.status != InputStatus::Skipped && r.session_id.is_some()) {
+        wh.compact_due(&Table::INGEST);
+    }
+    Ok(reports)
 }
 
 fn failed(path: &Path, error: String) -> InputReport {

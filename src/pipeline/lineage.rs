@@ -71,7 +71,8 @@ fn canonical(v: &serde_json::Value) -> String {
     sort(v).to_string()
 }
 
-/// Current versions of `tables` as lineage inputs or outputs ("-" for a table never written).
+/// Current versions of `tables` as lineage inputs or outputs ("-" for a table never written):
+/// each table's last version that changed its rows, so that a compaction reruns nothing.
 pub fn versions(
     wh: &Warehouse,
     tables: &[Table],
@@ -80,7 +81,7 @@ pub fn versions(
     for t in tables {
         m.insert(
             t.name().to_string(),
-            wh.version(*t)?.map_or("-".into(), |v| v.to_string()),
+            wh.data_version(*t)?.map_or("-".into(), |v| v.to_string()),
         );
     }
     Ok(m)

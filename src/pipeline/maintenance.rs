@@ -1,9 +1,12 @@
-//! Warehouse maintenance (`sogm maintain`): checkpoints, vacuum and log retention
-//! (`Warehouse::maintain`), keeping readable every version a dataset snapshot pins and every
+//! Warehouse maintenance (`sogm maintain`): compaction of the small tables that only grow
+//! (`Warehouse::compact`), then checkpoints, vacuum and log retention (`Warehouse::maintain`), keeping readable every version a dataset snapshot pins and every
 //! version a recent run read or wrote, so that `sogm rerun` keeps working for those runs.
 
 use crate::warehouse::snapshot;
-use crate::warehouse::{MaintainOptions, Table, TableMaintenance, Warehouse, WarehouseError};
+use crate::warehouse::{
+    CompactOptions, MaintainOptions, Table, TableCompaction, TableMaintenance, Warehouse,
+    WarehouseError,
+};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -26,15 +29,19 @@ pub struct Maintenance {
     pub runs_protected: usize,
     /// Older runs: their versions may be vacuumed.
     pub runs_older: usize,
+    /// Compactions committed (none in a dry run).
+    pub compacted: Vec<TableCompaction>,
     pub tables: Vec<TableMaintenance>,
 }
 
 /// Maintains the warehouse at `warehouse` under the stage lock, with a retention window of
-/// `retention_s` seconds.
+/// `retention_s` seconds; tables with `compact_min_files` small files or more are compacted
+/// first, so that the vacuum can later drop the files they merged.
 pub fn maintain(
     warehouse: &Path,
     retention_s: f64,
     checkpoint_every: u64,
+    compact_min_files: usize,
     dry_run: bool,
 ) -> Result<Maintenance, MaintenanceError> {
     let wh = Warehouse::open(warehouse)?;
@@ -67,6 +74,18 @@ pub fn maintain(
             }
         }
     }
+    let mut compacted = Vec::new();
+    if !dry_run {
+        let copts = CompactOptions {
+            min_files: compact_min_files,
+            ..CompactOptions::default()
+        };
+        for t in Table::ALL {
+            if let Some(c) = wh.compact(t, &copts)?.filter(|c| c.version.is_some()) {
+                compacted.push(c);
+            }
+        }
+    }
     let opts = MaintainOptions {
         retention: std::time::Duration::from_secs_f64(retention_s),
         checkpoint_every,
@@ -79,6 +98,7 @@ pub fn maintain(
         snapshots_protected: snaps.len(),
         runs_protected: recent.len(),
         runs_older: runs.len() - recent.len(),
+        compacted,
         tables,
     })
 }
@@ -97,6 +117,17 @@ impl Maintenance {
             self.runs_protected,
             self.runs_older
         );
+        for c in &self.compacted {
+            s += &format!(
+                "{:<16} compacted {} small files into {} ({} rows, {:.1} MB): {} files now\n",
+                c.table,
+                c.files_merged,
+                c.files_written,
+                c.rows,
+                c.bytes_written as f64 / 1e6,
+                c.files_after
+            );
+        }
         for t in &self.tables {
             s += &format!(
                 "{:<16} v{:<5} checkpoint {:<8} files {:>5} ({:.1} MB)  log files {:>4}  kept versions {}\n",

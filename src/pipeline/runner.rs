@@ -182,6 +182,10 @@ impl<'a> Runner<'a> {
         pipeline: &str,
         obs: &'a dyn Observer,
     ) -> Result<Runner<'a>, RunError> {
+        // Every stage run adds a file to `runs`: merged once enough accumulate, so that reading
+        // the history stays flat over years of nightly runs (best effort; see
+        // `warehouse::compact`).
+        wh.compact_due(&[Table::Runs, Table::AnnotationRuns]);
         Ok(Runner {
             wh,
             obs,
@@ -208,7 +212,7 @@ impl<'a> Runner<'a> {
         if let Some(t) = Table::from_name(name) {
             return self
                 .wh
-                .version(t)
+                .data_version(t)
                 .ok()
                 .map(|v| v.map_or("-".into(), |v| v.to_string()));
         }

@@ -6,14 +6,19 @@ use super::{Result, Table, Warehouse, WarehouseError};
 use object_store::ObjectStoreExt;
 use std::path::PathBuf;
 
-/// The session folder of a data file's path (`data/<session>/<attempt>/part-N.parquet`).
+/// The session folder of a data file's path (`data/<session>/<attempt>/part-N.parquet`); empty
+/// for a compacted file, which holds many sessions.
 pub fn session_of(rel: &str) -> &str {
-    rel.split('/').nth(1).unwrap_or("")
+    rel.strip_prefix("data/")
+        .and_then(|r| r.split('/').next())
+        .unwrap_or("")
 }
 
 /// The attempt folder of a data file's path (`data/<session>/<attempt>/part-N.parquet`).
 pub fn attempt_of(rel: &str) -> &str {
-    rel.split('/').nth(2).unwrap_or("")
+    rel.strip_prefix("data/")
+        .and_then(|r| r.split('/').nth(1))
+        .unwrap_or("")
 }
 
 impl Warehouse {

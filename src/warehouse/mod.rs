@@ -1,7 +1,8 @@
 //! The warehouse: one Delta Lake table per kind of record, Parquet files written by arrow-rs.
 //!
 //! Layout: `<root>/<table>/_delta_log/*.json` plus `<root>/<table>/data/<session>/<attempt>/
-//! part-NNNNN.parquet`. File names come from session ids (BLAKE3 hex) and counters only, never
+//! part-NNNNN.parquet`, and for the small tables that only grow `compacted/<digest>/part-00000.parquet`
+//! files that merge many sessions (`compact`). File names come from session ids (BLAKE3 hex) and counters only, never
 //! from names found in a log. A session's files are staged (written, not yet referenced), then
 //! committed table by table with the `sessions` table last: a session exists exactly when its
 //! `sessions` row is committed, and rows that an interrupted ingest committed to other tables
@@ -10,6 +11,7 @@
 //! Schemas are declared in `schemas/<table>.json` and compiled in; every staged batch is checked
 //! against them.
 
+mod compact;
 mod layout;
 mod lock;
 mod maintain;
@@ -32,6 +34,7 @@ use deltalake::{DeltaTable, TableProperty};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+pub use compact::{CompactOptions, TableCompaction};
 pub use layout::{attempt_of, session_of};
 pub use lock::StageLock;
 pub use maintain::{MaintainOptions, TableMaintenance};

@@ -14,15 +14,47 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     r: R,
     frames: Frames<'_>,
     columns: Option<&[&str]>,
+    session: Option<&str>,
     rerr: &dyn Fn(String) -> WarehouseError,
 ) -> Result<Vec<RecordBatch>> {
     let mut b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
         .map_err(|e| rerr(e.to_string()))?
         .with_batch_size(64 * 1024);
     if let Some(names) = columns {
-        let mask =
-            parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
+        // A compacted file is filtered by its session column, so that column is read too.
+        let with_session = session.filter(|_| !names.contains(&"session_id"));
+        let mask = parquet::arrow::ProjectionMask::columns(
+            b.parquet_schema(),
+            names.iter().copied().chain(with_session.map(|_| "session_id")),
+        );
         b = b.with_projection(mask);
+    }
+    let mut groups: Option<Vec<usize>> = None;
+    if let Some(session) = session {
+        // Compacted files hold sessions sorted: row groups whose session range misses this
+        // one are skipped without being decoded.
+        let meta = b.metadata().clone();
+        let col = b
+            .parquet_schema()
+            .columns()
+            .iter()
+            .position(|c| c.name() == "session_id")
+            .ok_or_else(|| rerr("no session_id column to select the session by".into()))?;
+        groups = Some(
+            (0..meta.num_row_groups())
+                .filter(|&g| match meta.row_group(g).column(col).statistics() {
+                    Some(parquet::file::statistics::Statistics::ByteArray(st)) => {
+                        match (st.min_opt(), st.max_opt()) {
+                            (Some(lo), Some(hi)) => {
+                                lo.data() <= session.as_bytes() && session.as_bytes() <= hi.data()
+                            }
+                            _ => true,
+                        }
+                    }
+                    _ => true,
+                })
+                .collect(),
+        );
     }
     if let Some(frames) = frames {
         // Row groups hold whole frames in order (lidar_points, labels): those whose frame
@@ -35,6 +67,7 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
             .position(|c| c.name() == "frame")
             .ok_or_else(|| rerr("no frame column to select frames by".into()))?;
         let keep: Vec<usize> = (0..meta.num_row_groups())
+            .filter(|g| groups.as_ref().is_none_or(|k| k.contains(g)))
             .filter(|&g| match meta.row_group(g).column(col).statistics() {
                 Some(parquet::file::statistics::Statistics::Int32(st)) => {
                     match (st.min_opt(), st.max_opt()) {
@@ -45,12 +78,43 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
                 _ => true,
             })
             .collect();
-        b = b.with_row_groups(keep);
+        groups = Some(keep);
     }
-    b.build()
+    if let Some(g) = groups {
+        b = b.with_row_groups(g);
+    }
+    let batches = b
+        .build()
         .map_err(|e| rerr(e.to_string()))?
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| rerr(e.to_string()))
+        .map_err(|e| rerr(e.to_string()))?;
+    let Some(session) = session else {
+        return Ok(batches);
+    };
+    let drop_session = columns.is_some_and(|c| !c.contains(&"session_id"));
+    batches
+        .into_iter()
+        .map(|b| {
+            let i = b
+                .schema()
+                .index_of("session_id")
+                .map_err(|e| rerr(e.to_string()))?;
+            let ids = b
+                .column(i)
+                .as_any()
+                .downcast_ref::<arrow::array::StringArray>()
+                .ok_or_else(|| rerr("session_id is not a string column".into()))?;
+            let keep: arrow::array::BooleanArray =
+                ids.iter().map(|v| Some(v == Some(session))).collect();
+            let mut out =
+                arrow::compute::filter_record_batch(&b, &keep).map_err(|e| rerr(e.to_string()))?;
+            if drop_session {
+                out.remove_column(i);
+            }
+            Ok(out)
+        })
+        .filter(|b| b.as_ref().map_or(true, |b| b.num_rows() > 0))
+        .collect()
 }
 
 impl Warehouse {
@@ -100,8 +164,9 @@ impl Warehouse {
     }
 
     /// Reads the rows of one session, in the table's file schema (without the session id
-    /// column of partitioned tables). Every table keeps a session's rows in files under
-    /// `data/<session>/`, so this never scans other sessions.
+    /// column of partitioned tables). A session's rows are in files under `data/<session>/`
+    /// or, once compacted, in row groups of `compacted/` files whose session range holds it
+    /// (sorted by session), so this decodes no other session's files and few of their rows.
     pub fn read_session(
         &self,
         table: Table,
@@ -119,9 +184,14 @@ impl Warehouse {
         frames: Frames<'_>,
         columns: Option<&[&str]>,
     ) -> Result<Vec<RecordBatch>> {
+        let prefix = format!("data/{session}/");
         let mut out = Vec::new();
-        for rel in self.session_files(table, session, version)? {
-            out.extend(self.read_file_frames(table, &rel, frames, columns, false)?);
+        for rel in self.files(table, version)? {
+            if rel.starts_with(&prefix) {
+                out.extend(self.read_file_frames(table, &rel, frames, columns, false)?);
+            } else if rel.starts_with(super::compact::COMPACTED) {
+                out.extend(self.read_file_at(table, &rel, frames, columns, Some(session))?);
+            }
         }
         Ok(out)
     }
@@ -148,7 +218,7 @@ impl Warehouse {
     /// The rows of one data file; with `partition` in the table's schema, else in its file
     /// schema (no session id column: per-session readers named the session, and a column of
     /// 18 million copies of it was most of what reading a long session's points cost).
-    fn read_file_frames(
+    pub(super) fn read_file_frames(
         &self,
         table: Table,
         rel: &str,
@@ -156,29 +226,14 @@ impl Warehouse {
         columns: Option<&[&str]>,
         partition: bool,
     ) -> Result<Vec<RecordBatch>> {
+        let batches = self.read_file_at(table, rel, frames, columns, None)?;
+        if table.partition_columns().is_empty() || !partition {
+            return Ok(batches);
+        }
         let rerr = |msg: String| WarehouseError::Read {
             path: self.file_location(table, rel),
             msg,
         };
-        let batches = match &self.remote {
-            None => {
-                let file = std::fs::File::open(self.table_dir(table).join(rel))
-                    .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(file, frames, columns, &rerr)?
-            }
-            Some(r) => {
-                let bytes = self
-                    .rt
-                    .block_on(async {
-                        r.store.get(&r.path(table.name(), rel)).await?.bytes().await
-                    })
-                    .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(bytes, frames, columns, &rerr)?
-            }
-        };
-        if table.partition_columns().is_empty() || !partition {
-            return Ok(batches);
-        }
         // Put the partition column (the session id, from the path) back in front.
         let session = session_of(rel).to_string();
         batches
@@ -192,6 +247,39 @@ impl Warehouse {
                 RecordBatch::try_new(table.schema(), cols).map_err(|e| rerr(e.to_string()))
             })
             .collect()
+    }
+
+    /// The rows of one data file as stored, with `session` only that session's (a compacted
+    /// file of an unpartitioned table).
+    fn read_file_at(
+        &self,
+        table: Table,
+        rel: &str,
+        frames: Frames<'_>,
+        columns: Option<&[&str]>,
+        session: Option<&str>,
+    ) -> Result<Vec<RecordBatch>> {
+        let rerr = |msg: String| WarehouseError::Read {
+            path: self.file_location(table, rel),
+            msg,
+        };
+        let batches = match &self.remote {
+            None => {
+                let file = std::fs::File::open(self.table_dir(table).join(rel))
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(file, frames, columns, session, &rerr)?
+            }
+            Some(r) => {
+                let bytes = self
+                    .rt
+                    .block_on(async {
+                        r.store.get(&r.path(table.name(), rel)).await?.bytes().await
+                    })
+                    .map_err(|e| rerr(e.to_string()))?;
+                read_parquet(bytes, frames, columns, session, &rerr)?
+            }
+        };
+        Ok(batches)
     }
 }
 

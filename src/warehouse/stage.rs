@@ -237,6 +237,18 @@ impl Warehouse {
         part: usize,
     ) -> Result<StageWriter<'_>> {
         let rel = format!("data/{session}/{attempt}/part-{part:05}.parquet");
+        self.open_file(table, session, &rel)
+    }
+
+    /// Opens a Parquet file at `rel` under the table, for rows of `session` (a partitioned
+    /// table's partition value; unused otherwise).
+    pub(super) fn open_file(
+        &self,
+        table: Table,
+        session: &str,
+        rel: &str,
+    ) -> Result<StageWriter<'_>> {
+        let rel = rel.to_string();
         let location = self.file_location(table, &rel);
         let werr = |msg: String| WarehouseError::Write {
             path: location.clone(),

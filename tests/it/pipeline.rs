@@ -62,6 +62,24 @@ fn an_unchanged_pipeline_is_skipped_and_a_new_session_reruns_what_depends_on_it(
         assert_eq!(same["key"], s["key"]);
     }
 
+    // Compacting the small tables commits versions with the same rows: nothing reruns.
+    let m = sogm(
+        &wh,
+        &["maintain", "--retention", "7d", "--compact-min-files", "2"],
+    );
+    assert!(
+        m["compacted"]
+            .as_array()
+            .is_some_and(|c| c.iter().any(|c| c["table"] == "sessions")),
+        "{m}"
+    );
+    let compacted = sogm(&wh, &["run", p]);
+    assert!(
+        statuses(&compacted).iter().all(|(_, st)| st == "skipped"),
+        "a compaction changes no stage key: {:?}",
+        statuses(&compacted)
+    );
+
     // One new session through an inbox: every stage after ingest depends on it.
     let inbox = dir.path().join("inbox");
     std::fs::create_dir_all(&inbox).expect("inbox");
@@ -572,6 +590,13 @@ fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train()
         );
         assert_eq!(ours[0]["n"], theirs["rows"], "rows at {pin:?}");
         assert_eq!(ours[0]["s"], theirs["sessions"], "sessions at {pin:?}");
+        // A bare count(*) over a partitioned table: polars counts a union of scans through a
+        // UInt128 sum (Cargo.toml, the polars features).
+        let mut bare = vec!["query", "SELECT count(*) AS n FROM labels"];
+        if let Some(at) = &at {
+            bare.extend(["--at", at]);
+        }
+        assert_eq!(sogm(&root, &bare)[0]["n"], theirs["rows"], "count(*) at {pin:?}");
     }
     let then = sogm(
         &root,

@@ -19,18 +19,10 @@ use std::path::Path;
 
 /// Session ids whose `sessions` row is committed.
 pub fn committed_sessions(wh: &Warehouse) -> Result<BTreeSet<String>, IngestError> {
-    if wh.version(Table::Sessions)?.is_none() {
-        return Ok(BTreeSet::new());
-    }
-    // Each session's row is one file under `data/<session>/`, so the Delta log alone names
-    // the committed sessions: no Parquet file is opened (at 1,000 sessions, reading them was
-    // most of the cost of ingesting one more; BENCHMARKS.md, "Scale").
-    Ok(wh
-        .files(Table::Sessions, None)?
-        .iter()
-        .map(|rel| crate::warehouse::session_of(rel).to_string())
-        .filter(|s| !s.is_empty())
-        .collect())
+    // The Delta log's file paths name the sessions not yet compacted, and a compacted file's
+    // session column the others: no per-session Parquet file is opened (at 1,000 sessions,
+    // reading them was most of the cost of ingesting one more; BENCHMARKS.md, "Scale").
+    Ok(wh.committed_sessions()?)
 }
 
 /// Removes files an interrupted ingest of `session` committed to data tables before its
