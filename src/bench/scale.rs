@@ -1,9 +1,10 @@
 //! `sogm bench scale` (issue 24): what one per-session operation costs as a warehouse grows.
-//! Tiny simulated sessions are ingested until the warehouse holds N of them; at each N one
+//! Tiny simulated sessions (a sparse lidar, a few frames) are ingested until the warehouse holds N of them; at each N one
 //! more log is ingested and timed, then the reads every command starts with: the sessions
 //! table, a SQL query on one session (every table registered, as `sogm query` does), and
 //! opening the warehouse with the version of every table (what the nightly job's skip checks
-//! read). The Delta log files and data files are counted beside, and the process's peak RSS.
+//! read). Beside: the Delta log files, the data files the latest versions read (compaction
+//! merges the small tables' files as ingest goes), and the process's peak RSS.
 
 use super::BenchError;
 use crate::warehouse::{Table, Warehouse};
@@ -25,9 +26,9 @@ pub struct ScaleRow {
     pub peak_rss_mb: f64,
 }
 
-/// (commit files, checkpoint files, data files) under every table of a local warehouse.
-fn counts(root: &Path) -> (usize, usize, usize) {
-    let (mut logs, mut cps, mut data) = (0, 0, 0);
+/// (commit files, checkpoint files) under every table of a local warehouse.
+fn counts(root: &Path) -> (usize, usize) {
+    let (mut logs, mut cps) = (0, 0);
     let mut todo = vec![root.to_path_buf()];
     while let Some(d) = todo.pop() {
         let Ok(rd) = std::fs::read_dir(&d) else {
@@ -42,12 +43,10 @@ fn counts(root: &Path) -> (usize, usize, usize) {
                 cps += 1;
             } else if name.ends_with(".json") && d.ends_with("_delta_log") {
                 logs += 1;
-            } else if name.ends_with(".parquet") {
-                data += 1;
             }
         }
     }
-    (logs, cps, data)
+    (logs, cps)
 }
 
 fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), BenchError> {
@@ -70,11 +69,18 @@ pub fn run(
     }
     let max = sizes[sizes.len() - 1];
     // One log per size beyond the N, for the timed ingest.
+    // A sparse lidar (8 beams of 128 columns): what is measured is the warehouse's cost per
+    // session, not per point, and 10,000 full sweeps' logs would take hours to simulate.
     let cfg = crate::sim::SimConfig {
         duration_s,
         actors: 2,
         seed: 24,
         sessions: max + sizes.len(),
+        lidar: crate::sim::lidar::LidarSpec {
+            beams: 8,
+            columns: 128,
+            ..Default::default()
+        },
         ..crate::sim::SimConfig::default()
     };
     // The logs of an earlier run with the same settings are reused (simulating is most of the
@@ -82,7 +88,7 @@ pub fn run(
     let logs = dir.join("logs");
     let stamp = logs.join("bench-scale.json");
     let want =
-        serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed });
+        serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed, "beams": cfg.lidar.beams, "columns": cfg.lidar.columns });
     let reuse = std::fs::read_to_string(&stamp)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -166,7 +172,14 @@ pub fn run(
             }
             Ok(())
         })?;
-        let (log_files, checkpoints, data_files) = counts(&root);
+        let (log_files, checkpoints) = counts(&root);
+        // Files the latest versions read (superseded ones stay on disk until a vacuum).
+        let mut data_files = 0;
+        for t in Table::ALL {
+            if wh.version(t)?.is_some() {
+                data_files += wh.files(t, None)?.len();
+            }
+        }
         rows.push(ScaleRow {
             sessions: n,
             ingest_one_s,

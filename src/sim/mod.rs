@@ -342,15 +342,27 @@ pub fn run(
         let grid = Grid::new(&layout, world.bounds, 0.1);
         Robot::new(world.start, &world.tour, &grid, &world.source)?;
     }
-    for (i, &k) in sessions.iter().enumerate() {
-        let s = simulate(cfg, &world, k)?;
-        frames += s.frames.len();
-        rays += (s.frames.len() * cfg.lidar.beams * cfg.lidar.columns) as u64;
-        let path = out.join(format!("{}.mcap", s.name));
-        record::write_mcap(&s, cfg, &path)?;
-        picture::session_png(&s, &out.join(format!("{}.png", s.name)))?;
-        files.push(path.display().to_string());
-        progress(i + 1, sessions.len());
+    // Sessions side by side, a chunk of one per thread: a session's set-up (layout, crowd
+    // value fields, its picture) is serial, and with a small lidar it is most of the work.
+    // Each session has its own seed, so the files do not depend on the order.
+    let chunk = rayon::current_num_threads().max(1);
+    for part in sessions.chunks(chunk) {
+        let done: Vec<(String, usize)> = part
+            .par_iter()
+            .map(|&k| {
+                let s = simulate(cfg, &world, k)?;
+                let path = out.join(format!("{}.mcap", s.name));
+                record::write_mcap(&s, cfg, &path)?;
+                picture::session_png(&s, &out.join(format!("{}.png", s.name)))?;
+                Ok((path.display().to_string(), s.frames.len()))
+            })
+            .collect::<Result<_, SimError>>()?;
+        for (path, n) in done {
+            frames += n;
+            rays += (n * cfg.lidar.beams * cfg.lidar.columns) as u64;
+            files.push(path);
+            progress(files.len(), sessions.len());
+        }
     }
     Ok(SimReport {
         files,

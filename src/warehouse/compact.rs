@@ -192,6 +192,16 @@ impl Warehouse {
     /// writer the commit fails and nothing changes but an unreferenced file under
     /// `compacted/`, which a later vacuum removes.
     pub fn compact(&self, table: Table, opts: &CompactOptions) -> Result<Option<TableCompaction>> {
+        self.compact_with(table, opts, &std::cell::OnceCell::new())
+    }
+
+    /// `compact`, with the committed sessions read at most once across calls.
+    fn compact_with(
+        &self,
+        table: Table,
+        opts: &CompactOptions,
+        committed: &std::cell::OnceCell<BTreeSet<String>>,
+    ) -> Result<Option<TableCompaction>> {
         if !table.compactable() || !self.exists(table) {
             return Ok(None);
         }
@@ -210,22 +220,24 @@ impl Warehouse {
             .collect();
         files.sort();
         let small = opts.target_bytes / 2;
-        // Ingest tables: only sessions that are committed (see the module doc).
-        let committed = if Table::INGEST.contains(&table) && table != Table::Sessions {
-            Some(self.committed_sessions()?)
-        } else {
-            None
-        };
-        let candidates: Vec<&(String, u64)> = files
-            .iter()
-            .filter(|(rel, size)| {
-                *size < small
-                    && (rel.starts_with(COMPACTED)
-                        || committed
-                            .as_ref()
-                            .is_none_or(|c| c.contains(session_of(rel))))
-            })
-            .collect();
+        let mut candidates: Vec<&(String, u64)> =
+            files.iter().filter(|(_, size)| *size < small).collect();
+        // Ingest tables: only sessions that are committed (see the module doc). The sessions
+        // table is read only when there may be enough to compact.
+        if candidates.len() >= opts.min_files.max(2)
+            && Table::INGEST.contains(&table)
+            && table != Table::Sessions
+        {
+            let known = match committed.get() {
+                Some(k) => k,
+                None => {
+                    let k = self.committed_sessions()?;
+                    committed.get_or_init(|| k)
+                }
+            };
+            candidates
+                .retain(|(rel, _)| rel.starts_with(COMPACTED) || known.contains(session_of(rel)));
+        }
         let report = |version, merged, written, rows, bytes_written| TableCompaction {
             table: table.name().to_string(),
             version,
@@ -334,9 +346,10 @@ impl Warehouse {
     /// `sogm maintain` for its reads to stay flat.
     pub fn compact_due(&self, tables: &[Table]) -> Vec<TableCompaction> {
         let opts = CompactOptions::default();
+        let committed = std::cell::OnceCell::new();
         tables
             .iter()
-            .filter_map(|t| self.compact(*t, &opts).ok().flatten())
+            .filter_map(|t| self.compact_with(*t, &opts, &committed).ok().flatten())
             .filter(|c| c.version.is_some())
             .collect()
     }

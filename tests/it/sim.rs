@@ -269,3 +269,35 @@ fn the_default_world_is_built_in_so_simulate_works_from_any_folder() {
         "{err}"
     );
 }
+
+/// `sim::run` simulates sessions side by side: the files and their order are the same on every
+/// run, whatever thread finished first.
+#[test]
+fn sessions_simulated_in_parallel_give_the_same_files_in_session_order() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cfg = sim::SimConfig {
+        sessions: 5,
+        ..short_config(13, 0.5)
+    };
+    let runs: Vec<Vec<(String, Vec<u8>)>> = ["a", "b"]
+        .iter()
+        .map(|d| {
+            let out = dir.path().join(d);
+            let r = sim::run(&cfg, &out, &|_, _| {}).expect("simulate");
+            r.files
+                .iter()
+                .map(|f| {
+                    let p = std::path::Path::new(f);
+                    let name = p.file_name().expect("name").to_string_lossy().into_owned();
+                    (name, std::fs::read(p).expect("log"))
+                })
+                .collect()
+        })
+        .collect();
+    assert_eq!(runs[0].len(), 5);
+    let names: Vec<&String> = runs[0].iter().map(|f| &f.0).collect();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(names, sorted, "files listed in session order");
+    assert!(runs[0] == runs[1], "the same bytes on both runs");
+}
