@@ -144,8 +144,8 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    // Object-store warehouses hold the tables the per-session stage writes; the commands that
-    // keep models, reports, snapshots or the stage lock in folders beside them need a local one.
+    // Object-store warehouses hold the tables and the stage lease; the commands that keep
+    // models, reports or snapshots in folders beside the tables need a local one.
     let remote_ok = matches!(
         cli.command,
         Command::Simulate(_)
@@ -154,11 +154,14 @@ pub fn main() -> ExitCode {
             | Command::Sessions
             | Command::Runs(_)
             | Command::Run(_)
+            | Command::Annotate(_)
+            | Command::Cache(_)
+            | Command::Maintain(_)
             | Command::Bench(_)
     );
     if !remote_ok && crate::warehouse::Warehouse::names_object_store(&cli.warehouse) {
         eprintln!(
-            "error: --warehouse {} is an object store; this command needs a local warehouse folder (on an object store: ingest, sessions, runs, and `run --shard I/N`)",
+            "error: --warehouse {} is an object store; this command needs a local warehouse folder (on an object store: ingest, sessions, runs, annotate, cache, maintain, and `run --shard I/N`)",
             cli.warehouse.display()
         );
         return ExitCode::from(2);

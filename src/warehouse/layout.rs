@@ -112,6 +112,22 @@ impl Warehouse {
         }
     }
 
+    /// Size in bytes of a table's file if it exists (when asking fails, it is taken to exist).
+    pub(super) fn existing_size(&self, table: Table, rel: &str) -> Option<u64> {
+        match &self.remote {
+            None => match std::fs::metadata(self.table_dir(table).join(rel)) {
+                Ok(m) => Some(m.len()),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+                Err(_) => Some(0),
+            },
+            Some(r) => match self.rt.block_on(r.store.head(&r.path(table.name(), rel))) {
+                Ok(m) => Some(m.size),
+                Err(object_store::Error::NotFound { .. }) => None,
+                Err(_) => Some(0),
+            },
+        }
+    }
+
     /// Size in bytes of a table's file (0 when it cannot be read).
     pub fn file_size(&self, table: Table, rel: &str) -> u64 {
         match &self.remote {

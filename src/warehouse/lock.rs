@@ -1,21 +1,34 @@
-//! The stage lock of a local warehouse (`<root>/.sogm.lock`): an OS file lock that runs
-//! rewriting whole tables hold, so that two of them never interleave their commits.
+//! The stage lock that runs rewriting whole tables hold, so that two of them never interleave
+//! their commits. On a local warehouse it is an OS file lock on `<root>/.sogm.lock`; on an
+//! object store, a lease (`lease`).
 
 use super::{Result, Warehouse, WarehouseError};
 
 /// The stage lock of a warehouse, held while this lives (`Warehouse::lock_stages`).
 pub struct StageLock {
-    _file: std::fs::File,
+    _held: Held,
+}
+
+// Held for what dropping them does: closing the file unlocks it, dropping the lease expires it.
+#[allow(dead_code)]
+enum Held {
+    File(std::fs::File),
+    Lease(super::lease::Lease),
 }
 
 impl Warehouse {
-    /// Holds the warehouse's stage lock (`<root>/.sogm.lock`) until the guard drops or the
-    /// process dies (an OS file lock, so a killed run never leaves it held). Runs that rewrite
+    /// Holds the warehouse's stage lock (`<root>/.sogm.lock`, or on an object store a lease)
+    /// until the guard drops or the process dies (an OS file lock, so a killed run never
+    /// leaves it held; a lease expires). Runs that rewrite
     /// whole tables (`sogm run`, `annotate`, `cache`) take it; when another process holds it,
     /// this says which and waits.
     pub fn lock_stages(&self, who: &str) -> Result<StageLock> {
         use std::io::{Read, Seek, Write};
-        self.require_local("a whole-warehouse stage (it takes the stage lock)")?;
+        if let Some(r) = &self.remote {
+            return Ok(StageLock {
+                _held: Held::Lease(super::lease::Lease::take(r, &self.rt, who)?),
+            });
+        }
         let path = self.root.join(".sogm.lock");
         let io = |e: std::io::Error| WarehouseError::Io {
             path: path.display().to_string(),
@@ -67,6 +80,8 @@ impl Warehouse {
             std::process::id()
         )
         .map_err(io)?;
-        Ok(StageLock { _file: f })
+        Ok(StageLock {
+            _held: Held::File(f),
+        })
     }
 }

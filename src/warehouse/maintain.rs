@@ -9,8 +9,9 @@
 //! every dataset snapshot and the versions that recorded runs inside the window read or wrote,
 //! so that `sogm rerun` keeps working for them). Nothing here commits: a checkpoint and a file
 //! deletion leave every table version number as it was, so no pipeline stage key changes.
-//! Each vacuum is recorded in `<root>/maintenance.json`, and a read of a version whose files
-//! are gone fails with that record instead of a missing-file error.
+//! Each vacuum is recorded in `<root>/maintenance.json` (an object of the bucket on an object
+//! store), and a read of a version whose files are gone fails with that record instead of a
+//! missing-file error.
 
 use super::{Result, Table, Warehouse, WarehouseError};
 use object_store::ObjectStoreExt;
@@ -61,22 +62,46 @@ fn now_ms() -> i64 {
 }
 
 impl Warehouse {
-    fn maintenance_path(&self) -> std::path::PathBuf {
-        self.root.join("maintenance.json")
+    /// Reads `rel` under the warehouse root (None when it does not exist).
+    fn read_root_file(&self, rel: &str) -> Result<Option<Vec<u8>>> {
+        match &self.remote {
+            None => match std::fs::read(self.root.join(rel)) {
+                Ok(b) => Ok(Some(b)),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+                Err(e) => Err(WarehouseError::Io {
+                    path: self.root.join(rel).display().to_string(),
+                    source: e,
+                }),
+            },
+            Some(r) => {
+                let path = rel
+                    .split('/')
+                    .fold(r.prefix.clone(), |p, part| p.join(part));
+                match self
+                    .rt
+                    .block_on(async { r.store.get(&path).await?.bytes().await })
+                {
+                    Ok(b) => Ok(Some(b.to_vec())),
+                    Err(object_store::Error::NotFound { .. }) => Ok(None),
+                    Err(e) => Err(WarehouseError::Store {
+                        path: format!("{}{rel}", r.url),
+                        source: e,
+                    }),
+                }
+            }
+        }
     }
 
     fn vacuum_records(&self) -> BTreeMap<String, Vacuumed> {
-        std::fs::read_to_string(self.maintenance_path())
+        self.read_root_file("maintenance.json")
             .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
+            .flatten()
+            .and_then(|t| serde_json::from_slice(&t).ok())
             .unwrap_or_default()
     }
 
     /// Fails clearly when `version` of `table` lost its files to a vacuum.
     pub(super) fn check_readable(&self, table: Table, version: u64) -> Result<()> {
-        if self.remote.is_some() {
-            return Ok(());
-        }
         let Some(r) = self.vacuum_records().remove(table.name()) else {
             return Ok(());
         };
@@ -94,29 +119,51 @@ impl Warehouse {
         })
     }
 
-    /// The newest checkpoint version of a local table (from `_last_checkpoint`).
+    /// The newest checkpoint version of a table (from `_last_checkpoint`).
     fn last_checkpoint(&self, table: Table) -> Option<u64> {
-        let text =
-            std::fs::read_to_string(self.table_dir(table).join("_delta_log/_last_checkpoint"))
-                .ok()?;
-        serde_json::from_str::<serde_json::Value>(&text).ok()?["version"].as_u64()
+        let text = self
+            .read_root_file(&format!("{}/_delta_log/_last_checkpoint", table.name()))
+            .ok()??;
+        serde_json::from_slice::<serde_json::Value>(&text).ok()?["version"].as_u64()
     }
 
-    /// Versions of a local table whose commit file is newer than `cutoff`.
+    /// Versions of a table whose commit file is newer than `cutoff` (its modification time in
+    /// the folder, or the object's last-modified time in the store).
     fn versions_since(&self, table: Table, cutoff: SystemTime) -> Result<BTreeSet<u64>> {
+        let version_of = |name: &str| {
+            name.strip_suffix(".json")
+                .filter(|s| s.len() == 20)
+                .and_then(|s| s.parse::<u64>().ok())
+        };
+        let mut out = BTreeSet::new();
+        if let Some(r) = &self.remote {
+            use futures::TryStreamExt;
+            let log = r.path(table.name(), "_delta_log");
+            let metas: Vec<_> = self
+                .rt
+                .block_on(r.store.list(Some(&log)).try_collect())
+                .map_err(|e| WarehouseError::Store {
+                    path: self.file_location(table, "_delta_log/"),
+                    source: e,
+                })?;
+            let cutoff: chrono::DateTime<chrono::Utc> = cutoff.into();
+            for m in metas {
+                if let Some(v) = m.location.filename().and_then(version_of)
+                    && m.last_modified >= cutoff
+                {
+                    out.insert(v);
+                }
+            }
+            return Ok(out);
+        }
         let dir = self.table_dir(table).join("_delta_log");
         let io = |e: std::io::Error| WarehouseError::Io {
             path: dir.display().to_string(),
             source: e,
         };
-        let mut out = BTreeSet::new();
         for e in std::fs::read_dir(&dir).map_err(io)?.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            let Some(v) = name
-                .strip_suffix(".json")
-                .filter(|s| s.len() == 20)
-                .and_then(|s| s.parse::<u64>().ok())
-            else {
+            let Some(v) = version_of(&name) else {
                 continue;
             };
             let m = e.metadata().and_then(|m| m.modified()).map_err(io)?;
@@ -135,7 +182,6 @@ impl Warehouse {
         opts: &MaintainOptions,
         protect: &BTreeMap<Table, BTreeSet<u64>>,
     ) -> Result<Vec<TableMaintenance>> {
-        self.require_local("maintenance (it reads commit times off the log folder)")?;
         let cutoff = SystemTime::now()
             .checked_sub(opts.retention)
             .unwrap_or(UNIX_EPOCH);
@@ -190,14 +236,18 @@ impl Warehouse {
                         .into_future(),
                 )
                 .map_err(&delta)?;
-            let mut bytes = 0u64;
-            for f in &plan.files_deleted {
-                bytes += self.file_size(t, f);
-            }
+            // The plan comes from the log's tombstones, which name files an earlier vacuum
+            // (or one killed midway) already deleted until the log is trimmed past them.
+            let present: Vec<(&String, u64)> = plan
+                .files_deleted
+                .iter()
+                .filter_map(|f| self.existing_size(t, f).map(|s| (f, s)))
+                .collect();
+            let bytes: u64 = present.iter().map(|p| p.1).sum();
             let (mut files_deleted, mut log_files_deleted) = (0, 0);
             if !opts.dry_run {
                 // The record goes first: from now on a read of a dropped version says why.
-                if !plan.files_deleted.is_empty() {
+                if !present.is_empty() {
                     records.insert(
                         t.name().to_string(),
                         Vacuumed {
@@ -210,14 +260,18 @@ impl Warehouse {
                     self.write_records(&records)?;
                 }
                 let store = log_store.object_store(None);
-                for f in &plan.files_deleted {
+                for (f, _) in &present {
                     let path = object_store::path::Path::from(f.as_str());
-                    self.rt
-                        .block_on(store.delete(&path))
-                        .map_err(|e| WarehouseError::Io {
-                            path: self.file_location(t, f),
-                            source: std::io::Error::other(e.to_string()),
-                        })?;
+                    match self.rt.block_on(store.delete(&path)) {
+                        // Gone since it was looked at: another maintenance deleted it.
+                        Ok(()) | Err(object_store::Error::NotFound { .. }) => {}
+                        Err(e) => {
+                            return Err(WarehouseError::Io {
+                                path: self.file_location(t, f),
+                                source: std::io::Error::other(e.to_string()),
+                            });
+                        }
+                    }
                     files_deleted += 1;
                 }
                 let oldest = kept.first().copied().unwrap_or(latest);
@@ -238,7 +292,7 @@ impl Warehouse {
                 last_checkpoint: self.last_checkpoint(t),
                 kept_versions: kept.into_iter().collect(),
                 files_deleted: if opts.dry_run {
-                    plan.files_deleted.len()
+                    present.len()
                 } else {
                     files_deleted
                 },
@@ -250,8 +304,20 @@ impl Warehouse {
     }
 
     fn write_records(&self, records: &BTreeMap<String, Vacuumed>) -> Result<()> {
-        let path = self.maintenance_path();
         let text = serde_json::to_string_pretty(records).unwrap_or_default();
+        if let Some(r) = &self.remote {
+            // One put replaces an object whole: a reader sees the old record or the new one.
+            let path = r.prefix.clone().join("maintenance.json");
+            return self
+                .rt
+                .block_on(r.store.put(&path, text.into_bytes().into()))
+                .map(|_| ())
+                .map_err(|e| WarehouseError::Store {
+                    path: format!("{}maintenance.json", r.url),
+                    source: e,
+                });
+        }
+        let path = self.root.join("maintenance.json");
         super::replace(&path, text).map_err(|(_, e)| WarehouseError::Io {
             path: path.display().to_string(),
             source: e,

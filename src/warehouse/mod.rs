@@ -13,6 +13,7 @@
 
 mod compact;
 mod layout;
+mod lease;
 mod lock;
 mod maintain;
 pub mod query;

@@ -107,7 +107,18 @@ pub fn query(
 ) -> Result<QueryResult, QueryError> {
     let mut ctx = SQLContext::new();
     let mut versions = BTreeMap::new();
+    // Only the tables the statement names are opened and registered: a partitioned table is a
+    // union of one scan per session, and building the one for lidar_points made a query on one
+    // session's frames cost in proportion to the sessions stored (BENCHMARKS.md, "Scale").
+    let words: std::collections::BTreeSet<String> = sql
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        .filter(|w| !w.is_empty())
+        .map(str::to_ascii_lowercase)
+        .collect();
     for t in Table::ALL {
+        if !words.contains(t.name()) && !pins.contains_key(&t) {
+            continue;
+        }
         let Some(latest) = wh.version(t)? else {
             if pins.contains_key(&t) {
                 return Err(QueryError::Usage(format!(
@@ -130,7 +141,12 @@ pub fn query(
             versions.insert(t.name().to_string(), v);
         }
     }
-    let mut names: Vec<String> = versions.keys().cloned().collect();
+    // An error lists every table there is, registered for this statement or not.
+    let mut names: Vec<String> = Table::ALL
+        .iter()
+        .filter(|t| wh.exists(**t))
+        .map(|t| t.name().to_string())
+        .collect();
     if let Some(m) = models {
         ctx.register("models", m.lazy());
         names.push("models".into());

@@ -1,7 +1,8 @@
 //! Warehouses on an object store: sharded ingest into an `s3://` warehouse on a local
 //! S3-compatible server (moto, from PyPI) and into an `az://` warehouse on Azurite (Azure's blob
 //! emulator, from npm), each started here on 127.0.0.1, read back by the Python `deltalake`
-//! package, against the same logs ingested by one process into a local folder.
+//! package, against the same logs ingested by one process into a local folder; then annotate,
+//! cache and maintain on the bucket against the same in the folder, and the stage lease.
 
 use crate::util::{self, sogm};
 use serde_json::Value;
@@ -220,8 +221,33 @@ fn sharded_ingest(cloud: Cloud, wh: &str) {
         copied_down(&s3, &one, dir.path());
     }
 
+    // The whole-warehouse stages that keep nothing beside the tables run on the bucket, under
+    // its stage lease, and write the rows they write in the folder: annotate, cache, and
+    // maintain with its compaction and vacuum.
+    let maintain = ["maintain", "--retention", "0s", "--compact-min-files", "2"];
+    for args in [&["annotate"][..], &["cache"], &maintain] {
+        json_of(&s3.sogm(wh, args).output().expect("stage"), args[0]);
+        sogm(&one, args);
+    }
+    for t in ["sessions", "lidar_frames", "poses", "labels", "permanent_map", "frames_2d"] {
+        let there = util::python_env("delta_read.py", &[&format!("{wh}/{t}")], &s3.env());
+        let here = util::python("delta_read.py", &[one.join(t).to_str().expect("utf8")]);
+        for k in ["rows", "frames", "sessions", "digest"] {
+            assert_eq!(there[k], here[k], "{t}.{k} after annotate, cache and maintain");
+        }
+    }
+    let m = json_of(&s3.sogm(wh, &maintain).output().expect("maintain"), "maintain");
+    assert!(
+        m["tables"].as_array().is_some_and(|t| t.iter().all(|t| t["files_deleted"] == 0)),
+        "the first maintenance vacuumed everything: {m}"
+    );
+
+    if cloud == Cloud::S3 {
+        lease_of_a_dead_worker_expires(&s3, wh);
+    }
+
     // What keeps folders beside the tables is refused with the reason.
-    let out = s3.sogm(wh, &["annotate"]).output().expect("annotate");
+    let out = s3.sogm(wh, &["query", "SELECT 1"]).output().expect("query");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("local warehouse"));
     let out = s3
@@ -230,6 +256,47 @@ fn sharded_ingest(cloud: Cloud, wh: &str) {
         .expect("run");
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+}
+
+/// A stage lease left by a worker that died (its generation newer than any, expiring in three
+/// seconds): the next stage waits for it, says whom it waits for, then takes the lock; two
+/// stages started together take turns.
+fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
+    let prefix = wh.trim_start_matches("s3://sogm-test/");
+    let expires = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_millis()
+        + 3000;
+    util::python_env(
+        "s3_put.py",
+        &[
+            "sogm-test",
+            &format!("{prefix}/_sogm/stage-lock/{:020}.json", 1_000_000),
+            &format!(r#"{{"holder":"sogm annotate (pid 1, on a machine that died)","expires_unix_ms":{expires}}}"#),
+        ],
+        &s3.env(),
+    );
+    let t0 = std::time::Instant::now();
+    let out = s3.sogm(wh, &["maintain"]).output().expect("maintain");
+    let waited = t0.elapsed().as_secs_f64();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("waiting for sogm annotate (pid 1"), "{err}");
+    assert!((2.0..30.0).contains(&waited), "waited {waited} s for a 3 s lease");
+    // Two at once: both finish, one after the other.
+    let both: Vec<Child> = (0..2)
+        .map(|_| {
+            s3.sogm(wh, &["maintain"])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .expect("spawn")
+        })
+        .collect();
+    for c in both {
+        json_of(&c.wait_with_output().expect("maintain"), "a concurrent maintain");
+    }
 }
 
 /// The bucket `sogm-test/fleet` copied to a folder answers queries as the local warehouse `one`.
