@@ -48,10 +48,22 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     eprintln!("{}", res.log_line());
     if let Some(name) = &a.save_as {
         let (sessions, frames) = res.selection()?;
+        // A snapshot pins the whole dataset, not only the tables the query read: training on
+        // it reads the others at these versions too. Tables without rows stay unpinned, as
+        // the query's own are (a cache built later is read at its latest).
+        let mut tables = res.versions.clone();
+        for t in crate::warehouse::Table::ALL {
+            if !tables.contains_key(t.name())
+                && let Some(v) = pins.get(&t).copied().or(wh.version(t)?)
+                && !wh.files(t, Some(v))?.is_empty()
+            {
+                tables.insert(t.name().to_string(), v);
+            }
+        }
         let snap = Snapshot::new(
             name,
             Some(a.sql.clone()),
-            res.versions.clone(),
+            tables,
             sessions,
             frames,
         );
