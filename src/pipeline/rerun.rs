@@ -343,9 +343,11 @@ fn compare(
     let mut per_table = serde_json::Map::new();
     let mut identical = true;
     for t in tables {
+        // Both at the last version that changed rows: a replay's ingest may compact its
+        // tables after committing, as the original's did, and a compacted file has no session.
         let (a, b) = (
             keep(wh.session_digests(*t, Some(outputs[t]))?),
-            keep(scratch.session_digests(*t, None)?),
+            keep(scratch.session_digests(*t, scratch.data_version(*t)?)?),
         );
         let differ: Vec<&String> = a
             .keys()

@@ -1,14 +1,36 @@
 //! Reading tables: the data files of a version, whole tables, one session's rows (optionally
-//! only some frames and columns, skipping row groups by their frame statistics), and typed
-//! access to the columns of what was read.
+//! only some frames and columns, skipping row groups by their session and frame statistics),
+//! and typed access to the columns of what was read.
 
 use super::{Result, Table, Warehouse, WarehouseError, session_of};
 use arrow::array::RecordBatch;
 use object_store::ObjectStoreExt;
+use parquet::file::metadata::ParquetMetaData;
+use parquet::file::statistics::Statistics;
 use std::sync::Arc;
 
 /// Which frames to read of a table with a `frame` column (None: every row).
 pub type Frames<'a> = Option<&'a std::collections::BTreeSet<i32>>;
+
+/// The row groups of a file whose statistics of column `name` may hold a wanted value
+/// (`may`; a group without statistics is kept).
+fn groups_where(
+    meta: &ParquetMetaData,
+    name: &str,
+    rerr: &dyn Fn(String) -> WarehouseError,
+    may: impl Fn(&Statistics) -> bool,
+) -> Result<Vec<usize>> {
+    let col = meta
+        .file_metadata()
+        .schema_descr()
+        .columns()
+        .iter()
+        .position(|c| c.name() == name)
+        .ok_or_else(|| rerr(format!("no {name} column to select rows by")))?;
+    Ok((0..meta.num_row_groups())
+        .filter(|&g| meta.row_group(g).column(col).statistics().is_none_or(&may))
+        .collect())
+}
 
 fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     r: R,
@@ -29,56 +51,33 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
         );
         b = b.with_projection(mask);
     }
+    // Row groups whose statistics show none of what is wanted are skipped without being
+    // decoded: compacted files hold sessions sorted, lidar_points and labels whole frames in
+    // order.
+    let meta = b.metadata().clone();
     let mut groups: Option<Vec<usize>> = None;
     if let Some(session) = session {
-        // Compacted files hold sessions sorted: row groups whose session range misses this
-        // one are skipped without being decoded.
-        let meta = b.metadata().clone();
-        let col = b
-            .parquet_schema()
-            .columns()
-            .iter()
-            .position(|c| c.name() == "session_id")
-            .ok_or_else(|| rerr("no session_id column to select the session by".into()))?;
-        groups = Some(
-            (0..meta.num_row_groups())
-                .filter(|&g| match meta.row_group(g).column(col).statistics() {
-                    Some(parquet::file::statistics::Statistics::ByteArray(st)) => {
-                        match (st.min_opt(), st.max_opt()) {
-                            (Some(lo), Some(hi)) => {
-                                lo.data() <= session.as_bytes() && session.as_bytes() <= hi.data()
-                            }
-                            _ => true,
-                        }
-                    }
-                    _ => true,
-                })
-                .collect(),
-        );
+        let want = session.as_bytes();
+        groups = Some(groups_where(&meta, "session_id", &rerr, |st| match st {
+            Statistics::ByteArray(st) => match (st.min_opt(), st.max_opt()) {
+                (Some(lo), Some(hi)) => lo.data() <= want && want <= hi.data(),
+                _ => true,
+            },
+            _ => true,
+        })?);
     }
     if let Some(frames) = frames {
-        // Row groups hold whole frames in order (lidar_points, labels): those whose frame
-        // range holds none of the wanted frames are skipped without being decoded.
-        let meta = b.metadata().clone();
-        let col = b
-            .parquet_schema()
-            .columns()
-            .iter()
-            .position(|c| c.name() == "frame")
-            .ok_or_else(|| rerr("no frame column to select frames by".into()))?;
-        let keep: Vec<usize> = (0..meta.num_row_groups())
-            .filter(|g| groups.as_ref().is_none_or(|k| k.contains(g)))
-            .filter(|&g| match meta.row_group(g).column(col).statistics() {
-                Some(parquet::file::statistics::Statistics::Int32(st)) => {
-                    match (st.min_opt(), st.max_opt()) {
-                        (Some(lo), Some(hi)) => frames.range(*lo..=*hi).next().is_some(),
-                        _ => true,
-                    }
-                }
+        let keep = groups_where(&meta, "frame", &rerr, |st| match st {
+            Statistics::Int32(st) => match (st.min_opt(), st.max_opt()) {
+                (Some(lo), Some(hi)) => frames.range(*lo..=*hi).next().is_some(),
                 _ => true,
-            })
-            .collect();
-        groups = Some(keep);
+            },
+            _ => true,
+        })?;
+        groups = Some(match groups {
+            Some(g) => keep.into_iter().filter(|k| g.contains(k)).collect(),
+            None => keep,
+        });
     }
     if let Some(g) = groups {
         b = b.with_row_groups(g);
