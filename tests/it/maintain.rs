@@ -191,7 +191,14 @@ fn digests(wh: &std::path::Path, tables: &[&str], version: Option<&Value>) -> Ve
         .collect()
 }
 
-const SMALL: [&str; 6] = ["sessions", "topics", "lidar_frames", "odometry", "transforms", "actors"];
+const SMALL: [&str; 6] = [
+    "sessions",
+    "topics",
+    "lidar_frames",
+    "odometry",
+    "transforms",
+    "actors",
+];
 
 /// Compaction merges the small tables' per-session files into one each: the rows are the same
 /// for readers that never saw sogm, at the new version and the one before; a session inside a
@@ -211,7 +218,10 @@ fn compaction_merges_per_session_files_and_every_reader_sees_the_same_rows() {
         sogm(&wh, &["ingest", log]);
     }
     let before = digests(&wh, &SMALL, None);
-    let paths: Vec<String> = SMALL.iter().map(|t| wh.join(t).display().to_string()).collect();
+    let paths: Vec<String> = SMALL
+        .iter()
+        .map(|t| wh.join(t).display().to_string())
+        .collect();
     let read = python(
         "delta_read.py",
         &std::iter::once("--many")
@@ -246,7 +256,11 @@ fn compaction_merges_per_session_files_and_every_reader_sees_the_same_rows() {
             .iter()
             .find(|c| c["table"] == t)
             .unwrap_or_else(|| panic!("{t} was not compacted: {m}"));
-        assert_eq!((c["files_merged"].as_u64(), c["files_after"].as_u64()), (Some(3), Some(1)), "{c}");
+        assert_eq!(
+            (c["files_merged"].as_u64(), c["files_after"].as_u64()),
+            (Some(3), Some(1)),
+            "{c}"
+        );
         let files: Vec<_> = std::fs::read_dir(wh.join(t).join("compacted"))
             .expect("compacted folder")
             .flatten()
@@ -254,7 +268,11 @@ fn compaction_merges_per_session_files_and_every_reader_sees_the_same_rows() {
         assert_eq!(files.len(), 1, "{t}");
     }
     assert_eq!(digests(&wh, &SMALL, None), before, "the same rows after");
-    assert_eq!(digests(&wh, &SMALL, Some(&at)), before, "and at the version before");
+    assert_eq!(
+        digests(&wh, &SMALL, Some(&at)),
+        before,
+        "and at the version before"
+    );
     assert_eq!(sogm(&wh, &["sessions"]), listed);
     assert_eq!(one(&wh), frames);
     // A session's own rows, read out of the compacted file by the library.
@@ -328,14 +346,25 @@ fn maintenance_killed_at_any_point_then_rerun_loses_nothing() {
             killed += 1;
         }
         let _ = child.wait();
-        assert_eq!(digests(&wh, &all, None), before, "after a kill at {delay_ms} ms");
+        assert_eq!(
+            digests(&wh, &all, None),
+            before,
+            "after a kill at {delay_ms} ms"
+        );
     }
-    assert!(killed >= 2, "maintenance finished before most kills ({killed} of 6)");
+    assert!(
+        killed >= 2,
+        "maintenance finished before most kills ({killed} of 6)"
+    );
     let done = sogm(&wh, &args);
     assert_eq!(digests(&wh, &all, None), before);
     // Nothing is left: no compaction, no file to delete.
     let last = sogm(&wh, &args);
-    assert_eq!(last["compacted"].as_array().map(Vec::len), Some(0), "{last}");
+    assert_eq!(
+        last["compacted"].as_array().map(Vec::len),
+        Some(0),
+        "{last}"
+    );
     for t in last["tables"].as_array().expect("tables") {
         assert_eq!(t["files_deleted"], 0, "{t} (after {done})");
     }

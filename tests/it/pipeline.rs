@@ -596,7 +596,11 @@ fn queries_read_pinned_versions_as_an_external_engine_does_and_snapshots_train()
         if let Some(at) = &at {
             bare.extend(["--at", at]);
         }
-        assert_eq!(sogm(&root, &bare)[0]["n"], theirs["rows"], "count(*) at {pin:?}");
+        assert_eq!(
+            sogm(&root, &bare)[0]["n"],
+            theirs["rows"],
+            "count(*) at {pin:?}"
+        );
     }
     let then = sogm(
         &root,

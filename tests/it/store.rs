@@ -229,16 +229,31 @@ fn sharded_ingest(cloud: Cloud, wh: &str) {
         json_of(&s3.sogm(wh, args).output().expect("stage"), args[0]);
         sogm(&one, args);
     }
-    for t in ["sessions", "lidar_frames", "poses", "labels", "permanent_map", "frames_2d"] {
+    for t in [
+        "sessions",
+        "lidar_frames",
+        "poses",
+        "labels",
+        "permanent_map",
+        "frames_2d",
+    ] {
         let there = util::python_env("delta_read.py", &[&format!("{wh}/{t}")], &s3.env());
         let here = util::python("delta_read.py", &[one.join(t).to_str().expect("utf8")]);
         for k in ["rows", "frames", "sessions", "digest"] {
-            assert_eq!(there[k], here[k], "{t}.{k} after annotate, cache and maintain");
+            assert_eq!(
+                there[k], here[k],
+                "{t}.{k} after annotate, cache and maintain"
+            );
         }
     }
-    let m = json_of(&s3.sogm(wh, &maintain).output().expect("maintain"), "maintain");
+    let m = json_of(
+        &s3.sogm(wh, &maintain).output().expect("maintain"),
+        "maintain",
+    );
     assert!(
-        m["tables"].as_array().is_some_and(|t| t.iter().all(|t| t["files_deleted"] == 0)),
+        m["tables"]
+            .as_array()
+            .is_some_and(|t| t.iter().all(|t| t["files_deleted"] == 0)),
         "the first maintenance vacuumed everything: {m}"
     );
 
@@ -273,7 +288,9 @@ fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
         &[
             "sogm-test",
             &format!("{prefix}/_sogm/stage-lock/{:020}.json", 1_000_000),
-            &format!(r#"{{"holder":"sogm annotate (pid 1, on a machine that died)","expires_unix_ms":{expires}}}"#),
+            &format!(
+                r#"{{"holder":"sogm annotate (pid 1, on a machine that died)","expires_unix_ms":{expires}}}"#
+            ),
         ],
         &s3.env(),
     );
@@ -283,7 +300,10 @@ fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("waiting for sogm annotate (pid 1"), "{err}");
-    assert!((2.0..30.0).contains(&waited), "waited {waited} s for a 3 s lease");
+    assert!(
+        (2.0..30.0).contains(&waited),
+        "waited {waited} s for a 3 s lease"
+    );
     // Two at once: both finish, one after the other.
     let both: Vec<Child> = (0..2)
         .map(|_| {
@@ -295,7 +315,10 @@ fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
         })
         .collect();
     for c in both {
-        json_of(&c.wait_with_output().expect("maintain"), "a concurrent maintain");
+        json_of(
+            &c.wait_with_output().expect("maintain"),
+            "a concurrent maintain",
+        );
     }
 }
 
