@@ -1,7 +1,8 @@
 //! `sogm bench scale` (issue 24): what one per-session operation costs as a warehouse grows.
-//! Tiny simulated sessions (a sparse lidar, a few frames) are ingested until the warehouse holds N of them; at each N one
-//! more log is ingested and timed, then the reads every command starts with: the sessions
-//! table, a SQL query on one session (every table registered, as `sogm query` does), and
+//! Tiny simulated sessions (a sparse lidar, a few frames) are ingested until the warehouse
+//! holds N of them; at each N one more log is ingested and timed, then the reads every command
+//! starts with: the sessions table, a SQL query on one session (the tables it names
+//! registered, as `sogm query` does), and
 //! opening the warehouse with the version of every table (what the nightly job's skip checks
 //! read). Beside: the Delta log files, the data files the latest versions read (compaction
 //! merges the small tables' files as ingest goes), and the process's peak RSS.
@@ -68,9 +69,9 @@ pub fn run(
         )));
     }
     let max = sizes[sizes.len() - 1];
-    // One log per size beyond the N, for the timed ingest.
-    // A sparse lidar (8 beams of 128 columns): what is measured is the warehouse's cost per
-    // session, not per point, and 10,000 full sweeps' logs would take hours to simulate.
+    // One log per size beyond the N, for the timed ingest. A sparse lidar (8 beams of 128
+    // columns): what is measured is the warehouse's cost per session, not per point, and
+    // 10,000 full sweeps' logs would take hours to simulate.
     let cfg = crate::sim::SimConfig {
         duration_s,
         actors: 2,
@@ -87,8 +88,7 @@ pub fn run(
     // time at 1,000 sessions); the warehouse is always grown afresh.
     let logs = dir.join("logs");
     let stamp = logs.join("bench-scale.json");
-    let want =
-        serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed, "beams": cfg.lidar.beams, "columns": cfg.lidar.columns });
+    let want = serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed, "beams": cfg.lidar.beams, "columns": cfg.lidar.columns });
     let reuse = std::fs::read_to_string(&stamp)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -176,9 +176,7 @@ pub fn run(
         // Files the latest versions read (superseded ones stay on disk until a vacuum).
         let mut data_files = 0;
         for t in Table::ALL {
-            if wh.version(t)?.is_some() {
-                data_files += wh.files(t, None)?.len();
-            }
+            data_files += wh.files(t, None)?.len();
         }
         rows.push(ScaleRow {
             sessions: n,

@@ -60,13 +60,7 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
                 tables.insert(t.name().to_string(), v);
             }
         }
-        let snap = Snapshot::new(
-            name,
-            Some(a.sql.clone()),
-            tables,
-            sessions,
-            frames,
-        );
+        let snap = Snapshot::new(name, Some(a.sql.clone()), tables, sessions, frames);
         let path = snap.save(wh.root())?;
         eprintln!(
             "snapshot {name}: {} sessions, {} frames, saved to {}; train on it with `sogm train --snapshot {name}`",

@@ -319,7 +319,10 @@ pub fn ingest(
     // The per-session tables gain a file per session: merged once enough accumulate, so that
     // reads stay flat however many sessions the warehouse holds (`warehouse::compact`).
     // Best effort: a concurrent writer's commit only defers it to the next ingest.
-    if reports.iter().any(|r| r.status != InputStatus::Skipped && r.session_id.is_some()) {
+    if reports
+        .iter()
+        .any(|r| r.status != InputStatus::Skipped && r.session_id.is_some())
+    {
         wh.compact_due(&Table::INGEST);
     }
     Ok(reports)

@@ -1,5 +1,6 @@
 //! Warehouse maintenance (`sogm maintain`): compaction of the small tables that only grow
-//! (`Warehouse::compact`), then checkpoints, vacuum and log retention (`Warehouse::maintain`), keeping readable every version a dataset snapshot pins and every
+//! (`Warehouse::compactions`), then checkpoints, vacuum and log retention
+//! (`Warehouse::maintain`), keeping readable every version a dataset snapshot pins and every
 //! version a recent run read or wrote, so that `sogm rerun` keeps working for those runs.
 
 use crate::warehouse::snapshot;
@@ -80,8 +81,8 @@ pub fn maintain(
             min_files: compact_min_files,
             ..CompactOptions::default()
         };
-        for t in Table::ALL {
-            if let Some(c) = wh.compact(t, &copts)?.filter(|c| c.version.is_some()) {
+        for c in wh.compactions(&Table::ALL, &copts) {
+            if let Some(c) = c?.filter(|c| c.version.is_some()) {
                 compacted.push(c);
             }
         }

@@ -18,10 +18,9 @@
 //! flight, or one interrupted before its last commit) are left out, so that ingest can still
 //! remove them by their folder.
 
+use super::stage::remove_action;
 use super::{Result, Staged, Table, Warehouse, WarehouseError, session_of};
 use arrow::array::{Array, ArrayRef, RecordBatch, StringArray};
-use deltalake::kernel::transaction::{CommitBuilder, CommitProperties};
-use deltalake::kernel::{Action, Add, Remove};
 use deltalake::protocol::DeltaOperation;
 use serde::Serialize;
 use std::collections::BTreeSet;
@@ -140,21 +139,9 @@ impl Warehouse {
 
     /// The `operation` of a version's commit info, if its commit file can still be read.
     fn commit_operation(&self, table: Table, version: u64) -> Option<String> {
-        let rel = format!("_delta_log/{version:020}.json");
-        let text = match &self.remote {
-            None => std::fs::read_to_string(self.table_dir(table).join(&rel)).ok()?,
-            Some(r) => {
-                use object_store::ObjectStoreExt;
-                let bytes = self
-                    .rt
-                    .block_on(async {
-                        r.store.get(&r.path(table.name(), &rel)).await?.bytes().await
-                    })
-                    .ok()?;
-                String::from_utf8(bytes.to_vec()).ok()?
-            }
-        };
-        text.lines().find_map(|l| {
+        let rel = format!("{}/_delta_log/{version:020}.json", table.name());
+        let bytes = self.read_root_file(&rel).ok()??;
+        String::from_utf8(bytes).ok()?.lines().find_map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).ok()?;
             v.get("commitInfo")?
                 .get("operation")?
@@ -187,16 +174,24 @@ impl Warehouse {
         Ok(out)
     }
 
-    /// Compacts `table` when it holds `opts.min_files` small files or more (see the module
-    /// doc); None when it is not compactable, absent or not due. On a conflict with another
-    /// writer the commit fails and nothing changes but an unreferenced file under
-    /// `compacted/`, which a later vacuum removes.
-    pub fn compact(&self, table: Table, opts: &CompactOptions) -> Result<Option<TableCompaction>> {
-        self.compact_with(table, opts, &std::cell::OnceCell::new())
+    /// Compacts each of `tables` in turn, as the iterator is advanced, when it holds
+    /// `opts.min_files` small files or more (see the module doc); None for a table that is not
+    /// compactable or absent, a report without a version for one not due. The committed
+    /// sessions are read once at most, for all of them. On a conflict with another writer a
+    /// table's commit fails and nothing changes but an unreferenced file under `compacted/`,
+    /// which a later vacuum removes.
+    pub fn compactions<'a>(
+        &'a self,
+        tables: &'a [Table],
+        opts: &'a CompactOptions,
+    ) -> impl Iterator<Item = Result<Option<TableCompaction>>> + 'a {
+        let committed = std::cell::OnceCell::new();
+        tables
+            .iter()
+            .map(move |t| self.compact(*t, opts, &committed))
     }
 
-    /// `compact`, with the committed sessions read at most once across calls.
-    fn compact_with(
+    fn compact(
         &self,
         table: Table,
         opts: &CompactOptions,
@@ -211,9 +206,10 @@ impl Warehouse {
                 version: *v,
             });
         }
-        let t = self.open_version(table, None)?;
-        let snap = t.snapshot().map_err(Self::delta_err(table))?;
-        let mut files: Vec<(String, u64)> = snap
+        let mut t = self.open_version(table, None)?;
+        let mut files: Vec<(String, u64)> = t
+            .snapshot()
+            .map_err(Self::delta_err(table))?
             .log_data()
             .iter()
             .map(|f| (f.path().into_owned(), f.size().max(0) as u64))
@@ -256,9 +252,7 @@ impl Warehouse {
         let mut bins: Vec<Vec<&(String, u64)>> = vec![vec![]];
         let mut filled = 0u64;
         for f in candidates {
-            if filled + f.1 > opts.target_bytes
-                && bins.last().is_some_and(|b| !b.is_empty())
-            {
+            if filled + f.1 > opts.target_bytes && bins.last().is_some_and(|b| !b.is_empty()) {
                 bins.push(vec![]);
                 filled = 0;
             }
@@ -280,7 +274,10 @@ impl Warehouse {
                 batches.extend(self.read_file_frames(table, rel, None, None, false)?);
             }
             let all = sorted_by_session(table, &batches)?;
-            let rel = format!("{COMPACTED}{}/part-00000.parquet", &h.finalize().to_hex()[..16]);
+            let rel = format!(
+                "{COMPACTED}{}/part-00000.parquet",
+                &h.finalize().to_hex()[..16]
+            );
             let mut w = self.open_file(table, "", &rel)?;
             // Row groups of the table's size; their session_id statistics let a one-session
             // read skip the others.
@@ -292,23 +289,9 @@ impl Warehouse {
             rows += staged.rows as usize;
             bytes += staged.size as u64;
             merged += bin.len();
-            actions.push(Action::Add(Add {
-                path: staged.rel_path.clone(),
-                partition_values: Default::default(),
-                size: staged.size,
-                modification_time: 0,
-                data_change: false,
-                stats: Some(format!(r#"{{"numRecords":{}}}"#, staged.rows)),
-                ..Default::default()
-            }));
+            actions.push(staged.add_action(false));
             for (old, size) in bin {
-                actions.push(Action::Remove(Remove {
-                    path: old.clone(),
-                    data_change: false,
-                    deletion_timestamp: Some(0),
-                    size: Some(*size as i64),
-                    ..Default::default()
-                }));
+                actions.push(remove_action(old, false, Some(*size as i64)));
             }
             written.push(staged.rel_path);
         }
@@ -316,40 +299,24 @@ impl Warehouse {
             predicate: None,
             target_size: opts.target_bytes as i64,
         };
-        let log_store = t.log_store();
-        let fin = self.rt.block_on(async {
-            CommitBuilder::from(CommitProperties::default())
-                .with_actions(actions)
-                .build(Some(snap), log_store, op)
-                .await
-        });
-        let fin = match fin {
-            Ok(f) => f,
+        match self.commit_actions(&mut t, table, actions, op) {
+            Ok(v) => Ok(Some(report(Some(v), merged, written.len(), rows, bytes))),
             Err(e) => {
                 for rel in &written {
                     self.discard(table, rel);
                 }
-                return Err(Self::delta_err(table)(e));
+                Err(e)
             }
-        };
-        Ok(Some(report(
-            Some(fin.version() as u64),
-            merged,
-            written.len(),
-            rows,
-            bytes,
-        )))
+        }
     }
 
-    /// `compact` of every compactable table, skipping failures (another writer's concurrent
-    /// commit): what the per-session stages call after committing, so that no warehouse needs
-    /// `sogm maintain` for its reads to stay flat.
+    /// `compactions` of `tables` at the default options, skipping failures (another writer's
+    /// concurrent commit): what the per-session stages call after committing, so that no
+    /// warehouse needs `sogm maintain` for its reads to stay flat.
     pub fn compact_due(&self, tables: &[Table]) -> Vec<TableCompaction> {
         let opts = CompactOptions::default();
-        let committed = std::cell::OnceCell::new();
-        tables
-            .iter()
-            .filter_map(|t| self.compact_with(*t, &opts, &committed).ok().flatten())
+        self.compactions(tables, &opts)
+            .filter_map(|c| c.ok().flatten())
             .filter(|c| c.version.is_some())
             .collect()
     }
@@ -414,7 +381,13 @@ mod tests {
             min_files: 4,
             ..Default::default()
         };
-        let c = wh.compact(t, &opts).expect("compact").expect("report");
+        let compact = || {
+            wh.compactions(&[t], &opts)
+                .next()
+                .and_then(|c| c.expect("compact"))
+                .expect("report")
+        };
+        let c = compact();
         assert_eq!((c.files_before, c.files_merged, c.files_after), (12, 12, 1));
         assert_eq!(c.version, Some(before + 1));
         assert_eq!(wh.files(t, None).expect("files").len(), 1);
@@ -422,7 +395,7 @@ mod tests {
         assert_eq!(rows(Some(before)), want, "the version before still reads");
         assert_eq!(wh.data_version(t).expect("dv"), Some(before));
         // Not due again until enough new small files come.
-        let again = wh.compact(t, &opts).expect("compact").expect("report");
+        let again = compact();
         assert_eq!(again.version, None);
         runs_row(&wh, 99);
         assert_eq!(wh.data_version(t).expect("dv"), Some(before + 2));

@@ -70,19 +70,22 @@ async fn generations(store: &dyn ObjectStore, dir: &StorePath) -> object_store::
 impl Lease {
     /// Takes the lock of the warehouse at `r`, waiting while another holds it.
     pub(crate) fn take(r: &Remote, rt: &tokio::runtime::Runtime, who: &str) -> Result<Lease> {
-        let dir = r.prefix.clone().join("_sogm").join("stage-lock");
+        let dir = r.root_path(DIR);
         let err = |e: object_store::Error| WarehouseError::Store {
             path: format!("{}{DIR}/", r.url),
             source: e,
         };
         let mut said = false;
         loop {
-            let gens = rt.block_on(generations(r.store.as_ref(), &dir)).map_err(err)?;
+            let gens = rt
+                .block_on(generations(r.store.as_ref(), &dir))
+                .map_err(err)?;
             let next = match gens.last() {
                 None => 0,
                 Some(&g) => {
                     let path = dir.clone().join(format!("{g:020}.json"));
-                    let held = match rt.block_on(async { r.store.get(&path).await?.bytes().await }) {
+                    let held = match rt.block_on(async { r.store.get(&path).await?.bytes().await })
+                    {
                         Ok(b) => serde_json::from_slice::<serde_json::Value>(&b).ok(),
                         // A newer holder removed it after the listing: list again.
                         Err(object_store::Error::NotFound { .. }) => continue,
@@ -116,7 +119,8 @@ impl Lease {
                 Ok(_) => {
                     // The generations before ours are expired or released.
                     for g in gens {
-                        let _ = rt.block_on(r.store.delete(&dir.clone().join(format!("{g:020}.json"))));
+                        let _ =
+                            rt.block_on(r.store.delete(&dir.clone().join(format!("{g:020}.json"))));
                     }
                     return Ok(Lease::renewing(r.store.clone(), path, dir, next, who));
                 }
@@ -152,7 +156,11 @@ impl Lease {
                 }
                 next += every;
                 let newest = rt.block_on(generations(s.as_ref(), &dir)).ok();
-                if newest.as_ref().and_then(|g| g.last()).is_some_and(|g| *g > generation) {
+                if newest
+                    .as_ref()
+                    .and_then(|g| g.last())
+                    .is_some_and(|g| *g > generation)
+                {
                     eprintln!(
                         "warning: the stage lease {p} expired and another process took the lock; this run's commits may interleave with its"
                     );

@@ -63,7 +63,7 @@ fn now_ms() -> i64 {
 
 impl Warehouse {
     /// Reads `rel` under the warehouse root (None when it does not exist).
-    fn read_root_file(&self, rel: &str) -> Result<Option<Vec<u8>>> {
+    pub(super) fn read_root_file(&self, rel: &str) -> Result<Option<Vec<u8>>> {
         match &self.remote {
             None => match std::fs::read(self.root.join(rel)) {
                 Ok(b) => Ok(Some(b)),
@@ -74,9 +74,7 @@ impl Warehouse {
                 }),
             },
             Some(r) => {
-                let path = rel
-                    .split('/')
-                    .fold(r.prefix.clone(), |p, part| p.join(part));
+                let path = r.root_path(rel);
                 match self
                     .rt
                     .block_on(async { r.store.get(&path).await?.bytes().await })
@@ -307,7 +305,7 @@ impl Warehouse {
         let text = serde_json::to_string_pretty(records).unwrap_or_default();
         if let Some(r) = &self.remote {
             // One put replaces an object whole: a reader sees the old record or the new one.
-            let path = r.prefix.clone().join("maintenance.json");
+            let path = r.root_path("maintenance.json");
             return self
                 .rt
                 .block_on(r.store.put(&path, text.into_bytes().into()))

@@ -1,8 +1,9 @@
 //! The warehouse: one Delta Lake table per kind of record, Parquet files written by arrow-rs.
 //!
 //! Layout: `<root>/<table>/_delta_log/*.json` plus `<root>/<table>/data/<session>/<attempt>/
-//! part-NNNNN.parquet`, and for the small tables that only grow `compacted/<digest>/part-00000.parquet`
-//! files that merge many sessions (`compact`). File names come from session ids (BLAKE3 hex) and counters only, never
+//! part-NNNNN.parquet`, and for the small tables that only grow
+//! `<root>/<table>/compacted/<digest>/part-00000.parquet` files that merge many sessions
+//! (`compact`). File names come from session ids (BLAKE3 hex), digests and counters only, never
 //! from names found in a log. A session's files are staged (written, not yet referenced), then
 //! committed table by table with the `sessions` table last: a session exists exactly when its
 //! `sessions` row is committed, and rows that an interrupted ingest committed to other tables

@@ -47,7 +47,10 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
         let with_session = session.filter(|_| !names.contains(&"session_id"));
         let mask = parquet::arrow::ProjectionMask::columns(
             b.parquet_schema(),
-            names.iter().copied().chain(with_session.map(|_| "session_id")),
+            names
+                .iter()
+                .copied()
+                .chain(with_session.map(|_| "session_id")),
         );
         b = b.with_projection(mask);
     }

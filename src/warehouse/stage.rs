@@ -5,6 +5,7 @@
 use super::{Result, Table, Warehouse, WarehouseError};
 use arrow::array::RecordBatch;
 use arrow::datatypes::DataType;
+use deltalake::DeltaTable;
 use deltalake::kernel::transaction::{CommitBuilder, CommitProperties};
 use deltalake::kernel::{Action, Add, Remove};
 use deltalake::protocol::{DeltaOperation, SaveMode};
@@ -24,6 +25,37 @@ pub struct Staged {
     pub rows: i64,
     /// Partition column values (the session id for partitioned tables).
     pub partition: Vec<(String, String)>,
+}
+
+impl Staged {
+    /// The Delta action adding this file; `data_change` is false for a file that rewrites rows
+    /// the table already holds (a compaction).
+    pub(super) fn add_action(&self, data_change: bool) -> Action {
+        Action::Add(Add {
+            path: self.rel_path.clone(),
+            partition_values: self
+                .partition
+                .iter()
+                .map(|(k, v)| (k.clone(), Some(v.clone())))
+                .collect(),
+            size: self.size,
+            modification_time: 0,
+            data_change,
+            stats: Some(format!(r#"{{"numRecords":{}}}"#, self.rows)),
+            ..Default::default()
+        })
+    }
+}
+
+/// The Delta action removing the file at `path` (`size` when known).
+pub(super) fn remove_action(path: &str, data_change: bool, size: Option<i64>) -> Action {
+    Action::Remove(Remove {
+        path: path.to_string(),
+        data_change,
+        deletion_timestamp: Some(0),
+        size,
+        ..Default::default()
+    })
 }
 
 fn writer_props(table: Table) -> WriterProperties {
@@ -300,37 +332,28 @@ impl Warehouse {
         let mut t = self.table(table)?;
         let actions: Vec<Action> = adds
             .iter()
-            .map(|s| {
-                Action::Add(Add {
-                    path: s.rel_path.clone(),
-                    partition_values: s
-                        .partition
-                        .iter()
-                        .map(|(k, v)| (k.clone(), Some(v.clone())))
-                        .collect(),
-                    size: s.size,
-                    modification_time: 0,
-                    data_change: true,
-                    stats: Some(format!(r#"{{"numRecords":{}}}"#, s.rows)),
-                    ..Default::default()
-                })
-            })
-            .chain(removes.iter().map(|p| {
-                Action::Remove(Remove {
-                    path: p.clone(),
-                    data_change: true,
-                    deletion_timestamp: Some(0),
-                    ..Default::default()
-                })
-            }))
+            .map(|s| s.add_action(true))
+            .chain(removes.iter().map(|p| remove_action(p, true, None)))
             .collect();
-        let snapshot = t.snapshot().map_err(Self::delta_err(table))?;
         let parts = table.partition_columns();
         let op = DeltaOperation::Write {
             mode: SaveMode::Append,
             partition_by: (!parts.is_empty()).then_some(parts),
             predicate: None,
         };
+        self.commit_actions(&mut t, table, actions, op)
+    }
+
+    /// Commits `actions` as one version on top of the snapshot `t` holds, so that a concurrent
+    /// commit is checked against what was read from it.
+    pub(super) fn commit_actions(
+        &self,
+        t: &mut DeltaTable,
+        table: Table,
+        actions: Vec<Action>,
+        op: DeltaOperation,
+    ) -> Result<u64> {
+        let snapshot = t.snapshot().map_err(Self::delta_err(table))?;
         let log_store = t.log_store();
         let fin = self
             .rt

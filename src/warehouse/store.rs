@@ -163,13 +163,16 @@ impl Remote {
         u
     }
 
+    /// The object path of `rel` (`/`-separated) under the warehouse root.
+    pub fn root_path(&self, rel: &str) -> StorePath {
+        rel.split('/')
+            .filter(|s| !s.is_empty())
+            .fold(self.prefix.clone(), |p, part| p.join(part))
+    }
+
     /// The object path of `rel` (`/`-separated) under a table.
     pub fn path(&self, table: &str, rel: &str) -> StorePath {
-        let mut p = self.prefix.clone().join(table);
-        for part in rel.split('/').filter(|s| !s.is_empty()) {
-            p = p.join(part);
-        }
-        p
+        self.root_path(&format!("{table}/{rel}"))
     }
 }
 
