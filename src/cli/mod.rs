@@ -30,8 +30,8 @@ pub struct Cli {
     #[arg(long, global = true)]
     json: bool,
     /// Warehouse root folder, or s3://bucket/prefix, az://container/prefix or gs://bucket/prefix
-    /// for the per-session stage on an object store (credentials from each cloud's standard
-    /// environment variables: AWS_*, AZURE_STORAGE_*, GOOGLE_SERVICE_ACCOUNT*).
+    /// for a warehouse on an object store (credentials from each cloud's standard environment
+    /// variables: AWS_*, AZURE_STORAGE_*, GOOGLE_SERVICE_ACCOUNT*).
     #[arg(long, global = true, default_value = "warehouse")]
     warehouse: PathBuf,
     #[command(subcommand)]
@@ -144,8 +144,8 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    // Object-store warehouses hold the tables and the stage lease; the commands that keep
-    // models, reports or snapshots in folders beside the tables need a local one.
+    // Object-store warehouses hold the tables, the stage lease and the files beside them
+    // (`warehouse::files`); the commands that scan or list local folders need a local one.
     let remote_ok = matches!(
         cli.command,
         Command::Simulate(_)
@@ -157,11 +157,14 @@ pub fn main() -> ExitCode {
             | Command::Annotate(_)
             | Command::Cache(_)
             | Command::Maintain(_)
+            | Command::Train(_)
+            | Command::Eval(_)
+            | Command::Rerun(_)
             | Command::Bench(_)
     );
     if !remote_ok && crate::warehouse::Warehouse::names_object_store(&cli.warehouse) {
         eprintln!(
-            "error: --warehouse {} is an object store; this command needs a local warehouse folder (on an object store: ingest, sessions, runs, annotate, cache, maintain, and `run --shard I/N`)",
+            "error: --warehouse {} is an object store; this command needs a local warehouse folder (on an object store: ingest, sessions, runs, annotate, cache, train, eval, maintain, run and rerun)",
             cli.warehouse.display()
         );
         return ExitCode::from(2);

@@ -109,7 +109,7 @@ pub fn evaluate(
     }
     let resolve = |m: &Option<String>| {
         m.as_deref()
-            .map(|m| crate::warehouse::registry::resolve(warehouse, m))
+            .map(|m| crate::warehouse::registry::resolve_in(&wh, m))
             .transpose()
     };
     let model = resolve(&r.model)?;

@@ -13,12 +13,12 @@ use crate::annotate::AnnotateReport;
 use crate::eval::sogm::SogmEval;
 use crate::ingest::{InputReport, InputStatus};
 use crate::pipeline::{NightlyConfig, Pipeline};
+use crate::warehouse::Warehouse;
 use crate::warehouse::registry::{self, ModelCard};
 use serde::Deserialize;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::Path;
 
 /// What this run's ingest and annotate stages did (empty when they were skipped).
 #[derive(Default)]
@@ -45,22 +45,22 @@ pub fn finish(
 ) -> Result<Value, RunError> {
     let wh = st.wh;
     let root = wh.root();
-    let champion = registry::aliases(root)?
+    wh.fetch(registry::ALIASES_FILE)?;
+    let champion = registry::aliases(wh.files_dir())?
         .0
         .get("champion")
         .filter(|id| {
-            root.join("models")
-                .join(id)
-                .join("checkpoint.safetensors")
-                .exists()
+            wh.has_file(&format!("models/{id}/checkpoint.safetensors"))
+                .unwrap_or(false)
         })
         .cloned();
+    // Named under the root, which on an object store is the bucket: the train stage's key
+    // records this name, and it reads a local copy (`Warehouse::local`).
     let champion_dir = champion.as_ref().map(|id| root.join("models").join(id));
-    let card = champion_dir
-        .as_deref()
-        .map(ModelCard::read)
-        .transpose()?
-        .flatten();
+    let card = match &champion {
+        Some(id) => ModelCard::read(&wh.fetch(&format!("models/{id}"))?)?,
+        None => None,
+    };
     let mut train_cfg = p.train.clone();
     // Fixed validation sessions: the file's, else the champion's own, so that before and after
     // are measured on the same frames however many sessions arrive.
@@ -116,7 +116,7 @@ pub fn finish(
             .log("nightly: no new data since the champion was trained: nothing to fine-tune");
         report["decision"] = json!("unchanged");
         report["champion_after"] = json!(champion);
-        return write(root, st.obs, report);
+        return write(wh, st.obs, report);
     }
 
     let ds = Dataset {
@@ -128,7 +128,7 @@ pub fn finish(
     let Some(candidate) = stages::train::run(st, p, &train_cfg, &ds)? else {
         report["decision"] = json!("no_samples");
         report["champion_after"] = json!(champion);
-        return write(root, st.obs, report);
+        return write(wh, st.obs, report);
     };
     let after = stages::eval::run(st, p, &candidate, &ds)?;
     let before = match &champion {
@@ -165,20 +165,20 @@ pub fn finish(
     inputs.insert("candidate".into(), candidate.clone());
     inputs.insert("champion".into(), champion.clone().unwrap_or("-".into()));
     let params = json!({ "min_gain": cfg.min_gain, "val_sessions": val_s, "candidate_ap_tot": a, "champion_ap_tot": b });
-    let promoted = stages::promote::run(st, root, &candidate, better, &reason, params, inputs)?;
+    let promoted = stages::promote::run(st, &candidate, better, &reason, params, inputs)?;
     report["candidate"] = json!(candidate);
     report["before"] = before.as_ref().map(scores).unwrap_or(Value::Null);
     report["after"] = scores(&after);
     report["decision"] = json!(if promoted { "promoted" } else { "kept" });
     report["reason"] = json!(reason);
-    report["champion_after"] = json!(registry::aliases(root)?.0.get("champion"));
-    write(root, st.obs, report)
+    report["champion_after"] = json!(registry::aliases(wh.files_dir())?.0.get("champion"));
+    write(wh, st.obs, report)
 }
 
 /// Writes the report as `reports/nightly/<time>.json` and `.md` (and `latest.*`), prints the
 /// Markdown to stderr, and returns the JSON with the paths added.
-fn write(root: &Path, obs: &dyn Observer, mut report: Value) -> Result<Value, RunError> {
-    let dir = root.join("reports").join("nightly");
+fn write(wh: &Warehouse, obs: &dyn Observer, mut report: Value) -> Result<Value, RunError> {
+    let dir = wh.files_dir().join("reports").join("nightly");
     std::fs::create_dir_all(&dir).map_err(|e| RunError::io(&dir, e))?;
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -200,6 +200,7 @@ fn write(root: &Path, obs: &dyn Observer, mut report: Value) -> Result<Value, Ru
     ] {
         super::runner::write_atomic(path, &text)?;
     }
+    wh.publish("reports/nightly")?;
     obs.log(&md);
     Ok(report)
 }

@@ -68,7 +68,8 @@ pub fn rerun(
         })?;
     }
     let stage = StageId::from_name(&rec.stage).ok_or_else(|| unreplayable(&rec.stage))?;
-    let out = wh.root().join("reruns").join(&rec.run_id);
+    // Local work either way: on an object store, in the command's scratch folder.
+    let out = wh.files_dir().join("reruns").join(&rec.run_id);
     let _ = std::fs::remove_dir_all(&out);
     let result = match stage {
         StageId::Simulate => simulate(rec, &out, obs)?,
@@ -224,7 +225,7 @@ fn train(
         .get("model")
         .ok_or_else(|| RunError::Usage(format!("run {} made no model", rec.run_id)))?;
     let r = stages::train::body(&pinned(wh, rec)?, &p, out, obs)?;
-    let original = wh.root().join("models").join(model);
+    let original = wh.fetch(&format!("models/{model}"))?;
     let weights = crate::warehouse::registry::weights_id;
     let (w0, w1) = (weights(&original)?, weights(out)?);
     let ck = CheckpointRecord::read(&original).map_err(crate::train::TrainError::from)?;
@@ -248,7 +249,7 @@ fn eval(wh: &Warehouse, rec: &RunRecord) -> Result<Value, RunError> {
         .inputs
         .get("model")
         .ok_or_else(|| RunError::Usage(format!("run {} names no model", rec.run_id)))?;
-    let dir = wh.root().join("models").join(model);
+    let dir = wh.fetch(&format!("models/{model}"))?;
     let ev = stages::eval::body(&pinned(wh, rec)?, &p, Some(&dir))?;
     let original = stages::eval::recorded(rec)?;
     // Through text as the recorded detail went: serde_json's parser may land one ulp off the

@@ -44,9 +44,19 @@ pub fn run(
     warehouse: &Path,
     obs: &dyn Observer,
 ) -> Result<RunOutcome, RunError> {
-    if opts.shard.is_none() && Warehouse::names_object_store(warehouse) {
+    // The studies keep warehouses of their own beside the main one and write into the
+    // repository (`pretrained/`): they are local work, the nightly job is the bucket's.
+    let study = [
+        (p.behaviours.is_some(), "[behaviours]"),
+        (p.heldout.is_some(), "[heldout]"),
+        (p.pretrain.is_some(), "[pretrain]"),
+    ];
+    if let Some((_, what)) = study.iter().find(|(on, _)| *on)
+        && opts.shard.is_none()
+        && Warehouse::names_object_store(warehouse)
+    {
         return Err(RunError::Usage(format!(
-            "--warehouse {} is an object store: there `sogm run` runs only the per-session stage (--shard I/N); annotate, cache, train and eval run on a local warehouse",
+            "--warehouse {} is an object store: a pipeline with a {what} section runs on a local warehouse (the data, train, eval and nightly stages run on a bucket)",
             warehouse.display()
         )));
     }
@@ -277,11 +287,10 @@ fn execute(
                 models.push((row.name.clone(), m));
             }
         }
-        let dir = wh
-            .root()
-            .join("reports")
-            .join(format!("ablation-{}", p.name));
+        let rel = format!("reports/ablation-{}", p.name);
+        let dir = wh.files_dir().join(&rel);
         let w = crate::eval::report::write_ablation(&rows, &dir, &ABLATION_HEADING)?;
+        wh.publish(&rel)?;
         obs.log(&format!("ablation report: {}", w.display()));
         r.report.push(table_entry("ablation_report", &w, &rows));
     }

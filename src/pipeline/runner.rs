@@ -203,7 +203,10 @@ impl<'a> Runner<'a> {
     fn current(&self, name: &str) -> Option<String> {
         if let Some(alias) = name.strip_prefix("alias.") {
             // An unreadable registry reads as changed: the stage reruns and fails on it.
-            return crate::warehouse::registry::aliases(self.wh.root())
+            self.wh
+                .fetch(crate::warehouse::registry::ALIASES_FILE)
+                .ok()?;
+            return crate::warehouse::registry::aliases(self.wh.files_dir())
                 .ok()?
                 .0
                 .get(alias)
@@ -302,11 +305,8 @@ impl<'a> Runner<'a> {
 /// The model folder a train run recorded, if its checkpoint is still there.
 fn rec_model(wh: &Warehouse, rec: &RunRecord) -> Option<String> {
     let name = &rec.key[..16];
-    wh.root()
-        .join("models")
-        .join(name)
-        .join("checkpoint.safetensors")
-        .exists()
+    wh.has_file(&format!("models/{name}/checkpoint.safetensors"))
+        .ok()?
         .then(|| name.to_string())
 }
 

@@ -22,10 +22,16 @@ fn limits_key(session: &str, cfg: &SogmConfig) -> String {
 /// Samples of a session that calibrate its neighbour limits.
 const CALIBRATION_SAMPLES: usize = 50;
 
+fn limits_rel(key: &str) -> String {
+    format!("calibration/neighbour-limits-{key}.json")
+}
+
+/// The folder and the file of a session's limits, copied down first on an object store (a
+/// failed copy reads as not calibrated yet).
 fn limits_path(wh: &Warehouse, key: &str) -> (std::path::PathBuf, std::path::PathBuf) {
-    let dir = wh.root().join("calibration");
-    let path = dir.join(format!("neighbour-limits-{key}.json"));
-    (dir, path)
+    let rel = limits_rel(key);
+    let path = wh.fetch(&rel).unwrap_or_else(|_| wh.files_dir().join(&rel));
+    (wh.files_dir().join("calibration"), path)
 }
 
 fn read_limits(path: &std::path::Path, cfg: &SogmConfig) -> Option<pyramid::Limits> {
@@ -62,6 +68,8 @@ pub fn neighbour_limits(
     std::fs::create_dir_all(&dir).map_err(werr)?;
     let text = serde_json::to_string_pretty(&l).unwrap_or_default();
     crate::warehouse::replace(&path, text).map_err(|(_, e)| werr(e))?;
+    wh.publish(&limits_rel(&key))
+        .map_err(|e| SogmError::Usage(format!("publishing {}: {e}", path.display())))?;
     Ok(l)
 }
 

@@ -47,7 +47,14 @@ pub fn train(
     let snap = cfg
         .snapshot
         .as_deref()
-        .map(|n| crate::warehouse::snapshot::Snapshot::load(wh.root(), n))
+        .map(|n| {
+            wh.fetch("snapshots")
+                .map_err(|e| crate::warehouse::snapshot::SnapshotError::Io {
+                    path: "snapshots".into(),
+                    msg: e.to_string(),
+                })?;
+            crate::warehouse::snapshot::Snapshot::load(wh.files_dir(), n)
+        })
         .transpose()
         .map_err(|e| TrainError::Usage(e.to_string()))?;
     // A snapshot's tables are read at its versions, whatever the warehouse holds now.

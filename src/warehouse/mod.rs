@@ -13,6 +13,7 @@
 //! against them.
 
 mod compact;
+mod files;
 mod layout;
 mod lease;
 mod lock;
@@ -118,6 +119,8 @@ pub struct Warehouse {
     /// Tables read at a fixed version (a dataset snapshot) instead of their latest; they
     /// refuse writes.
     pins: BTreeMap<Table, u64>,
+    /// Where this command keeps an object-store warehouse's files (`files_dir`).
+    scratch: Option<files::Scratch>,
 }
 
 fn runtime(root: &Path) -> Result<tokio::runtime::Runtime> {
@@ -150,17 +153,36 @@ impl Warehouse {
             }
         };
         let rt = runtime(&root)?;
+        let scratch = remote
+            .as_ref()
+            .map(|r| files::Scratch::new(&r.url))
+            .transpose()?;
         let wh = Warehouse {
             root,
             remote,
             rt,
             pins: BTreeMap::new(),
+            scratch,
         };
         // Creating tables up front keeps parallel ingests from racing to create version 0.
         for t in Table::ALL {
             wh.table(t)?;
         }
         Ok(wh)
+    }
+
+    /// A warehouse on `remote` without its tables created (for unit tests of the store
+    /// helpers, whose in-memory store deltalake cannot open).
+    #[cfg(test)]
+    fn with_remote_for_tests(remote: store::Remote) -> Result<Warehouse> {
+        let root = PathBuf::from(remote.url.as_str());
+        Ok(Warehouse {
+            rt: runtime(&root)?,
+            scratch: Some(files::Scratch::new(&remote.url)?),
+            root,
+            remote: Some(remote),
+            pins: BTreeMap::new(),
+        })
     }
 
     /// Whether `root` names an object store (a URL) rather than a folder.
@@ -173,8 +195,8 @@ impl Warehouse {
         store::credentials_hint(root)
     }
 
-    /// Fails, naming `what`, on an object-store warehouse: for the work that needs local
-    /// folders beside the tables (the stage lock, models, reports, snapshots).
+    /// Fails, naming `what`, on an object-store warehouse: for the work that needs the tables
+    /// in local folders (a rerun's replay warehouse).
     pub fn require_local(&self, what: &str) -> Result<()> {
         match &self.remote {
             Some(r) => Err(WarehouseError::LocalOnly {

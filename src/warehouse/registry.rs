@@ -82,19 +82,49 @@ impl ModelCard {
     }
 }
 
-/// A model's weights id: the first 16 hex digits of the BLAKE3 of
-/// `<dir>/checkpoint.safetensors`.
+/// A model's weights id: the first 16 hex digits of a BLAKE3 over the tensors of
+/// `<dir>/checkpoint.safetensors` in name order (each name, dtype, shape and bytes). Not of the
+/// file itself: burn writes the header's metadata from a hash map, in an order that changes from
+/// one process to the next, so equal weights made files that differ.
 pub fn weights_id(dir: &Path) -> Result<String, RegistryError> {
     let path = dir.join("checkpoint.safetensors");
-    let io = |e: std::io::Error| RegistryError::Io {
+    let bad = |msg: String| RegistryError::Io {
         path: path.display().to_string(),
-        msg: e.to_string(),
+        msg,
     };
+    let bytes = std::fs::read(&path).map_err(|e| bad(e.to_string()))?;
+    let n = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+        .ok_or_else(|| bad("not a safetensors file (shorter than its header length)".into()))?
+        as usize;
+    let header: serde_json::Map<String, Value> = bytes
+        .get(8..8usize.saturating_add(n))
+        .ok_or_else(|| bad("safetensors header runs past the end of the file".into()))
+        .and_then(|h| serde_json::from_slice(h).map_err(|e| bad(format!("header: {e}"))))?;
+    let data = &bytes[8 + n..];
+    let mut names: Vec<&String> = header.keys().filter(|k| *k != "__metadata__").collect();
+    names.sort();
     let mut h = blake3::Hasher::new();
-    h.update_reader(std::fs::File::open(&path).map_err(io)?)
-        .map_err(io)?;
+    for name in names {
+        let t = &header[name];
+        let range = t["data_offsets"]
+            .as_array()
+            .and_then(|o| Some(o.first()?.as_u64()? as usize..o.get(1)?.as_u64()? as usize))
+            .filter(|r| r.start <= r.end && r.end <= data.len())
+            .ok_or_else(|| bad(format!("tensor {name}: bad data_offsets")))?;
+        let meta = format!("{name}|{}|{}", t["dtype"], t["shape"]);
+        h.update(&(meta.len() as u64).to_le_bytes());
+        h.update(meta.as_bytes());
+        h.update(&(range.len() as u64).to_le_bytes());
+        h.update(&data[range]);
+    }
     Ok(h.finalize().to_hex()[..16].to_string())
 }
+
+/// Where the aliases live, relative to the warehouse's files (`Warehouse::fetch`).
+pub const ALIASES_FILE: &str = "models/aliases.json";
 
 /// Alias → model id, and the promotions so far. No `aliases.json` means no alias yet; one that
 /// cannot be read or parsed is an error, never an empty registry: a `promote` on top of it would
@@ -199,6 +229,32 @@ fn find(warehouse: &Path, id: &str) -> Result<String, RegistryError> {
     }
 }
 
+/// `resolve` on a warehouse that may be on an object store: the model an alias or an id
+/// prefix names is copied down into the command's scratch folder first.
+pub fn resolve_in(wh: &super::Warehouse, arg: &str) -> Result<PathBuf, RegistryError> {
+    let store = |e: super::WarehouseError| RegistryError::Io {
+        path: wh.root().display().to_string(),
+        msg: e.to_string(),
+    };
+    if !Path::new(arg).join("checkpoint.json").exists() {
+        wh.fetch(ALIASES_FILE).map_err(store)?;
+        let named = aliases(wh.files_dir())?.0.get(arg).cloned();
+        let id = named.or_else(|| {
+            let hits: Vec<String> = wh
+                .folders("models")
+                .ok()?
+                .into_iter()
+                .filter(|m| m.starts_with(arg))
+                .collect();
+            (hits.len() == 1).then(|| hits[0].clone())
+        });
+        if let Some(id) = id {
+            wh.fetch(&format!("models/{id}")).map_err(store)?;
+        }
+    }
+    resolve(wh.files_dir(), arg)
+}
+
 /// A model argument: a checkpoint folder, an alias (`champion`, `challenger`), or the id (or
 /// a unique prefix) of a model stored under `<warehouse>/models/`.
 pub fn resolve(warehouse: &Path, arg: &str) -> Result<PathBuf, RegistryError> {
@@ -215,6 +271,40 @@ pub fn resolve(warehouse: &Path, arg: &str) -> Result<PathBuf, RegistryError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Equal tensors whatever order the header lists them and its metadata in; a changed
+    /// byte changes the id; a truncated file is an error, not an id.
+    #[test]
+    fn the_weights_id_is_of_the_tensors_not_of_the_header_layout() {
+        let file = |header: &str, data: &[u8]| {
+            let mut b = (header.len() as u64).to_le_bytes().to_vec();
+            b.extend_from_slice(header.as_bytes());
+            b.extend_from_slice(data);
+            let d = tempfile::tempdir().expect("tmp");
+            std::fs::write(d.path().join("checkpoint.safetensors"), b).expect("write");
+            d
+        };
+        let a = file(
+            r#"{"__metadata__":{"producer":"burn","format":"safetensors"},"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#,
+            &[1, 2, 3, 4, 5, 6, 7, 8],
+        );
+        let b = file(
+            r#"{"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]},"__metadata__":{"format":"safetensors","producer":"burn"},"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#,
+            &[1, 2, 3, 4, 5, 6, 7, 8],
+        );
+        let c = file(
+            r#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#,
+            &[1, 2, 3, 4, 5, 6, 7, 9],
+        );
+        let id = |d: &tempfile::TempDir| weights_id(d.path()).expect("id");
+        assert_eq!(id(&a), id(&b));
+        assert_ne!(id(&a), id(&c));
+        let cut = file(
+            r#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#,
+            &[1, 2],
+        );
+        assert!(weights_id(cut.path()).is_err());
+    }
 
     #[test]
     fn an_unreadable_alias_file_is_refused_and_promote_keeps_it() {

@@ -2,7 +2,8 @@
 //! S3-compatible server (moto, from PyPI) and into an `az://` warehouse on Azurite (Azure's blob
 //! emulator, from npm), each started here on 127.0.0.1, read back by the Python `deltalake`
 //! package, against the same logs ingested by one process into a local folder; then annotate,
-//! cache and maintain on the bucket against the same in the folder, and the stage lease.
+//! cache and maintain on the bucket against the same in the folder, and the stage lease; then
+//! the nightly job on a bucket against the same in a folder, and reruns of its stages.
 
 use crate::util::{self, sogm};
 use serde_json::Value;
@@ -261,16 +262,152 @@ fn sharded_ingest(cloud: Cloud, wh: &str) {
         lease_of_a_dead_worker_expires(&s3, wh);
     }
 
-    // What keeps folders beside the tables is refused with the reason.
+    // What reads or writes folders beside the tables is refused with the reason: queries
+    // (polars scans local files) and the studies that keep warehouses of their own.
     let out = s3.sogm(wh, &["query", "SELECT 1"]).output().expect("query");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("local warehouse"));
+    let study = dir.path().join("study.toml");
+    std::fs::write(&study, "name = \"fleet\"\n[heldout]\nsessions = 1\n").expect("write");
     let out = s3
-        .sogm(wh, &["run", p, "--inbox", i])
+        .sogm(wh, &["run", study.to_str().expect("utf8"), "--inbox", i])
         .output()
         .expect("run");
     assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("[heldout] section runs on a local"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn the_nightly_job_on_an_s3_warehouse_does_what_it_does_in_a_folder_and_reruns_identically() {
+    nightly_on_a_bucket(Cloud::S3, "s3://sogm-test/nightly");
+}
+
+#[test]
+fn the_nightly_job_on_an_azure_warehouse_does_what_it_does_in_a_folder() {
+    nightly_on_a_bucket(Cloud::Azure, "az://sogm-test/nightly");
+}
+
+/// The entries of a `sogm run`'s stages: (stage, status).
+fn statuses(run: &Value) -> Vec<(String, String)> {
+    util::keyed_statuses(run["stages"].as_array().expect("stages"))
+}
+
+fn stage<'a>(run: &'a Value, name: &str) -> &'a Value {
+    run["stages"]
+        .as_array()
+        .and_then(|s| s.iter().rev().find(|s| s["stage"] == name))
+        .unwrap_or_else(|| panic!("no {name} stage in {run}"))
+}
+
+/// Two nights of the nightly job (`sogm run nightly.toml --inbox DIR`) on the bucket warehouse
+/// `wh` and in a folder, from the same logs: the same stages run, the same models come out
+/// (weights ids), the same decisions are taken, and the Python reader finds the same rows in
+/// the tables. A third night with nothing new skips every stage on the bucket, the champion
+/// scores alike from both, and on S3 `sogm rerun` reproduces the train and cache runs.
+fn nightly_on_a_bucket(cloud: Cloud, wh: &str) {
+    let st = Store::start(cloud, "sogm-test");
+    let dir = tempfile::tempdir().expect("tmp");
+    let scratch = dir.path().join("scratch");
+    std::fs::create_dir_all(&scratch).expect("scratch");
+    let pipeline = dir.path().join("nightly.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
+         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
+    )
+    .expect("write pipeline");
+    let p = pipeline.to_str().expect("utf8");
+    let inbox = |name: &str, seeds: &[u64]| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).expect("inbox");
+        for s in seeds {
+            util::write_session(&util::short_config(*s, 7.0), &d);
+        }
+        d.to_str().expect("utf8").to_string()
+    };
+    let nights = [inbox("in1", &[21, 22]), inbox("in2", &[23])];
+    let local = dir.path().join("local");
+    let on_bucket = |args: &[&str]| {
+        let mut c = st.sogm(wh, args);
+        c.env("SOGM_SCRATCH", &scratch);
+        json_of(&c.output().expect("sogm"), args[0])
+    };
+    let model_id = |run: &Value| stage(run, "train")["result"]["model_id"].clone();
+    for (n, i) in nights.iter().enumerate() {
+        let here = sogm(&local, &["run", p, "--inbox", i]);
+        let there = on_bucket(&["run", p, "--inbox", i]);
+        assert_eq!(statuses(&there), statuses(&here), "night {n}");
+        let (a, b) = (stage(&there, "nightly"), stage(&here, "nightly"));
+        for k in [
+            "decision",
+            "sessions_added",
+            "val_sessions",
+            "train_sessions",
+        ] {
+            assert_eq!(a[k], b[k], "night {n}: {k}");
+        }
+        assert_eq!(a["after"]["ap_tot"], b["after"]["ap_tot"], "night {n}");
+        assert!(model_id(&there).is_string(), "{there}");
+        assert_eq!(
+            model_id(&there),
+            model_id(&here),
+            "night {n}: the same weights"
+        );
+        // What the command copied down is gone with it.
+        assert_eq!(
+            std::fs::read_dir(&scratch).expect("scratch").count(),
+            0,
+            "scratch left behind"
+        );
+    }
+    for t in ["sessions", "poses", "labels", "permanent_map", "frames_2d"] {
+        let there = util::python_env("delta_read.py", &[&format!("{wh}/{t}")], &st.env());
+        let here = util::python("delta_read.py", &[local.join(t).to_str().expect("utf8")]);
+        for k in ["rows", "frames", "sessions", "digest"] {
+            assert_eq!(there[k], here[k], "{t}.{k} after two nights");
+        }
+        if t != "permanent_map" {
+            assert_eq!(there["sessions"], 3, "{t}");
+        }
+    }
+
+    // The registry is in the bucket: the champion scores as the folder's does.
+    let ev = |v: &Value| v["ap_tot"].clone();
+    let eval = ["eval", "sogm", "--model", "champion"];
+    assert_eq!(ev(&on_bucket(&eval)), ev(&sogm(&local, &eval)));
+
+    // Night three brings nothing: every stage is found done, from the bucket alone.
+    let third = on_bucket(&["run", p, "--inbox", &nights[1]]);
+    assert!(
+        statuses(&third)
+            .iter()
+            .filter(|(s, _)| s != "nightly")
+            .all(|(_, st)| st == "skipped"),
+        "{:?}",
+        statuses(&third)
+    );
+
+    if cloud == Cloud::S3 {
+        let runs = on_bucket(&["runs"]);
+        let id = |name: &str| {
+            runs.as_array()
+                .expect("runs")
+                .iter()
+                .rev()
+                .find(|r| r["stage"] == name && r["status"] == "ran")
+                .and_then(|r| r["run_id"].as_str())
+                .unwrap_or_else(|| panic!("no {name} run in {runs}"))
+                .to_string()
+        };
+        let train = on_bucket(&["rerun", &id("train")]);
+        assert_eq!(train["result"]["identical_weights"], true, "{train}");
+        let cache = on_bucket(&["rerun", &id("cache")]);
+        assert_eq!(cache["result"]["identical"], true, "{cache}");
+    }
 }
 
 /// A stage lease left by a worker that died (its generation newer than any, expiring in three

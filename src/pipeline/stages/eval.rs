@@ -47,7 +47,7 @@ pub fn run(
     model: &str,
     ds: &Dataset<'_>,
 ) -> Result<SogmEval, RunError> {
-    let dir = r.wh.root().join("models").join(model);
+    let dir = r.wh.fetch(&format!("models/{model}"))?;
     run_at(r, p, model, &dir, ds)
 }
 
@@ -100,11 +100,13 @@ pub fn run_at(
     for l in lines(&ev) {
         obs.log(&l);
     }
-    let dir = wh.root().join("reports").join(model);
+    let rel = format!("reports/{model}");
+    let dir = wh.files_dir().join(&rel);
     std::fs::create_dir_all(&dir).map_err(|e| RunError::io(&dir, e))?;
     let ev_path = dir.join("eval.json");
     std::fs::write(&ev_path, detail.to_string()).map_err(|e| RunError::io(&ev_path, e))?;
     let w = crate::eval::report::write(&ev_path, None, None, &[], &dir)?;
+    wh.publish(&rel)?;
     obs.log(&format!("report: {}", w.markdown.display()));
     r.report.push(
         json!({ "stage": "report", "status": "written", "markdown": w.markdown, "html": w.html }),

@@ -6,25 +6,27 @@ use crate::pipeline::runner::{Done, RunError, Runner, StageId};
 use crate::warehouse::registry;
 use serde_json::json;
 use std::collections::BTreeMap;
-use std::path::Path;
 
 /// Promotes `candidate` (`better`: also to champion) with `reason`; whether it was promoted
 /// (this run's decision, or the reused run's).
 pub fn run(
     r: &mut Runner<'_>,
-    root: &Path,
     candidate: &str,
     better: bool,
     reason: &str,
     params: serde_json::Value,
     inputs: BTreeMap<String, String>,
 ) -> Result<bool, RunError> {
-    let obs = r.obs;
+    let (wh, obs) = (r.wh, r.obs);
     let done = r.stage(StageId::Promote, params, inputs, |rec| {
+        wh.fetch(registry::ALIASES_FILE)?;
+        wh.fetch(&format!("models/{candidate}/checkpoint.json"))?;
+        let root = wh.files_dir();
         registry::promote(root, candidate, "challenger", reason)?;
         if better {
             registry::promote(root, candidate, "champion", reason)?;
         }
+        wh.publish(registry::ALIASES_FILE)?;
         if let Some(id) = registry::aliases(root)?.0.get("champion") {
             rec.outputs.insert("alias.champion".into(), id.clone());
         }

@@ -33,7 +33,19 @@ pub fn body(
     obs: &dyn crate::pipeline::runner::Observer,
 ) -> Result<crate::train::TrainReport, crate::train::TrainError> {
     let progress = |w: &str, d, t| obs.progress(w, d, t);
-    crate::train::train(wh, &params.sogm, &params.train, dir, &progress)
+    // A starting model in an object-store warehouse is named by its place in the bucket (so
+    // the stage key is the same on every machine) and read from a local copy.
+    let mut cfg = params.train.clone();
+    if let Some(from) = &cfg.init_from {
+        let local = wh
+            .local(from)
+            .map_err(|e| crate::train::TrainError::Checkpoint {
+                path: from.display().to_string(),
+                msg: format!("copying the starting model down: {e}"),
+            })?;
+        cfg.init_from = Some(local);
+    }
+    crate::train::train(wh, &params.sogm, &cfg, dir, &progress)
 }
 
 /// Trains on `train`'s settings: the model folder name under `models/` (None when the data
@@ -62,7 +74,8 @@ pub fn run(
     }
     let done = r.stage(StageId::Train, serde_json::to_value(&params)?, inputs, |rec| {
         let name = rec.key[..16].to_string();
-        let dir = wh.root().join("models").join(&name);
+        // On an object store, an interrupted run's last published checkpoint resumes.
+        let dir = wh.fetch(&format!("models/{name}"))?;
         match body(wh, &params, &dir, obs) {
             // Logs too short for a single sample (under 3 s of future) leave nothing to train on:
             // the data stages above are kept, training and evaluation are skipped with the reason.
@@ -85,6 +98,7 @@ pub fn run(
                 }
                 let model_id = crate::warehouse::registry::weights_id(&dir)?;
                 write_model_card(&dir, rec, &model_id)?;
+                wh.publish(&format!("models/{name}"))?;
                 rec.outputs.insert("model".into(), name);
                 Ok(Some(json!({ "model": rec.key[..16], "model_id": model_id, "train": tr })))
             }
