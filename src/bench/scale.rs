@@ -1,10 +1,10 @@
 //! `sogm bench scale` (issue 24): what one per-session operation costs as a warehouse grows.
 //! Tiny simulated sessions (a sparse lidar, a few frames) are ingested until the warehouse
-//! holds N of them; at each N one more log is ingested and timed, then the reads every command
-//! starts with: the sessions table, a SQL query on one session (the tables it names
-//! registered, as `sogm query` does), and
-//! opening the warehouse with the version of every table (what the nightly job's skip checks
-//! read). Beside: the Delta log files, the data files the latest versions read (compaction
+//! holds N of them; at each N three more logs are ingested one by one and timed, then the
+//! reads every command starts with, each three times: the sessions table, a SQL query on one
+//! session (the tables it names registered, as `sogm query` does), and opening the warehouse
+//! with the version of every table (what the nightly job's skip checks read). Each figure is
+//! the median of its three. Beside: the Delta log files, the data files the latest versions read (compaction
 //! merges the small tables' files as ingest goes), and the process's peak RSS.
 
 use super::BenchError;
@@ -56,6 +56,30 @@ fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), Bench
     Ok((v, t.elapsed().as_secs_f64()))
 }
 
+/// Timings per operation and size: the median of this many, so that one slow moment of a
+/// shared machine does not make a size's figure.
+const REPEATS: usize = 3;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// `f` run `REPEATS` times: its last value and the median seconds.
+fn timed_median<T>(
+    mut f: impl FnMut(usize) -> Result<T, BenchError>,
+) -> Result<(T, f64), BenchError> {
+    let mut secs = Vec::with_capacity(REPEATS);
+    let mut last = None;
+    for k in 0..REPEATS {
+        let (v, s) = timed(|| f(k))?;
+        secs.push(s);
+        last = Some(v);
+    }
+    let v = last.ok_or_else(|| BenchError::Usage("no repeat ran".into()))?;
+    Ok((v, median(secs)))
+}
+
 /// Grows a warehouse in `dir` through `sizes` (ascending) sessions of `duration_s` seconds.
 pub fn run(
     dir: &Path,
@@ -69,14 +93,14 @@ pub fn run(
         )));
     }
     let max = sizes[sizes.len() - 1];
-    // One log per size beyond the N, for the timed ingest. A sparse lidar (8 beams of 128
+    // `REPEATS` logs per size beyond the N, for the timed ingests. A sparse lidar (8 beams of 128
     // columns): what is measured is the warehouse's cost per session, not per point, and
     // 10,000 full sweeps' logs would take hours to simulate.
     let cfg = crate::sim::SimConfig {
         duration_s,
         actors: 2,
         seed: 24,
-        sessions: max + sizes.len(),
+        sessions: max + REPEATS * sizes.len(),
         lidar: crate::sim::lidar::LidarSpec {
             beams: 8,
             columns: 128,
@@ -125,15 +149,17 @@ pub fn run(
     let (mut done, mut rows) = (0usize, Vec::new());
     for (i, &n) in sizes.iter().enumerate() {
         // Growth, 50 logs per call; the extra logs ingested at earlier sizes count in `n`.
-        let target = n.saturating_sub(i);
+        let target = n.saturating_sub(REPEATS * i);
         while done < target {
             let to = (done + 50).min(target);
             crate::ingest::ingest(&wh, &grow[done..to], &opts, &|| {})?;
             done = to;
-            progress("ingest", done + i, n);
+            progress("ingest", done + REPEATS * i, n);
         }
-        let (rep, ingest_one_s) =
-            timed(|| Ok(crate::ingest::ingest(&wh, &extra[i..=i], &opts, &|| {})?))?;
+        let (rep, ingest_one_s) = timed_median(|k| {
+            let log = &extra[REPEATS * i + k];
+            Ok(crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?)
+        })?;
         if rep
             .first()
             .is_none_or(|r| r.status != crate::ingest::InputStatus::Clean)
@@ -143,21 +169,21 @@ pub fn run(
             )));
         }
         let id = rep[0].session_id.clone().unwrap_or_default();
-        let (count, read_sessions_s) = timed(|| {
+        let (count, read_sessions_s) = timed_median(|_| {
             Ok(wh
                 .read(Table::Sessions, None)?
                 .iter()
                 .map(|b| b.num_rows())
                 .sum::<usize>())
         })?;
-        if count != n + 1 {
+        if count != n + REPEATS {
             return Err(BenchError::Usage(format!(
                 "the sessions table holds {count} rows, {} expected",
-                n + 1
+                n + REPEATS
             )));
         }
         let sql = format!("SELECT count(*) AS frames FROM lidar_frames WHERE session_id = '{id}'");
-        let (_, query_one_session_s) = timed(|| {
+        let (_, query_one_session_s) = timed_median(|_| {
             Ok(crate::warehouse::query::query(
                 &wh,
                 &sql,
@@ -165,7 +191,7 @@ pub fn run(
                 None,
             )?)
         })?;
-        let (_, open_and_versions_s) = timed(|| {
+        let (_, open_and_versions_s) = timed_median(|_| {
             let w = Warehouse::open(&root)?;
             for t in Table::ALL {
                 w.version(t)?;

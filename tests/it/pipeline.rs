@@ -448,22 +448,9 @@ fn stage<'a>(run: &'a Value, name: &str) -> &'a Value {
 fn the_nightly_job_fine_tunes_the_champion_and_promotes_only_on_a_gain() {
     let dir = tempfile::tempdir().expect("tmp");
     let wh = dir.path().join("wh");
-    let pipeline = dir.path().join("nightly.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
-         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
-    )
-    .expect("write pipeline");
+    let pipeline = util::tiny_nightly(dir.path());
     let p = pipeline.to_str().expect("utf8");
-    let inbox = |name: &str, seeds: &[u64]| {
-        let d = dir.path().join(name);
-        std::fs::create_dir_all(&d).expect("inbox");
-        for s in seeds {
-            util::write_session(&util::short_config(*s, 7.0), &d);
-        }
-        d.to_str().expect("utf8").to_string()
-    };
+    let inbox = |name: &str, seeds: &[u64]| util::inbox(&dir.path().join(name), seeds);
 
     // Night 1, no champion yet: a model from scratch becomes it.
     let first = sogm(&wh, &["run", p, "--inbox", &inbox("in1", &[21, 22])]);

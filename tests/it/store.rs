@@ -313,22 +313,9 @@ fn nightly_on_a_bucket(cloud: Cloud, wh: &str) {
     let dir = tempfile::tempdir().expect("tmp");
     let scratch = dir.path().join("scratch");
     std::fs::create_dir_all(&scratch).expect("scratch");
-    let pipeline = dir.path().join("nightly.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
-         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
-    )
-    .expect("write pipeline");
+    let pipeline = util::tiny_nightly(dir.path());
     let p = pipeline.to_str().expect("utf8");
-    let inbox = |name: &str, seeds: &[u64]| {
-        let d = dir.path().join(name);
-        std::fs::create_dir_all(&d).expect("inbox");
-        for s in seeds {
-            util::write_session(&util::short_config(*s, 7.0), &d);
-        }
-        d.to_str().expect("utf8").to_string()
-    };
+    let inbox = |name: &str, seeds: &[u64]| util::inbox(&dir.path().join(name), seeds);
     let nights = [inbox("in1", &[21, 22]), inbox("in2", &[23])];
     let local = dir.path().join("local");
     let on_bucket = |args: &[&str]| {

@@ -127,3 +127,24 @@ pub fn keyed_statuses(stages: &[serde_json::Value]) -> Vec<(String, String)> {
         })
         .collect()
 }
+
+/// A nightly pipeline that trains two one-sample epochs, written into `dir`.
+pub fn tiny_nightly(dir: &Path) -> PathBuf {
+    let path = dir.join("nightly.toml");
+    std::fs::write(
+        &path,
+        "name = \"n\"\n[slam]\nodometry_topic = \"/odom\"\n\
+         [train]\nepochs = 2\nval_every = 2\nsteps_per_epoch = 1\nbatch = 1\nbatch_points = 0\nseed = 1\n[nightly]\n",
+    )
+    .expect("write pipeline");
+    path
+}
+
+/// An inbox folder with one 7-second session per seed.
+pub fn inbox(dir: &Path, seeds: &[u64]) -> String {
+    std::fs::create_dir_all(dir).expect("inbox");
+    for s in seeds {
+        write_session(&short_config(*s, 7.0), dir);
+    }
+    dir.to_str().expect("utf8").to_string()
+}
