@@ -219,8 +219,9 @@ pub fn annotate(
         .filter(|(id, _)| !perm_index.ids.contains(id))
         .unzip();
     let removed = labels::Removed { ids, pts };
+    let reach = tables::sessions_within(wh, &done, &removed.pts, 2.0 * cfg.still_margin_m)?;
     // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
-    let relabelled: Vec<Relabelled> = done
+    let relabelled: Vec<Relabelled> = reach
         .par_iter()
         .with_max_len(1)
         .map(|s| {

@@ -51,21 +51,65 @@ pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError>
 
 /// Removes files that an interrupted run committed for sessions no committed run lists.
 pub(crate) fn remove_unlisted(wh: &Warehouse, done: &[String]) -> Result<(), AnnotateError> {
+    // A set: at 10,000 sessions a scan of the list per file is 10^8 comparisons per table.
+    let done: std::collections::HashSet<&str> = done.iter().map(String::as_str).collect();
     for t in [Table::Poses, Table::MapPoints, Table::Labels] {
         let stale: Vec<String> = wh
             .files(t, None)?
             .into_iter()
-            .filter(|p| {
-                p.split('/')
-                    .nth(1)
-                    .is_some_and(|s| !done.iter().any(|d| d == s))
-            })
+            .filter(|p| p.split('/').nth(1).is_some_and(|s| !done.contains(s)))
             .collect();
         if !stale.is_empty() {
             wh.commit(t, &[], &stale)?;
         }
     }
     Ok(())
+}
+
+/// The sessions of `done` whose day map may hold a point within `reach` of one of `pts` (the
+/// permanent points a refinement removed), in order: only those can change label
+/// (`labels::relabel_after_removal` looks no further than twice its margin). Decided from the
+/// `map_points` files' statistics, so an incremental run reads the day maps of the sessions
+/// that saw the changed places, not of every session; a file without statistics counts as
+/// within reach.
+pub(crate) fn sessions_within(
+    wh: &Warehouse,
+    done: &[String],
+    pts: &[[f32; 3]],
+    reach: f32,
+) -> Result<Vec<String>, AnnotateError> {
+    if pts.is_empty() {
+        return Ok(vec![]);
+    }
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for p in pts {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k] - reach);
+            hi[k] = hi[k].max(p[k] + reach);
+        }
+    }
+    let t = Table::MapPoints;
+    let mut by: std::collections::HashMap<String, Vec<String>> = Default::default();
+    for rel in wh.files(t, None)? {
+        by.entry(crate::warehouse::session_of(&rel).to_string())
+            .or_default()
+            .push(rel);
+    }
+    let mut out = Vec::new();
+    for s in done {
+        let files = by.get(s.as_str()).map(Vec::as_slice).unwrap_or_default();
+        let mut near = files.is_empty();
+        for rel in files {
+            near |= match wh.float_ranges(t, rel, &["x", "y"])? {
+                Some(r) => (0..2).all(|k| r[k].0 <= hi[k] && r[k].1 >= lo[k]),
+                None => true,
+            };
+        }
+        if near {
+            out.push(s.clone());
+        }
+    }
+    Ok(out)
 }
 
 pub(crate) fn read_permanent(wh: &Warehouse, version: u64) -> Result<Permanent, AnnotateError> {
@@ -423,5 +467,49 @@ mod tests {
         assert!(!written_by_run("data/s1/r31/part-00000.parquet", 3));
         assert!(!written_by_run("data/s1/r2/part-00000.parquet", 3));
         assert!(!written_by_run("data/s1/a0/part-00000.parquet", 3));
+    }
+
+    /// The sessions a refinement may relabel are those whose stored day map comes within reach
+    /// of a removed point, told from the files' statistics.
+    #[test]
+    fn only_day_maps_within_reach_of_a_removed_point_are_read_again() {
+        use super::*;
+        let dir = tempfile::tempdir().expect("tmp");
+        let wh = Warehouse::open(dir.path()).expect("warehouse");
+        let day = |session: &str, at: f32| {
+            let pts: Vec<[f32; 3]> = (0..20).map(|i| [at + i as f32 * 0.05, at, 0.5]).collect();
+            let n = pts.len();
+            DayState {
+                session: session.into(),
+                normals: vec![[0.0, 0.0, 1.0]; n],
+                scores: vec![1.0; n],
+                first_frame: vec![0; n],
+                perm_id: vec![-1; n],
+                seen: vec![1; n],
+                passes: vec![0; n],
+                map_labels: Some(vec![2; n]),
+                point_frame: vec![],
+                point_map: vec![],
+                point_labels: Some(vec![]),
+                poses: None,
+                pts,
+            }
+        };
+        let writes = Writes::new(&wh, 1);
+        writes.day(&day("a", 0.0)).expect("stage a");
+        writes.day(&day("b", 10.0)).expect("stage b");
+        writes
+            .commit(&Permanent::default(), &AnnotateReport::default())
+            .expect("commit");
+        let done = vec!["a".to_string(), "b".to_string()];
+        let within = |p: [f32; 3], r: f32| sessions_within(&wh, &done, &[p], r).expect("reach");
+        assert_eq!(within([1.1, 0.0, 0.0], 0.2), ["a"]);
+        assert_eq!(within([1.5, 0.0, 0.0], 0.2), Vec::<String>::new());
+        assert_eq!(within([10.5, 9.9, 3.0], 0.2), ["b"]);
+        assert!(
+            sessions_within(&wh, &done, &[], 1.0)
+                .expect("none")
+                .is_empty()
+        );
     }
 }

@@ -21,6 +21,13 @@ pub struct ScaleRow {
     pub read_sessions_s: f64,
     pub query_one_session_s: f64,
     pub open_and_versions_s: f64,
+    /// Annotating one new session (with the refinement of the earlier sessions that saw the
+    /// places it changed), then updating the cache; None above `annotate_up_to`.
+    pub annotate_one_s: Option<f64>,
+    /// Frames of earlier sessions that annotate relabelled (median over the repeats): the
+    /// work that truly grows with the sessions that saw the changed places.
+    pub frames_relabelled: Option<u64>,
+    pub cache_one_s: Option<f64>,
     pub log_files: usize,
     pub checkpoints: usize,
     pub data_files: usize,
@@ -85,6 +92,7 @@ pub fn run(
     dir: &Path,
     sizes: &[usize],
     duration_s: f64,
+    annotate_up_to: usize,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<ScaleRow>, BenchError> {
     if sizes.is_empty() || sizes.windows(2).any(|w| w[0] >= w[1]) || sizes[0] == 0 {
@@ -93,14 +101,15 @@ pub fn run(
         )));
     }
     let max = sizes[sizes.len() - 1];
-    // `REPEATS` logs per size beyond the N, for the timed ingests. A sparse lidar (8 beams of 128
+    // `2 * REPEATS` logs per size beyond the N: for the timed ingests, then for the timed
+    // annotations. A sparse lidar (8 beams of 128
     // columns): what is measured is the warehouse's cost per session, not per point, and
     // 10,000 full sweeps' logs would take hours to simulate.
     let cfg = crate::sim::SimConfig {
         duration_s,
         actors: 2,
         seed: 24,
-        sessions: max + REPEATS * sizes.len(),
+        sessions: max + 2 * REPEATS * sizes.len(),
         lidar: crate::sim::lidar::LidarSpec {
             beams: 8,
             columns: 128,
@@ -113,10 +122,17 @@ pub fn run(
     let logs = dir.join("logs");
     let stamp = logs.join("bench-scale.json");
     let want = serde_json::json!({ "sessions": cfg.sessions, "duration_s": duration_s, "seed": cfg.seed, "beams": cfg.lidar.beams, "columns": cfg.lidar.columns });
+    // A run that simulated more logs with the same settings serves too (its first ones).
     let reuse = std::fs::read_to_string(&stamp)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .is_some_and(|v| v == want);
+        .is_some_and(|mut v| {
+            let enough = v["sessions"]
+                .as_u64()
+                .is_some_and(|n| n as usize >= cfg.sessions);
+            v["sessions"] = want["sessions"].clone();
+            enough && v == want
+        });
     let mut files: Vec<PathBuf> = if reuse {
         std::fs::read_dir(&logs)
             .map_err(|e| BenchError::Usage(format!("{}: {e}", logs.display())))?
@@ -130,6 +146,9 @@ pub fn run(
         sim.files.iter().map(PathBuf::from).collect()
     };
     files.sort();
+    if reuse {
+        files.truncate(cfg.sessions);
+    }
     if files.len() != cfg.sessions {
         return Err(BenchError::Usage(format!(
             "{} holds {} logs, {} expected: remove it to simulate them again",
@@ -138,6 +157,22 @@ pub fn run(
             cfg.sessions
         )));
     }
+    // The simulator's topics; the annotation and the cache at their documented defaults.
+    let slam = crate::slam::SlamConfig {
+        odometry_topic: "/odom".into(),
+        ..Default::default()
+    };
+    let ann = crate::annotate::AnnotateConfig::default();
+    let sogm = crate::sogm::SogmConfig::default();
+    let quiet = |_: &str, _: u64, _: u64| {};
+    let annotate = |wh: &Warehouse| -> Result<u64, BenchError> {
+        let r = crate::annotate::annotate(wh, &slam, &ann, &quiet)?;
+        if let Some(f) = r.failed.first() {
+            return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
+        }
+        crate::sogm::build_cache(wh, &sogm, &quiet)?;
+        Ok(r.frames_relabelled)
+    };
     let (grow, extra) = files.split_at(max);
     let root = dir.join("wh");
     if root.exists() {
@@ -147,18 +182,30 @@ pub fn run(
     let wh = Warehouse::open(&root)?;
     let opts = crate::ingest::IngestOptions::default();
     let (mut done, mut rows) = (0usize, Vec::new());
+    // Extra logs ingested at earlier sizes: they count in the next size's N.
+    let mut extras_used = 0;
     for (i, &n) in sizes.iter().enumerate() {
         // Growth, 50 logs per call; the extra logs ingested at earlier sizes count in `n`.
-        let target = n.saturating_sub(REPEATS * i);
+        let target = n.saturating_sub(extras_used);
         while done < target {
             let to = (done + 50).min(target);
             crate::ingest::ingest(&wh, &grow[done..to], &opts, &|| {})?;
             done = to;
-            progress("ingest", done + REPEATS * i, n);
+            progress("ingest", done + extras_used, n);
+        }
+        let annotated = n <= annotate_up_to;
+        if annotated {
+            progress("annotate", 0, n);
+            annotate(&wh)?;
         }
         let (rep, ingest_one_s) = timed_median(|k| {
             let log = &extra[REPEATS * i + k];
-            Ok(crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?)
+            Ok(crate::ingest::ingest(
+                &wh,
+                std::slice::from_ref(log),
+                &opts,
+                &|| {},
+            )?)
         })?;
         if rep
             .first()
@@ -198,6 +245,29 @@ pub fn run(
             }
             Ok(())
         })?;
+        // One new session at a time: ingested (above), annotated with its refinement, cached.
+        let (mut ann_s, mut relabelled, mut cache_s) = (vec![], vec![], vec![]);
+        extras_used += REPEATS;
+        if annotated {
+            // The sessions of the timed ingests first, so that each timed run has one new.
+            annotate(&wh)?;
+            for k in 0..REPEATS {
+                let log = &extra[REPEATS * sizes.len() + REPEATS * i + k];
+                crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?;
+                let (r, s) = timed(|| {
+                    let r = crate::annotate::annotate(&wh, &slam, &ann, &quiet)?;
+                    if let Some(f) = r.failed.first() {
+                        return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
+                    }
+                    Ok(r.frames_relabelled)
+                })?;
+                extras_used += 1;
+                ann_s.push(s);
+                relabelled.push(r as f64);
+                cache_s.push(timed(|| Ok(crate::sogm::build_cache(&wh, &sogm, &quiet)?))?.1);
+            }
+        }
+        let some = |v: Vec<f64>| (!v.is_empty()).then(|| median(v));
         let (log_files, checkpoints) = counts(&root);
         // Files the latest versions read (superseded ones stay on disk until a vacuum).
         let mut data_files = 0;
@@ -210,6 +280,9 @@ pub fn run(
             read_sessions_s,
             query_one_session_s,
             open_and_versions_s,
+            annotate_one_s: some(ann_s),
+            frames_relabelled: some(relabelled).map(|f| f as u64),
+            cache_one_s: some(cache_s),
             log_files,
             checkpoints,
             data_files,
@@ -239,6 +312,26 @@ pub fn table(rows: &[ScaleRow]) -> String {
             r.data_files,
             r.peak_rss_mb
         );
+    }
+    if rows.iter().any(|r| r.annotate_one_s.is_some()) {
+        s += "\nsessions  annotate one   frames relabelled  cache one\n";
+        let b = rows.first();
+        for r in rows {
+            let (Some(a), Some(c)) = (r.annotate_one_s, r.cache_one_s) else {
+                continue;
+            };
+            let base = |f: fn(&ScaleRow) -> Option<f64>, v: f64| {
+                b.and_then(f)
+                    .map_or(String::new(), |x| format!("{:>4.1}x", v / x.max(1e-9)))
+            };
+            s += &format!(
+                "{:>8}  {a:>7.3} s {}  {:>17}  {c:>7.3} s {}\n",
+                r.sessions,
+                base(|r| r.annotate_one_s, a),
+                r.frames_relabelled.unwrap_or(0),
+                base(|r| r.cache_one_s, c),
+            );
+        }
     }
     s + "(ratios against the first size)\n"
 }

@@ -163,6 +163,10 @@ pub struct ScaleArgs {
     /// Where the logs and the warehouse go (a temporary folder, removed after, by default).
     #[arg(long)]
     dir: Option<PathBuf>,
+    /// Also time annotating and caching one new session at the sizes up to this one (every
+    /// session is annotated first, which at 10,000 takes hours).
+    #[arg(long, default_value_t = 0)]
+    annotate_up_to: usize,
 }
 
 pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
@@ -176,6 +180,7 @@ pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
         &dir,
         &a.sessions,
         super::simulate::parse_duration(&a.duration)?,
+        a.annotate_up_to,
         &|what, d, n| {
             pb.set_message(what.to_string());
             pb.set_length(n as u64);

@@ -335,13 +335,17 @@ pub fn run(
     }
     // Check the layouts of all sessions first (start pose and tour), cheaply, so a bad world
     // fails before minutes of work and before any file exists.
-    for &k in &sessions {
-        let mut rng = ChaCha8Rng::seed_from_u64(session_seed(cfg.seed, k));
-        let fill = session_fill(cfg.furniture_fill, &mut rng);
-        let layout = world.layout(fill, &mut rng);
-        let grid = Grid::new(&layout, world.bounds, 0.1);
-        Robot::new(world.start, &world.tour, &grid, &world.source)?;
-    }
+    // Side by side: at 10,000 sessions (`sogm bench scale`) this alone took 11 minutes serially.
+    sessions
+        .par_iter()
+        .try_for_each(|&k| -> Result<(), SimError> {
+            let mut rng = ChaCha8Rng::seed_from_u64(session_seed(cfg.seed, k));
+            let fill = session_fill(cfg.furniture_fill, &mut rng);
+            let layout = world.layout(fill, &mut rng);
+            let grid = Grid::new(&layout, world.bounds, 0.1);
+            Robot::new(world.start, &world.tour, &grid, &world.source)?;
+            Ok(())
+        })?;
     // Sessions side by side, a chunk of one per thread: a session's set-up (layout, crowd
     // value fields, its picture) is serial, and with a small lidar it is most of the work.
     // Each session has its own seed, so the files do not depend on the order.

@@ -1,7 +1,10 @@
 //! Building the 2D frame cache (`sogm cache`, reference-implementation.md section 2.1): one
 //! warehouse table, `frames_2d`, holding every annotated session's frames flattened
 //! (`frame_2d`). A frame is rebuilt only when the digest of its labels changed, so relabelling a
-//! few frames of a session costs those frames.
+//! few frames of a session costs those frames. A session whose labels files are the ones its
+//! cache was built from (their digest ends the cache file's attempt folder, `c<n>-<digest>`)
+//! is not read at all, so updating the cache for one new session costs the same however many
+//! sessions the warehouse holds.
 
 use super::frame_2d::{Frame2d, flatten, ground_plane, labels_digest, read_frames_2d};
 use super::{SogmConfig, SogmError};
@@ -48,6 +51,9 @@ fn frame_list(wh: &Warehouse, session: &str) -> Result<Vec<i32>, SogmError> {
 pub struct CacheReport {
     pub sessions: usize,
     pub sessions_rewritten: usize,
+    /// Sessions whose labels files are the ones their cache was built from: not read.
+    pub sessions_unchanged: usize,
+    /// Frames, points and bytes below are those of the sessions read (all but the unchanged).
     pub frames: usize,
     pub frames_rebuilt: usize,
     pub points_2d: u64,
@@ -62,9 +68,10 @@ impl CacheReport {
     /// The build's summary as one log line.
     pub fn log_line(&self) -> String {
         format!(
-            "cache: {} sessions ({} rewritten), {} frames ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
+            "cache: {} sessions ({} rewritten, {} unchanged since their labels), {} frames read ({} rebuilt), {} 2D points, {:.0} bytes/frame against {:.0} for the raw points, {:.1} s",
             self.sessions,
             self.sessions_rewritten,
+            self.sessions_unchanged,
             self.frames,
             self.frames_rebuilt,
             self.points_2d,
@@ -88,20 +95,51 @@ pub fn build_cache(
         sessions: sessions.len(),
         ..Default::default()
     };
+    // Each table's files listed once (a listing per session would grow with the sessions).
+    let by_session = |t: Table| -> Result<BTreeMap<String, Vec<String>>, SogmError> {
+        let mut by: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        for rel in wh.files(t, None)? {
+            by.entry(crate::warehouse::session_of(&rel).to_string())
+                .or_default()
+                .push(rel);
+        }
+        Ok(by)
+    };
+    let (labels, cached) = (by_session(Table::Labels)?, by_session(Table::Frames2d)?);
+    let none = Vec::new();
     // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
     let done = std::sync::atomic::AtomicU64::new(0);
     let per: Vec<SessionCache> = sessions
         .par_iter()
         .with_max_len(1)
         .map(|s| {
-            let c = cache_session(wh, s, cfg, run);
+            let sig = labels_sig(labels.get(s).unwrap_or(&none));
+            let old = cached.get(s).unwrap_or(&none);
+            let current = !old.is_empty()
+                && old
+                    .iter()
+                    .all(|f| crate::warehouse::attempt_of(f).ends_with(&format!("-{sig}")));
+            let c = if current {
+                Ok(SessionCache {
+                    unchanged: true,
+                    ..SessionCache::default()
+                })
+            } else {
+                cache_session(wh, s, cfg, run, &sig, old)
+            };
             let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress("cache", k, sessions.len() as u64);
             c
         })
         .collect::<Result<_, _>>()?;
     let (mut adds, mut removes) = (Vec::new(), Vec::new());
-    for c in per {
+    let mut read = std::collections::HashSet::new();
+    for (c, s) in per.into_iter().zip(&sessions) {
+        if c.unchanged {
+            rep.sessions_unchanged += 1;
+            continue;
+        }
+        read.insert(s.as_str());
         rep.frames += c.frames;
         rep.frames_rebuilt += c.rebuilt;
         rep.points_2d += c.points_2d;
@@ -118,7 +156,7 @@ pub fn build_cache(
         Ok(wh
             .files(t, None)?
             .iter()
-            .filter(|p| sessions.iter().any(|s| p.contains(s.as_str())))
+            .filter(|p| read.contains(crate::warehouse::session_of(p)))
             .map(|p| wh.file_size(t, p))
             .sum())
     };
@@ -132,21 +170,40 @@ pub fn build_cache(
 }
 
 /// What caching one session did: its frames and 2D points, how many frames were rebuilt, and
-/// the file staged to replace its old ones (None when nothing changed).
+/// the file staged to replace its old ones (None when nothing changed); `unchanged` when it
+/// was not read at all.
+#[derive(Default)]
 struct SessionCache {
     frames: usize,
     rebuilt: usize,
     points_2d: u64,
     staged: Option<(crate::warehouse::Staged, Vec<String>)>,
+    unchanged: bool,
 }
 
-/// Brings one session's 2D cache up to date with its labels: stages its new `frames_2d` file
-/// when a frame's labels changed.
+/// What a session's cache is built from, as the suffix of its attempt folder: a digest of its
+/// `labels` files' paths (each labelling writes new files; the paths name the attempt).
+fn labels_sig(files: &[String]) -> String {
+    let mut sorted: Vec<&String> = files.iter().collect();
+    sorted.sort();
+    let mut h = blake3::Hasher::new();
+    for f in sorted {
+        h.update(&(f.len() as u64).to_le_bytes());
+        h.update(f.as_bytes());
+    }
+    h.finalize().to_hex()[..12].to_string()
+}
+
+/// Brings one session's 2D cache up to date with its labels (`sig`, their files' digest;
+/// `files`, its cache files now): stages its new `frames_2d` file, in an attempt folder named
+/// by `sig`.
 fn cache_session(
     wh: &Warehouse,
     s: &str,
     cfg: &SogmConfig,
     run: i64,
+    sig: &str,
+    files: &[String],
 ) -> Result<SessionCache, SogmError> {
     let old: BTreeMap<i32, Frame2d> = read_frames_2d(wh, s)?
         .into_iter()
@@ -157,17 +214,21 @@ fn cache_session(
     };
     // The labels alone say whether anything changed: only then are the points loaded.
     let digests = frame_digests(wh, s)?;
+    // The same labels under new files (a cache written before attempts were named by their
+    // labels): the rows stay, rewritten once under the name that lets later runs skip them.
     if digests.len() == old.len()
         && digests
             .iter()
             .all(|(f, d)| old.get(f).is_some_and(|o| o.digest == *d))
     {
-        return Ok(SessionCache {
-            frames: old.len(),
-            rebuilt: 0,
-            points_2d: points(&mut old.values()),
-            staged: None,
-        });
+        let built: Vec<Frame2d> = old.into_values().collect();
+        let mut out = SessionCache {
+            frames: built.len(),
+            points_2d: points(&mut built.iter()),
+            ..SessionCache::default()
+        };
+        out.staged = Some(stage(wh, s, &built, run, sig, files)?);
+        return Ok(out);
     }
     // Only the frames whose labels changed (or that are not cached yet) are loaded and
     // flattened again: on a night that relabels a few frames per session, that is a few row
@@ -197,20 +258,29 @@ fn cache_session(
         .iter()
         .filter_map(|f| flat.remove(f).or_else(|| old.get(f).cloned()))
         .collect();
-    let mut out = SessionCache {
+    Ok(SessionCache {
         frames: built.len(),
         rebuilt,
         points_2d: points(&mut built.iter()),
-        staged: None,
-    };
-    if rebuilt == 0 && old.len() == built.len() {
-        return Ok(out);
-    }
-    let batches = frames_2d_batches(s, &built, run)?;
-    let attempt = format!("c{}", wh.attempts(Table::Frames2d, s)?.len());
+        staged: Some(stage(wh, s, &built, run, sig, files)?),
+        unchanged: false,
+    })
+}
+
+/// Stages a session's cache file in a new attempt folder `c<n>-<sig>`; with the files it
+/// replaces.
+fn stage(
+    wh: &Warehouse,
+    s: &str,
+    built: &[Frame2d],
+    run: i64,
+    sig: &str,
+    files: &[String],
+) -> Result<(crate::warehouse::Staged, Vec<String>), SogmError> {
+    let batches = frames_2d_batches(s, built, run)?;
+    let attempt = format!("c{}-{sig}", wh.attempts(Table::Frames2d, s)?.len());
     let add = wh.stage(Table::Frames2d, s, &attempt, 0, &mut batches.into_iter())?;
-    out.staged = Some((add, wh.session_files(Table::Frames2d, s, None)?));
-    Ok(out)
+    Ok((add, files.to_vec()))
 }
 
 /// The `frames_2d` rows of `frames`, ten frames a batch. A batch that does not form (a frame

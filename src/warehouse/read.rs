@@ -165,6 +165,52 @@ impl Warehouse {
             .collect())
     }
 
+    /// The smallest and largest values of the float `columns` over the data file `rel`, from
+    /// its row groups' statistics (its footer alone is read). None when a group has none, and
+    /// on an object store, where each footer would be a request of its own: callers then read
+    /// the file.
+    pub fn float_ranges(
+        &self,
+        table: Table,
+        rel: &str,
+        columns: &[&str],
+    ) -> Result<Option<Vec<(f32, f32)>>> {
+        use parquet::file::reader::FileReader;
+        if self.remote.is_some() {
+            return Ok(None);
+        }
+        let path = self.table_dir(table).join(rel);
+        let rerr = |msg: String| WarehouseError::Read {
+            path: path.display().to_string(),
+            msg,
+        };
+        let file = std::fs::File::open(&path).map_err(|e| rerr(e.to_string()))?;
+        let reader = parquet::file::reader::SerializedFileReader::new(file)
+            .map_err(|e| rerr(e.to_string()))?;
+        let meta = reader.metadata();
+        let schema = meta.file_metadata().schema_descr();
+        let mut out = Vec::with_capacity(columns.len());
+        for name in columns {
+            let Some(col) = schema.columns().iter().position(|c| c.name() == *name) else {
+                return Ok(None);
+            };
+            let mut range = (f32::INFINITY, f32::NEG_INFINITY);
+            for g in meta.row_groups() {
+                match g.column(col).statistics() {
+                    Some(Statistics::Float(st)) => match (st.min_opt(), st.max_opt()) {
+                        (Some(lo), Some(hi)) => {
+                            range = (range.0.min(*lo), range.1.max(*hi));
+                        }
+                        _ => return Ok(None),
+                    },
+                    _ => return Ok(None),
+                }
+            }
+            out.push(range);
+        }
+        Ok(Some(out))
+    }
+
     /// Reads the rows of one session, in the table's file schema (without the session id
     /// column of partitioned tables). A session's rows are in files under `data/<session>/`
     /// or, once compacted, in row groups of `compacted/` files whose session range holds it

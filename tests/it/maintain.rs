@@ -145,7 +145,8 @@ fn tables_checkpoint_every_ten_commits_and_external_readers_use_the_checkpoints(
     let rows = rows.as_array().expect("rows");
     assert_eq!(rows.len(), 2);
     assert_eq!(rows[1]["sessions"], 24);
-    // 25 sessions, one commit each in the sessions table: checkpoints at 10 and 20.
+    // 24 sessions and the bench's three timed ingests, one commit each in the sessions table:
+    // checkpoints at 10 and 20.
     let sessions = dir.path().join("wh/sessions");
     let cps: Vec<String> = std::fs::read_dir(sessions.join("_delta_log"))
         .expect("log")
@@ -162,7 +163,7 @@ fn tables_checkpoint_every_ten_commits_and_external_readers_use_the_checkpoints(
         let _ = std::fs::remove_file(sessions.join(format!("_delta_log/{k:020}.json")));
     }
     let read = python("delta_read.py", &[&sessions.display().to_string()]);
-    assert_eq!(read["rows"], 25, "{read}");
+    assert_eq!(read["rows"], 27, "{read}");
 }
 
 /// Rows of `tables` as the Python `deltalake` reader and DuckDB see them (table name, digest),

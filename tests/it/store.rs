@@ -397,8 +397,8 @@ fn nightly_on_a_bucket(cloud: Cloud, wh: &str) {
     }
 }
 
-/// A stage lease left by a worker that died (its generation newer than any, expiring in three
-/// seconds): the next stage waits for it, says whom it waits for, then takes the lock; two
+/// A stage lease left by a worker that died (its generation newer than any, expiring 15 s
+/// after it is written: long enough that a loaded machine's start-up does not outlast it): the next stage waits for it, says whom it waits for, then takes the lock; two
 /// stages started together take turns.
 fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
     let prefix = wh.trim_start_matches("s3://sogm-test/");
@@ -406,7 +406,7 @@ fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
         .duration_since(std::time::UNIX_EPOCH)
         .expect("clock")
         .as_millis()
-        + 3000;
+        + 15_000;
     util::python_env(
         "s3_put.py",
         &[
@@ -425,8 +425,8 @@ fn lease_of_a_dead_worker_expires(s3: &Store, wh: &str) {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("waiting for sogm annotate (pid 1"), "{err}");
     assert!(
-        (2.0..30.0).contains(&waited),
-        "waited {waited} s for a 3 s lease"
+        (2.0..60.0).contains(&waited),
+        "waited {waited} s for a lease that expires 15 s after it was written"
     );
     // Two at once: both finish, one after the other.
     let both: Vec<Child> = (0..2)
