@@ -524,14 +524,7 @@ fn the_nightly_job_fine_tunes_the_champion_and_promotes_only_on_a_gain() {
             dir.path().join("in2").to_str().expect("utf8"),
         ],
     );
-    assert!(
-        statuses(&third)
-            .iter()
-            .filter(|(s, _)| s != "nightly")
-            .all(|(_, st)| st == "skipped"),
-        "{:?}",
-        statuses(&third)
-    );
+    util::assert_skipped_but_nightly(&third);
     if n2["decision"] == "promoted" {
         assert_eq!(stage(&third, "nightly")["decision"], "unchanged");
     }

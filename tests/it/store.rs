@@ -369,14 +369,7 @@ fn nightly_on_a_bucket(cloud: Cloud, wh: &str) {
 
     // Night three brings nothing: every stage is found done, from the bucket alone.
     let third = on_bucket(&["run", p, "--inbox", &nights[1]]);
-    assert!(
-        statuses(&third)
-            .iter()
-            .filter(|(s, _)| s != "nightly")
-            .all(|(_, st)| st == "skipped"),
-        "{:?}",
-        statuses(&third)
-    );
+    util::assert_skipped_but_nightly(&third);
 
     if cloud == Cloud::S3 {
         let runs = on_bucket(&["runs"]);

@@ -148,3 +148,14 @@ pub fn inbox(dir: &Path, seeds: &[u64]) -> String {
     }
     dir.to_str().expect("utf8").to_string()
 }
+
+/// Every stage of a `sogm run` but the nightly report was skipped.
+pub fn assert_skipped_but_nightly(run: &serde_json::Value) {
+    let st = keyed_statuses(run["stages"].as_array().expect("stages"));
+    assert!(
+        st.iter()
+            .filter(|(s, _)| s != "nightly")
+            .all(|(_, status)| status == "skipped"),
+        "{st:?}"
+    );
+}
