@@ -89,12 +89,7 @@ pub(crate) fn sessions_within(
         }
     }
     let t = Table::MapPoints;
-    let mut by: std::collections::HashMap<String, Vec<String>> = Default::default();
-    for rel in wh.files(t, None)? {
-        by.entry(crate::warehouse::session_of(&rel).to_string())
-            .or_default()
-            .push(rel);
-    }
+    let by = wh.files_by_session(t)?;
     let mut out = Vec::new();
     for s in done {
         let files = by.get(s.as_str()).map(Vec::as_slice).unwrap_or_default();

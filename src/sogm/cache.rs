@@ -96,16 +96,8 @@ pub fn build_cache(
         ..Default::default()
     };
     // Each table's files listed once (a listing per session would grow with the sessions).
-    let by_session = |t: Table| -> Result<BTreeMap<String, Vec<String>>, SogmError> {
-        let mut by: BTreeMap<String, Vec<String>> = BTreeMap::new();
-        for rel in wh.files(t, None)? {
-            by.entry(crate::warehouse::session_of(&rel).to_string())
-                .or_default()
-                .push(rel);
-        }
-        Ok(by)
-    };
-    let (labels, cached) = (by_session(Table::Labels)?, by_session(Table::Frames2d)?);
+    let labels = wh.files_by_session(Table::Labels)?;
+    let cached = wh.files_by_session(Table::Frames2d)?;
     let none = Vec::new();
     // Two sessions at a time on two cores: reading and writing Parquet is single-threaded.
     let done = std::sync::atomic::AtomicU64::new(0);
@@ -115,10 +107,11 @@ pub fn build_cache(
         .map(|s| {
             let sig = labels_sig(labels.get(s).unwrap_or(&none));
             let old = cached.get(s).unwrap_or(&none);
+            let suffix = format!("-{sig}");
             let current = !old.is_empty()
                 && old
                     .iter()
-                    .all(|f| crate::warehouse::attempt_of(f).ends_with(&format!("-{sig}")));
+                    .all(|f| crate::warehouse::attempt_of(f).ends_with(&suffix));
             let c = if current {
                 Ok(SessionCache {
                     unchanged: true,

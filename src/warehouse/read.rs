@@ -165,6 +165,21 @@ impl Warehouse {
             .collect())
     }
 
+    /// The latest data files of `table` under `data/<session>/`, by session: one listing for a
+    /// command that looks at every session (`session_files` lists the table per call).
+    pub fn files_by_session(
+        &self,
+        table: Table,
+    ) -> Result<std::collections::BTreeMap<String, Vec<String>>> {
+        let mut by = std::collections::BTreeMap::<String, Vec<String>>::new();
+        for rel in self.files(table, None)? {
+            by.entry(session_of(&rel).to_string())
+                .or_default()
+                .push(rel);
+        }
+        Ok(by)
+    }
+
     /// The smallest and largest values of the float `columns` over the data file `rel`, from
     /// its row groups' statistics (its footer alone is read). None when a group has none, and
     /// on an object store, where each footer would be a request of its own: callers then read

@@ -236,7 +236,9 @@ pub fn resolve_in(wh: &super::Warehouse, arg: &str) -> Result<PathBuf, RegistryE
         path: wh.root().display().to_string(),
         msg: e.to_string(),
     };
-    if !Path::new(arg).join("checkpoint.json").exists() {
+    if super::Warehouse::names_object_store(wh.root())
+        && !Path::new(arg).join("checkpoint.json").exists()
+    {
         wh.fetch(ALIASES_FILE).map_err(store)?;
         let named = aliases(wh.files_dir())?.0.get(arg).cloned();
         let id = named.or_else(|| {

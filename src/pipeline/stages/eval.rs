@@ -47,12 +47,13 @@ pub fn run(
     model: &str,
     ds: &Dataset<'_>,
 ) -> Result<SogmEval, RunError> {
-    let dir = r.wh.fetch(&format!("models/{model}"))?;
+    let dir = r.wh.root().join("models").join(model);
     run_at(r, p, model, &dir, ds)
 }
 
-/// Evaluates the model in `model_dir` (named `model`, its folder name where it was trained),
-/// then writes its report under `reports/<model>/` of this warehouse: the eval result as JSON.
+/// Evaluates the model in `model_dir` (named `model`, its folder name where it was trained;
+/// under an object-store root, copied down when it is scored), then writes its report under
+/// `reports/<model>/` of this warehouse: the eval result as JSON.
 pub fn run_at(
     r: &mut Runner<'_>,
     p: &Pipeline,
@@ -87,7 +88,8 @@ pub fn run_at(
             ev.add_baselines(body(wh, &params, None)?);
             Ok(ev)
         }
-        None => body(wh, &params, Some(model_dir)),
+        // A model of an object-store warehouse is copied down only when it is scored.
+        None => body(wh, &params, Some(&wh.local(model_dir)?)),
     })?;
     // eval.json is the recorded detail as it was stored, so a skip rewrites the same bytes.
     let (ev, detail) = match done {
