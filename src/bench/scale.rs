@@ -6,6 +6,12 @@
 //! with the version of every table (what the nightly job's skip checks read). Each figure is
 //! the median of its three. Beside: the Delta log files, the data files the latest versions read (compaction
 //! merges the small tables' files as ingest goes), and the process's peak RSS.
+//!
+//! Each timed operation opens the warehouse afresh, as a command does, so no snapshot that the
+//! growth loaded is reused. A warehouse that lives for years is maintained nightly: with
+//! `maintain_every` the growth runs `maintain` (no retention window, so only checkpoints and
+//! the commits since the last one stay in the log) every that many sessions and before each
+//! size's timings. Without it the log keeps every commit, as a warehouse nobody maintains.
 
 use super::BenchError;
 use crate::warehouse::{Table, Warehouse};
@@ -32,6 +38,8 @@ pub struct ScaleRow {
     pub checkpoints: usize,
     pub data_files: usize,
     pub peak_rss_mb: f64,
+    /// Whether the growth ran `maintain` (`maintain_every`).
+    pub maintained: bool,
 }
 
 /// (commit files, checkpoint files) under every table of a local warehouse.
@@ -93,6 +101,7 @@ pub fn run(
     sizes: &[usize],
     duration_s: f64,
     annotate_up_to: usize,
+    maintain_every: usize,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<ScaleRow>, BenchError> {
     if sizes.is_empty() || sizes.windows(2).any(|w| w[0] >= w[1]) || sizes[0] == 0 {
@@ -181,6 +190,20 @@ pub fn run(
     }
     let wh = Warehouse::open(&root)?;
     let opts = crate::ingest::IngestOptions::default();
+    let upkeep = crate::warehouse::MaintainOptions {
+        retention: std::time::Duration::ZERO,
+        checkpoint_every: 10,
+        dry_run: false,
+    };
+    let maintain = |wh: &Warehouse| -> Result<(), BenchError> {
+        if maintain_every > 0 {
+            wh.maintain(&upkeep, &Default::default())?;
+        }
+        Ok(())
+    };
+    // Each size's row as it is measured: a run stopped at a large size keeps the smaller ones.
+    let rows_file = dir.join("rows.jsonl");
+    let _ = std::fs::remove_file(&rows_file);
     let (mut done, mut rows) = (0usize, Vec::new());
     // Extra logs ingested at earlier sizes: they count in the next size's N.
     let mut extras_used = 0;
@@ -190,6 +213,9 @@ pub fn run(
         while done < target {
             let to = (done + 50).min(target);
             crate::ingest::ingest(&wh, &grow[done..to], &opts, &|| {})?;
+            if maintain_every > 0 && to / maintain_every > done / maintain_every {
+                maintain(&wh)?;
+            }
             done = to;
             progress("ingest", done + extras_used, n);
         }
@@ -198,10 +224,12 @@ pub fn run(
             progress("annotate", 0, n);
             annotate(&wh)?;
         }
+        maintain(&wh)?;
+        let fresh = || Ok::<_, BenchError>(Warehouse::open(&root)?);
         let (rep, ingest_one_s) = timed_median(|k| {
             let log = &extra[REPEATS * i + k];
             Ok(crate::ingest::ingest(
-                &wh,
+                &fresh()?,
                 std::slice::from_ref(log),
                 &opts,
                 &|| {},
@@ -217,7 +245,7 @@ pub fn run(
         }
         let id = rep[0].session_id.clone().unwrap_or_default();
         let (count, read_sessions_s) = timed_median(|_| {
-            Ok(wh
+            Ok(fresh()?
                 .read(Table::Sessions, None)?
                 .iter()
                 .map(|b| b.num_rows())
@@ -232,14 +260,14 @@ pub fn run(
         let sql = format!("SELECT count(*) AS frames FROM lidar_frames WHERE session_id = '{id}'");
         let (_, query_one_session_s) = timed_median(|_| {
             Ok(crate::warehouse::query::query(
-                &wh,
+                &fresh()?,
                 &sql,
                 &Default::default(),
                 None,
             )?)
         })?;
         let (_, open_and_versions_s) = timed_median(|_| {
-            let w = Warehouse::open(&root)?;
+            let w = fresh()?;
             for t in Table::ALL {
                 w.version(t)?;
             }
@@ -255,7 +283,7 @@ pub fn run(
                 let log = &extra[REPEATS * sizes.len() + REPEATS * i + k];
                 crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?;
                 let (r, s) = timed(|| {
-                    let r = crate::annotate::annotate(&wh, &slam, &ann, &quiet)?;
+                    let r = crate::annotate::annotate(&fresh()?, &slam, &ann, &quiet)?;
                     if let Some(f) = r.failed.first() {
                         return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
                     }
@@ -264,7 +292,7 @@ pub fn run(
                 extras_used += 1;
                 ann_s.push(s);
                 relabelled.push(r as f64);
-                cache_s.push(timed(|| Ok(crate::sogm::build_cache(&wh, &sogm, &quiet)?))?.1);
+                cache_s.push(timed(|| Ok(crate::sogm::build_cache(&fresh()?, &sogm, &quiet)?))?.1);
             }
         }
         let some = |v: Vec<f64>| (!v.is_empty()).then(|| median(v));
@@ -287,7 +315,16 @@ pub fn run(
             checkpoints,
             data_files,
             peak_rss_mb: super::peak_rss_kb() as f64 / 1024.0,
+            maintained: maintain_every > 0,
         });
+        if let Some(r) = rows.last().and_then(|r| serde_json::to_string(r).ok()) {
+            use std::io::Write;
+            let _ = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&rows_file)
+                .and_then(|mut f| writeln!(f, "{r}"));
+        }
     }
     Ok(rows)
 }
@@ -333,5 +370,10 @@ pub fn table(rows: &[ScaleRow]) -> String {
             );
         }
     }
-    s + "(ratios against the first size)\n"
+    let upkeep = if rows.iter().all(|r| r.maintained) {
+        "maintained as it grew"
+    } else {
+        "never maintained"
+    };
+    s + &format!("(ratios against the first size; the warehouse {upkeep})\n")
 }

@@ -167,6 +167,11 @@ pub struct ScaleArgs {
     /// session is annotated first, which at 10,000 takes hours).
     #[arg(long, default_value_t = 0)]
     annotate_up_to: usize,
+    /// Run `sogm maintain` (no retention window) every this many sessions as the warehouse
+    /// grows and before each size's timings, as a nightly upkeep would; 0: never, so the
+    /// transaction log keeps every commit.
+    #[arg(long, default_value_t = 1000)]
+    maintain_every: usize,
 }
 
 pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
@@ -181,6 +186,7 @@ pub(crate) fn bench_scale(ctx: &Ctx, a: ScaleArgs) -> anyhow::Result<Outcome> {
         &a.sessions,
         super::simulate::parse_duration(&a.duration)?,
         a.annotate_up_to,
+        a.maintain_every,
         &|what, d, n| {
             pb.set_message(what.to_string());
             pb.set_length(n as u64);

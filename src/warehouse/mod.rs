@@ -121,6 +121,11 @@ pub struct Warehouse {
     pins: BTreeMap<Table, u64>,
     /// Where this command keeps an object-store warehouse's files (`files_dir`).
     scratch: Option<files::Scratch>,
+    /// The table snapshots this command has loaded: the latest of each table (brought up to
+    /// date from the log's new commits on each use) and those of pinned tables. Loading a
+    /// snapshot replays a checkpoint with a row per data file, which at thousands of sessions
+    /// costs more than the work a command does with it (BENCHMARKS.md, "Scale").
+    snapshots: std::sync::Mutex<BTreeMap<Table, DeltaTable>>,
 }
 
 fn runtime(root: &Path) -> Result<tokio::runtime::Runtime> {
@@ -163,10 +168,14 @@ impl Warehouse {
             rt,
             pins: BTreeMap::new(),
             scratch,
+            snapshots: Default::default(),
         };
-        // Creating tables up front keeps parallel ingests from racing to create version 0.
+        // Creating tables up front keeps parallel ingests from racing to create version 0. A
+        // table that exists is not loaded here: a command loads only the tables it uses.
         for t in Table::ALL {
-            wh.table(t)?;
+            if !wh.exists(t) {
+                wh.table(t)?;
+            }
         }
         Ok(wh)
     }
@@ -182,6 +191,7 @@ impl Warehouse {
             root,
             remote: Some(remote),
             pins: BTreeMap::new(),
+            snapshots: Default::default(),
         })
     }
 
@@ -230,8 +240,18 @@ impl Warehouse {
         }
     }
 
-    /// Opens the table, creating it when missing.
+    /// Opens the table at its latest version, creating it when missing.
     fn table(&self, table: Table) -> Result<DeltaTable> {
+        let kept = self
+            .snapshots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .contains_key(&table);
+        if (kept || self.exists(table))
+            && let Ok(t) = self.open_version(table, None)
+        {
+            return Ok(t);
+        }
         let dir = self.table_dir(table);
         if self.remote.is_none() {
             std::fs::create_dir_all(&dir).map_err(|e| WarehouseError::Io {
@@ -270,27 +290,71 @@ impl Warehouse {
         };
         // Another process may create the table between our check and our commit: the loser of
         // that race finds it created on the second try.
-        create()
+        let t = create()
             .or_else(|_| create())
-            .map_err(Self::delta_err(table))
+            .map_err(Self::delta_err(table))?;
+        self.keep(table, &t);
+        Ok(t)
     }
 
     fn open_version(&self, table: Table, version: Option<u64>) -> Result<DeltaTable> {
-        if !self.exists(table) {
-            return Err(WarehouseError::NoTable(table.name().to_string()));
-        }
         let version = version.or_else(|| self.pins.get(&table).copied());
-        if let Some(v) = version {
-            self.check_readable(table, v)?;
-        }
-        let url = self.table_url(table)?;
-        self.rt
-            .block_on(async {
-                match version {
-                    Some(v) => deltalake::open_table_with_version(url, v as _).await,
-                    None => deltalake::open_table(url).await,
-                }
+        // The latest snapshot and a pinned one are kept and reused; a snapshot at any other
+        // version is loaded for the call (a command that walks the versions keeps none).
+        let keep = match version {
+            None => true,
+            Some(v) => self.pins.get(&table) == Some(&v),
+        };
+        let kept = keep
+            .then(|| {
+                let kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+                kept.get(&table).cloned()
             })
-            .map_err(Self::delta_err(table))
+            .flatten();
+        let t = match kept {
+            Some(mut t) if version.is_none() => {
+                self.rt
+                    .block_on(t.update_incremental(None))
+                    .map_err(Self::delta_err(table))?;
+                t
+            }
+            Some(t) => t,
+            None => {
+                if !self.exists(table) {
+                    return Err(WarehouseError::NoTable(table.name().to_string()));
+                }
+                if let Some(v) = version {
+                    self.check_readable(table, v)?;
+                }
+                let url = self.table_url(table)?;
+                self.rt
+                    .block_on(async {
+                        match version {
+                            Some(v) => deltalake::open_table_with_version(url, v as _).await,
+                            None => deltalake::open_table(url).await,
+                        }
+                    })
+                    .map_err(Self::delta_err(table))?
+            }
+        };
+        if keep {
+            self.keep(table, &t);
+        }
+        Ok(t)
+    }
+
+    /// Keeps `t`, the latest or the pinned snapshot of `table`, for the rest of the command,
+    /// unless a newer one is kept already (another thread's commit).
+    pub(super) fn keep(&self, table: Table, t: &DeltaTable) {
+        if let Some(pin) = self.pins.get(&table)
+            && t.version() != Some(*pin)
+        {
+            return;
+        }
+        let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+        let newer = kept.get(&table).is_some_and(|k| k.version() > t.version());
+        if !newer {
+            kept.insert(table, t.clone());
+        }
     }
 }

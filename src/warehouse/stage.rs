@@ -366,6 +366,7 @@ impl Warehouse {
             .map_err(Self::delta_err(table))?;
         let v = fin.version();
         t.state = Some(fin.snapshot);
+        self.keep(table, t);
         Ok(v as u64)
     }
 }
@@ -421,5 +422,57 @@ mod tests {
             .filter_map(|e| e.ok().map(|e| e.file_name()))
             .collect();
         assert_eq!(left.len(), 1, "{left:?}");
+    }
+
+    /// A command keeps the snapshot it read, and still sees its own commits and those another
+    /// process (here another `Warehouse`) made since, while a pinned table stays at its pin.
+    #[test]
+    fn kept_snapshots_see_every_later_commit_and_pins_stay() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let a = Warehouse::open(dir.path()).expect("open");
+        let b = Warehouse::open(dir.path()).expect("open");
+        let stage = |wh: &Warehouse, session: &str| {
+            let mut w = wh
+                .open_stage(Table::LidarPoints, session, "a0", 0)
+                .expect("stage");
+            let batch = crate::ingest::tables::FramePoints {
+                frame: 0,
+                cloud: crate::ingest::pointcloud::Cloud {
+                    x: vec![1.0],
+                    y: vec![2.0],
+                    z: vec![3.0],
+                    ring: Some(vec![0]),
+                    ..Default::default()
+                },
+                truth: None,
+            }
+            .batch();
+            w.write_group(vec![batch]).expect("group");
+            w.finish().expect("finish")
+        };
+        let v0 = a.version(Table::LidarPoints).expect("v").expect("exists");
+        assert!(a.files(Table::LidarPoints, None).expect("files").is_empty());
+        let v1 = a
+            .commit(Table::LidarPoints, &[stage(&a, "s1")], &[])
+            .expect("commit");
+        assert_eq!(v1, v0 + 1);
+        let v2 = b
+            .commit(Table::LidarPoints, &[stage(&b, "s2")], &[])
+            .expect("commit");
+        assert_eq!(v2, v1 + 1, "b commits on top of a's commit");
+        assert_eq!(a.version(Table::LidarPoints).expect("v"), Some(v2));
+        let files = a.files(Table::LidarPoints, None).expect("files");
+        assert_eq!(files.len(), 2, "{files:?}");
+        assert_eq!(
+            a.files(Table::LidarPoints, Some(v1)).expect("files").len(),
+            1
+        );
+        let pinned =
+            Warehouse::open_pinned(dir.path(), [(Table::LidarPoints, v1)].into()).expect("pin");
+        b.commit(Table::LidarPoints, &[stage(&b, "s3")], &[])
+            .expect("commit");
+        assert_eq!(pinned.version(Table::LidarPoints).expect("v"), Some(v1));
+        assert_eq!(pinned.files(Table::LidarPoints, None).expect("f").len(), 1);
+        assert_eq!(a.files(Table::LidarPoints, None).expect("f").len(), 3);
     }
 }

@@ -467,13 +467,15 @@ fn an_unreadable_sessions_table_stops_ingest_before_it_writes_a_duplicate() {
     .expect("the log still names the session");
     assert_eq!(r[0].status, InputStatus::Skipped, "{r:?}");
     assert_eq!(wh.version(Table::LidarPoints).expect("v"), points_v);
-    // Damage the log itself: now nothing can say what is stored, and ingest stops.
+    // Damage the log itself: now nothing can say what is stored, and the next command's
+    // ingest stops (a command keeps the snapshots it has read, so the next one opens anew).
     let log = wh.table_dir(Table::Sessions).join("_delta_log");
     for e in walk(&log) {
         if e.extension().is_some_and(|x| x == "json") {
             std::fs::write(&e, b"not json").expect("damage");
         }
     }
+    let wh = Warehouse::open(&dir.path().join("wh")).expect("wh");
     let err = ingest::ingest(&wh, &[path], &IngestOptions::default(), &|| {})
         .expect_err("the sessions table cannot be read");
     assert!(err.to_string().contains("sessions"), "{err}");

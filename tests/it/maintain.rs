@@ -138,6 +138,8 @@ fn tables_checkpoint_every_ten_commits_and_external_readers_use_the_checkpoints(
             "5,24",
             "--duration",
             "0.5s",
+            "--maintain-every",
+            "0",
             "--dir",
             dir.path().to_str().expect("utf8"),
         ],
