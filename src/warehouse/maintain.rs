@@ -126,8 +126,13 @@ impl Warehouse {
     }
 
     /// Versions of a table whose commit file is newer than `cutoff` (its modification time in
-    /// the folder, or the object's last-modified time in the store).
-    fn versions_since(&self, table: Table, cutoff: SystemTime) -> Result<BTreeSet<u64>> {
+    /// the folder, or the object's last-modified time in the store); every version whose
+    /// commit file is still in the log when `cutoff` is None (no file is looked at then).
+    pub(super) fn versions_since(
+        &self,
+        table: Table,
+        cutoff: Option<SystemTime>,
+    ) -> Result<BTreeSet<u64>> {
         let version_of = |name: &str| {
             name.strip_suffix(".json")
                 .filter(|s| s.len() == 20)
@@ -144,10 +149,10 @@ impl Warehouse {
                     path: self.file_location(table, "_delta_log/"),
                     source: e,
                 })?;
-            let cutoff: chrono::DateTime<chrono::Utc> = cutoff.into();
+            let cutoff: Option<chrono::DateTime<chrono::Utc>> = cutoff.map(Into::into);
             for m in metas {
                 if let Some(v) = m.location.filename().and_then(version_of)
-                    && m.last_modified >= cutoff
+                    && cutoff.is_none_or(|c| m.last_modified >= c)
                 {
                     out.insert(v);
                 }
@@ -162,6 +167,10 @@ impl Warehouse {
         for e in std::fs::read_dir(&dir).map_err(io)?.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             let Some(v) = version_of(&name) else {
+                continue;
+            };
+            let Some(cutoff) = cutoff else {
+                out.insert(v);
                 continue;
             };
             let m = e.metadata().and_then(|m| m.modified()).map_err(io)?;
@@ -210,7 +219,7 @@ impl Warehouse {
             } else {
                 None
             };
-            let mut kept = self.versions_since(t, cutoff)?;
+            let mut kept = self.versions_since(t, Some(cutoff))?;
             kept.insert(latest);
             if let Some(p) = protect.get(&t) {
                 kept.extend(p.iter().copied().filter(|v| *v <= latest));

@@ -133,12 +133,17 @@ impl Warehouse {
         Ok(v)
     }
 
-    /// Current version of a table, if it exists.
+    /// Current version of a table, if it exists: its pin, or else its newest commit file. A
+    /// listing of the log answers it without loading a snapshot, whose checkpoint holds a row
+    /// per data file (the nightly job's skip checks ask every table's version).
     pub fn version(&self, table: Table) -> Result<Option<u64>> {
+        if let Some(v) = self.pins.get(&table) {
+            return Ok(Some(*v));
+        }
         if !self.exists(table) {
             return Ok(None);
         }
-        Ok(self.open_version(table, None)?.version().map(|v| v as u64))
+        Ok(self.versions_since(table, None)?.last().copied())
     }
 
     /// Reads the whole table (at a version) as record batches.
