@@ -26,9 +26,12 @@ impl Warehouse {
         self.root.join(table.name())
     }
 
+    /// Whether the table's log holds anything: a creation cut short leaves an empty
+    /// `_delta_log`, and the table is then created again.
     pub(super) fn exists(&self, table: Table) -> bool {
         match &self.remote {
-            None => self.table_dir(table).join("_delta_log").is_dir(),
+            None => std::fs::read_dir(self.table_dir(table).join("_delta_log"))
+                .is_ok_and(|mut d| d.next().is_some()),
             Some(r) => {
                 let log = r.path(table.name(), "_delta_log");
                 self.rt.block_on(async {
@@ -140,5 +143,25 @@ impl Warehouse {
                 .map(|m| m.size)
                 .unwrap_or(0),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A table whose creation was cut short (an empty `_delta_log`) is created again by the next
+    /// open, and a table that exists is opened, not created over.
+    #[test]
+    fn an_empty_log_folder_is_created_again_on_open() {
+        let dir = tempfile::tempdir().expect("tmp");
+        drop(Warehouse::open(dir.path()).expect("open"));
+        let log = dir.path().join(Table::Sessions.name()).join("_delta_log");
+        std::fs::remove_dir_all(&log).expect("rm");
+        std::fs::create_dir_all(&log).expect("mkdir");
+        let wh = Warehouse::open(dir.path()).expect("reopen");
+        assert_eq!(wh.version(Table::Sessions).expect("v"), Some(0));
+        assert_eq!(wh.version(Table::Topics).expect("v"), Some(0));
+        assert!(wh.files(Table::Sessions, None).expect("files").is_empty());
     }
 }

@@ -375,26 +375,28 @@ impl Warehouse {
 mod tests {
     use super::*;
 
+    /// A `lidar_points` batch of one frame's `n` points.
+    fn points(frame: i32, n: usize) -> RecordBatch {
+        crate::ingest::tables::FramePoints {
+            frame,
+            cloud: crate::ingest::pointcloud::Cloud {
+                x: vec![1.0; n],
+                y: vec![2.0; n],
+                z: vec![3.0; n],
+                ring: Some(vec![4; n]),
+                ..Default::default()
+            },
+            truth: None,
+        }
+        .batch()
+    }
+
     /// A file written a row group at a time holds every row in its groups once finished, and
     /// nothing is left behind when the writer is dropped before that (a failed read).
     #[test]
     fn staged_files_are_whole_or_absent() {
         let dir = tempfile::tempdir().expect("tmp");
         let wh = Warehouse::open(dir.path()).expect("open");
-        let points = |frame: i32, n: usize| {
-            crate::ingest::tables::FramePoints {
-                frame,
-                cloud: crate::ingest::pointcloud::Cloud {
-                    x: vec![1.0; n],
-                    y: vec![2.0; n],
-                    z: vec![3.0; n],
-                    ring: Some(vec![4; n]),
-                    ..Default::default()
-                },
-                truth: None,
-            }
-            .batch()
-        };
         let mut w = wh
             .open_stage(Table::LidarPoints, "s", "a0", 0)
             .expect("open stage");
@@ -435,19 +437,7 @@ mod tests {
             let mut w = wh
                 .open_stage(Table::LidarPoints, session, "a0", 0)
                 .expect("stage");
-            let batch = crate::ingest::tables::FramePoints {
-                frame: 0,
-                cloud: crate::ingest::pointcloud::Cloud {
-                    x: vec![1.0],
-                    y: vec![2.0],
-                    z: vec![3.0],
-                    ring: Some(vec![0]),
-                    ..Default::default()
-                },
-                truth: None,
-            }
-            .batch();
-            w.write_group(vec![batch]).expect("group");
+            w.write_group(vec![points(0, 1)]).expect("group");
             w.finish().expect("finish")
         };
         let v0 = a.version(Table::LidarPoints).expect("v").expect("exists");
