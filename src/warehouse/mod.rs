@@ -121,12 +121,26 @@ pub struct Warehouse {
     pins: BTreeMap<Table, u64>,
     /// Where this command keeps an object-store warehouse's files (`files_dir`).
     scratch: Option<files::Scratch>,
-    /// The table snapshots this command has loaded: the latest of each table (brought up to
-    /// date from the log's new commits on each use) and those of pinned tables. Loading a
-    /// snapshot replays a checkpoint with a row per data file, which at thousands of sessions
-    /// costs more than the work a command does with it (BENCHMARKS.md, "Scale").
-    snapshots: std::sync::Mutex<BTreeMap<Table, DeltaTable>>,
+    /// The table snapshots this command has loaded: the latest of each table (used while no
+    /// commit has landed since) and those of pinned tables. Loading a snapshot replays a
+    /// checkpoint with a row per data file, which at thousands of sessions costs more than the
+    /// work a command does with it (BENCHMARKS.md, "Scale").
+    snapshots: std::sync::Mutex<BTreeMap<Table, Kept>>,
 }
+
+/// A snapshot a command keeps, and how many of its own commits deltalake has applied to it
+/// since it was loaded.
+#[derive(Clone)]
+struct Kept {
+    table: DeltaTable,
+    updates: u32,
+}
+
+/// Own commits applied to a kept snapshot before it is loaded again: deltalake's in-place update
+/// grows the snapshot's file batches with every commit it applies, so that a command committing
+/// a thousand times (a night's ingest) spends more on each update than a load costs; a load
+/// reads the newest checkpoint, written every `CHECKPOINT_INTERVAL` commits.
+const MAX_UPDATES: u32 = 10;
 
 fn runtime(root: &Path) -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
@@ -293,7 +307,7 @@ impl Warehouse {
         let t = create()
             .or_else(|_| create())
             .map_err(Self::delta_err(table))?;
-        self.keep(table, &t);
+        self.keep(table, &t, 0);
         Ok(t)
     }
 
@@ -308,53 +322,81 @@ impl Warehouse {
         let kept = keep
             .then(|| {
                 let kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
-                kept.get(&table).cloned()
+                kept.get(&table).map(|k| k.table.clone())
             })
             .flatten();
-        let t = match kept {
-            Some(mut t) if version.is_none() => {
-                self.rt
-                    .block_on(t.update_incremental(None))
-                    .map_err(Self::delta_err(table))?;
-                t
+        // A kept latest snapshot serves while no other commit has landed since; otherwise the
+        // table is loaded again from its checkpoint.
+        if let Some(t) = kept {
+            let current = version.is_some()
+                || self.versions_since(table, None)?.last().copied() == t.version();
+            if current {
+                return Ok(t);
             }
-            Some(t) => t,
-            None => {
-                if !self.exists(table) {
-                    return Err(WarehouseError::NoTable(table.name().to_string()));
+        }
+        if !self.exists(table) {
+            return Err(WarehouseError::NoTable(table.name().to_string()));
+        }
+        if let Some(v) = version {
+            self.check_readable(table, v)?;
+        }
+        let url = self.table_url(table)?;
+        let t = self
+            .rt
+            .block_on(async {
+                match version {
+                    Some(v) => deltalake::open_table_with_version(url, v as _).await,
+                    None => deltalake::open_table(url).await,
                 }
-                if let Some(v) = version {
-                    self.check_readable(table, v)?;
-                }
-                let url = self.table_url(table)?;
-                self.rt
-                    .block_on(async {
-                        match version {
-                            Some(v) => deltalake::open_table_with_version(url, v as _).await,
-                            None => deltalake::open_table(url).await,
-                        }
-                    })
-                    .map_err(Self::delta_err(table))?
-            }
-        };
+            })
+            .map_err(Self::delta_err(table))?;
         if keep {
-            self.keep(table, &t);
+            self.keep(table, &t, 0);
         }
         Ok(t)
     }
 
+    /// Keeps `t`, the snapshot a commit of this command left (deltalake updated the one it read
+    /// in place), unless it has applied `MAX_UPDATES` commits since its load: then the next
+    /// use loads the table again.
+    pub(super) fn keep_committed(&self, table: Table, t: &DeltaTable) {
+        let updates = {
+            let kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+            kept.get(&table).map_or(1, |k| k.updates + 1)
+        };
+        if updates > MAX_UPDATES {
+            let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+            if kept
+                .get(&table)
+                .is_some_and(|k| k.table.version() < t.version())
+            {
+                kept.remove(&table);
+            }
+        } else {
+            self.keep(table, t, updates);
+        }
+    }
+
     /// Keeps `t`, the latest or the pinned snapshot of `table`, for the rest of the command,
     /// unless a newer one is kept already (another thread's commit).
-    pub(super) fn keep(&self, table: Table, t: &DeltaTable) {
+    fn keep(&self, table: Table, t: &DeltaTable, updates: u32) {
         if let Some(pin) = self.pins.get(&table)
             && t.version() != Some(*pin)
         {
             return;
         }
         let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
-        let newer = kept.get(&table).is_some_and(|k| k.version() > t.version());
+        let newer = kept
+            .get(&table)
+            .is_some_and(|k| k.table.version() > t.version());
         if !newer {
-            kept.insert(table, t.clone());
+            kept.insert(
+                table,
+                Kept {
+                    table: t.clone(),
+                    updates,
+                },
+            );
         }
     }
 }

@@ -366,7 +366,7 @@ impl Warehouse {
             .map_err(Self::delta_err(table))?;
         let v = fin.version();
         t.state = Some(fin.snapshot);
-        self.keep(table, t);
+        self.keep_committed(table, t);
         Ok(v as u64)
     }
 }
