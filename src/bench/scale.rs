@@ -109,6 +109,17 @@ pub fn run(
             "--sessions {sizes:?}: give ascending sizes, e.g. 10,100,1000"
         )));
     }
+    // The sessions each size's timings add count in the next size: it must be larger by more.
+    for w in sizes.windows(2) {
+        let added = REPEATS * if w[0] <= annotate_up_to { 2 } else { 1 };
+        if w[1] < w[0] + added {
+            return Err(BenchError::Usage(format!(
+                "--sessions {sizes:?}: the timings at {} add {added} sessions, so the next size must be at least {}",
+                w[0],
+                w[0] + added
+            )));
+        }
+    }
     let max = sizes[sizes.len() - 1];
     // `2 * REPEATS` logs per size beyond the N: for the timed ingests, then for the timed
     // annotations. A sparse lidar (8 beams of 128
@@ -376,4 +387,20 @@ pub fn table(rows: &[ScaleRow]) -> String {
         "never maintained"
     };
     s + &format!("(ratios against the first size; the warehouse {upkeep})\n")
+}
+
+#[cfg(test)]
+mod tests {
+    /// Sizes too close for the sessions the timings add are refused before anything is
+    /// simulated, naming the smallest next size that works.
+    #[test]
+    fn sizes_closer_than_the_timed_sessions_are_refused() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let quiet = |_: &str, _: usize, _: usize| {};
+        let err = super::run(dir.path(), &[3, 6], 0.5, 6, 0, &quiet).expect_err("too close");
+        assert!(err.to_string().contains("at least 9"), "{err}");
+        let err = super::run(dir.path(), &[3, 5], 0.5, 0, 0, &quiet).expect_err("too close");
+        assert!(err.to_string().contains("at least 6"), "{err}");
+        assert!(!dir.path().join("logs").exists(), "nothing simulated");
+    }
 }
