@@ -94,8 +94,12 @@ pub(crate) fn sessions_within(
     for s in done {
         let files = by.get(s.as_str()).map(Vec::as_slice).unwrap_or_default();
         let mut near = files.is_empty();
+        // One file within reach decides it: the other footers are not read.
         for rel in files {
-            near |= match wh.float_ranges(t, rel, &["x", "y"])? {
+            if near {
+                break;
+            }
+            near = match wh.float_ranges(t, rel, &["x", "y"])? {
                 Some(r) => (0..2).all(|k| r[k].0 <= hi[k] && r[k].1 >= lo[k]),
                 None => true,
             };

@@ -185,13 +185,17 @@ pub fn run(
     let ann = crate::annotate::AnnotateConfig::default();
     let sogm = crate::sogm::SogmConfig::default();
     let quiet = |_: &str, _: u64, _: u64| {};
+    // The frames of earlier sessions it relabelled.
     let annotate = |wh: &Warehouse| -> Result<u64, BenchError> {
         let r = crate::annotate::annotate(wh, &slam, &ann, &quiet)?;
         if let Some(f) = r.failed.first() {
             return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
         }
-        crate::sogm::build_cache(wh, &sogm, &quiet)?;
         Ok(r.frames_relabelled)
+    };
+    let cache = |wh: &Warehouse| -> Result<(), BenchError> {
+        crate::sogm::build_cache(wh, &sogm, &quiet)?;
+        Ok(())
     };
     let (grow, extra) = files.split_at(max);
     let root = dir.join("wh");
@@ -234,6 +238,7 @@ pub fn run(
         if annotated {
             progress("annotate", 0, n);
             annotate(&wh)?;
+            cache(&wh)?;
         }
         maintain(&wh)?;
         let fresh = || Ok::<_, BenchError>(Warehouse::open(&root)?);
@@ -290,20 +295,15 @@ pub fn run(
         if annotated {
             // The sessions of the timed ingests first, so that each timed run has one new.
             annotate(&wh)?;
+            cache(&wh)?;
             for k in 0..REPEATS {
                 let log = &extra[REPEATS * sizes.len() + REPEATS * i + k];
                 crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?;
-                let (r, s) = timed(|| {
-                    let r = crate::annotate::annotate(&fresh()?, &slam, &ann, &quiet)?;
-                    if let Some(f) = r.failed.first() {
-                        return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
-                    }
-                    Ok(r.frames_relabelled)
-                })?;
+                let (r, s) = timed(|| annotate(&fresh()?))?;
                 extras_used += 1;
                 ann_s.push(s);
                 relabelled.push(r as f64);
-                cache_s.push(timed(|| Ok(crate::sogm::build_cache(&fresh()?, &sogm, &quiet)?))?.1);
+                cache_s.push(timed(|| cache(&fresh()?))?.1);
             }
         }
         let some = |v: Vec<f64>| (!v.is_empty()).then(|| median(v));

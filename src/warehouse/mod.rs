@@ -256,14 +256,8 @@ impl Warehouse {
 
     /// Opens the table at its latest version, creating it when missing.
     fn table(&self, table: Table) -> Result<DeltaTable> {
-        let kept = self
-            .snapshots
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .contains_key(&table);
-        if (kept || self.exists(table))
-            && let Ok(t) = self.open_version(table, None)
-        {
+        // A table that is kept, or exists and loads, is not created over.
+        if let Ok(t) = self.open_version(table, None) {
             return Ok(t);
         }
         let dir = self.table_dir(table);
@@ -328,8 +322,7 @@ impl Warehouse {
         // A kept latest snapshot serves while no other commit has landed since; otherwise the
         // table is loaded again from its checkpoint.
         if let Some(t) = kept {
-            let current = version.is_some()
-                || self.versions_since(table, None)?.last().copied() == t.version();
+            let current = version.is_some() || self.latest_commit(table)? == t.version();
             if current {
                 return Ok(t);
             }
@@ -360,12 +353,9 @@ impl Warehouse {
     /// in place), unless it has applied `MAX_UPDATES` commits since its load: then the next
     /// use loads the table again.
     pub(super) fn keep_committed(&self, table: Table, t: &DeltaTable) {
-        let updates = {
-            let kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
-            kept.get(&table).map_or(1, |k| k.updates + 1)
-        };
+        let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+        let updates = kept.get(&table).map_or(1, |k| k.updates + 1);
         if updates > MAX_UPDATES {
-            let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
             if kept
                 .get(&table)
                 .is_some_and(|k| k.table.version() < t.version())
@@ -373,19 +363,29 @@ impl Warehouse {
                 kept.remove(&table);
             }
         } else {
-            self.keep(table, t, updates);
+            self.keep_in(&mut kept, table, t, updates);
         }
     }
 
     /// Keeps `t`, the latest or the pinned snapshot of `table`, for the rest of the command,
     /// unless a newer one is kept already (another thread's commit).
     fn keep(&self, table: Table, t: &DeltaTable, updates: u32) {
+        let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+        self.keep_in(&mut kept, table, t, updates);
+    }
+
+    fn keep_in(
+        &self,
+        kept: &mut BTreeMap<Table, Kept>,
+        table: Table,
+        t: &DeltaTable,
+        updates: u32,
+    ) {
         if let Some(pin) = self.pins.get(&table)
             && t.version() != Some(*pin)
         {
             return;
         }
-        let mut kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
         let newer = kept
             .get(&table)
             .is_some_and(|k| k.table.version() > t.version());

@@ -143,6 +143,11 @@ impl Warehouse {
         if !self.exists(table) {
             return Ok(None);
         }
+        self.latest_commit(table)
+    }
+
+    /// The newest version whose commit file the table's log holds (a listing, no snapshot).
+    pub(super) fn latest_commit(&self, table: Table) -> Result<Option<u64>> {
         Ok(self.versions_since(table, None)?.last().copied())
     }
 
