@@ -110,6 +110,9 @@ pub struct Args {
     /// Weight of the flow head's velocity loss (see `[train] velocity_weight`).
     #[arg(long, default_value_t = 1.0)]
     velocity_weight: f64,
+    /// Moving-average decay of the weights that become the model (`[train] average_decay`; 0: off)
+    #[arg(long, default_value_t = 0.0)]
+    average_decay: f64,
     /// Validate every this many epochs (and after the last).
     #[arg(long, default_value_t = 1)]
     val_every: usize,
@@ -155,13 +158,10 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
         prop_weight: a.prop_weight,
         dynamic_weight: a.dynamic_weight,
         velocity_weight: a.velocity_weight,
+        average_decay: a.average_decay,
         val_every: a.val_every,
         optimizer,
-        lr: a.lr.unwrap_or(if optimizer == OptimizerKind::Adam {
-            1e-3
-        } else {
-            1e-2
-        }),
+        lr: a.lr.unwrap_or(optimizer.default_lr()),
         ..TrainConfig::default()
     };
     let wh = Warehouse::open(&ctx.warehouse)?;

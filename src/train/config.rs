@@ -23,6 +23,17 @@ pub enum OptimizerKind {
     Adam,
 }
 
+impl OptimizerKind {
+    /// The learning rate a run starts from when none is given: the reference's 1e-2 for SGD,
+    /// the usual 1e-3 for Adam.
+    pub fn default_lr(self) -> f64 {
+        match self {
+            OptimizerKind::Sgd => 1e-2,
+            OptimizerKind::Adam => 1e-3,
+        }
+    }
+}
+
 /// Training settings (`[train]` in a pipeline file).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -45,6 +56,13 @@ pub struct TrainConfig {
     pub momentum: f64,
     pub weight_decay: f64,
     pub grad_clip_value: f32,
+    /// Decay per optimiser step of the moving average of the weights that the run validates,
+    /// chooses among and saves as its model (`train::average`; not in the reference). 0 turns
+    /// it off: the model is the last step's weights, as in the reference. The average spans
+    /// about `1 / (1 - decay)` steps. Left out of the serialised settings when 0, so the stage
+    /// keys of runs without it stay those of the code before it.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub average_decay: f64,
     pub prop_weight: f64,
     /// Train the 3D head too (reference weight 1); off for the "no 3D loss" ablation.
     pub loss_3d: bool,
@@ -98,6 +116,10 @@ pub struct TrainConfig {
     pub pretrained: Option<std::path::PathBuf>,
 }
 
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -112,6 +134,7 @@ impl Default for TrainConfig {
             momentum: 0.98,
             weight_decay: 1e-3,
             grad_clip_value: 100.0,
+            average_decay: 0.0,
             prop_weight: 50.0,
             loss_3d: true,
             mask: Mask::Active,

@@ -10,6 +10,7 @@
 //! baseline).
 
 mod atomic;
+mod average;
 mod config;
 pub(crate) mod curves;
 mod epoch_log;

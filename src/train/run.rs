@@ -3,6 +3,7 @@
 //! checkpoint (weights, optimiser momentum, state file), its validation and, with selection
 //! sessions, the choice of the best checkpoint (reference section 3.6 schedule).
 
+use super::average::WeightAverage;
 use super::epoch_log::Curve;
 use super::selection::{finish_selection, keep_best, read_best};
 use super::{
@@ -18,6 +19,10 @@ use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use std::collections::BTreeSet;
 use std::sync::Arc;
+
+/// With weight averaging, the training weights beside the checkpoint (which then holds the
+/// average, the run's model): only a resume reads them.
+const LIVE: &str = "live.safetensors";
 
 /// The samples (source, frame) of `epoch` in the order they are served, and the generator
 /// that then draws the epoch's step seeds.
@@ -134,6 +139,7 @@ pub fn train(
     let state = dir.join(crate::model::checkpoint::CheckpointRecord::FILE);
     let mut start = 0usize;
     let mut resumed = None;
+    let mut resumed_average: Option<SogmNet> = None;
     let (mut seen, mut trained_s) = (0usize, 0.0f64);
     if ckpt.exists() && state.exists() {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -141,6 +147,22 @@ pub fn train(
         net.load_from(&mut store)
             .map_err(|e| werr(&ckpt, format!("{e:?}: delete it to start over")))?;
         let rec = crate::model::checkpoint::CheckpointRecord::read(dir)?;
+        // With averaging, the checkpoint is the average and the live weights are beside it.
+        if cfg.average_decay > 0.0 {
+            let live = dir.join(LIVE);
+            if !live.exists() {
+                return Err(werr(
+                    &live,
+                    "the checkpoint is an average but the live weights are missing: delete the \
+                     folder to start over"
+                        .into(),
+                ));
+            }
+            resumed_average = Some(net.clone());
+            let mut store = SafetensorsStore::from_file(&live);
+            net.load_from(&mut store)
+                .map_err(|e| werr(&live, format!("{e:?}: delete the folder to start over")))?;
+        }
         start = rec.epochs_done;
         resumed = Some(start);
         seen = rec.last.samples_seen;
@@ -162,8 +184,17 @@ pub fn train(
             )
         })?;
     }
-    let net = with_stable_ids(net);
-    let mut net = net;
+    let mut net = with_stable_ids(net);
+    // The average starts at the weights the run starts from: a fine-tune's shipped model, a
+    // resumed run's saved average, or the random initialisation (with a warm-up).
+    let mut average = (cfg.average_decay > 0.0).then(|| {
+        let from = resumed_average.map(with_stable_ids);
+        WeightAverage::new(
+            from.as_ref().unwrap_or(&net),
+            cfg.average_decay,
+            cfg.init_from.is_none(),
+        )
+    });
     let mut optim = optimizer(cfg);
     // The optimiser's state (SGD momentum) is saved beside each checkpoint and restored on
     // resume; a fine-tune (`init_from`) starts it afresh, as does a checkpoint written before
@@ -245,6 +276,9 @@ pub fn train(
             point_budget: cfg.batch_points,
         };
         let mut pending: Vec<SogmSample> = Vec::new();
+        // The average's warm-up counts steps as if every epoch had its nominal number, so a
+        // resumed run counts as an uninterrupted one does.
+        let mut step_no = (epoch * cfg.steps_per_epoch) as u64;
         let mut step = |pending: &mut Vec<SogmSample>, net: SogmNet| -> SogmNet {
             // Each step's random negatives come from a seed drawn in step order, so the run is
             // reproducible however rayon schedules the samples.
@@ -259,7 +293,12 @@ pub fn train(
             sum_3 += l3;
             steps += 1;
             progress(&format!("epoch {epoch}"), served as u64, n as u64);
-            optim.step(lr, net, grads)
+            let net = optim.step(lr, net, grads);
+            if let Some(a) = average.as_mut() {
+                a.update(&net, step_no);
+            }
+            step_no += 1;
+            net
         };
         for s in loader {
             let points: usize = pending.iter().map(|p| p.points.len()).sum();
@@ -300,13 +339,30 @@ pub fn train(
             };
             Ok(rec.write(dir)?)
         };
+        // burn keeps each thread's last batch-norm update pending until that thread's next one,
+        // and a save reads only the folded value: fold them now, so the saved statistics include
+        // the epoch's last steps and a resumed run's match an uninterrupted run's (the copy that
+        // `valid` returns shares the statistics with `net`; it is the fold that is wanted).
+        let _ = burn::module::Module::valid(&net);
         // Atomic checkpoint: write beside, then rename over.
         {
             use burn::store::{ModuleSnapshot, SafetensorsStore};
             let tmp = dir.join("checkpoint.safetensors.partial");
             let mut store = SafetensorsStore::from_file(&tmp);
-            net.save_into(&mut store)
-                .map_err(|e| werr(&tmp, format!("{e:?}")))?;
+            let live_tmp = dir.join(format!("{LIVE}.partial"));
+            match &average {
+                Some(a) => {
+                    a.averaged(&net)
+                        .save_into(&mut store)
+                        .map_err(|e| werr(&tmp, format!("{e:?}")))?;
+                    let mut live = SafetensorsStore::from_file(&live_tmp);
+                    net.save_into(&mut live)
+                        .map_err(|e| werr(&live_tmp, format!("{e:?}")))?;
+                }
+                None => net
+                    .save_into(&mut store)
+                    .map_err(|e| werr(&tmp, format!("{e:?}")))?,
+            }
             let otmp = dir.join("optimizer.bpk.partial");
             optim
                 .to_record()
@@ -314,6 +370,10 @@ pub fn train(
                 .map_err(|e| werr(&otmp, format!("{e:?}")))?;
             // The state file goes last: until it says the epoch is done, a resume redoes the
             // epoch (from the new weights, should a kill fall between these renames).
+            if average.is_some() {
+                let live = dir.join(LIVE);
+                std::fs::rename(&live_tmp, &live).map_err(|e| werr(&live, e.to_string()))?;
+            }
             std::fs::rename(&tmp, &ckpt).map_err(|e| werr(&ckpt, e.to_string()))?;
             std::fs::rename(&otmp, &optim_path).map_err(|e| werr(&optim_path, e.to_string()))?;
             write_state(&r)?;

@@ -90,6 +90,13 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
         again.epochs[3].loss,
         r2.epochs[0].loss
     );
+    // And the same weights, batch-norm statistics included (burn holds each thread's last
+    // update back from a save unless the run folds it in first).
+    assert_eq!(
+        sogm::warehouse::registry::weights_id(&out).expect("id"),
+        sogm::warehouse::registry::weights_id(&dir.path().join("again")).expect("id"),
+        "resumed and uninterrupted weights"
+    );
     // Fine-tuning starts from the trained weights: its first epoch is below a fresh start's.
     let tune = TrainConfig {
         epochs: 1,
@@ -112,6 +119,64 @@ fn training_lowers_the_loss_checkpoints_and_resumes() {
     let err = train::train(&wh, &sc, &missing, &dir.path().join("x"), &|_, _, _| {})
         .expect_err("no parent model");
     assert!(err.to_string().contains("fine-tune"), "{err}");
+}
+
+/// With weight averaging the model (`checkpoint.safetensors`) is the average and the live
+/// weights lie beside it; a resumed run ends with the same average as an uninterrupted one,
+/// tensor for tensor, and a resume whose live weights are gone is refused by name.
+#[test]
+fn an_averaged_run_resumes_to_the_same_average() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (_, wh) = annotated_warehouse(&short_config(32, 8.0), dir.path());
+    let sc = SogmConfig::default();
+    cache::build_cache(&wh, &sc, &|_, _, _| {}).expect("cache");
+    let cfg = TrainConfig {
+        epochs: 2,
+        steps_per_epoch: 3,
+        batch: 2,
+        seed: 6,
+        average_decay: 0.9,
+        ..TrainConfig::default()
+    };
+    let out = dir.path().join("model");
+    train::train(&wh, &sc, &cfg, &out, &|_, _, _| {}).expect("train");
+    let more = TrainConfig {
+        epochs: 3,
+        ..cfg.clone()
+    };
+    let r = train::train(&wh, &sc, &more, &out, &|_, _, _| {}).expect("resume");
+    assert_eq!(r.resumed_from_epoch, Some(2));
+    let whole = dir.path().join("whole");
+    train::train(&wh, &sc, &more, &whole, &|_, _, _| {}).expect("uninterrupted");
+    // Equal tensors, compared through the weights id (burn orders the header's metadata at
+    // random, so the files' bytes differ).
+    let id = |d: &std::path::Path, f: &str| {
+        let t = tempfile::tempdir().expect("tmp");
+        std::fs::copy(d.join(f), t.path().join("checkpoint.safetensors")).expect(f);
+        sogm::warehouse::registry::weights_id(t.path()).expect("weights id")
+    };
+    for f in ["checkpoint.safetensors", "live.safetensors"] {
+        assert_eq!(
+            id(&out, f),
+            id(&whole, f),
+            "{f}: resumed and uninterrupted runs differ"
+        );
+    }
+    assert_ne!(
+        id(&out, "checkpoint.safetensors"),
+        id(&out, "live.safetensors")
+    );
+    // The average is scored as the model.
+    let sessions = annotate::annotated_sessions(&wh).expect("sessions");
+    let opts = sogm::eval::sogm::EvalOptions::default();
+    let ev =
+        sogm::eval::sogm::evaluate(&wh, &sc, Some(&out), None, &sessions, &opts).expect("eval");
+    assert!(ev.predictors["model"].ap_tot.is_finite());
+    std::fs::remove_file(whole.join("live.safetensors")).expect("rm");
+    let even_more = TrainConfig { epochs: 4, ..cfg };
+    let err = train::train(&wh, &sc, &even_more, &whole, &|_, _, _| {})
+        .expect_err("no live weights to resume");
+    assert!(err.to_string().contains("live.safetensors"), "{err}");
 }
 
 /// A simulated 6 s session annotated and cached under `sc`, as a sample source (the folder
