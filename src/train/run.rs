@@ -188,9 +188,8 @@ pub fn train(
     // The average starts at the weights the run starts from: a fine-tune's shipped model, a
     // resumed run's saved average, or the random initialisation (with a warm-up).
     let mut average = (cfg.average_decay > 0.0).then(|| {
-        let from = resumed_average.map(with_stable_ids);
         WeightAverage::new(
-            from.as_ref().unwrap_or(&net),
+            resumed_average.as_ref().unwrap_or(&net),
             cfg.average_decay,
             cfg.init_from.is_none(),
         )
@@ -349,19 +348,18 @@ pub fn train(
             use burn::store::{ModuleSnapshot, SafetensorsStore};
             let tmp = dir.join("checkpoint.safetensors.partial");
             let mut store = SafetensorsStore::from_file(&tmp);
+            // The model: the average when there is one, else the live weights.
+            let averaged = average.as_ref().map(|a| a.averaged(&net));
+            averaged
+                .as_ref()
+                .unwrap_or(&net)
+                .save_into(&mut store)
+                .map_err(|e| werr(&tmp, format!("{e:?}")))?;
             let live_tmp = dir.join(format!("{LIVE}.partial"));
-            match &average {
-                Some(a) => {
-                    a.averaged(&net)
-                        .save_into(&mut store)
-                        .map_err(|e| werr(&tmp, format!("{e:?}")))?;
-                    let mut live = SafetensorsStore::from_file(&live_tmp);
-                    net.save_into(&mut live)
-                        .map_err(|e| werr(&live_tmp, format!("{e:?}")))?;
-                }
-                None => net
-                    .save_into(&mut store)
-                    .map_err(|e| werr(&tmp, format!("{e:?}")))?,
+            if averaged.is_some() {
+                let mut live = SafetensorsStore::from_file(&live_tmp);
+                net.save_into(&mut live)
+                    .map_err(|e| werr(&live_tmp, format!("{e:?}")))?;
             }
             let otmp = dir.join("optimizer.bpk.partial");
             optim
@@ -370,7 +368,7 @@ pub fn train(
                 .map_err(|e| werr(&otmp, format!("{e:?}")))?;
             // The state file goes last: until it says the epoch is done, a resume redoes the
             // epoch (from the new weights, should a kill fall between these renames).
-            if average.is_some() {
+            if averaged.is_some() {
                 let live = dir.join(LIVE);
                 std::fs::rename(&live_tmp, &live).map_err(|e| werr(&live, e.to_string()))?;
             }
