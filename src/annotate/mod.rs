@@ -42,7 +42,7 @@ pub use permanent::{permanent_map, permanent_map_before};
 pub use report::{AnnotateReport, FailedSession, SlamSummary};
 pub use run::annotate;
 pub(crate) use sessions::lidar_sessions;
-pub use sessions::{annotated_session, annotated_sessions, last_run_number};
+pub use sessions::{annotated_session, annotated_sessions, last_run_sessions};
 pub(crate) use tables::written_by_run;
 
 use crate::slam::SlamError;

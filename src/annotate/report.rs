@@ -21,7 +21,8 @@ pub struct AnnotateReport {
     pub slam: Vec<SlamSummary>,
     pub warnings: Vec<String>,
     pub seconds: f64,
-    /// Time spent per part, for the benchmark.
+    /// Time spent per part, for the benchmark. `snapshot.<table>` entries are the loads of
+    /// table snapshots, which fall inside the other parts (most in `prepare` and `load`).
     pub timings: BTreeMap<String, f64>,
     pub ray_checks: u64,
 }

@@ -37,7 +37,14 @@ pub fn annotate(
         .as_ref()
         .map(|r| r.mapping_session.clone())
         .filter(|s| !s.is_empty());
-    let mut todo: Vec<String> = all.iter().filter(|s| !done.contains(s)).cloned().collect();
+    // A set: at 10,000 sessions a list scan per session is 10^8 comparisons.
+    let done_set: std::collections::HashSet<&String> = done.iter().collect();
+    let mut todo: Vec<String> = all
+        .iter()
+        .filter(|s| !done_set.contains(s))
+        .cloned()
+        .collect();
+    drop(done_set);
     if mapping.is_none() {
         let m = match &cfg.mapping_session {
             Some(m) if all.contains(m) => m.clone(),
@@ -62,6 +69,10 @@ pub fn annotate(
         Some(r) => tables::read_permanent(wh, r.permanent_version)?,
         None => Permanent::default(),
     };
+    // What the run read before its first session: the last run, the stale-file check, the
+    // session list and the permanent map (BENCHMARKS.md, "Scale").
+    rep.timings
+        .insert("prepare".into(), started.elapsed().as_secs_f64());
     let perm_before = perm.id.len();
     let perm_start: Vec<(i64, [f32; 3])> = perm
         .id
@@ -255,6 +266,12 @@ pub fn annotate(
     rep.permanent_points = perm.id.len() as u64;
     rep.sessions = sessions;
     rep.seconds = started.elapsed().as_secs_f64();
+    let t5 = std::time::Instant::now();
     writes.commit(&perm, &rep)?;
+    // After `seconds`, which the run's row records: the commit is timed but not in it.
+    time("commit", t5.elapsed().as_secs_f64(), &mut rep);
+    for (table, s) in wh.load_seconds() {
+        rep.timings.insert(format!("snapshot.{table}"), s);
+    }
     Ok(rep)
 }

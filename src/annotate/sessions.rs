@@ -12,8 +12,14 @@ pub(crate) fn lidar_sessions(wh: &Warehouse) -> Result<Vec<String>, AnnotateErro
     if wh.version(Table::Sessions)?.is_none() {
         return Ok(vec![]);
     }
-    for b in wh.read(Table::Sessions, None)? {
-        let t = Table::Sessions;
+    let t = Table::Sessions;
+    let cols = ["session_id", "start_ns", "lidar_frames"];
+    // Three of its 19 columns: the source paths, topic counts and notes are most of its bytes.
+    let mut batches = Vec::new();
+    for rel in wh.files(t, None)? {
+        batches.extend(wh.read_file_columns(t, &rel, &cols, None)?);
+    }
+    for b in batches {
         let (id, start, frames) = (
             column::<StringArray>(t, &b, "session_id")?,
             column::<Int64Array>(t, &b, "start_ns")?,
@@ -68,7 +74,10 @@ pub fn annotated_session(
     }
 }
 
-/// Number of the last committed annotation run (0 when none).
-pub fn last_run_number(wh: &Warehouse) -> Result<i64, AnnotateError> {
-    Ok(tables::last_run(wh)?.map(|r| r.run).unwrap_or(0))
+/// Number of the last committed annotation run (0 when none) and the sessions it lists, from
+/// one read of its row.
+pub fn last_run_sessions(wh: &Warehouse) -> Result<(i64, Vec<String>), AnnotateError> {
+    Ok(tables::last_run(wh)?
+        .map(|r| (r.run, r.sessions))
+        .unwrap_or_default())
 }

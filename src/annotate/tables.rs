@@ -17,36 +17,54 @@ pub(crate) struct LastRun {
     pub permanent_version: u64,
 }
 
+/// The newest committed annotation run. Each row holds its run's whole session list, so the
+/// table grows as runs times sessions: only the `run` column of every file is decoded to find
+/// the newest, then that one row (a compacted file holds many runs' rows, sorted by session).
 pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError> {
     let t = Table::AnnotationRuns;
     if wh.version(t)?.is_none() {
         return Ok(None);
     }
-    let mut best: Option<LastRun> = None;
-    for b in wh.read(t, None)? {
-        let (run, sess, map, pv) = (
-            column::<Int64Array>(t, &b, "run")?,
-            column::<StringArray>(t, &b, "sessions")?,
-            column::<StringArray>(t, &b, "mapping_session")?,
-            column::<Int64Array>(t, &b, "permanent_version")?,
-        );
-        for i in 0..b.num_rows() {
-            if best.as_ref().is_none_or(|r| run.value(i) > r.run) {
-                best = Some(LastRun {
-                    run: run.value(i),
-                    sessions: sess
-                        .value(i)
-                        .split(',')
-                        .filter(|s| !s.is_empty())
-                        .map(str::to_string)
-                        .collect(),
-                    mapping_session: map.value(i).to_string(),
-                    permanent_version: pv.value(i).max(0) as u64,
-                });
+    let mut newest: Option<(i64, String, usize)> = None;
+    for rel in wh.files(t, None)? {
+        let mut at = 0usize;
+        for b in wh.read_file_columns(t, &rel, &["run"], None)? {
+            let run = column::<Int64Array>(t, &b, "run")?;
+            for i in 0..b.num_rows() {
+                if newest.as_ref().is_none_or(|n| run.value(i) > n.0) {
+                    newest = Some((run.value(i), rel.clone(), at + i));
+                }
             }
+            at += b.num_rows();
         }
     }
-    Ok(best)
+    let Some((run, rel, row)) = newest else {
+        return Ok(None);
+    };
+    let cols = ["sessions", "mapping_session", "permanent_version"];
+    let batches = wh.read_file_columns(t, &rel, &cols, Some(row))?;
+    let Some(b) = batches.iter().find(|b| b.num_rows() > 0) else {
+        return Err(AnnotateError::Corrupt {
+            table: t.name().into(),
+            msg: format!("file {rel} has no row {row}, which its run column listed (run {run})"),
+        });
+    };
+    let (sess, map, pv) = (
+        column::<StringArray>(t, b, "sessions")?,
+        column::<StringArray>(t, b, "mapping_session")?,
+        column::<Int64Array>(t, b, "permanent_version")?,
+    );
+    Ok(Some(LastRun {
+        run,
+        sessions: sess
+            .value(0)
+            .split(',')
+            .filter(|s| !s.is_empty())
+            .map(str::to_string)
+            .collect(),
+        mapping_session: map.value(0).to_string(),
+        permanent_version: pv.value(0).max(0) as u64,
+    }))
 }
 
 /// Removes files that an interrupted run committed for sessions no committed run lists.
@@ -466,6 +484,61 @@ mod tests {
         assert!(!written_by_run("data/s1/r31/part-00000.parquet", 3));
         assert!(!written_by_run("data/s1/r2/part-00000.parquet", 3));
         assert!(!written_by_run("data/s1/a0/part-00000.parquet", 3));
+    }
+
+    /// The newest run is found by its number wherever its row sits (compaction sorts rows by
+    /// session, not by run), and only its row's session list is returned.
+    #[test]
+    fn the_last_run_is_the_highest_numbered_row_of_any_file() {
+        use super::*;
+        let dir = tempfile::tempdir().expect("tmp");
+        let wh = Warehouse::open(dir.path()).expect("warehouse");
+        let t = Table::AnnotationRuns;
+        let put = |runs: &[i64], tag: &str| {
+            let n = runs.len();
+            let s = |f: &dyn Fn(i64) -> String| -> ArrayRef {
+                Arc::new(StringArray::from_iter_values(runs.iter().map(|r| f(*r))))
+            };
+            let i64s = |v: i64| -> ArrayRef { Arc::new(Int64Array::from(vec![v; n])) };
+            let b = batch(
+                t,
+                vec![
+                    s(&|r| format!("s{r}")),
+                    Arc::new(Int64Array::from(runs.to_vec())),
+                    s(&|r| {
+                        (1..=r)
+                            .map(|k| format!("s{k}"))
+                            .collect::<Vec<_>>()
+                            .join(",")
+                    }),
+                    s(&|_| "s1".into()),
+                    Arc::new(Int32Array::from(vec![1; n])),
+                    i64s(0),
+                    i64s(0),
+                    s(&|_| "{}".into()),
+                    i64s(0),
+                    Arc::new(Int64Array::from_iter_values(runs.iter().map(|r| 10 + r))),
+                    i64s(0),
+                    Arc::new(Float64Array::from(vec![0.0; n])),
+                    s(&|_| "test".into()),
+                ],
+            )
+            .expect("batch");
+            let staged = wh
+                .stage(t, "runs", tag, 0, &mut std::iter::once(b))
+                .expect("stage");
+            wh.commit(t, &[staged], &[]).expect("commit");
+        };
+        assert!(last_run(&wh).expect("empty").is_none());
+        put(&[2, 3, 1], "a0");
+        let r = last_run(&wh).expect("read").expect("a run");
+        assert_eq!(r.run, 3);
+        assert_eq!(r.sessions, ["s1", "s2", "s3"]);
+        assert_eq!(r.mapping_session, "s1");
+        assert_eq!(r.permanent_version, 13);
+        put(&[4], "a1");
+        let r = last_run(&wh).expect("read").expect("a run");
+        assert_eq!((r.run, r.sessions.len(), r.permanent_version), (4, 4, 14));
     }
 
     /// The sessions a refinement may relabel are those whose stored day map comes within reach

@@ -34,6 +34,18 @@ pub struct ScaleRow {
     /// work that truly grows with the sessions that saw the changed places.
     pub frames_relabelled: Option<u64>,
     pub cache_one_s: Option<f64>,
+    /// Listing one session's `lidar_points` files in a fresh command: from the table's
+    /// snapshot, and without it (`Warehouse::session_files`), alternated so that both see the
+    /// same moment of a shared machine.
+    pub list_one_session_snapshot_s: f64,
+    pub list_one_session_s: f64,
+    /// The timed annotations' parts (the report's `timings`, median of each): where the
+    /// time of `annotate_one_s` goes, snapshot loads included.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub annotate_parts: std::collections::BTreeMap<String, f64>,
+    /// The same for the timed cache updates (their snapshot loads).
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub cache_parts: std::collections::BTreeMap<String, f64>,
     pub log_files: usize,
     pub checkpoints: usize,
     pub data_files: usize,
@@ -185,17 +197,17 @@ pub fn run(
     let ann = crate::annotate::AnnotateConfig::default();
     let sogm = crate::sogm::SogmConfig::default();
     let quiet = |_: &str, _: u64, _: u64| {};
-    // The frames of earlier sessions it relabelled.
-    let annotate = |wh: &Warehouse| -> Result<u64, BenchError> {
+    // The frames of earlier sessions it relabelled, and its parts' seconds.
+    type Parts = std::collections::BTreeMap<String, f64>;
+    let annotate = |wh: &Warehouse| -> Result<(u64, Parts), BenchError> {
         let r = crate::annotate::annotate(wh, &slam, &ann, &quiet)?;
         if let Some(f) = r.failed.first() {
             return Err(BenchError::Usage(format!("annotate failed: {f:?}")));
         }
-        Ok(r.frames_relabelled)
+        Ok((r.frames_relabelled, r.timings))
     };
-    let cache = |wh: &Warehouse| -> Result<(), BenchError> {
-        crate::sogm::build_cache(wh, &sogm, &quiet)?;
-        Ok(())
+    let cache = |wh: &Warehouse| -> Result<Parts, BenchError> {
+        Ok(crate::sogm::build_cache(wh, &sogm, &quiet)?.timings)
     };
     let (grow, extra) = files.split_at(max);
     let root = dir.join("wh");
@@ -289,8 +301,27 @@ pub fn run(
             }
             Ok(())
         })?;
+        let (mut snap_s, mut lazy_s) = (vec![], vec![]);
+        for _ in 0..REPEATS {
+            let (whole, s) = timed(|| {
+                let prefix = format!("data/{id}/");
+                let all = fresh()?.files(Table::LidarPoints, None)?;
+                Ok(all.into_iter().filter(|p| p.starts_with(&prefix)).count())
+            })?;
+            snap_s.push(s);
+            let (one, s) = timed(|| Ok(fresh()?.session_files(Table::LidarPoints, &id, None)?))?;
+            lazy_s.push(s);
+            if one.len() != whole || whole == 0 {
+                return Err(BenchError::Usage(format!(
+                    "session {id}: {} files listed without the snapshot, {whole} with it",
+                    one.len()
+                )));
+            }
+        }
         // One new session at a time: ingested (above), annotated with its refinement, cached.
         let (mut ann_s, mut relabelled, mut cache_s) = (vec![], vec![], vec![]);
+        let mut parts = std::collections::BTreeMap::<String, Vec<f64>>::new();
+        let mut cparts = std::collections::BTreeMap::<String, Vec<f64>>::new();
         extras_used += REPEATS;
         if annotated {
             // The sessions of the timed ingests first, so that each timed run has one new.
@@ -299,11 +330,18 @@ pub fn run(
             for k in 0..REPEATS {
                 let log = &extra[REPEATS * sizes.len() + REPEATS * i + k];
                 crate::ingest::ingest(&wh, std::slice::from_ref(log), &opts, &|| {})?;
-                let (r, s) = timed(|| annotate(&fresh()?))?;
+                let ((r, p), s) = timed(|| annotate(&fresh()?))?;
                 extras_used += 1;
                 ann_s.push(s);
                 relabelled.push(r as f64);
-                cache_s.push(timed(|| cache(&fresh()?))?.1);
+                for (k, v) in p {
+                    parts.entry(k).or_default().push(v);
+                }
+                let (p, s) = timed(|| cache(&fresh()?))?;
+                cache_s.push(s);
+                for (k, v) in p {
+                    cparts.entry(k).or_default().push(v);
+                }
             }
         }
         let some = |v: Vec<f64>| (!v.is_empty()).then(|| median(v));
@@ -322,6 +360,10 @@ pub fn run(
             annotate_one_s: some(ann_s),
             frames_relabelled: some(relabelled).map(|f| f as u64),
             cache_one_s: some(cache_s),
+            list_one_session_snapshot_s: median(snap_s),
+            list_one_session_s: median(lazy_s),
+            annotate_parts: parts.into_iter().map(|(k, v)| (k, median(v))).collect(),
+            cache_parts: cparts.into_iter().map(|(k, v)| (k, median(v))).collect(),
             log_files,
             checkpoints,
             data_files,
@@ -359,6 +401,13 @@ pub fn table(rows: &[ScaleRow]) -> String {
             r.checkpoints,
             r.data_files,
             r.peak_rss_mb
+        );
+    }
+    s += "\nsessions  list one session: from the snapshot  without it\n";
+    for r in rows {
+        s += &format!(
+            "{:>8}  {:>31.4} s  {:>8.4} s\n",
+            r.sessions, r.list_one_session_snapshot_s, r.list_one_session_s
         );
     }
     if rows.iter().any(|r| r.annotate_one_s.is_some()) {

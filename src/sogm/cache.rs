@@ -62,6 +62,8 @@ pub struct CacheReport {
     pub bytes_per_frame_2d: f64,
     pub bytes_per_frame_raw: f64,
     pub seconds: f64,
+    /// Seconds of the table snapshots' loads (`snapshot.<table>`), inside `seconds`.
+    pub timings: std::collections::BTreeMap<String, f64>,
 }
 
 impl CacheReport {
@@ -89,8 +91,7 @@ pub fn build_cache(
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<CacheReport, SogmError> {
     let started = std::time::Instant::now();
-    let sessions = crate::annotate::annotated_sessions(wh)?;
-    let run = crate::annotate::last_run_number(wh)?;
+    let (run, sessions) = crate::annotate::last_run_sessions(wh)?;
     let mut rep = CacheReport {
         sessions: sessions.len(),
         ..Default::default()
@@ -145,19 +146,32 @@ pub fn build_cache(
     if !adds.is_empty() {
         wh.commit(Table::Frames2d, &adds, &removes)?;
     }
+    // A night's update reads a session or two: their files are listed one by one, without
+    // loading the raw points' snapshot (a row per session) for this one figure; past a few,
+    // the table is listed once.
     let size = |t: Table| -> Result<u64, SogmError> {
-        Ok(wh
-            .files(t, None)?
-            .iter()
-            .filter(|p| read.contains(crate::warehouse::session_of(p)))
-            .map(|p| wh.file_size(t, p))
-            .sum())
+        let files: Vec<String> = if read.len() <= 4 {
+            let mut v = Vec::new();
+            for s in &read {
+                v.extend(wh.session_files(t, s, None)?);
+            }
+            v
+        } else {
+            wh.files(t, None)?
+                .into_iter()
+                .filter(|p| read.contains(crate::warehouse::session_of(p)))
+                .collect()
+        };
+        Ok(files.iter().map(|p| wh.file_size(t, p)).sum())
     };
     rep.cache_bytes = size(Table::Frames2d)?;
     rep.raw_points_bytes = size(Table::LidarPoints)?;
     rep.bytes_per_frame_2d = rep.cache_bytes as f64 / rep.frames.max(1) as f64;
     rep.bytes_per_frame_raw = rep.raw_points_bytes as f64 / rep.frames.max(1) as f64;
     rep.seconds = started.elapsed().as_secs_f64();
+    for (table, s) in wh.load_seconds() {
+        rep.timings.insert(format!("snapshot.{table}"), s);
+    }
     progress("cache", sessions.len() as u64, sessions.len() as u64);
     Ok(rep)
 }

@@ -126,7 +126,19 @@ pub struct Warehouse {
     /// checkpoint with a row per data file, which at thousands of sessions costs more than the
     /// work a command does with it (BENCHMARKS.md, "Scale").
     snapshots: std::sync::Mutex<BTreeMap<Table, Kept>>,
+    /// Seconds this command spent loading each table's snapshot (`load_seconds`).
+    loads: std::sync::Mutex<BTreeMap<Table, f64>>,
+    /// Sessions listed per table without its snapshot (`read::partition_files`), and what
+    /// each listing found at which version.
+    lazy: std::sync::Mutex<BTreeMap<Table, u32>>,
+    listed: std::sync::Mutex<Listed>,
 }
+
+type Listed = BTreeMap<(Table, String), (u64, Vec<String>)>;
+
+/// Sessions of a partitioned table a command lists without loading its snapshot before it
+/// loads it: a listing replays the whole log, so past a few the one load is cheaper.
+const LAZY_LISTINGS: u32 = 4;
 
 /// A snapshot a command keeps, and how many of its own commits deltalake has applied to it
 /// since it was loaded.
@@ -183,6 +195,9 @@ impl Warehouse {
             pins: BTreeMap::new(),
             scratch,
             snapshots: Default::default(),
+            loads: Default::default(),
+            lazy: Default::default(),
+            listed: Default::default(),
         };
         // Creating tables up front keeps parallel ingests from racing to create version 0. A
         // table that exists is not loaded here: a command loads only the tables it uses.
@@ -206,6 +221,9 @@ impl Warehouse {
             remote: Some(remote),
             pins: BTreeMap::new(),
             snapshots: Default::default(),
+            loads: Default::default(),
+            lazy: Default::default(),
+            listed: Default::default(),
         })
     }
 
@@ -305,6 +323,43 @@ impl Warehouse {
         Ok(t)
     }
 
+    /// Seconds spent so far loading snapshots, by table name: the part of a command's time
+    /// that grows with the files a table holds (stage reports list it).
+    pub fn load_seconds(&self) -> BTreeMap<&'static str, f64> {
+        let loads = self.loads.lock().unwrap_or_else(|e| e.into_inner());
+        loads.iter().map(|(t, s)| (t.name(), *s)).collect()
+    }
+
+    pub(super) fn loaded(&self, table: Table, seconds: f64) {
+        let mut loads = self.loads.lock().unwrap_or_else(|e| e.into_inner());
+        *loads.entry(table).or_default() += seconds;
+    }
+
+    /// Counts one listing of `table` without its snapshot; false once `LAZY_LISTINGS` were.
+    pub(super) fn count_lazy(&self, table: Table) -> bool {
+        let mut lazy = self.lazy.lock().unwrap_or_else(|e| e.into_inner());
+        let n = lazy.entry(table).or_default();
+        *n += 1;
+        *n <= LAZY_LISTINGS
+    }
+
+    /// A session's files as an earlier listing found them, and at which version.
+    pub(super) fn listed(&self, key: &(Table, String)) -> Option<(u64, Vec<String>)> {
+        let listed = self.listed.lock().unwrap_or_else(|e| e.into_inner());
+        listed.get(key).cloned()
+    }
+
+    pub(super) fn remember(&self, key: (Table, String), version: u64, files: &[String]) {
+        let mut listed = self.listed.lock().unwrap_or_else(|e| e.into_inner());
+        listed.insert(key, (version, files.to_vec()));
+    }
+
+    /// Whether this command keeps a loaded latest snapshot of `table`.
+    pub(super) fn is_kept(&self, table: Table) -> bool {
+        let kept = self.snapshots.lock().unwrap_or_else(|e| e.into_inner());
+        kept.contains_key(&table)
+    }
+
     fn open_version(&self, table: Table, version: Option<u64>) -> Result<DeltaTable> {
         let version = version.or_else(|| self.pins.get(&table).copied());
         // The latest snapshot and a pinned one are kept and reused; a snapshot at any other
@@ -334,6 +389,7 @@ impl Warehouse {
             self.check_readable(table, v)?;
         }
         let url = self.table_url(table)?;
+        let started = std::time::Instant::now();
         let t = self
             .rt
             .block_on(async {
@@ -343,6 +399,7 @@ impl Warehouse {
                 }
             })
             .map_err(Self::delta_err(table))?;
+        self.loaded(table, started.elapsed().as_secs_f64());
         if keep {
             self.keep(table, &t, 0);
         }

@@ -37,8 +37,10 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     frames: Frames<'_>,
     columns: Option<&[&str]>,
     session: Option<&str>,
+    row: Option<usize>,
     rerr: &dyn Fn(String) -> WarehouseError,
 ) -> Result<Vec<RecordBatch>> {
+    use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
     let mut b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(r)
         .map_err(|e| rerr(e.to_string()))?
         .with_batch_size(64 * 1024);
@@ -84,6 +86,13 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
     }
     if let Some(g) = groups {
         b = b.with_row_groups(g);
+    }
+    if let Some(k) = row {
+        // Values before the row are skipped page by page, not decoded.
+        b = b.with_row_selection(RowSelection::from(vec![
+            RowSelector::skip(k),
+            RowSelector::select(1),
+        ]));
     }
     let batches = b
         .build()
@@ -167,12 +176,77 @@ impl Warehouse {
         session: &str,
         version: Option<u64>,
     ) -> Result<Vec<String>> {
+        if let Some(files) = self.partition_files(table, session, version)? {
+            return Ok(files);
+        }
         let prefix = format!("data/{session}/");
         Ok(self
             .files(table, version)?
             .into_iter()
             .filter(|p| p.starts_with(&prefix))
             .collect())
+    }
+
+    /// The latest data files of one session of a table partitioned by session, listed without
+    /// loading the table's snapshot: the log is replayed with the partition as predicate, so
+    /// the other sessions' file actions are dropped unparsed (a snapshot holds and parses one
+    /// per file, the cost that grows with the sessions). None, for the caller to list the
+    /// snapshot, when the table is not partitioned, a version is asked or pinned, this
+    /// command already keeps its snapshot (filtering that in memory costs nothing more), or it
+    /// has listed `LAZY_LISTINGS` sessions of the table so: each listing replays the whole log,
+    /// so a command that reads many sessions loads the snapshot once instead.
+    pub(super) fn partition_files(
+        &self,
+        table: Table,
+        session: &str,
+        version: Option<u64>,
+    ) -> Result<Option<Vec<String>>> {
+        use deltalake::kernel::Snapshot;
+        use deltalake::{FilterOp, FilterValue};
+        use futures::TryStreamExt;
+        if table.partition_columns() != ["session_id"]
+            || version.is_some()
+            || self.pins.contains_key(&table)
+            || self.is_kept(table)
+        {
+            return Ok(None);
+        }
+        // A session listed before at the table's current version is not listed again (the
+        // cache reads a session's points, then sums its files' sizes).
+        let latest = self.latest_commit(table)?;
+        let key = (table, session.to_string());
+        if let Some((v, files)) = self.listed(&key)
+            && Some(v) == latest
+        {
+            return Ok(Some(files));
+        }
+        if !self.count_lazy(table) {
+            return Ok(None);
+        }
+        let url = self.table_url(table)?;
+        let started = std::time::Instant::now();
+        let (at, mut files): (u64, Vec<String>) = self
+            .rt
+            .block_on(async {
+                let store = deltalake::DeltaTableBuilder::from_url(url)?.build_storage()?;
+                store.refresh().await?;
+                let snap = Snapshot::try_new(store.as_ref(), None).await?;
+                let pred = deltalake::conjunction_to_kernel_predicate(
+                    &[("session_id", FilterOp::Eq, FilterValue::Scalar(session))],
+                    snap.schema().as_ref(),
+                )?;
+                let files = snap
+                    .file_views(store.as_ref(), Some(Arc::new(pred)))
+                    .map_ok(|f| f.path().into_owned())
+                    .try_collect()
+                    .await?;
+                Ok::<_, deltalake::DeltaTableError>((snap.version() as u64, files))
+            })
+            .map_err(Self::delta_err(table))?;
+        self.loaded(table, started.elapsed().as_secs_f64());
+        files.sort();
+        self.remember(key, at, &files);
+        Ok(Some(files))
     }
 
     /// The latest data files of `table` under `data/<session>/`, by session: one listing for a
@@ -259,11 +333,15 @@ impl Warehouse {
     ) -> Result<Vec<RecordBatch>> {
         let prefix = format!("data/{session}/");
         let mut out = Vec::new();
-        for rel in self.files(table, version)? {
+        let files = match self.partition_files(table, session, version)? {
+            Some(files) => files,
+            None => self.files(table, version)?,
+        };
+        for rel in files {
             if rel.starts_with(&prefix) {
                 out.extend(self.read_file_frames(table, &rel, frames, columns, false)?);
             } else if rel.starts_with(super::compact::COMPACTED) {
-                out.extend(self.read_file_at(table, &rel, frames, columns, Some(session))?);
+                out.extend(self.read_file_at(table, &rel, frames, columns, Some(session), None)?);
             }
         }
         Ok(out)
@@ -283,6 +361,18 @@ impl Warehouse {
         self.read_session_at(table, session, None, frames, Some(columns))
     }
 
+    /// The `columns` of one data file as stored (no partition column), all rows or, with `row`,
+    /// only that one: of a file holding many runs' rows, the newest run's alone is decoded.
+    pub fn read_file_columns(
+        &self,
+        table: Table,
+        rel: &str,
+        columns: &[&str],
+        row: Option<usize>,
+    ) -> Result<Vec<RecordBatch>> {
+        self.read_file_at(table, rel, None, Some(columns), None, row)
+    }
+
     /// The rows of one data file, in the table's schema (the partition column put back).
     pub fn read_file(&self, table: Table, rel: &str) -> Result<Vec<RecordBatch>> {
         self.read_file_frames(table, rel, None, None, true)
@@ -299,7 +389,7 @@ impl Warehouse {
         columns: Option<&[&str]>,
         partition: bool,
     ) -> Result<Vec<RecordBatch>> {
-        let batches = self.read_file_at(table, rel, frames, columns, None)?;
+        let batches = self.read_file_at(table, rel, frames, columns, None, None)?;
         if table.partition_columns().is_empty() || !partition {
             return Ok(batches);
         }
@@ -331,6 +421,7 @@ impl Warehouse {
         frames: Frames<'_>,
         columns: Option<&[&str]>,
         session: Option<&str>,
+        row: Option<usize>,
     ) -> Result<Vec<RecordBatch>> {
         let rerr = |msg: String| WarehouseError::Read {
             path: self.file_location(table, rel),
@@ -340,7 +431,7 @@ impl Warehouse {
             None => {
                 let file = std::fs::File::open(self.table_dir(table).join(rel))
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(file, frames, columns, session, &rerr)?
+                read_parquet(file, frames, columns, session, row, &rerr)?
             }
             Some(r) => {
                 let bytes = self
@@ -349,7 +440,7 @@ impl Warehouse {
                         r.store.get(&r.path(table.name(), rel)).await?.bytes().await
                     })
                     .map_err(|e| rerr(e.to_string()))?;
-                read_parquet(bytes, frames, columns, session, &rerr)?
+                read_parquet(bytes, frames, columns, session, row, &rerr)?
             }
         };
         Ok(batches)

@@ -465,4 +465,58 @@ mod tests {
         assert_eq!(pinned.files(Table::LidarPoints, None).expect("f").len(), 1);
         assert_eq!(a.files(Table::LidarPoints, None).expect("f").len(), 3);
     }
+
+    /// One session's files listed without a snapshot are the ones the snapshot lists for it
+    /// (a rewritten session's new file only, a session without files none); a listing is
+    /// reused until another commit lands, and after `LAZY_LISTINGS` listings a command loads
+    /// the snapshot instead.
+    #[test]
+    fn a_sessions_files_listed_without_a_snapshot_match_the_snapshot() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let wh = Warehouse::open(dir.path()).expect("open");
+        let t = Table::LidarPoints;
+        let stage = |session: &str, attempt: &str| {
+            let mut w = wh.open_stage(t, session, attempt, 0).expect("stage");
+            w.write_group(vec![points(0, 1)]).expect("group");
+            w.finish().expect("finish")
+        };
+        wh.commit(t, &[stage("s1", "a0"), stage("s2", "a0")], &[])
+            .expect("commit");
+        let old = wh.session_files(t, "s2", None).expect("files");
+        wh.commit(t, &[stage("s2", "a1")], &old).expect("rewrite");
+        let all = wh.files(t, None).expect("files");
+        let fresh = Warehouse::open(dir.path()).expect("open");
+        for s in ["s1", "s2", "s3"] {
+            let prefix = format!("data/{s}/");
+            let want: Vec<String> = all
+                .iter()
+                .filter(|p| p.starts_with(&prefix))
+                .cloned()
+                .collect();
+            assert_eq!(fresh.partition_files(t, s, None).expect("list"), Some(want));
+        }
+        let file = |s: &str, a: &str| vec![format!("data/{s}/{a}/part-00000.parquet")];
+        assert_eq!(
+            fresh.session_files(t, "s2", None).expect("again"),
+            file("s2", "a1")
+        );
+        // Another writer's commit: the earlier listing is stale.
+        let old = wh.session_files(t, "s1", None).expect("files");
+        wh.commit(t, &[stage("s1", "a1")], &old).expect("rewrite");
+        assert_eq!(
+            fresh.session_files(t, "s1", None).expect("new"),
+            file("s1", "a1")
+        );
+        assert!(!fresh.is_kept(t), "no snapshot was loaded");
+        // The fifth listing of this command: the snapshot instead.
+        assert_eq!(fresh.partition_files(t, "s3", None).expect("list"), None);
+        let rows: usize = fresh
+            .read_session(t, "s2", None)
+            .expect("read")
+            .iter()
+            .map(|b| b.num_rows())
+            .sum();
+        assert_eq!(rows, 1);
+        assert!(fresh.is_kept(t), "the snapshot is loaded and kept");
+    }
 }
