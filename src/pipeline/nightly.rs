@@ -164,7 +164,7 @@ pub fn finish(
     let mut inputs = data.clone();
     inputs.insert("candidate".into(), candidate.clone());
     inputs.insert("champion".into(), champion.clone().unwrap_or("-".into()));
-    let params = json!({ "min_gain": cfg.min_gain, "val_sessions": val_s, "candidate_ap_tot": a, "champion_ap_tot": b });
+    let params = promote_params(cfg.min_gain, &val_s, a, b);
     let promoted = stages::promote::run(st, &candidate, better, &reason, params, inputs)?;
     report["candidate"] = json!(candidate);
     report["before"] = before.as_ref().map(scores).unwrap_or(Value::Null);
@@ -302,6 +302,15 @@ fn markdown(r: &Value) -> String {
 
 /// Two scores with as many decimals (2 to 6) as it takes to tell them apart, so that a decision
 /// never reads "0.00 beats 0.00".
+/// The promote stage's parameters. The two scores enter as text at 6 decimals: on a night with
+/// nothing new, the evaluations are skipped and their results read back from their JSON records,
+/// and serde_json's default float parsing can land one ulp off the value first computed (it does
+/// for about one value in seven), which would give the promotion a new key and rerun it.
+fn promote_params(min_gain: f64, val: &[String], a: Option<f64>, b: Option<f64>) -> Value {
+    let fixed = |v: Option<f64>| v.map(|v| format!("{v:.6}"));
+    json!({ "min_gain": min_gain, "val_sessions": val, "candidate_ap_tot": fixed(a), "champion_ap_tot": fixed(b) })
+}
+
 pub(crate) fn distinct(a: f64, b: f64) -> (String, String) {
     let mut d = 2;
     while d < 6 && format!("{a:.d$}") == format!("{b:.d$}") {
@@ -312,6 +321,31 @@ pub(crate) fn distinct(a: f64, b: f64) -> (String, String) {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_score_read_back_from_json_keys_the_promotion_as_the_computed_one() {
+        // Values whose JSON text serde_json parses back one ulp off: the key must not see it.
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut off = 0;
+        for _ in 0..2000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let v = (x % 1_000_000_000) as f64 / 3e7;
+            let back: f64 =
+                serde_json::from_str(&serde_json::to_string(&v).expect("text")).expect("a float");
+            off += usize::from(back != v);
+            let val = ["s".to_string()];
+            assert_eq!(
+                super::promote_params(0.0, &val, Some(v), Some(1.5)),
+                super::promote_params(0.0, &val, Some(back), Some(1.5)),
+            );
+        }
+        assert!(
+            off > 0,
+            "no value parsed back off: the test no longer tests the cause"
+        );
+    }
+
     #[test]
     fn scores_that_round_alike_get_more_decimals() {
         assert_eq!(super::distinct(2.861, 1.42), ("2.86".into(), "1.42".into()));

@@ -131,12 +131,27 @@ fn read_parquet<R: parquet::file::reader::ChunkReader + 'static>(
 impl Warehouse {
     /// Relative paths of the data files of a table at a version (latest when `None`).
     pub fn files(&self, table: Table, version: Option<u64>) -> Result<Vec<String>> {
+        self.files_where(table, version, |_| true)
+    }
+
+    /// The data files of `table` (at a version) whose path `keep` accepts, sorted. The test
+    /// runs on the snapshot's borrowed paths, so a command asking for one session's files of
+    /// a loaded table copies and sorts that session's paths, not the whole table's.
+    fn files_where(
+        &self,
+        table: Table,
+        version: Option<u64>,
+        keep: impl Fn(&str) -> bool,
+    ) -> Result<Vec<String>> {
         let t = self.open_version(table, version)?;
         let snap = t.snapshot().map_err(Self::delta_err(table))?;
         let mut v: Vec<String> = snap
             .log_data()
             .iter()
-            .map(|f| f.path().into_owned())
+            .filter_map(|f| {
+                let p = f.path();
+                keep(&p).then(|| p.into_owned())
+            })
             .collect();
         v.sort();
         Ok(v)
@@ -180,11 +195,7 @@ impl Warehouse {
             return Ok(files);
         }
         let prefix = format!("data/{session}/");
-        Ok(self
-            .files(table, version)?
-            .into_iter()
-            .filter(|p| p.starts_with(&prefix))
-            .collect())
+        self.files_where(table, version, |p| p.starts_with(&prefix))
     }
 
     /// The latest data files of one session of a table partitioned by session, listed without
@@ -212,11 +223,11 @@ impl Warehouse {
             return Ok(None);
         }
         // A session listed before at the table's current version is not listed again (the
-        // cache reads a session's points, then sums its files' sizes).
-        let latest = self.latest_commit(table)?;
+        // cache reads a session's points, then sums its files' sizes). The log's folder is
+        // listed for that check only when there is a listing to reuse.
         let key = (table, session.to_string());
         if let Some((v, files)) = self.listed(&key)
-            && Some(v) == latest
+            && Some(v) == self.latest_commit(table)?
         {
             return Ok(Some(files));
         }

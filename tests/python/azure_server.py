@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 from azure.storage.blob import BlobServiceClient
@@ -25,11 +26,14 @@ if not binary.exists():
         sys.exit(f"azurite-blob not found: run `npm ci --prefix {here.parent / 'node'}`")
     binary = pathlib.Path(found)
 data = tempfile.mkdtemp(prefix="sogm-azurite-")
+# Azurite's own output goes to a file that is shown if it stops while a test still uses it: the
+# tests then see only connections refused, retried for minutes.
+log = open(pathlib.Path(data) / "azurite.log", "w+b")
 server = subprocess.Popen(
     [str(binary), "--blobHost", "127.0.0.1", "--blobPort", str(port), "--location", data,
      "--silent", "--skipApiVersionCheck", "--disableTelemetry"],
-    stdout=subprocess.DEVNULL,
-    stderr=subprocess.DEVNULL,
+    stdout=log,
+    stderr=log,
 )
 deadline = time.time() + 60
 while True:
@@ -51,7 +55,22 @@ service = BlobServiceClient.from_connection_string(
 )
 service.create_container(container)
 print(json.dumps({"endpoint": endpoint}), flush=True)
+done = threading.Event()
+
+
+def watch():
+    code = server.wait()
+    if not done.is_set():
+        log.flush()
+        log.seek(0)
+        tail = log.read()[-4000:].decode("utf-8", "replace")
+        print(f"azure_server.py: azurite-blob exited with code {code} while in use; its output:\n{tail}",
+              file=sys.stderr, flush=True)
+
+
+threading.Thread(target=watch, daemon=True).start()
 sys.stdin.read()
+done.set()
 server.terminate()
 server.wait()
 shutil.rmtree(data, ignore_errors=True)

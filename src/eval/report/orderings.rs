@@ -111,24 +111,31 @@ pub fn orderings(rows: &[(String, SogmEval)]) -> Vec<(String, Verdict, String)> 
             ));
         }
     }
-    // Not the paper's: does carrying the present along a velocity beat its blocks, and does the
-    // network beat the online tracker it reads?
-    if let (Some(blocks), Some(flow)) = (ap(base, "model"), ap("flow", "model")) {
-        out.push((
-            "flow above the paper's blocks (AP_tot)".into(),
-            Verdict::above(flow, blocks),
-            format!("{flow:.2} vs {blocks:.2}"),
-        ));
-    }
-    if let (Some(t), Some(cv)) = (
-        ap("flow + tracker input", "model"),
-        ap(base, "constant_velocity"),
-    ) {
-        out.push((
-            "flow + tracker input above constant velocity (AP_tot)".into(),
-            Verdict::above(t, cv),
-            format!("{t:.2} vs {cv:.2}"),
-        ));
+    // Not the paper's. The base is the platform's network (the flow head reading the online
+    // tracker, `pipelines/ablation.toml`): does it beat the paper's blocks in its place, does
+    // reading the tracker help, does it beat the paper's own network, and does it beat the
+    // tracker it reads?
+    if let Some(b) = ap(base, "model") {
+        for (what, row) in [
+            ("flow head above the paper's blocks", "paper's blocks"),
+            ("tracker input helps", "no tracker input"),
+            ("the base above the paper's network", "the paper's network"),
+        ] {
+            if let Some(o) = ap(row, "model") {
+                out.push((
+                    format!("{what} (AP_tot)"),
+                    Verdict::above(b, o),
+                    format!("{b:.2} vs {o:.2}"),
+                ));
+            }
+        }
+        if let Some(cv) = ap(base, "constant_velocity") {
+            out.push((
+                "the base above constant velocity (AP_tot)".into(),
+                Verdict::above(b, cv),
+                format!("{b:.2} vs {cv:.2}"),
+            ));
+        }
     }
     if let Some(m) = rows
         .iter()
@@ -172,8 +179,8 @@ mod tests {
             row("GT-Mask", 31.0, 10.0, 5.0, 0.0, 0.0),
             row("No Mask", 12.0, 10.0, 5.0, 0.0, 0.0),
             row("shared weights", 11.0, 10.0, 5.0, 0.0, 0.0),
-            row("flow", 35.0, 10.0, 5.0, 0.0, 0.0),
-            row("flow + tracker input", 12.0, 10.0, 5.0, 0.0, 0.0),
+            row("paper's blocks", 12.0, 10.0, 5.0, 0.0, 0.0),
+            row("no tracker input", 35.0, 10.0, 5.0, 0.0, 0.0),
         ];
         let got: Vec<(String, Verdict)> = orderings(&rows)
             .into_iter()
@@ -188,11 +195,9 @@ mod tests {
             ("Active-Mask at least GT-Mask", Fails),
             ("Active-Mask at least No Mask", Holds),
             ("shared weights lowest of the networks", Holds),
-            ("flow above the paper's blocks (AP_tot)", Holds),
-            (
-                "flow + tracker input above constant velocity (AP_tot)",
-                Holds,
-            ),
+            ("flow head above the paper's blocks (AP_tot)", Holds),
+            ("tracker input helps (AP_tot)", Fails),
+            ("the base above constant velocity (AP_tot)", Holds),
             ("AP falls with the horizon (1 s above 2 s)", Holds),
         ];
         assert_eq!(got, expect.map(|(w, h)| (w.to_string(), h)).to_vec());
@@ -204,7 +209,7 @@ mod tests {
             row("No Mask", 0.02, 9.0, 1.8, 0.0, 0.0),
         ];
         let got: Vec<Verdict> = orderings(&flat).into_iter().map(|c| c.1).collect();
-        assert_eq!(got, [Fails, TooClose, Fails, Holds, Holds, TooClose]);
+        assert_eq!(got, [Fails, TooClose, Fails, Holds, Holds, Fails, TooClose]);
         // Unscored (NaN) or missing rows leave their checks out.
         let few = vec![row("base [train]", f64::NAN, 10.0, 5.0, f64::NAN, 1.0)];
         let got: Vec<String> = orderings(&few).into_iter().map(|c| c.0).collect();
