@@ -300,8 +300,6 @@ fn markdown(r: &Value) -> String {
     s
 }
 
-/// Two scores with as many decimals (2 to 6) as it takes to tell them apart, so that a decision
-/// never reads "0.00 beats 0.00".
 /// The promote stage's parameters. The two scores enter as text at 6 decimals: on a night with
 /// nothing new, the evaluations are skipped and their results read back from their JSON records,
 /// and serde_json's default float parsing can land one ulp off the value first computed (it does
@@ -311,6 +309,8 @@ fn promote_params(min_gain: f64, val: &[String], a: Option<f64>, b: Option<f64>)
     json!({ "min_gain": min_gain, "val_sessions": val, "candidate_ap_tot": fixed(a), "champion_ap_tot": fixed(b) })
 }
 
+/// Two scores with as many decimals (2 to 6) as it takes to tell them apart, so that a decision
+/// never reads "0.00 beats 0.00".
 pub(crate) fn distinct(a: f64, b: f64) -> (String, String) {
     let mut d = 2;
     while d < 6 && format!("{a:.d$}") == format!("{b:.d$}") {
