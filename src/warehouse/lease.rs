@@ -41,8 +41,6 @@ fn now_ms() -> i64 {
 
 /// A held lease; dropping it releases the lock.
 pub(crate) struct Lease {
-    store: Arc<dyn ObjectStore>,
-    path: StorePath,
     stop: Arc<AtomicBool>,
     renewer: Option<std::thread::JoinHandle<()>>,
 }
@@ -122,7 +120,7 @@ impl Lease {
                         let _ =
                             rt.block_on(r.store.delete(&dir.clone().join(format!("{g:020}.json"))));
                     }
-                    return Ok(Lease::renewing(r.store.clone(), path, dir, next, who));
+                    return Ok(Lease::renewing(r.own_store()?, path, dir, next, who));
                 }
                 // Another process created it first: look again.
                 Err(object_store::Error::AlreadyExists { .. }) => continue,
@@ -131,6 +129,8 @@ impl Lease {
         }
     }
 
+    /// Renews the lease from a thread with its own runtime and `store` (a client no other
+    /// runtime uses: see [`Remote::own_store`]), and releases it when stopped.
     fn renewing(
         store: Arc<dyn ObjectStore>,
         path: StorePath,
@@ -139,7 +139,7 @@ impl Lease {
         who: &str,
     ) -> Lease {
         let stop = Arc::new(AtomicBool::new(false));
-        let (s, p, flag, who) = (store.clone(), path.clone(), stop.clone(), who.to_string());
+        let (flag, who) = (stop.clone(), who.to_string());
         let renewer = std::thread::spawn(move || {
             let Ok(rt) = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
@@ -155,23 +155,24 @@ impl Lease {
                     continue;
                 }
                 next += every;
-                let newest = rt.block_on(generations(s.as_ref(), &dir)).ok();
+                let newest = rt.block_on(generations(store.as_ref(), &dir)).ok();
                 if newest
                     .as_ref()
                     .and_then(|g| g.last())
                     .is_some_and(|g| *g > generation)
                 {
                     eprintln!(
-                        "warning: the stage lease {p} expired and another process took the lock; this run's commits may interleave with its"
+                        "warning: the stage lease {path} expired and another process took the lock; this run's commits may interleave with its"
                     );
-                    return;
+                    break;
                 }
-                let _ = rt.block_on(s.put(&p, body(&who, now_ms() + lease_ms()).into()));
+                let _ = rt.block_on(store.put(&path, body(&who, now_ms() + lease_ms()).into()));
             }
+            // Released by expiring it now, not by deleting it: the newest generation must
+            // stay, or a process that listed before the release could count from an older one.
+            let _ = rt.block_on(store.put(&path, body("(released)", 0).into()));
         });
         Lease {
-            store,
-            path,
             stop,
             renewer: Some(renewer),
         }
@@ -183,14 +184,6 @@ impl Drop for Lease {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(h) = self.renewer.take() {
             let _ = h.join();
-        }
-        // Released by expiring it now, not by deleting it: the newest generation must stay, or
-        // a process that listed before the release could count from an older one.
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            let _ = rt.block_on(self.store.put(&self.path, body("(released)", 0).into()));
         }
     }
 }

@@ -156,6 +156,19 @@ impl Remote {
         Ok(Remote { url, store, prefix })
     }
 
+    /// A client of its own for the same warehouse, for a thread that drives its own runtime.
+    /// A client's pooled connections are driven by the runtime that opened them, so a request
+    /// of the warehouse's runtime handed a connection opened by a runtime that is idle (a
+    /// lease renewer between renewals) waits for its 30 s timeout, retries the same way, and
+    /// fails after the 180 s of retries.
+    pub fn own_store(&self) -> Result<Arc<dyn ObjectStore>> {
+        let hint = Cloud::of(&self.url).env_hint();
+        cloud_store(&self.url).map_err(|e| WarehouseError::Location {
+            location: self.url.to_string(),
+            msg: format!("{e} ({hint})"),
+        })
+    }
+
     /// The URL of a table's root.
     pub fn table_url(&self, table: &str) -> Url {
         let mut u = self.url.clone();
