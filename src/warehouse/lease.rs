@@ -10,6 +10,10 @@
 //! (`SOGM_LEASE_S`, 60 s by default) and takes over; older generations are deleted by the
 //! holder after it.
 //!
+//! The renewing thread drives a runtime of its own, and so a client of its own: a pooled HTTP
+//! connection is served by the runtime that opened it, and one opened by the renewer, idle
+//! between renewals, would stall any request of the warehouse's runtime it was lent to.
+//!
 //! What a lease cannot do is stop a holder that stalled past its lease (a suspended machine)
 //! from committing after another took over: its renewal then finds a newer generation and
 //! says so on stderr. Delta's conditional commits still keep every table consistent; only the
