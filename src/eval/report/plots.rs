@@ -9,9 +9,11 @@ use crate::plot::fonts;
 use plotters::prelude::*;
 use std::path::Path;
 
-/// Colours per predictor or planner, the same in every plot.
-fn colour(name: &str) -> RGBColor {
-    match name {
+/// Colours per predictor or planner, the same in every plot. A reference line named after one
+/// (`constant_velocity (online)` in a learning-curve plot) takes its colour.
+fn colour(name: &str) -> Option<RGBColor> {
+    let base = name.split_once(" (").map_or(name, |(b, _)| b);
+    Some(match base {
         "model" | "sogm" => RGBColor(20, 160, 60),
         "2d_only" => RGBColor(30, 120, 220),
         "constant_velocity" => RGBColor(240, 140, 20),
@@ -19,29 +21,35 @@ fn colour(name: &str) -> RGBColor {
         "constant_velocity_annotated" | "constant_velocity_truth" => RGBColor(250, 200, 120),
         "static_annotated" | "static_truth" => RGBColor(180, 180, 180),
         "true_future" | "oracle" => RGBColor(150, 60, 200),
-        _ => RGBColor(0, 0, 0),
-    }
+        _ => return None,
+    })
 }
 
-/// The colour of series `k`: the fixed one of a known predictor, else the k-th of a palette
-/// (ablation rows).
+/// Colours of series that are no known predictor (ablation rows, model folders): none is a
+/// predictor's, so a learning curve never looks like a baseline's reference line, and there are
+/// enough for the ablation's eleven rows without repeating one.
+const PALETTE: [RGBColor; 16] = [
+    RGBColor(214, 39, 40),
+    RGBColor(23, 190, 207),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(0, 0, 0),
+    RGBColor(128, 128, 0),
+    RGBColor(20, 30, 120),
+    RGBColor(210, 170, 0),
+    RGBColor(130, 20, 40),
+    RGBColor(150, 200, 40),
+    RGBColor(0, 120, 120),
+    RGBColor(60, 60, 200),
+    RGBColor(0, 90, 30),
+    RGBColor(255, 150, 150),
+    RGBColor(120, 160, 255),
+    RGBColor(200, 0, 200),
+];
+
+/// The colour of series `k`: the fixed one of a known predictor, else the k-th of the palette.
 fn colour_at(name: &str, k: usize) -> RGBColor {
-    const PALETTE: [RGBColor; 10] = [
-        RGBColor(20, 160, 60),
-        RGBColor(30, 120, 220),
-        RGBColor(220, 50, 50),
-        RGBColor(240, 140, 20),
-        RGBColor(150, 60, 200),
-        RGBColor(0, 150, 150),
-        RGBColor(120, 80, 40),
-        RGBColor(230, 80, 170),
-        RGBColor(110, 110, 110),
-        RGBColor(0, 0, 0),
-    ];
-    match colour(name) {
-        RGBColor(0, 0, 0) => PALETTE[k % PALETTE.len()],
-        c => c,
-    }
+    colour(name).unwrap_or(PALETTE[k % PALETTE.len()])
 }
 
 /// A line chart with a legend, saved as PNG.
@@ -149,7 +157,7 @@ pub(super) fn bar_chart(
             .map_err(|x| e(&x))?;
         let n = series.len().max(1) as f64;
         for (k, (name, values)) in series.iter().enumerate() {
-            let c = colour(name);
+            let c = colour_at(name, k);
             chart
                 .draw_series(values.iter().enumerate().map(|(g, &v)| {
                     let x0 = g as f64 + 0.1 + 0.8 * k as f64 / n;
@@ -238,4 +246,40 @@ pub(super) fn ap_chart(
         0.0..top,
         series,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rgb(c: RGBColor) -> (u8, u8, u8) {
+        (c.0, c.1, c.2)
+    }
+
+    #[test]
+    fn the_ablations_rows_and_reference_lines_get_colours_of_their_own() {
+        let rows: Vec<_> = (0..PALETTE.len())
+            .map(|k| rgb(colour_at(&format!("row {k}"), k)))
+            .collect();
+        let known = [
+            "model",
+            "2d_only",
+            "constant_velocity",
+            "static",
+            "constant_velocity_annotated",
+            "static_annotated",
+            "true_future",
+        ]
+        .map(|n| rgb(colour_at(n, 0)));
+        for (i, a) in rows.iter().enumerate() {
+            assert!(!rows[i + 1..].contains(a), "row {i}'s colour repeats");
+            assert!(!known.contains(a), "row {i} has a predictor's colour");
+        }
+        // A learning-curve plot's reference lines are the baselines' colours.
+        assert_eq!(
+            rgb(colour_at("constant_velocity (online)", 3)),
+            rgb(colour_at("constant_velocity", 0))
+        );
+        assert_eq!(rgb(colour_at("static (online)", 0)), (110, 110, 110));
+    }
 }
