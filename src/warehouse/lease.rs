@@ -77,6 +77,8 @@ impl Lease {
             path: format!("{}{DIR}/", r.url),
             source: e,
         };
+        // Built before the lock is taken, so that a failure leaves no lease behind to expire.
+        let own = r.own_store()?;
         let mut said = false;
         loop {
             let gens = rt
@@ -124,7 +126,7 @@ impl Lease {
                         let _ =
                             rt.block_on(r.store.delete(&dir.clone().join(format!("{g:020}.json"))));
                     }
-                    return Ok(Lease::renewing(r.own_store()?, path, dir, next, who));
+                    return Ok(Lease::renewing(own, path, dir, next, who));
                 }
                 // Another process created it first: look again.
                 Err(object_store::Error::AlreadyExists { .. }) => continue,
