@@ -143,16 +143,25 @@ fn cloud_store(url: &Url) -> object_store::Result<Arc<dyn ObjectStore>> {
     })
 }
 
+/// A new client for the warehouse at `url`.
+fn client(url: &Url) -> Result<Arc<dyn ObjectStore>> {
+    cloud_store(url).map_err(|e| location_error(url, e))
+}
+
+/// A store error about the warehouse at `url`, with where its cloud's credentials come from.
+fn location_error(url: &Url, e: object_store::Error) -> WarehouseError {
+    WarehouseError::Location {
+        location: url.to_string(),
+        msg: format!("{e} ({})", Cloud::of(url).env_hint()),
+    }
+}
+
 impl Remote {
     pub fn open(url: Url) -> Result<Remote> {
         register();
-        let hint = Cloud::of(&url).env_hint();
-        let err = |e: object_store::Error| WarehouseError::Location {
-            location: url.to_string(),
-            msg: format!("{e} ({hint})"),
-        };
-        let store = cloud_store(&url).map_err(err)?;
-        let prefix = StorePath::from_url_path(url.path()).map_err(|e| err(e.into()))?;
+        let store = client(&url)?;
+        let prefix =
+            StorePath::from_url_path(url.path()).map_err(|e| location_error(&url, e.into()))?;
         Ok(Remote { url, store, prefix })
     }
 
@@ -162,11 +171,7 @@ impl Remote {
     /// lease renewer between renewals) waits for its 30 s timeout, retries the same way, and
     /// fails after the 180 s of retries.
     pub fn own_store(&self) -> Result<Arc<dyn ObjectStore>> {
-        let hint = Cloud::of(&self.url).env_hint();
-        cloud_store(&self.url).map_err(|e| WarehouseError::Location {
-            location: self.url.to_string(),
-            msg: format!("{e} ({hint})"),
-        })
+        client(&self.url)
     }
 
     /// The URL of a table's root.

@@ -66,6 +66,18 @@ pub struct Written {
     pub pngs: Vec<PathBuf>,
 }
 
+/// The report's predictors in the paper's row order: learned models first, then the online
+/// baselines, then the references that see the future, the bound last.
+pub(super) const PREDICTORS: [&str; 7] = [
+    "model",
+    "2d_only",
+    "constant_velocity",
+    "static",
+    "constant_velocity_annotated",
+    "static_annotated",
+    "true_future",
+];
+
 /// Writes `report.md`, `report.html` and the plots into `out` from the JSON of
 /// `sogm eval sogm` and, optionally, `sogm navigate` (whose episode PNGs, when `episodes_dir`
 /// holds them, are linked), with the prediction `pictures` of `write_predictions` shown.
@@ -82,19 +94,13 @@ pub fn write(
     })?;
     let ev = crate::eval::sogm::SogmEval::read(eval)?;
     let preds = &ev.predictors;
-    // The paper's row order: learned models first, then the online baselines, then the
-    // references that see the future, the bound last.
-    let order = [
-        "model",
-        "2d_only",
-        "constant_velocity",
-        "static",
-        "constant_velocity_annotated",
-        "static_annotated",
-        "true_future",
-    ];
     let mut names: Vec<&String> = preds.keys().collect();
-    names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
+    names.sort_by_key(|n| {
+        PREDICTORS
+            .iter()
+            .position(|o| o == n)
+            .unwrap_or(PREDICTORS.len())
+    });
     let mut md = String::from("# sogm report\n\n");
     let mut html = String::from(
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>sogm report</title>\n<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.3em .6em;text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>\n<h1>sogm report</h1>\n",

@@ -261,16 +261,7 @@ mod tests {
         let rows: Vec<_> = (0..PALETTE.len())
             .map(|k| rgb(colour_at(&format!("row {k}"), k)))
             .collect();
-        let known = [
-            "model",
-            "2d_only",
-            "constant_velocity",
-            "static",
-            "constant_velocity_annotated",
-            "static_annotated",
-            "true_future",
-        ]
-        .map(|n| rgb(colour_at(n, 0)));
+        let known = super::super::PREDICTORS.map(|n| rgb(colour_at(n, 0)));
         for (i, a) in rows.iter().enumerate() {
             assert!(!rows[i + 1..].contains(a), "row {i}'s colour repeats");
             assert!(!known.contains(a), "row {i} has a predictor's colour");
