@@ -35,6 +35,9 @@ pub struct NetArgs {
     /// Read the online tracker's velocities (see `[train.model] tracker_input`).
     #[arg(long)]
     tracker_input: bool,
+    /// Start the propagation blocks as the identity (see `[train.model] identity_init`).
+    #[arg(long)]
+    identity_init: bool,
 }
 
 impl NetArgs {
@@ -50,11 +53,7 @@ impl NetArgs {
             anyhow::ensure!(c >= 4, "--channels must be at least 4 (got {c})");
             m.width = c;
         }
-        m.propagation = if self.propagation == "flow" {
-            crate::model::Propagation::Flow
-        } else {
-            crate::model::Propagation::Blocks
-        };
+        m.propagation = self.propagation.parse().map_err(anyhow::Error::msg)?;
         m.history_frames = self.history;
         anyhow::ensure!(
             !self.cost_volume || (self.history >= 3 && self.propagation == "flow"),
@@ -62,6 +61,7 @@ impl NetArgs {
         );
         m.cost_volume = self.cost_volume;
         m.tracker_input = self.tracker_input;
+        m.identity_init = self.identity_init;
         Ok(m)
     }
 }

@@ -83,6 +83,15 @@ pub struct ModelConfig {
     /// people turn.
     #[serde(default)]
     pub tracker_input: bool,
+    /// Start every propagation block as the identity: the scale of its residual branch's last
+    /// batch norm at zero (the "zero-init residual" of Goyal et al., 2017), so that step k
+    /// begins with the U-Net's features of the present and learns the motion as a correction.
+    /// Not in the reference, whose blocks start at random: through the 16-channel cpu preset's
+    /// 4-channel bottleneck, 30 random blocks in sequence scramble the present before any head
+    /// reads it (BENCHMARKS.md, "Ablation runs"). Only the initialisation differs; checkpoints
+    /// written before the option existed read as `false`.
+    #[serde(default = "no")]
+    pub identity_init: bool,
 }
 
 /// The future steps' generator.
@@ -94,6 +103,18 @@ pub enum Propagation {
     Blocks,
     /// The t = 0 map splatted along a predicted velocity and spread per step (`flow`).
     Flow,
+}
+
+impl std::str::FromStr for Propagation {
+    type Err = String;
+    /// The names of the pipeline files: `blocks` or `flow`.
+    fn from_str(s: &str) -> Result<Propagation, String> {
+        match s {
+            "blocks" => Ok(Propagation::Blocks),
+            "flow" => Ok(Propagation::Flow),
+            _ => Err(format!("propagation must be blocks or flow (got {s:?})")),
+        }
+    }
 }
 
 /// Where the network's grids sit: the KPConv pyramid's depth and first cell, the SOGM cell and
@@ -158,6 +179,7 @@ impl Default for ModelConfig {
             history_frames: 0,
             cost_volume: false,
             tracker_input: false,
+            identity_init: false,
         }
     }
 }
@@ -282,6 +304,14 @@ impl Resnet2d {
                 .then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
         }
     }
+
+    /// The block with its residual branch silenced: the identity on its input until training
+    /// moves the branch's last scale off zero (`ModelConfig::identity_init`).
+    fn silenced(mut self, device: &Device) -> Resnet2d {
+        let [c] = self.c.bn.gamma.val().dims();
+        self.c.bn.gamma = burn::module::Param::from_tensor(Tensor::zeros([c], device));
+        self
+    }
     /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let y = leaky_relu(self.a.forward(x.clone()), SLOPE);
@@ -396,7 +426,14 @@ impl Net2d {
             props: (0..n_props)
                 .map(|_| {
                     (0..cfg.prop_resnets.max(1))
-                        .map(|_| Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device))
+                        .map(|_| {
+                            let b = Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device);
+                            if cfg.identity_init {
+                                b.silenced(device)
+                            } else {
+                                b
+                            }
+                        })
                         .collect()
                 })
                 .collect(),
@@ -677,6 +714,62 @@ mod tests {
             // d/dx mean BCE = (sigmoid(x) - y) / n
             let analytic = (1.0 / (1.0 + (-xs[i]).exp()) - ys[i]) / 6.0;
             assert!((analytic - g[i]).abs() < 1e-5);
+        }
+    }
+
+    /// With `identity_init` each propagation block passes its input through (up to its closing
+    /// leaky ReLU), so step k's head reads the U-Net's present features; random blocks change
+    /// them, which is the difference the option exists for.
+    #[test]
+    fn identity_init_blocks_carry_the_present_forward() {
+        let device = Device::default();
+        device.seed(5);
+        let geo = Geometry {
+            pyramid_levels: 1,
+            first_dl: 0.1,
+            cell_m: 0.12,
+            step_s: 0.1,
+        };
+        let steps = 3;
+        for identity in [true, false] {
+            let cfg = ModelConfig {
+                kpconv: false,
+                in_channels: 3,
+                steps,
+                identity_init: identity,
+                ..ModelConfig::default()
+            };
+            let net = Net2d::new(&cfg, &geo, &device);
+            let x = Tensor::<4>::random(
+                [1, 3, 32, 32],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let mut f = net
+                .unet
+                .forward(leaky_relu(net.input.forward(x.clone()), SLOPE));
+            let out = net.forward(x, None, None, steps);
+            for k in 0..steps {
+                for _ in &net.props[k] {
+                    f = leaky_relu(f, SLOPE);
+                }
+                let want = net.heads[k].forward(f.clone());
+                let d = (out.future[k].clone() - want)
+                    .abs()
+                    .max()
+                    .into_scalar::<f32>();
+                if identity {
+                    assert!(
+                        d < 1e-5,
+                        "step {k}: identity blocks moved the features by {d}"
+                    );
+                } else {
+                    assert!(
+                        d > 1e-3,
+                        "step {k}: random blocks left the features as they were"
+                    );
+                }
+            }
         }
     }
 }

@@ -274,6 +274,8 @@ pub struct AblationRow {
     pub history_frames: Option<usize>,
     /// The online tracker's velocities and points as input.
     pub tracker_input: Option<bool>,
+    /// Propagation blocks that start as the identity (`ModelConfig::identity_init`).
+    pub identity_init: Option<bool>,
 }
 
 /// Shorter training for `sogm run --quick`.
@@ -352,6 +354,9 @@ impl AblationRow {
         }
         if let Some(k) = self.tracker_input {
             t.model.tracker_input = k;
+        }
+        if let Some(i) = self.identity_init {
+            t.model.identity_init = i;
         }
         Ok(match quick {
             Some(q) => q.apply(&t),
