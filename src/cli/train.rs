@@ -1,7 +1,7 @@
 //! `sogm train` and `sogm bench train`.
 
 use super::{Ctx, Outcome, emit};
-use crate::model::ModelConfig;
+use crate::model::{ModelConfig, Propagation};
 use crate::train::summary::TrainSummary;
 use crate::train::{Mask, OptimizerKind, TrainConfig};
 use crate::warehouse::Warehouse;
@@ -56,7 +56,7 @@ impl NetArgs {
         m.propagation = self.propagation.parse().map_err(anyhow::Error::msg)?;
         m.history_frames = self.history;
         anyhow::ensure!(
-            !self.cost_volume || (self.history >= 3 && self.propagation == "flow"),
+            !self.cost_volume || (self.history >= 3 && m.propagation == Propagation::Flow),
             "--cost-volume needs --propagation flow and --history 3 or more"
         );
         m.cost_volume = self.cost_volume;

@@ -86,11 +86,11 @@ pub struct ModelConfig {
     /// Start every propagation block as the identity: the scale of its residual branch's last
     /// batch norm at zero (the "zero-init residual" of Goyal et al., 2017), so that step k
     /// begins with the U-Net's features of the present and learns the motion as a correction.
-    /// Not in the reference, whose blocks start at random: through the 16-channel cpu preset's
-    /// 4-channel bottleneck, 30 random blocks in sequence scramble the present before any head
-    /// reads it (BENCHMARKS.md, "Ablation runs"). Only the initialisation differs; checkpoints
-    /// written before the option existed read as `false`.
-    #[serde(default = "no")]
+    /// Not in the reference, whose blocks start at random: from there the paper's network
+    /// learnt even the present late (its t = 0 AP 16 after 1,200 samples, 65 from the identity;
+    /// BENCHMARKS.md, "Ablation runs"). Only the initialisation differs; checkpoints written
+    /// before the option existed read as `false`.
+    #[serde(default)]
     pub identity_init: bool,
 }
 
@@ -107,13 +107,10 @@ pub enum Propagation {
 
 impl std::str::FromStr for Propagation {
     type Err = String;
-    /// The names of the pipeline files: `blocks` or `flow`.
+    /// The names of the pipeline files (serde's, so the two cannot drift apart).
     fn from_str(s: &str) -> Result<Propagation, String> {
-        match s {
-            "blocks" => Ok(Propagation::Blocks),
-            "flow" => Ok(Propagation::Flow),
-            _ => Err(format!("propagation must be blocks or flow (got {s:?})")),
-        }
+        use serde::de::value::{Error, StrDeserializer};
+        Propagation::deserialize(StrDeserializer::<Error>::new(s)).map_err(|e| e.to_string())
     }
 }
 
@@ -307,11 +304,11 @@ impl Resnet2d {
 
     /// The block with its residual branch silenced: the identity on its input until training
     /// moves the branch's last scale off zero (`ModelConfig::identity_init`).
-    fn silenced(mut self, device: &Device) -> Resnet2d {
-        let [c] = self.c.bn.gamma.val().dims();
-        self.c.bn.gamma = burn::module::Param::from_tensor(Tensor::zeros([c], device));
+    fn silenced(mut self) -> Resnet2d {
+        self.c.bn.gamma = burn::module::Param::from_tensor(self.c.bn.gamma.val().zeros_like());
         self
     }
+
     /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let y = leaky_relu(self.a.forward(x.clone()), SLOPE);
@@ -428,11 +425,7 @@ impl Net2d {
                     (0..cfg.prop_resnets.max(1))
                         .map(|_| {
                             let b = Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device);
-                            if cfg.identity_init {
-                                b.silenced(device)
-                            } else {
-                                b
-                            }
+                            if cfg.identity_init { b.silenced() } else { b }
                         })
                         .collect()
                 })
