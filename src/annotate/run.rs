@@ -221,7 +221,7 @@ pub fn annotate(
     let perm_index = labels::PermIndex::new(&perm.id, &perm.pts, cfg);
     let mut sessions: Vec<String> = done.clone();
     sessions.extend(rep.added.iter().cloned());
-    let writes = tables::Writes::new(wh, rep.run);
+    let writes = tables::Writes::new(wh, rep.run, &done);
     // Earlier sessions were labelled against the map as the last run left it; this run only
     // removed points from it, so each is brought up to date locally and rewritten only if a
     // label changed.

@@ -71,12 +71,19 @@ pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError>
 pub(crate) fn remove_unlisted(wh: &Warehouse, done: &[String]) -> Result<(), AnnotateError> {
     // A set: at 10,000 sessions a scan of the list per file is 10^8 comparisons per table.
     let done: std::collections::HashSet<&str> = done.iter().map(String::as_str).collect();
+    let unlisted = |s: &str| !done.contains(s);
     for t in [Table::Poses, Table::MapPoints, Table::Labels] {
-        let stale: Vec<String> = wh
-            .files(t, None)?
-            .into_iter()
-            .filter(|p| p.split('/').nth(1).is_some_and(|s| !done.contains(s)))
-            .collect();
+        // The newest commits hold them (a run commits its files before its row): read back
+        // from the log's end, so a warehouse of 10,000 sessions does not load three snapshots
+        // of a file per session to find none (BENCHMARKS.md, "Scale").
+        let stale = match wh.unlisted_in_newest(t, |s| done.contains(s))? {
+            Some(stale) => stale,
+            None => wh
+                .files(t, None)?
+                .into_iter()
+                .filter(|p| p.split('/').nth(1).is_some_and(unlisted))
+                .collect(),
+        };
         if !stale.is_empty() {
             wh.commit(t, &[], &stale)?;
         }
@@ -237,6 +244,8 @@ pub(crate) fn written_by_run(rel: &str, run: i64) -> bool {
 pub(crate) struct Writes<'a> {
     wh: &'a Warehouse,
     run: i64,
+    /// The sessions a committed run lists: only they can have files to replace.
+    listed: std::collections::HashSet<String>,
     staged: std::sync::Mutex<Staging>,
 }
 
@@ -260,10 +269,11 @@ fn batch(t: Table, cols: Vec<ArrayRef>) -> Result<RecordBatch, AnnotateError> {
 }
 
 impl<'a> Writes<'a> {
-    pub fn new(wh: &'a Warehouse, run: i64) -> Writes<'a> {
+    pub fn new(wh: &'a Warehouse, run: i64, listed: &[String]) -> Writes<'a> {
         Writes {
             wh,
             run,
+            listed: listed.iter().cloned().collect(),
             staged: Default::default(),
         }
     }
@@ -296,7 +306,12 @@ impl<'a> Writes<'a> {
         let s = self
             .wh
             .stage(t, session, &attempt, 0, &mut batches.into_iter())?;
-        let old = self.wh.session_files(t, session, None)?;
+        // A session no run lists has no files here (`remove_unlisted` ran first), and asking
+        // costs a snapshot load of `poses`, which is not partitioned (BENCHMARKS.md, "Scale").
+        let old = match self.listed.contains(session) {
+            true => self.wh.session_files(t, session, None)?,
+            false => Vec::new(),
+        };
         let mut st = self.staged.lock().unwrap_or_else(|e| e.into_inner());
         st.removes.entry(t).or_default().extend(old);
         st.adds.entry(t).or_default().push(s);
@@ -567,7 +582,7 @@ mod tests {
                 pts,
             }
         };
-        let writes = Writes::new(&wh, 1);
+        let writes = Writes::new(&wh, 1, &[]);
         writes.day(&day("a", 0.0)).expect("stage a");
         writes.day(&day("b", 10.0)).expect("stage b");
         writes

@@ -24,6 +24,7 @@ pub mod registry;
 mod replace;
 mod replica;
 pub mod result;
+mod session_commit;
 pub mod snapshot;
 mod stage;
 mod store;
@@ -97,6 +98,15 @@ pub enum WarehouseError {
         path: String,
         source: std::io::Error,
     },
+    #[error(
+        "table {table}: version {version}, committed by another writer while this command wrote session {session}, holds {what}; nothing of this command's commit landed: rerun it"
+    )]
+    Conflict {
+        table: String,
+        session: String,
+        version: u64,
+        what: String,
+    },
     #[error("table {table} version {version} can no longer be read: {detail}")]
     Vacuumed {
         table: String,
@@ -107,8 +117,9 @@ pub enum WarehouseError {
 
 pub type Result<T> = std::result::Result<T, WarehouseError>;
 
-/// Commits between the checkpoints deltalake writes after a commit (tables created by sogm).
-const CHECKPOINT_INTERVAL: &str = "10";
+/// Commits between the checkpoints deltalake writes after a commit (tables created by sogm;
+/// `session_commit` writes them at the same versions).
+const CHECKPOINT_INTERVAL: u64 = 10;
 
 pub struct Warehouse {
     /// The folder, or for an object-store warehouse its URL as given.
@@ -308,7 +319,7 @@ impl Warehouse {
                     // table then replays at most ten JSON commits (BENCHMARKS.md, "Scale").
                     .with_configuration_property(
                         TableProperty::CheckpointInterval,
-                        Some(CHECKPOINT_INTERVAL),
+                        Some(CHECKPOINT_INTERVAL.to_string()),
                     )
                     .with_save_mode(SaveMode::Ignore)
                     .await

@@ -329,7 +329,6 @@ impl Warehouse {
                 version: *v,
             });
         }
-        let mut t = self.table(table)?;
         let actions: Vec<Action> = adds
             .iter()
             .map(|s| s.add_action(true))
@@ -341,6 +340,16 @@ impl Warehouse {
             partition_by: (!parts.is_empty()).then_some(parts),
             predicate: None,
         };
+        let paths = adds
+            .iter()
+            .map(|s| s.rel_path.as_str())
+            .chain(removes.iter().map(String::as_str));
+        if let Some(session) = super::session_commit::sole_session(paths)
+            && let Some(v) = self.commit_in_session(table, session, &actions, &op)?
+        {
+            return Ok(v);
+        }
+        let mut t = self.table(table)?;
         self.commit_actions(&mut t, table, actions, op)
     }
 
