@@ -38,6 +38,12 @@ pub struct NetArgs {
     /// Start the propagation blocks as the identity (see `[train.model] identity_init`).
     #[arg(long)]
     identity_init: bool,
+    /// With --shared, each step keeps its own batch norms (see `[train.model] step_norms`).
+    #[arg(long)]
+    step_norms: bool,
+    /// With --shared, the mean gradient over the steps (see `[train.model] mean_grad`).
+    #[arg(long)]
+    mean_grad: bool,
 }
 
 impl NetArgs {
@@ -62,6 +68,8 @@ impl NetArgs {
         m.cost_volume = self.cost_volume;
         m.tracker_input = self.tracker_input;
         m.identity_init = self.identity_init;
+        m.step_norms = self.step_norms;
+        m.mean_grad = self.mean_grad;
         Ok(m)
     }
 }
@@ -133,17 +141,9 @@ pub(crate) fn run(ctx: &Ctx, a: Args) -> anyhow::Result<Outcome> {
     let mut model = a.net.model()?;
     model.shared = a.shared;
     model.kpconv = !a.grids_only;
-    let mask = match a.mask.as_str() {
-        "none" => Mask::None,
-        "gt" => Mask::Gt,
-        "active" => Mask::Active,
-        m => anyhow::bail!("--mask must be none, gt or active (got {m})"),
-    };
-    let optimizer = if a.optimizer == "adam" {
-        OptimizerKind::Adam
-    } else {
-        OptimizerKind::Sgd
-    };
+    // clap lets through only the two enums' serde names.
+    let mask: Mask = serde_json::from_value(a.mask.clone().into())?;
+    let optimizer: OptimizerKind = serde_json::from_value(a.optimizer.clone().into())?;
     let cfg = TrainConfig {
         model,
         epochs: a.epochs,

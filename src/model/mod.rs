@@ -10,16 +10,17 @@
 //! projected beside the features (`project_classes`, on by default: at CPU scale the front-end
 //! otherwise does not learn to read the present from the raw features within the few thousand
 //! samples a run affords; BENCHMARKS.md has the runs), and narrow stride-1 convolutions run as
-//! one matrix product (`conv_as_gemm`, same result, faster on the CPU back-end).
+//! one matrix product (`blocks::conv_as_gemm`, same result, faster on the CPU back-end).
 
+mod blocks;
 pub mod checkpoint;
 pub mod flow;
 pub mod kpconv;
 pub mod kpfcnn;
 
+use blocks::{ConvBn, Resnet2d, StepNorms, head_scaled};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::leaky_relu;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
@@ -92,6 +93,23 @@ pub struct ModelConfig {
     /// before the option existed read as `false`.
     #[serde(default)]
     pub identity_init: bool,
+    /// With `shared`, each step keeps its own batch norms (scales, offsets and running
+    /// statistics) around the convolutions every step shares: the recurrent batch
+    /// normalisation of Cooijmans et al. (2016). Not in the reference, whose shared block
+    /// normalises every step with one set, so evaluation reads running statistics averaged over
+    /// thirty steps whose features differ. It needs `mean_grad` beside it: alone it gave 1.28
+    /// validation AP_tot after 1,200 samples, `mean_grad` alone 0.13, both 1.93 and 4.35 for
+    /// two seeds against online static's 2.0 (BENCHMARKS.md, "Ablation runs", 2026-12-25).
+    /// Checkpoints written before the option existed read as `false`.
+    #[serde(default)]
+    pub step_norms: bool,
+    /// With `shared`, the shared block's and head's weight gradients are the mean over the
+    /// steps that apply them, not their sum: thirty applications otherwise move the one block
+    /// thirty times as far per SGD step as a per-step block moves, and the chain diverges or
+    /// drags the present's features (BENCHMARKS.md, "Ablation runs", 2026-12-25). Not in the
+    /// reference. Checkpoints written before the option existed read as `false`.
+    #[serde(default)]
+    pub mean_grad: bool,
 }
 
 /// The future steps' generator.
@@ -177,6 +195,8 @@ impl Default for ModelConfig {
             cost_volume: false,
             tracker_input: false,
             identity_init: false,
+            step_norms: false,
+            mean_grad: false,
         }
     }
 }
@@ -202,123 +222,6 @@ impl ModelConfig {
             width,
             ..ModelConfig::default()
         })
-    }
-}
-
-/// Conv + batch norm.
-#[derive(Module, Debug)]
-struct ConvBn {
-    conv: Conv2d,
-    bn: BatchNorm,
-    stride: usize,
-}
-
-impl ConvBn {
-    fn new(
-        cin: usize,
-        cout: usize,
-        k: usize,
-        stride: usize,
-        momentum: f64,
-        device: &Device,
-    ) -> ConvBn {
-        let pad = if k == 3 {
-            PaddingConfig2d::Explicit(1, 1, 1, 1)
-        } else {
-            PaddingConfig2d::Valid
-        };
-        ConvBn {
-            conv: Conv2dConfig::new([cin, cout], [k, k])
-                .with_stride([stride, stride])
-                .with_padding(pad)
-                .with_bias(false)
-                .init(device),
-            bn: BatchNormConfig::new(cout)
-                .with_momentum(momentum)
-                .init(device),
-            stride,
-        }
-    }
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [cout, cin, k, _] = self.conv.weight.dims();
-        let y = if self.stride == 1 && (k == 1 || (k == 3 && cin <= GEMM_CONV_MAX_IN)) {
-            conv_as_gemm(x, self.conv.weight.val(), cout, cin, k)
-        } else {
-            self.conv.forward(x)
-        };
-        self.bn.forward(y)
-    }
-}
-
-/// Input channels up to which a stride-1 3x3 convolution runs as one matrix product over the
-/// nine shifted copies of its input (see `conv_as_gemm`).
-const GEMM_CONV_MAX_IN: usize = 64;
-
-/// A stride-1 convolution (1x1, or 3x3 with one cell of zero padding) as a matrix product:
-/// [cout, k k cin] weights times the [k k cin, H W] stack of the input shifted by each kernel
-/// offset. The front-end's convolutions are narrow (4 to 16 channels on 95 x 95 grids), where
-/// burn-flex's direct small-channel kernel was half of a training step (`perf`, `sogm bench
-/// train`); here the work is one GEMM per batch and its gradient is that of slices and a
-/// product. Same weights and same result as `Conv2d` (unit test).
-/// `x`: [B, cin, H, W], `w`: [cout, cin, k, k] -> [B, cout, H, W].
-fn conv_as_gemm(x: Tensor<4>, w: Tensor<4>, cout: usize, cin: usize, k: usize) -> Tensor<4> {
-    let [b, _, h, wd] = x.dims();
-    let cols = if k == 1 {
-        x.reshape([b, cin, h * wd])
-    } else {
-        let xp = x.pad((1, 1, 1, 1), burn::tensor::ops::PadMode::Constant(0.0));
-        let mut shifted = Vec::with_capacity(k * k);
-        for dy in 0..k {
-            for dx in 0..k {
-                shifted.push(xp.clone().narrow(2, dy, h).narrow(3, dx, wd));
-            }
-        }
-        Tensor::cat(shifted, 1).reshape([b, k * k * cin, h * wd])
-    };
-    // Columns are ordered (dy, dx, channel): the weights are permuted to match.
-    let wm = w.permute([0, 2, 3, 1]).reshape([1, cout, k * k * cin]);
-    wm.matmul(cols).reshape([b, cout, h, wd])
-}
-
-/// Bottleneck ResNet block: 1x1 (c -> c/4), 3x3 (stride 1 or 2), 1x1 (-> out), with a
-/// projection shortcut when the shape changes (reference `Resnet2DBlock`).
-#[derive(Module, Debug)]
-struct Resnet2d {
-    a: ConvBn,
-    b: ConvBn,
-    c: ConvBn,
-    shortcut: Option<ConvBn>,
-}
-
-impl Resnet2d {
-    fn new(cin: usize, cout: usize, stride: usize, m: f64, device: &Device) -> Resnet2d {
-        let mid = (cout / 4).max(1);
-        Resnet2d {
-            a: ConvBn::new(cin, mid, 1, 1, m, device),
-            b: ConvBn::new(mid, mid, 3, stride, m, device),
-            c: ConvBn::new(mid, cout, 1, 1, m, device),
-            shortcut: (cin != cout || stride != 1)
-                .then(|| ConvBn::new(cin, cout, 1, stride, m, device)),
-        }
-    }
-
-    /// The block with its residual branch silenced: the identity on its input until training
-    /// moves the branch's last scale off zero (`ModelConfig::identity_init`).
-    fn silenced(mut self) -> Resnet2d {
-        self.c.bn.gamma = burn::module::Param::from_tensor(self.c.bn.gamma.val().zeros_like());
-        self
-    }
-
-    /// [B, cin, H, W] -> [B, cout, ceil(H / stride), ceil(W / stride)]
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = leaky_relu(self.a.forward(x.clone()), SLOPE);
-        let y = leaky_relu(self.b.forward(y), SLOPE);
-        let y = self.c.forward(y);
-        let s = match &self.shortcut {
-            Some(sc) => sc.forward(x),
-            None => x,
-        };
-        leaky_relu(y + s, SLOPE)
     }
 }
 
@@ -383,6 +286,10 @@ pub struct Net2d {
     init_head: Conv2d,
     merge_head: Conv2d,
     props: Vec<Vec<Resnet2d>>,
+    /// With `step_norms`: steps 2 onwards' norms of the shared block (step 1 uses its own).
+    step_norms: Vec<Vec<StepNorms>>,
+    /// `ModelConfig::mean_grad`.
+    mean_grad: bool,
     heads: Vec<Conv2d>,
     flow: Option<flow::FlowHead>,
     motion: Option<flow::MotionEncoder>,
@@ -415,21 +322,35 @@ impl Net2d {
             (false, true) => 1,
             (false, false) => cfg.steps,
         };
+        let props: Vec<Vec<Resnet2d>> = (0..n_props)
+            .map(|_| {
+                (0..cfg.prop_resnets.max(1))
+                    .map(|_| {
+                        let b = Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device);
+                        if cfg.identity_init { b.silenced() } else { b }
+                    })
+                    .collect()
+            })
+            .collect();
+        let step_norms = match (&props[..], cfg.step_norms) {
+            ([shared], true) => (1..cfg.steps)
+                .map(|_| {
+                    shared
+                        .iter()
+                        .map(|b| b.step_norms(cfg.bn_momentum_2d, cfg.identity_init, device))
+                        .collect()
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
         Net2d {
             input: ConvBn::new(cfg.in_channels, w, 1, 1, cfg.bn_momentum_2d, device),
             unet: Unet2d::new(cfg, device),
             init_head: head(),
             merge_head: head(),
-            props: (0..n_props)
-                .map(|_| {
-                    (0..cfg.prop_resnets.max(1))
-                        .map(|_| {
-                            let b = Resnet2d::new(w, w, 1, cfg.bn_momentum_2d, device);
-                            if cfg.identity_init { b.silenced() } else { b }
-                        })
-                        .collect()
-                })
-                .collect(),
+            props,
+            step_norms,
+            mean_grad: cfg.mean_grad && cfg.shared,
             heads: (0..n_props).map(|_| head()).collect(),
             flow,
             motion,
@@ -463,13 +384,18 @@ impl Net2d {
                 velocity: Some(velocity),
             };
         }
+        let grad = match self.mean_grad && self.props.len() == 1 {
+            true => 1.0 / steps.max(1) as f64,
+            false => 1.0,
+        };
         let mut future = Vec::with_capacity(steps);
         for s in 0..steps {
             let k = s.min(self.props.len() - 1);
-            for b in &self.props[k] {
-                x = b.forward(x);
+            let norms = s.checked_sub(1).and_then(|j| self.step_norms.get(j));
+            for (i, b) in self.props[k].iter().enumerate() {
+                x = b.forward_with(x, norms.and_then(|n| n.get(i)), grad);
             }
-            future.push(self.heads[k].forward(x.clone()));
+            future.push(head_scaled(&self.heads[k], x.clone(), grad));
         }
         Output {
             init,
@@ -605,8 +531,90 @@ pub fn bce_logits_map(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
 
 #[cfg(test)]
 mod tests {
+    use super::blocks::{conv_as_gemm, silence};
     use super::*;
+    use burn::nn::PaddingConfig2d;
     use burn::tensor::TensorData;
+
+    /// A standard normal tensor.
+    fn noise(shape: [usize; 4], device: &Device) -> Tensor<4> {
+        Tensor::<4>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), device)
+    }
+
+    /// One pyramid level and a 0.12 m grid: the smallest geometry the 2D front-end runs on.
+    fn one_level() -> Geometry {
+        Geometry {
+            pyramid_levels: 1,
+            first_dl: 0.1,
+            cell_m: 0.12,
+            step_s: 0.1,
+        }
+    }
+
+    /// The 2D-only network on three input channels, one block shared by `steps` steps, each
+    /// with its own norms.
+    fn shared_with_step_norms(steps: usize) -> ModelConfig {
+        ModelConfig {
+            kpconv: false,
+            in_channels: 3,
+            steps,
+            shared: true,
+            step_norms: true,
+            ..ModelConfig::default()
+        }
+    }
+
+    /// With `mean_grad` the forward pass is the same, the shared block's and head's weight
+    /// gradients are the summed ones divided by the steps, and the gradient that reaches the
+    /// front-end before the propagation is unchanged.
+    #[test]
+    fn mean_grad_divides_the_shared_weights_gradient_by_the_steps() {
+        let device = Device::default().autodiff();
+        device.seed(8);
+        let steps = 5;
+        let cfg = shared_with_step_norms(steps);
+        let sum = Net2d::new(&cfg, &one_level(), &device);
+        let mut mean = sum.clone();
+        mean.mean_grad = true;
+        let x = noise([2, 3, 12, 12], &device);
+        let vals = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let run = |net: &Net2d| {
+            let out = net.forward(x.clone(), None, None, steps);
+            let last = vals(out.future[steps - 1].clone());
+            let loss = out
+                .future
+                .into_iter()
+                .enumerate()
+                .map(|(k, f)| f.mul_scalar(k as f64 + 1.0).sum())
+                .reduce(|a, b| a + b)
+                .expect("steps");
+            let g = loss.backward();
+            let grad = |t: Tensor<4>| t.grad(&g).map(vals).unwrap_or_default();
+            (
+                last,
+                grad(net.props[0][0].a.conv.weight.val()),
+                grad(net.heads[0].weight.val()),
+                grad(net.input.conv.weight.val()),
+            )
+        };
+        let (f_sum, block_sum, head_sum, input_sum) = run(&sum);
+        let (f_mean, block_mean, head_mean, input_mean) = run(&mean);
+        let close = |a: &[f32], b: &[f32], scale: f32, what: &str| {
+            assert!(!a.is_empty() && a.len() == b.len(), "{what}");
+            let big = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let d = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y * scale).abs())
+                .fold(0.0, f32::max);
+            assert!(big > 0.0 && d <= 1e-4 * big, "{what}: off by {d} of {big}");
+        };
+        close(&f_mean, &f_sum, 1.0, "forward");
+        let k = 1.0 / steps as f32;
+        close(&block_mean, &block_sum, k, "shared block");
+        close(&head_mean, &head_sum, k, "shared head");
+        close(&input_mean, &input_sum, 1.0, "front-end");
+    }
 
     /// The GEMM convolution equals burn's `Conv2d` with the same weights (1x1 and padded 3x3),
     /// in value and in the gradients of input and weights.
@@ -624,18 +632,9 @@ mod tests {
                 .with_padding(pad)
                 .with_bias(false)
                 .init(&device);
-            let x = Tensor::<4>::random(
-                [2, cin, 7, 9],
-                burn::tensor::Distribution::Normal(0.0, 1.0),
-                &device,
-            )
-            .require_grad();
+            let x = noise([2, cin, 7, 9], &device).require_grad();
             // A weighting of the outputs, so the gradient differs per output cell.
-            let r = Tensor::<4>::random(
-                [2, cout, 7, 9],
-                burn::tensor::Distribution::Normal(0.0, 1.0),
-                &device,
-            );
+            let r = noise([2, cout, 7, 9], &device);
             let want = conv.forward(x.clone());
             let got = conv_as_gemm(x.clone(), conv.weight.val(), cout, cin, k);
             let vals = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
@@ -717,12 +716,7 @@ mod tests {
     fn identity_init_blocks_carry_the_present_forward() {
         let device = Device::default();
         device.seed(5);
-        let geo = Geometry {
-            pyramid_levels: 1,
-            first_dl: 0.1,
-            cell_m: 0.12,
-            step_s: 0.1,
-        };
+        let geo = one_level();
         let steps = 3;
         for identity in [true, false] {
             let cfg = ModelConfig {
@@ -733,11 +727,7 @@ mod tests {
                 ..ModelConfig::default()
             };
             let net = Net2d::new(&cfg, &geo, &device);
-            let x = Tensor::<4>::random(
-                [1, 3, 32, 32],
-                burn::tensor::Distribution::Normal(0.0, 1.0),
-                &device,
-            );
+            let x = noise([1, 3, 32, 32], &device);
             let mut f = net
                 .unet
                 .forward(leaky_relu(net.input.forward(x.clone()), SLOPE));
@@ -764,5 +754,63 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// With shared weights and `step_norms`, step k normalises with its own norms: silencing
+    /// only step 3's residual scale makes step 3 carry step 2's features forward, while the
+    /// steps beside it still change theirs. Step 1 keeps the block's own norms.
+    #[test]
+    fn shared_blocks_read_their_own_step_norms() {
+        let device = Device::default();
+        device.seed(6);
+        let geo = one_level();
+        let steps = 4;
+        let cfg = shared_with_step_norms(steps);
+        let mut net = Net2d::new(&cfg, &geo, &device);
+        assert_eq!(net.props.len(), 1, "one shared block");
+        assert_eq!(net.step_norms.len(), steps - 1, "norms for steps 2 onwards");
+        let third = net.step_norms.remove(1);
+        let third = third
+            .into_iter()
+            .map(|mut n| {
+                n.c.gamma = silence(n.c.gamma);
+                n
+            })
+            .collect();
+        net.step_norms.insert(1, third);
+        let x = noise([1, 3, 16, 16], &device);
+        let mut f = net
+            .unet
+            .forward(leaky_relu(net.input.forward(x.clone()), SLOPE));
+        let mut moved = Vec::new();
+        for s in 0..steps {
+            let before = f.clone();
+            let norms = s.checked_sub(1).map(|j| &net.step_norms[j]);
+            for (i, b) in net.props[0].iter().enumerate() {
+                f = b.forward_with(f, norms.map(|n| &n[i]), 1.0);
+            }
+            let d = (f.clone() - leaky_relu(before, SLOPE))
+                .abs()
+                .max()
+                .into_scalar::<f32>();
+            moved.push(d);
+        }
+        assert!(moved[2] < 1e-5, "step 3 silenced, moved by {}", moved[2]);
+        for k in [0, 1, 3] {
+            assert!(
+                moved[k] > 1e-3,
+                "step {} left its input: {}",
+                k + 1,
+                moved[k]
+            );
+        }
+        // The forward pass agrees with the step-by-step one above.
+        let out = net.forward(x, None, None, steps);
+        let want = net.heads[0].forward(f);
+        let d = (out.future[steps - 1].clone() - want)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(d < 1e-5, "forward differs from the steps by {d}");
     }
 }

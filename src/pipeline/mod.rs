@@ -276,6 +276,10 @@ pub struct AblationRow {
     pub tracker_input: Option<bool>,
     /// Propagation blocks that start as the identity (`ModelConfig::identity_init`).
     pub identity_init: Option<bool>,
+    /// Per-step batch norms around shared weights (`ModelConfig::step_norms`).
+    pub step_norms: Option<bool>,
+    /// The mean gradient of shared weights over the steps (`ModelConfig::mean_grad`).
+    pub mean_grad: Option<bool>,
 }
 
 /// Shorter training for `sogm run --quick`.
@@ -357,6 +361,12 @@ impl AblationRow {
         }
         if let Some(i) = self.identity_init {
             t.model.identity_init = i;
+        }
+        if let Some(n) = self.step_norms {
+            t.model.step_norms = n;
+        }
+        if let Some(g) = self.mean_grad {
+            t.model.mean_grad = g;
         }
         Ok(match quick {
             Some(q) => q.apply(&t),
