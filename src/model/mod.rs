@@ -98,8 +98,8 @@ pub struct ModelConfig {
     /// normalisation of Cooijmans et al. (2016). Not in the reference, whose shared block
     /// normalises every step with one set, so evaluation reads running statistics averaged over
     /// thirty steps whose features differ. It needs `mean_grad` beside it: alone it gave 1.28
-    /// validation AP_tot after 1,200 samples, `mean_grad` alone 0.13, both 1.93 and 4.35 for
-    /// two seeds against online static's 2.0 (BENCHMARKS.md, "Ablation runs", 2026-12-25).
+    /// validation AP_tot after 1,200 samples, `mean_grad` alone 0.13, both 1.93, 4.35 and 2.83
+    /// for three seeds against online static's 2.0 (BENCHMARKS.md, "Ablation runs", 2026-12-25).
     /// Checkpoints written before the option existed read as `false`.
     #[serde(default)]
     pub step_norms: bool,

@@ -82,11 +82,11 @@ impl Warehouse {
     /// The files under `data/<session>/` that the newest commits of `table` added for
     /// sessions `listed` rejects and no later commit removed, read from the log back from its
     /// newest version to the first commit that adds files, all of listed sessions (or to
-    /// version 0). A stage that commits its sessions' files before the row that
-    /// lists them leaves unlisted files only in the commits after its last finished run, so
-    /// the walk reads one commit in the usual case, where listing the snapshot costs a row per
-    /// session. None, for the caller to list the snapshot, when the walk would reach a version
-    /// whose commit the log no longer keeps or take more than `MAX_WALK` commits.
+    /// version 0). A stage that commits its sessions' files before the row that lists them
+    /// leaves unlisted files only in the commits after its last finished run, so the walk
+    /// reads one commit in the usual case, where listing the snapshot costs a row per session.
+    /// None, for the caller to list the snapshot, when the walk would reach a version whose
+    /// commit the log no longer keeps or take more than `MAX_WALK` commits.
     pub fn unlisted_in_newest(
         &self,
         table: Table,
