@@ -71,17 +71,17 @@ pub(crate) fn last_run(wh: &Warehouse) -> Result<Option<LastRun>, AnnotateError>
 pub(crate) fn remove_unlisted(wh: &Warehouse, done: &[String]) -> Result<(), AnnotateError> {
     // A set: at 10,000 sessions a scan of the list per file is 10^8 comparisons per table.
     let done: std::collections::HashSet<&str> = done.iter().map(String::as_str).collect();
-    let unlisted = |s: &str| !done.contains(s);
+    let listed = |s: &str| done.contains(s);
     for t in [Table::Poses, Table::MapPoints, Table::Labels] {
         // The newest commits hold them (a run commits its files before its row): read back
         // from the log's end, so a warehouse of 10,000 sessions does not load three snapshots
         // of a file per session to find none (BENCHMARKS.md, "Scale").
-        let stale = match wh.unlisted_in_newest(t, |s| done.contains(s))? {
+        let stale = match wh.unlisted_in_newest(t, listed)? {
             Some(stale) => stale,
             None => wh
                 .files(t, None)?
                 .into_iter()
-                .filter(|p| p.split('/').nth(1).is_some_and(unlisted))
+                .filter(|p| p.split('/').nth(1).is_some_and(|s| !listed(s)))
                 .collect(),
         };
         if !stale.is_empty() {

@@ -46,11 +46,7 @@ impl ConvBn {
         }
     }
     pub(super) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv_only(x))
-    }
-
-    fn conv_only(&self, x: Tensor<4>) -> Tensor<4> {
-        self.conv_scaled(x, 1.0)
+        self.bn.forward(self.conv_scaled(x, 1.0))
     }
 
     /// The convolution, its weight's gradient scaled by `grad` (the forward value is the same).

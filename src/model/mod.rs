@@ -288,7 +288,7 @@ pub struct Net2d {
     props: Vec<Vec<Resnet2d>>,
     /// With `step_norms`: steps 2 onwards' norms of the shared block (step 1 uses its own).
     step_norms: Vec<Vec<StepNorms>>,
-    /// `ModelConfig::mean_grad`.
+    /// `ModelConfig::mean_grad`, with the one shared block it applies to.
     mean_grad: bool,
     heads: Vec<Conv2d>,
     flow: Option<flow::FlowHead>,
@@ -384,7 +384,7 @@ impl Net2d {
                 velocity: Some(velocity),
             };
         }
-        let grad = match self.mean_grad && self.props.len() == 1 {
+        let grad = match self.mean_grad {
             true => 1.0 / steps.max(1) as f64,
             false => 1.0,
         };

@@ -234,12 +234,11 @@ impl Warehouse {
         if !self.count_lazy(table) {
             return Ok(None);
         }
-        let url = self.table_url(table)?;
         let started = std::time::Instant::now();
+        let store = self.log_store(table)?;
         let (at, mut files): (u64, Vec<String>) = self
             .rt
             .block_on(async {
-                let store = deltalake::DeltaTableBuilder::from_url(url)?.build_storage()?;
                 store.refresh().await?;
                 let snap = Snapshot::try_new(store.as_ref(), None).await?;
                 let pred = deltalake::conjunction_to_kernel_predicate(

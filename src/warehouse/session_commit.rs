@@ -31,51 +31,57 @@ pub(super) fn sole_session<'a>(mut paths: impl Iterator<Item = &'a str>) -> Opti
     (!first.is_empty() && paths.all(|p| super::session_of(p) == first)).then_some(first)
 }
 
-/// Why the commit `theirs` (a version's JSON lines) cannot be stepped over by a commit into
-/// `data/<session>/`: None when it can.
-fn clash(theirs: &[u8], session: &str) -> Option<String> {
-    let text = String::from_utf8_lossy(theirs);
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
-            return Some("a commit line that is not JSON".into());
-        };
-        if v.get("metaData").is_some() || v.get("protocol").is_some() {
-            return Some("a schema or protocol change".into());
-        }
-        for kind in ["add", "remove"] {
-            let path = v
-                .get(kind)
-                .and_then(|a| a.get("path"))
-                .and_then(|p| p.as_str());
-            if let Some(p) = path
-                && super::session_of(p) == session
-            {
-                return Some(format!("an {kind} of {p}"));
-            }
-        }
-    }
-    None
+/// What a commit (a version's JSON lines) does to a table's files.
+struct CommitPaths {
+    adds: Vec<String>,
+    removes: Vec<String>,
+    /// It changes the table's schema or protocol (`metaData`, `protocol`).
+    changes_table: bool,
 }
 
-/// The paths a commit (a version's JSON lines) adds and removes; None when a line is not JSON,
-/// so that nothing is decided from a commit this cannot read.
-fn commit_paths(commit: &[u8]) -> Option<(Vec<String>, Vec<String>)> {
-    let (mut adds, mut removes) = (Vec::new(), Vec::new());
+/// The commit's paths and whether it changes the table; None when a line is not JSON, so that
+/// nothing is decided from a commit this cannot read.
+fn commit_paths(commit: &[u8]) -> Option<CommitPaths> {
+    let mut c = CommitPaths {
+        adds: Vec::new(),
+        removes: Vec::new(),
+        changes_table: false,
+    };
     for line in String::from_utf8_lossy(commit).lines() {
         if line.trim().is_empty() {
             continue;
         }
         let v = serde_json::from_str::<serde_json::Value>(line).ok()?;
+        c.changes_table |= v.get("metaData").is_some() || v.get("protocol").is_some();
         let path = |kind: &str| {
             v.get(kind)
                 .and_then(|a| a.get("path"))
                 .and_then(|p| p.as_str())
                 .map(str::to_string)
         };
-        adds.extend(path("add"));
-        removes.extend(path("remove"));
+        c.adds.extend(path("add"));
+        c.removes.extend(path("remove"));
     }
-    Some((adds, removes))
+    Some(c)
+}
+
+/// Why the commit `theirs` (a version's JSON lines) cannot be stepped over by a commit into
+/// `data/<session>/`: None when it can.
+fn clash(theirs: &[u8], session: &str) -> Option<String> {
+    let Some(c) = commit_paths(theirs) else {
+        return Some("a commit line that is not JSON".into());
+    };
+    if c.changes_table {
+        return Some("a schema or protocol change".into());
+    }
+    let ours = |p: &&String| super::session_of(p) == session;
+    if let Some(p) = c.adds.iter().find(ours) {
+        return Some(format!("an add of {p}"));
+    }
+    c.removes
+        .iter()
+        .find(ours)
+        .map(|p| format!("a remove of {p}"))
 }
 
 impl Warehouse {
@@ -98,9 +104,7 @@ impl Warehouse {
         let Some(newest) = self.latest_commit(table)? else {
             return Ok(Some(Vec::new()));
         };
-        let store = deltalake::DeltaTableBuilder::from_url(self.table_url(table)?)
-            .and_then(|b| b.build_storage())
-            .map_err(Self::delta_err(table))?;
+        let store = self.log_store(table)?;
         let started = std::time::Instant::now();
         let walked = self.rt.block_on(async {
             let mut removed = std::collections::HashSet::new();
@@ -109,7 +113,7 @@ impl Warehouse {
                 let Some(bytes) = store.read_commit_entry(v as _).await? else {
                     return Ok(None);
                 };
-                let Some((adds, removes)) = commit_paths(&bytes) else {
+                let Some(CommitPaths { adds, removes, .. }) = commit_paths(&bytes) else {
                     return Ok(None);
                 };
                 let adds_empty = adds.is_empty();
@@ -151,10 +155,7 @@ impl Warehouse {
         let Some(base) = self.latest_commit(table)? else {
             return Ok(None);
         };
-        let url = self.table_url(table)?;
-        let store = deltalake::DeltaTableBuilder::from_url(url.clone())
-            .and_then(|b| b.build_storage())
-            .map_err(Self::delta_err(table))?;
+        let store = self.log_store(table)?;
         if store.name() != "DefaultLogStore" {
             return Ok(None);
         }
@@ -166,7 +167,7 @@ impl Warehouse {
         if landed % CHECKPOINT_INTERVAL == 0 {
             // The commit has landed: a checkpoint that fails only makes reads replay more
             // commits until `sogm maintain` writes one, so it is reported, not returned.
-            if let Err(e) = self.checkpoint_at(table, url, landed) {
+            if let Err(e) = self.checkpoint_at(table, landed) {
                 eprintln!(
                     "warning: table {}: checkpoint at version {landed} not written ({e}); \
                      `sogm maintain` writes it",
@@ -218,7 +219,15 @@ impl Warehouse {
         })
     }
 
-    fn checkpoint_at(&self, table: Table, url: url::Url, version: u64) -> Result<()> {
+    /// The table's log store, for reading and writing its commits directly.
+    pub(super) fn log_store(&self, table: Table) -> Result<deltalake::logstore::LogStoreRef> {
+        deltalake::DeltaTableBuilder::from_url(self.table_url(table)?)
+            .and_then(|b| b.build_storage())
+            .map_err(Self::delta_err(table))
+    }
+
+    fn checkpoint_at(&self, table: Table, version: u64) -> Result<()> {
+        let url = self.table_url(table)?;
         let started = std::time::Instant::now();
         let out = self.rt.block_on(async {
             let t = deltalake::open_table_with_version(url, version as _).await?;
@@ -304,10 +313,7 @@ mod tests {
 
         // Commits built as if the log still ended at v1.
         let c = Warehouse::open(dir.path()).expect("open");
-        let url = c.table_url(Table::LidarPoints).expect("url");
-        let store = deltalake::DeltaTableBuilder::from_url(url)
-            .and_then(|b| b.build_storage())
-            .expect("store");
+        let store = c.log_store(Table::LidarPoints).expect("store");
         let op = DeltaOperation::Write {
             mode: deltalake::protocol::SaveMode::Append,
             partition_by: Some(Table::LidarPoints.partition_columns()),
